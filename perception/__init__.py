@@ -1,0 +1,1 @@
+"""perception package of the seed implantation robot service."""

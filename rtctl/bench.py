@@ -1,0 +1,44 @@
+"""`rtctl bench NAME`: benchmarks are programs, not tests.
+
+Each benchmark module defines ``add_arguments(parser)`` and ``run(args) -> int``
+and reports through :mod:`rtctl.report` (a printed table plus JSON with
+``--json FILE``).  Heavy imports stay inside ``run``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+
+# name -> (module, one-line help)
+BENCHMARKS: dict[str, tuple[str, str]] = {
+    "loop": ("rtctl.bench_loop", "500 Hz servoL loop against the simulator in another process, idle and loaded"),
+    "stop": ("safety.bench_stop", "stop latency: Zenoh stop message -> servoStop at the arm"),
+    "registration": ("perception.bench_registration", "registration accuracy (FRE/TRE) of the methods"),
+    "images": ("perception.bench_images", "MRI phantom -> meshes, Dice, stereo calibration, triangulation"),
+    "ar": ("perception.bench_ar", "published selection -> browser AR view latency"),
+    "voice": ("speech.bench_voice", "command recognition accuracy and latency across SNRs"),
+}
+
+
+def _available(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:
+        return False
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="bench", metavar="NAME", required=True)
+    for name, (module, help_text) in BENCHMARKS.items():
+        if not _available(module):
+            continue
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("--json", metavar="FILE", help="write the measured figures as JSON to FILE")
+        p.set_defaults(_bench_module=module)
+        importlib.import_module(module).add_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    return int(importlib.import_module(args._bench_module).run(args) or 0)

@@ -1,0 +1,67 @@
+"""The `rtctl` command line: one entry point, subcommands found from a table.
+
+Each subcommand lives in its own module, which defines
+``add_arguments(parser)`` and ``run(args) -> int``.  Command modules are
+imported to build the parser, so they keep heavy imports (torch, SimpleITK,
+ur-rtde, zenoh) inside ``run``: ``rtctl --help`` stays fast.  A module that is not present (work in progress in
+another package) is simply not listed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import logging
+import sys
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("rtctl.demo", "run the embedded simulator and a scripted session that shows what exists"),
+    "sim": ("rtctl.sim.cli", "run the UR e-series controller simulator (dashboard, RTDE, script ports)"),
+    "bench": ("rtctl.bench", "run a benchmark: prints a table, writes JSON with --json FILE"),
+    "config": ("rtctl.config_cli", "validate and print the effective configuration"),
+    "run": ("rtctl.service", "run the control service (gateway, supervisor, control loop)"),
+    "console": ("rtctl.console", "interactive operator or safety console on Zenoh"),
+    "send": ("rtctl.send", "send one command on Zenoh as a role"),
+    "register": ("perception.register_cli", "compute a plan-to-robot registration"),
+    "images": ("perception.images_cli", "MRI volume -> denoise -> segment -> organ meshes"),
+    "calibrate": ("perception.calibrate_cli", "stereo camera calibration from checkerboard pairs"),
+    "listen": ("speech.cli", "speech node: audio -> denoise -> recognise -> commands on Zenoh"),
+    "train-denoiser": ("speech.train", "build training data, train the denoising networks, write weights"),
+}
+
+
+def _available(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:
+        return False
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rtctl", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        if not _available(module):
+            continue
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module)
+        importlib.import_module(module).add_arguments(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    if not args.command:
+        parser.print_help()
+        return 2
+    return int(importlib.import_module(args._module).run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

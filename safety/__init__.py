@@ -1,0 +1,1 @@
+"""safety package of the seed implantation robot service."""

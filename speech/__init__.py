@@ -1,0 +1,1 @@
+"""speech package of the seed implantation robot service."""
