@@ -1,0 +1,141 @@
+"""Payload schemas of every key expression, decoded strictly.
+
+Payloads are JSON objects.  Anything that does not decode and validate raises
+:class:`MessageError` with a reason code and a sentence naming what was wrong;
+the caller refuses the message and records it, never half-applying it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Annotated, Any, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+MAX_PAYLOAD_BYTES = 64 * 1024  # commands are small; a huge payload is refused before parsing
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
+Pose6 = Annotated[list[FiniteFloat], Field(min_length=6, max_length=6)]  # x, y, z m; rotation vector rad
+
+
+class MessageError(ValueError):
+    """A payload that does not decode or validate."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+
+
+class Message(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=False, frozen=True)
+
+
+class CommandMessage(Message):
+    """Operator command typed on a console: ``seq`` increases per sender."""
+
+    seq: int = Field(ge=0, le=2**63 - 1)
+    text: str = Field(min_length=1, max_length=200)
+    sender: str = Field("console", min_length=1, max_length=64)
+
+
+class VoiceCommandMessage(CommandMessage):
+    """Recognised voice command from the speech node."""
+
+    sender: str = Field("speech", min_length=1, max_length=64)
+    command: str = Field(min_length=1, max_length=64)  # canonical written form ("AA3", "stop")
+    confidence: float = Field(ge=0.0, le=1.0)
+    audio_end_time_s: FiniteFloat  # wall-clock time (s since epoch) the utterance ended
+
+
+class SafetyMessage(Message):
+    """Stop or reset from the safety officer's console or pedal."""
+
+    seq: int = Field(ge=0, le=2**63 - 1)
+    reason: str = Field("", max_length=200)
+    sender: str = Field("safety-console", min_length=1, max_length=64)
+
+
+class RegistrationLiveMessage(Message):
+    """Live registration from marker tracking (plan -> robot base)."""
+
+    time_s: FiniteFloat
+    rotation: Annotated[list[Vec3], Field(min_length=3, max_length=3)]
+    translation_mm: Vec3
+    fre_mm: float = Field(ge=0.0, allow_inf_nan=False)
+    markers_used: int = Field(ge=3, le=64)
+
+    @field_validator("rotation")
+    @classmethod
+    def _orthonormal(cls, r: list[list[float]]) -> list[list[float]]:
+        import numpy as np
+
+        m = np.asarray(r, dtype=float)
+        if np.abs(m @ m.T - np.eye(3)).max() > 1e-3 or not math.isclose(float(np.linalg.det(m)), 1.0, abs_tol=1e-3):
+            raise ValueError("rotation must be a proper rotation matrix (orthonormal, det +1)")
+        return r
+
+
+class RobotStateMessage(Message):
+    time_s: FiniteFloat
+    tcp_pose: Pose6
+    target_pose: Pose6 | None = None
+    correction_mm: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    safety_state: str = ""
+    loop: dict[str, float] = Field(default_factory=dict)
+
+
+class SafetyStateMessage(Message):
+    state: Literal["idle", "armed", "moving", "stopped"]
+    reason: str = ""
+    code: str = ""
+    since_s: FiniteFloat
+
+
+class EventMessage(Message):
+    time_s: FiniteFloat
+    kind: Literal["refusal", "fault", "transition", "stop", "info"]
+    code: str
+    message: str
+    details: dict[str, Any] = Field(default_factory=dict)
+
+
+M = TypeVar("M", bound=Message)
+
+
+def decode(model: type[M], payload: bytes | str) -> M:
+    """Decode a JSON payload into ``model``.
+
+    Raises
+    ------
+    MessageError
+        ``too_large``, ``not_json``, ``not_object`` or ``invalid`` (with the
+        field names and what was wrong).
+    """
+    if isinstance(payload, (bytes, bytearray, memoryview)):
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            raise MessageError("too_large", f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+        try:
+            payload = bytes(payload).decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise MessageError("not_json", f"payload is not UTF-8: {exc}") from None
+    try:
+        data = json.loads(payload)
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise MessageError("not_json", f"payload is not JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise MessageError("not_object", f"payload must be a JSON object, got {type(data).__name__}")
+    try:
+        return model.model_validate(data)
+    except ValidationError as err:
+        parts = []
+        for e in err.errors():
+            loc = ".".join(str(p) for p in e["loc"]) or "(root)"
+            parts.append(f"{loc}: {e['msg']}")
+        raise MessageError("invalid", f"{model.__name__}: " + "; ".join(parts)) from None
+
+
+def encode(message: Message) -> bytes:
+    """JSON bytes of ``message``."""
+    return message.model_dump_json().encode("utf-8")
