@@ -151,6 +151,43 @@ class TemplateSettings(Section):
     n_rows: int = Field(13, ge=1, le=26)
     n_depths: int = Field(9, ge=1, le=20)  # seed targets per needle path, indices 1..n
     hole_pitch_mm: float = Field(5.0, gt=0.0, le=20.0)
+    # pose of the plate in the plan frame (rtctl/plan.py): hole AA's centre on the entry face, and unit
+    # directions of increasing column, increasing row and of needle insertion (perpendicular to the plate)
+    origin_mm: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0], min_length=3, max_length=3)
+    column_direction: list[float] = Field(default_factory=lambda: [1.0, 0.0, 0.0], min_length=3, max_length=3)
+    row_direction: list[float] = Field(default_factory=lambda: [0.0, 1.0, 0.0], min_length=3, max_length=3)
+    needle_direction: list[float] = Field(default_factory=lambda: [0.0, 0.0, 1.0], min_length=3, max_length=3)
+    thickness_mm: float = Field(20.0, gt=0.0, le=60.0)  # the needle is inside the plate past the entry face
+    max_target_depth_mm: float = Field(250.0, gt=0.0, le=400.0)  # deepest target a plan may name
+    standoff_mm: float = Field(10.0, ge=1.0, le=100.0)  # approach pose this far before the entry face
+    insertion_speed_mm_s: float = Field(5.0, ge=0.5, le=50.0)
+    retraction_speed_mm_s: float = Field(10.0, ge=0.5, le=50.0)
+    lateral_tolerance_mm: float = Field(0.1, ge=0.01, le=2.0)  # off-axis motion refused while inserted
+
+    @model_validator(mode="after")
+    def _plate_pose(self) -> "TemplateSettings":
+        names = ("origin_mm", "column_direction", "row_direction", "needle_direction")
+        for name in names:
+            vec = getattr(self, name)
+            if not all(math.isfinite(v) and abs(v) <= 1e4 for v in vec):
+                raise ValueError(f"{name} must be 3 finite numbers within +-1e4, got {vec}")
+        units = {}
+        for name in names[1:]:
+            vec = getattr(self, name)
+            norm = math.sqrt(sum(v * v for v in vec))
+            if norm < 1e-9:
+                raise ValueError(f"{name} must be a non-zero direction, got {vec}")
+            units[name] = [v / norm for v in vec]
+        pairs = (
+            ("column_direction", "row_direction"),
+            ("column_direction", "needle_direction"),
+            ("row_direction", "needle_direction"),
+        )
+        for a, b in pairs:
+            cos = abs(sum(x * y for x, y in zip(units[a], units[b])))
+            if cos > 1e-3:
+                raise ValueError(f"{a} and {b} must be perpendicular (|cos| = {cos:.4f} > 0.001)")
+        return self
 
 
 class LanguageSettings(Section):
