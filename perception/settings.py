@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class _Section(BaseModel):
@@ -38,8 +40,107 @@ class BreathingSettings(_Section):
     stale_after_s: float = Field(0.2, gt=0.0, le=5.0)  # no sample for this long: frozen and flagged
 
 
+Vec3Field = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+class ImagingSettings(_Section):
+    """MRI -> labels -> meshes ([perception.imaging], perception/imaging/)."""
+
+    # synthetic pelvic phantom (perception/imaging/phantom.py); 60 slices at 1.5 mm as in the paper
+    phantom_rows: int = Field(256, ge=32, le=1024)
+    phantom_columns: int = Field(256, ge=32, le=1024)
+    phantom_slices: int = Field(60, ge=8, le=400)
+    phantom_pixel_mm: float = Field(1.25, ge=0.2, le=5.0)
+    phantom_slice_mm: float = Field(1.5, ge=0.2, le=10.0)
+    phantom_noise_sigma_au: float = Field(25.0, ge=0.0, le=300.0)  # Rician sigma; bladder urine is ~1000 au
+    phantom_salt_pepper_fraction: float = Field(0.01, ge=0.0, le=0.2)
+    phantom_bias_fraction: float = Field(0.10, ge=0.0, le=0.4)  # peak deviation of the smooth gain field
+    phantom_blur_vox: float = Field(0.5, ge=0.0, le=3.0)  # partial-volume PSF sigma
+    phantom_seed: int = Field(6, ge=0, le=2**31 - 1)
+    # denoising: "slice" = 2-D median per slice as in the paper, "3d" = cubic median
+    median_mode: str = Field("slice", pattern=r"^(slice|3d)$")
+    median_size_vox: int = Field(3, ge=1, le=11)
+    # [body, rectum|bone, bone|soft tissue, soft tissue|prostate, prostate|bladder]; [] = automatic
+    thresholds_au: list[float] = Field(default_factory=list, max_length=5)
+    opening_radius_vox: int = Field(1, ge=0, le=5)
+    min_component_ml: float = Field(0.5, ge=0.0, le=100.0)
+    # surfaces: Taubin smoothing keeps volume (plain Laplacian shrinks)
+    smoothing_iterations: int = Field(10, ge=0, le=200)
+    taubin_lambda: float = Field(0.5, gt=0.0, lt=1.0)
+    taubin_mu: float = Field(-0.53, gt=-1.0, lt=0.0)
+    max_faces_per_structure: int = Field(20000, ge=100, le=2_000_000)
+
+    @model_validator(mode="after")
+    def _thresholds(self) -> "ImagingSettings":
+        t = self.thresholds_au
+        if t and (len(t) != 5 or any(b <= a for a, b in zip(t, t[1:]))):
+            raise ValueError(f"thresholds_au must be empty (automatic) or 5 ascending values, got {t}")
+        if self.median_size_vox % 2 == 0:
+            raise ValueError(f"median_size_vox must be odd, got {self.median_size_vox}")
+        return self
+
+
+class StereoSettings(_Section):
+    """Checkerboard stereo calibration ([perception.stereo], perception/stereo.py)."""
+
+    board_columns: int = Field(9, ge=3, le=40)  # inner corners along a row
+    board_rows: int = Field(6, ge=3, le=40)  # inner corners along a column
+    square_mm: float = Field(25.0, gt=0.0, le=200.0)
+    min_pairs: int = Field(20, ge=3, le=500)  # the paper used 20 pairs
+    subpixel_window_px: int = Field(5, ge=2, le=30)
+    max_rms_px: float = Field(1.0, gt=0.0, le=20.0)  # calibrations above this are refused
+    # the synthetic rig used by the simulator, tests and benchmark
+    image_width_px: int = Field(1280, ge=64, le=8192)
+    image_height_px: int = Field(960, ge=64, le=8192)
+    focal_px: float = Field(1500.0, gt=10.0, le=50000.0)
+    baseline_mm: float = Field(120.0, gt=1.0, le=2000.0)
+    radial_k1: float = Field(-0.05, ge=-1.0, le=1.0)
+
+
+class TrackingSettings(_Section):
+    """Skin-marker tracking -> live registration ([perception.tracking], perception/tracking.py)."""
+
+    camera_rate_hz: float = Field(30.0, ge=1.0, le=240.0)
+    pixel_noise_px: float = Field(0.2, ge=0.0, le=10.0)
+    marker_diameter_mm: float = Field(10.0, gt=0.5, le=50.0)
+    max_epipolar_error_px: float = Field(3.0, gt=0.0, le=50.0)
+    breathing_amplitude_mm: float = Field(4.0, ge=0.0, le=30.0)
+    breathing_period_s: float = Field(4.0, ge=0.5, le=30.0)
+    breathing_axis: Vec3Field = Field(default_factory=lambda: [0.0, 0.0, 1.0])  # robot base frame
+    # skin markers in the plan frame (mm) and where the plan sits for the simulated patient
+    markers_plan_mm: list[Vec3Field] = Field(
+        default_factory=lambda: [
+            [-60.0, -70.0, -20.0], [55.0, -72.0, -15.0], [-50.0, -80.0, 30.0],
+            [65.0, -78.0, 25.0], [5.0, -95.0, 5.0], [-20.0, -85.0, -40.0],
+        ],
+        min_length=3,
+        max_length=64,
+    )
+    # plan -> robot base of the simulated patient, and left camera -> robot base
+    sim_plan_to_base_rotvec_rad: Vec3Field = Field(default_factory=lambda: [-1.5708, 0.0, 0.0])  # supine: anterior up
+    sim_plan_to_base_translation_mm: Vec3Field = Field(default_factory=lambda: [400.0, -100.0, 200.0])
+    camera_to_base_rotvec_rad: Vec3Field = Field(default_factory=lambda: [3.14159265, 0.0, 0.0])  # looking down
+    camera_to_base_translation_mm: Vec3Field = Field(default_factory=lambda: [340.0, -100.0, 780.0])  # 0.5 m above
+
+
+class ArSettings(_Section):
+    """AR scene on Zenoh and the browser view ([perception.ar], perception/ar/)."""
+
+    host: str = "127.0.0.1"
+    http_port: int = Field(8765, ge=0, le=65535)  # page and WebSocket on one port; 0 = any free port
+    robot_state_forward_hz: float = Field(30.0, ge=1.0, le=200.0)  # browser needs no more than its frame rate
+    scene_dir: str = ""  # output of `rtctl images`; "" = build the phantom at start
+    template_center_plan_mm: Vec3Field = Field(default_factory=lambda: [0.0, 0.0, -70.0])
+    needle_axis_plan: Vec3Field = Field(default_factory=lambda: [0.0, 0.0, 1.0])
+    max_scene_faces: int = Field(20000, ge=100, le=2_000_000)  # per structure in the scene reply
+
+
 class PerceptionSettings(_Section):
     """Perception settings; subsections are added by the modules that use them."""
 
     registration: RegistrationSettings = Field(default_factory=RegistrationSettings)
     breathing: BreathingSettings = Field(default_factory=BreathingSettings)
+    imaging: ImagingSettings = Field(default_factory=ImagingSettings)
+    stereo: StereoSettings = Field(default_factory=StereoSettings)
+    tracking: TrackingSettings = Field(default_factory=TrackingSettings)
+    ar: ArSettings = Field(default_factory=ArSettings)

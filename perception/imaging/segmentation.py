@@ -1,0 +1,209 @@
+"""Region-based threshold segmentation of a T2-weighted pelvic volume.
+
+Five intensity thresholds split the volume (the paper picks thresholds by
+hand; ours come from config or from the valleys of the body's intensity
+histogram):
+
+    t0  background | body          (Otsu over the whole volume when automatic)
+    t1  rectal gas | bone
+    t2  bone       | soft tissue
+    t3  soft tissue| prostate
+    t4  prostate   | bladder urine
+
+Regions then decide what a class is: the body is the largest bright component
+with its holes filled slice by slice (so rectal gas inside counts as body);
+each class is opened to cut the one-voxel partial-volume rims that form where
+a bright organ meets darker tissue, its components are picked by size and
+position (bones near the midline are pubic bone, lateral ones femur), and a
+conditional dilation gives back the boundary the opening took.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage, signal
+
+from perception.imaging import BLADDER, FEMUR, PROSTATE, PUBIC_BONE, RECTUM, STRUCTURES
+from perception.imaging.io import Volume
+
+log = logging.getLogger(__name__)
+
+PUBIC_MIDLINE_MM = 35.0  # bone components whose centroid is this close to the body midline are pubic bone
+
+
+class SegmentationError(ValueError):
+    """The volume could not be segmented (e.g. no histogram valleys for automatic thresholds)."""
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    labels: Volume  # uint8 label map on the input grid
+    thresholds_au: tuple[float, ...]
+    volumes_ml: dict[str, float] = field(default_factory=dict)
+
+
+def automatic_thresholds(
+    array: np.ndarray, n_bins: int = 256, body: np.ndarray | None = None
+) -> tuple[float, ...]:
+    """Five thresholds (t0..t4, au) from the volume's histogram.
+
+    t0 is Otsu's threshold of the whole volume (air against tissue); t1..t4
+    are the deepest points between the five most prominent peaks of the
+    smoothed log-histogram of the body (log, so that small organs count
+    beside the large soft-tissue peak).
+    """
+    from skimage.filters import threshold_otsu
+
+    t0 = float(threshold_otsu(array))
+    if body is None:
+        body = _body_mask(array, t0)
+    values = array[body]
+    if values.size < 1000:
+        raise SegmentationError(f"body region has only {values.size} voxels above the Otsu threshold {t0:.1f}")
+    top = float(np.percentile(values, 99.9))
+    hist, edges = np.histogram(values, bins=n_bins, range=(0.0, top))
+    logh = ndimage.gaussian_filter1d(np.log1p(hist.astype(float)), 1.5)
+    peaks, props = signal.find_peaks(logh, prominence=0.3)
+    if peaks.size < 5:
+        raise SegmentationError(
+            f"automatic thresholds need 5 intensity peaks inside the body, found {peaks.size}; "
+            "set [perception.imaging] thresholds_au"
+        )
+    best = np.sort(peaks[np.argsort(props["prominences"])[-5:]])
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    valleys = [float(centres[a + int(np.argmin(logh[a : b + 1]))]) for a, b in zip(best[:-1], best[1:])]
+    return (t0, *valleys)
+
+
+def _body_mask(array: np.ndarray, t0: float) -> np.ndarray:
+    fg = array > t0
+    lab, n = ndimage.label(fg)
+    if n == 0:
+        return fg
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    body = lab == int(np.argmax(sizes))
+    # fill per slice: the rectum is open at the top and bottom of the slab, so a 3-D fill would miss it
+    for k in range(body.shape[0]):
+        body[k] = ndimage.binary_fill_holes(body[k])
+    return body
+
+
+def _clean(mask: np.ndarray, radius: int) -> np.ndarray:
+    if radius <= 0:
+        return mask
+    return ndimage.binary_opening(mask, structure=ndimage.generate_binary_structure(3, 1), iterations=radius)
+
+
+def _restore(kept: np.ndarray, class_mask: np.ndarray, box: tuple[slice, ...], radius: int) -> np.ndarray:
+    """Give back, inside the class, the boundary the opening removed (conditional dilation).
+
+    Works in the component's bounding box grown by ``radius`` + 1 voxels (a
+    full-volume fill costs ~10x more); returns the grown box and its mask.
+    """
+    grow = radius + 1
+    big = tuple(slice(max(0, b.start - grow), min(n, b.stop + grow)) for b, n in zip(box, kept.shape))
+    sub = kept[big]
+    if radius > 0:
+        sub = ndimage.binary_dilation(sub, structure=ndimage.generate_binary_structure(3, 1), iterations=radius)
+        sub &= class_mask[big]
+    return big, ndimage.binary_fill_holes(sub)
+
+
+def _components(mask: np.ndarray, min_voxels: int) -> list[tuple[np.ndarray, tuple[slice, ...], int]]:
+    """Components of ``mask`` (largest first) as (mask, bounding box, voxel count)."""
+    lab, n = ndimage.label(mask)
+    if n == 0:
+        return []
+    sizes = np.bincount(lab.ravel())
+    boxes = ndimage.find_objects(lab)
+    out = []
+    for i in np.argsort(sizes[1:])[::-1] + 1:
+        if sizes[i] < min_voxels:
+            break
+        out.append((lab == i, boxes[i - 1], int(sizes[i])))
+    return out
+
+
+def segment(
+    volume: Volume,
+    thresholds_au: tuple[float, ...] | list[float] | None = None,
+    opening_radius_vox: int = 1,
+    min_component_ml: float = 0.5,
+) -> Segmentation:
+    """Label a (denoised) volume: 0 background, 1 prostate, 2 bladder, 3 rectum, 4 femur, 5 pubic bone.
+
+    Parameters
+    ----------
+    volume : Volume
+        Denoised intensities (nz, ny, nx).
+    thresholds_au : 5 ascending values or None
+        t0..t4 (see module doc); None or empty = :func:`automatic_thresholds`.
+    opening_radius_vox : int
+        Opening iterations (6-connected structuring element) against partial-volume rims.
+    min_component_ml : float
+        Components smaller than this are noise.
+    """
+    arr = np.asarray(volume.array, dtype=np.float32)
+    if not np.isfinite(arr).all():
+        raise SegmentationError("volume holds NaN or infinite voxel values")
+    if thresholds_au:
+        t = tuple(float(v) for v in thresholds_au)
+        if len(t) != 5 or any(b <= a for a, b in zip(t, t[1:])):
+            raise SegmentationError(f"thresholds must be 5 ascending values (au), got {list(t)}")
+        body = _body_mask(arr, t[0])
+    else:
+        from skimage.filters import threshold_otsu
+
+        body = _body_mask(arr, float(threshold_otsu(arr)))
+        t = automatic_thresholds(arr, body=body)
+    log.info("thresholds (au): %s", ", ".join(f"{v:.1f}" for v in t))
+    min_vox = max(1, int(round(min_component_ml / volume.voxel_ml)))
+    r = int(opening_radius_vox)
+
+    classes = {
+        RECTUM: body & (arr <= t[1]),
+        "bone": body & (arr > t[1]) & (arr <= t[2]),
+        PROSTATE: body & (arr > t[3]) & (arr <= t[4]),
+        BLADDER: body & (arr > t[4]),
+    }
+    labels = np.zeros(arr.shape, dtype=np.uint8)
+    for value in (RECTUM, PROSTATE, BLADDER):
+        comps = _components(_clean(classes[value], r), min_vox)
+        if not comps:
+            log.warning("no %s found", STRUCTURES[value])
+            continue
+        comp, box, _ = comps[0]
+        _paint(labels, *_restore(comp, classes[value], box, r), value)
+
+    # bones: position decides; the body's midline is the centroid of the body mask
+    mid_x = volume.index_to_physical(np.array(ndimage.center_of_mass(body))[None, ::-1])[0, 0]
+    for comp, box, _size in _components(_clean(classes["bone"], r), min_vox):
+        centroid_zyx = np.array(ndimage.center_of_mass(comp[box])) + [b.start for b in box]
+        centroid_xyz = volume.index_to_physical(centroid_zyx[None, ::-1])[0]
+        value = PUBIC_BONE if abs(centroid_xyz[0] - mid_x) < PUBIC_MIDLINE_MM else FEMUR
+        _paint(labels, *_restore(comp, classes["bone"], box, r), value)
+
+    vols = {name: float((labels == v).sum()) * volume.voxel_ml for v, name in STRUCTURES.items()}
+    return Segmentation(labels=volume.with_array(labels), thresholds_au=t, volumes_ml=vols)
+
+
+def _paint(labels: np.ndarray, box: tuple[slice, ...], mask: np.ndarray, value: int) -> None:
+    """Write ``value`` where ``mask`` (in ``box``) is set and no structure is yet (first come keeps it)."""
+    sub = labels[box]
+    sub[mask & (sub == 0)] = value
+
+
+def dice(labels: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Dice coefficient per structure, 2|A and B| / (|A| + |B|); NaN where both are empty."""
+    if labels.shape != truth.shape:
+        raise ValueError(f"label maps differ in shape: {labels.shape} vs truth {truth.shape}")
+    out = {}
+    for v, name in STRUCTURES.items():
+        a, b = labels == v, truth == v
+        denom = int(a.sum()) + int(b.sum())
+        out[name] = float(2.0 * np.logical_and(a, b).sum() / denom) if denom else float("nan")
+    return out
