@@ -30,7 +30,7 @@ class BreathingSettings(_Section):
     """Breathing correction from live registration ([perception.breathing], perception/breathing.py)."""
 
     # white-noise acceleration spectral density of the constant-velocity model
-    process_noise_mm2_s3: float = Field(50.0, gt=0.0, le=1e5)
+    process_noise_mm2_s3: float = Field(20.0, gt=0.0, le=1e5)
     measurement_noise_mm: float = Field(0.3, gt=0.0, le=10.0)  # per-axis std of one live sample
     gate_chi2: float = Field(21.1, ge=3.0, le=1000.0)  # innovation gate; 21.1 = p 1e-4 for 3 dof
     max_consecutive_rejections: int = Field(15, ge=1, le=1000)  # then flagged diverged, correction frozen
