@@ -105,7 +105,9 @@ def principal_spreads_mm(points_mm: np.ndarray) -> np.ndarray:
     return s / math.sqrt(len(points_mm))
 
 
-def check_layout(points_mm: np.ndarray, name: str, settings: RegistrationSettings) -> list[str]:
+def check_layout(
+    points_mm: np.ndarray, name: str, settings: RegistrationSettings, warn_coplanar: bool = True
+) -> list[str]:
     """Refuse fewer than 3 or collinear markers; return warnings (coplanar layout).
 
     Raises
@@ -125,7 +127,7 @@ def check_layout(points_mm: np.ndarray, name: str, settings: RegistrationSetting
             f"< {settings.collinear_tolerance_mm} mm, so the rotation about that line is undetermined",
         )
     warnings = []
-    if spread[2] < settings.coplanar_tolerance_mm:
+    if warn_coplanar and spread[2] < settings.coplanar_tolerance_mm:
         warnings.append(
             f"{name}: markers are (nearly) coplanar (RMS spread off their plane {spread[2]:.3f} mm "
             f"< {settings.coplanar_tolerance_mm} mm): an unguarded SVD may return a reflection; "
@@ -469,7 +471,7 @@ def register(
         np.zeros((0, 3)) if targets_mm is None or len(targets_mm) == 0 else as_points_mm(targets_mm, "targets")
     )
     warnings = check_layout(plan, "plan markers", settings)
-    warnings += check_layout(robot, "robot markers", settings)
+    check_layout(robot, "robot markers", settings, warn_coplanar=False)  # the plan set says it already
 
     iterations = 1
     inliers = np.ones(len(plan), dtype=bool)
@@ -510,8 +512,8 @@ def register(
             f"{method} returned a reflection (det R = -1): targets off the marker plane are mirrored; "
             "do not use this registration"
         )
-    for w in warnings:
-        log.warning(w)
+    for w in warnings:  # returned with the result; logged for the audit trail
+        log.info("%s: %s", method, w)
     return Registration(
         rotation=rotation,
         translation_mm=translation,
