@@ -63,6 +63,7 @@ METHODS = ("paper-svd", "paper-iterative", "kabsch", "robust")
 # above this many 3-subsets the robust method samples instead of enumerating (C(14, 3) = 364)
 _MAX_ENUMERATED_SUBSETS = 400
 _SAMPLED_SUBSETS = 400
+_MAX_SCORING_POINTS = 200
 
 
 class RegistrationError(ValueError):
@@ -264,11 +265,14 @@ def robust_fit(
         ``no_consensus`` when no 3 non-collinear markers agree.
     """
     n = len(plan_mm)
+    rng = np.random.default_rng(seed)
     if math.comb(n, 3) <= _MAX_ENUMERATED_SUBSETS:
         subsets = np.array(list(itertools.combinations(range(n), 3)))
     else:
-        rng = np.random.default_rng(seed)
         subsets = np.array([rng.choice(n, 3, replace=False) for _ in range(_SAMPLED_SUBSETS)])
+    # hypotheses are scored on at most this many markers (all of them for marker-sized sets); the
+    # refinement below uses every marker
+    scoring = np.arange(n) if n <= _MAX_SCORING_POINTS else rng.choice(n, _MAX_SCORING_POINTS, replace=False)
     # a subset whose plan triangle is too thin does not fix a rotation
     tri = plan_mm[subsets]
     area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
@@ -277,13 +281,13 @@ def robust_fit(
     if len(subsets) == 0:
         raise RegistrationError("no_consensus", "no 3 markers span a triangle: cannot register")
     rotations, translations = _kabsch_batch(plan_mm[subsets], robot_mm[subsets])
-    moved = np.einsum("bij,nj->bni", rotations, plan_mm) + translations[:, None, :]
-    res = np.linalg.norm(moved - robot_mm[None], axis=2)  # (b, n)
+    moved = np.einsum("bij,nj->bni", rotations, plan_mm[scoring]) + translations[:, None, :]
+    res = np.linalg.norm(moved - robot_mm[scoring][None], axis=2)  # (b, n_scoring)
     inlier_counts = (res < threshold_mm).sum(axis=1)
     msac_cost = np.minimum(res, threshold_mm) ** 2
     best = np.lexsort((msac_cost.sum(axis=1), -inlier_counts))[0]
-    inliers = res[best] < threshold_mm
     rotation, translation = rotations[best], translations[best]
+    inliers = _residuals_mm(plan_mm, robot_mm, rotation, translation) < threshold_mm
     for _ in range(10):  # refit on the consensus until it stops changing
         if inliers.sum() < 3 or principal_spreads_mm(plan_mm[inliers])[1] < collinear_tolerance_mm:
             break
