@@ -50,7 +50,9 @@ class MarkerAcquisition:
     def __init__(self, plan_markers_mm, settings: RegistrationSettings | None = None, targets_mm=None):
         self.plan_markers_mm = as_points_mm(plan_markers_mm, "plan markers")
         if len(self.plan_markers_mm) < 3:
-            raise AcquisitionError("too_few_markers", "teach-mode registration needs at least 3 planned markers")
+            raise AcquisitionError(
+                "too_few_markers", "teach-mode registration needs at least 3 planned markers"
+            )
         self.settings = settings or RegistrationSettings()
         self.targets_mm = None if targets_mm is None else as_points_mm(targets_mm, "targets")
         self._touched: list[np.ndarray | None] = [None] * len(self.plan_markers_mm)
@@ -78,11 +80,14 @@ class MarkerAcquisition:
         if self.state is AcquisitionState.COMPUTED:
             r = self.result
             assert r is not None
-            tre = f", predicted TRE up to {r.predicted_tre_mm.max():.2f} mm" if len(r.predicted_tre_mm) else ""
+            tre = (
+                f", predicted TRE up to {r.predicted_tre_mm.max():.2f} mm" if len(r.predicted_tre_mm) else ""
+            )
             return f"FRE {r.fre_mm:.2f} mm on {r.n_used} markers{tre}: accept or reject"
         k = self.next_index
         v = self.plan_markers_mm[k]
-        return f"touch marker {k + 1} of {self.n_markers} (plan {v[0]:.1f}, {v[1]:.1f}, {v[2]:.1f} mm) and say 'mark'"
+        where = f"plan {v[0]:.1f}, {v[1]:.1f}, {v[2]:.1f} mm"
+        return f"touch marker {k + 1} of {self.n_markers} ({where}) and say 'mark'"
 
     def touch(self, index: int, tcp_position_m) -> None:
         """Record the TCP (needle tip) position, base frame, metres, for marker ``index`` (0-based).
@@ -99,12 +104,18 @@ class MarkerAcquisition:
                 "not_touching", f"cannot record a touch while {self.state.value}: reject first to re-touch"
             )
         if not isinstance(index, int) or not 0 <= index < self.n_markers:
-            raise AcquisitionError("bad_index", f"marker index must be 0..{self.n_markers - 1}, got {index!r}")
+            raise AcquisitionError(
+                "bad_index", f"marker index must be 0..{self.n_markers - 1}, got {index!r}"
+            )
         p = np.asarray(tcp_position_m, dtype=float)
         if p.shape != (3,) or not np.isfinite(p).all():
-            raise AcquisitionError("not_finite", f"TCP position must be 3 finite numbers (m), got {tcp_position_m!r}")
+            raise AcquisitionError(
+                "not_finite", f"TCP position must be 3 finite numbers (m), got {tcp_position_m!r}"
+            )
         if np.abs(p).max() > 2.0:  # a UR5e reaches 0.85 m: anything beyond 2 m is a unit mistake (mm?)
-            raise AcquisitionError("out_of_reach", f"TCP position {p.tolist()} m is out of reach: metres expected")
+            raise AcquisitionError(
+                "out_of_reach", f"TCP position {p.tolist()} m is out of reach: metres expected"
+            )
         self._touched[index] = p * 1000.0
 
     def touch_next(self, tcp_position_m) -> int:
@@ -132,7 +143,9 @@ class MarkerAcquisition:
             )
         robot = np.array(self._touched)
         try:
-            self.result = register(self.plan_markers_mm, robot, targets_mm=self.targets_mm, settings=self.settings)
+            self.result = register(
+                self.plan_markers_mm, robot, targets_mm=self.targets_mm, settings=self.settings
+            )
         except RegistrationError as exc:
             raise AcquisitionError("registration_failed", f"{exc.code}: {exc}") from None
         self.state = AcquisitionState.COMPUTED
@@ -172,7 +185,9 @@ class MarkerAcquisition:
         indices = range(self.n_markers) if retouch is None else retouch
         for i in indices:
             if not isinstance(i, int) or not 0 <= i < self.n_markers:
-                raise AcquisitionError("bad_index", f"marker index must be 0..{self.n_markers - 1}, got {i!r}")
+                raise AcquisitionError(
+                    "bad_index", f"marker index must be 0..{self.n_markers - 1}, got {i!r}"
+                )
         for i in indices:
             self._touched[i] = None
         self.result = None

@@ -25,6 +25,7 @@ Figures come from a shared 2-core machine; timing (D) varies with load.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 # the paper's Table 1: mean of the five experiments, mm (SVD, improved) per marker count
@@ -36,7 +37,9 @@ OUTLIER_MM = 10.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--trials", type=int, default=200, help="Monte-Carlo trials per scenario (default 200)")
+    parser.add_argument(
+        "--trials", type=int, default=200, help="Monte-Carlo trials per scenario (default 200)"
+    )
     parser.add_argument("--seed", type=int, default=2026, help="random seed")
     parser.add_argument("--breathing-s", type=float, default=60.0, help="simulated breathing per run, s")
 
@@ -117,7 +120,9 @@ def _accuracy_rows(args, rng):
                             "predicted_tre90_mm": float(np.mean(pred[m])),
                             "reflection_rate": refl[m] / args.trials,
                             "tre90_p50_vs_paper_3mm": t["p50"] / PAPER_ACCURACY_MM,
-                            "outlier_caught_rate": (caught / args.trials) if (outlier and m == "robust") else None,
+                            "outlier_caught_rate": (caught / args.trials)
+                            if (outlier and m == "robust")
+                            else None,
                             "trials": args.trials,
                         }
                     )
@@ -204,7 +209,6 @@ def _paper_accuracy_rows(args, rng):
 
 def _timing_rows(rng):
     """Table D: microseconds per registration (median, p99) per method and size."""
-    import numpy as np
     from scipy.spatial.transform import Rotation
 
     from perception.registration import register
@@ -229,7 +233,13 @@ def _timing_rows(rng):
             if m == "paper-svd":
                 base = s["p50"]
             rows.append(
-                {"points": n, "method": m, "p50_us": s["p50"], "p99_us": s["p99"], "vs_paper_svd": s["p50"] / base}
+                {
+                    "points": n,
+                    "method": m,
+                    "p50_us": s["p50"],
+                    "p99_us": s["p99"],
+                    "vs_paper_svd": s["p50"] / base,
+                }
             )
     return rows
 
@@ -328,23 +338,56 @@ def run(args: argparse.Namespace) -> int:
     accuracy = _accuracy_rows(args, rng)
     print_table(
         f"A. TRE at a target {TARGET_DEPTH_MM:.0f} mm deep, 9 markers, {args.trials} trials per row (mm)",
-        ["layout", "FLE", "case", "method", "FRE p50", "TRE p50", "TRE p99", "TRE rms", "pred TRE", "reflect",
-         "p50/3mm"],
-        [[r["layout"], r["fle_mm"], r["case"], r["method"], r["fre_p50_mm"], r["tre90_p50_mm"], r["tre90_p99_mm"],
-          r["tre90_rms_mm"], r["predicted_tre90_mm"], r["reflection_rate"], r["tre90_p50_vs_paper_3mm"]]
-         for r in accuracy],
+        [
+            "layout",
+            "FLE",
+            "case",
+            "method",
+            "FRE p50",
+            "TRE p50",
+            "TRE p99",
+            "TRE rms",
+            "pred TRE",
+            "reflect",
+            "p50/3mm",
+        ],
+        [
+            [
+                r["layout"],
+                r["fle_mm"],
+                r["case"],
+                r["method"],
+                r["fre_p50_mm"],
+                r["tre90_p50_mm"],
+                r["tre90_p99_mm"],
+                r["tre90_rms_mm"],
+                r["predicted_tre90_mm"],
+                r["reflection_rate"],
+                r["tre90_p50_vs_paper_3mm"],
+            ]
+            for r in accuracy
+        ],
     )
     table1 = _table1_rows(args, rng)
     print_table(
         "B. The paper's Table 1 protocol (coplanar markers): mean marker error beside the paper's means (mm)",
         ["markers", "FLE", "method", "mean error", "paper Table 1", "TRE90 rms", "TRE90 p99"],
-        [[r["markers"], r["fle_mm"], r["method"], r["mean_marker_error_mm"],
-          "-" if r["paper_table1_mm"] is None else r["paper_table1_mm"], r["tre90_rms_mm"], r["tre90_p99_mm"]]
-         for r in table1],
+        [
+            [
+                r["markers"],
+                r["fle_mm"],
+                r["method"],
+                r["mean_marker_error_mm"],
+                "-" if r["paper_table1_mm"] is None else r["paper_table1_mm"],
+                r["tre90_rms_mm"],
+                r["tre90_p99_mm"],
+            ]
+            for r in table1
+        ],
     )
     paper_acc = _paper_accuracy_rows(args, rng)
     print_table(
-        "C. The paper's accuracy experiment: 50 points, +-15 mm uniform perturbation (mm to the ideal points)",
+        "C. The paper's accuracy experiment: 50 points, +-15 mm uniform perturbation (mm to ideal points)",
         ["case", "method", "mean error", "p99", "trials"],
         [[r["case"], r["method"], r["mean_error_to_ideal_mm"], r["p99_mm"], r["trials"]] for r in paper_acc],
     )
@@ -356,10 +399,19 @@ def run(args: argparse.Namespace) -> int:
     )
     breathing = _breathing_rows(args, rng)
     print_table(
-        f"E. Breathing: residual target error, {args.breathing_s:.0f} s irregular breathing per amplitude (mm)",
+        f"E. Breathing: residual target error, {args.breathing_s:.0f} s of irregular breathing (mm)",
         ["amplitude", "mode", "rms", "p99", "of uncorrected", "rejected"],
-        [[r["amplitude_mm"], r["mode"], r["rms_error_mm"], r["p99_error_mm"], r["fraction_of_uncorrected"],
-          "-" if r["rejected_samples"] is None else r["rejected_samples"]] for r in breathing],
+        [
+            [
+                r["amplitude_mm"],
+                r["mode"],
+                r["rms_error_mm"],
+                r["p99_error_mm"],
+                r["fraction_of_uncorrected"],
+                "-" if r["rejected_samples"] is None else r["rejected_samples"],
+            ]
+            for r in breathing
+        ],
     )
 
     def pick(rows, **kw):
@@ -379,7 +431,7 @@ def run(args: argparse.Namespace) -> int:
     ]
     print_table("Issue 4 targets", ["check", "measured", "met"], checks)
     elapsed = time.perf_counter() - t0
-    print(f"\n(benchmark took {elapsed:.1f} s on a shared 2-core machine)")
+    sys.stdout.write(f"\n(benchmark took {elapsed:.1f} s on a shared 2-core machine)\n")
     write_json(
         getattr(args, "json", None),
         {

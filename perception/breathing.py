@@ -153,8 +153,9 @@ class BreathingEstimator:
     def _predict_to(self, time_s: float) -> None:
         dt = time_s - self._filter_time_s  # type: ignore[operator]
         self._kf.F = self._transition(dt)
-        self._kf.Q = Q_continuous_white_noise(dim=2, dt=dt, spectral_density=self.settings.process_noise_mm2_s3,
-                                              block_size=3)
+        self._kf.Q = Q_continuous_white_noise(
+            dim=2, dt=dt, spectral_density=self.settings.process_noise_mm2_s3, block_size=3
+        )
         self._kf.predict()
         self._filter_time_s = time_s
 

@@ -75,9 +75,14 @@ def read_points_csv(path: str | Path) -> list[list[float]]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument(
-        "--from-files", nargs=2, metavar=("PLAN.csv", "ROBOT.csv"), help="corresponding markers, x,y,z mm per line"
+        "--from-files",
+        nargs=2,
+        metavar=("PLAN.csv", "ROBOT.csv"),
+        help="corresponding markers, x,y,z mm per line",
     )
-    src.add_argument("--teach", action="store_true", help="touch the markers with the arm in freedrive (needs the arm)")
+    src.add_argument(
+        "--teach", action="store_true", help="touch the markers with the arm in freedrive (needs the arm)"
+    )
     parser.add_argument("--targets", metavar="TARGETS.csv", help="plan-frame targets (mm) for predicted TRE")
     parser.add_argument("--plan", metavar="PLAN.toml", help="take the targets from a plan file instead")
     parser.add_argument(
@@ -85,7 +90,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=["paper-svd", "paper-iterative", "kabsch", "robust"],
         help="registration method (default: [perception.registration] method, shipped as robust)",
     )
-    parser.add_argument("--fle-mm", type=float, help="fiducial localisation error prior, mm (default from config)")
+    parser.add_argument(
+        "--fle-mm", type=float, help="fiducial localisation error prior, mm (default from config)"
+    )
     parser.add_argument("--config", metavar="FILE", help="config override file (TOML)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -131,7 +138,8 @@ def run(args: argparse.Namespace) -> int:
         return _fail(str(exc))
     if len(plan_pts) != len(robot_pts):
         return _fail(
-            f"{args.from_files[0]} has {len(plan_pts)} markers but {args.from_files[1]} has {len(robot_pts)}: "
+            f"{args.from_files[0]} has {len(plan_pts)} markers but "
+            f"{args.from_files[1]} has {len(robot_pts)}: "
             "the files must list the same markers in the same order"
         )
     try:
@@ -156,7 +164,9 @@ def run(args: argparse.Namespace) -> int:
     ]
     if len(reg.predicted_tre_mm):
         tre = reg.predicted_tre_mm
-        lines.append(f"predicted TRE at {len(tre)} targets: median {np.median(tre):.3f} mm, max {tre.max():.3f} mm")
+        lines.append(
+            f"predicted TRE at {len(tre)} targets: median {np.median(tre):.3f} mm, max {tre.max():.3f} mm"
+        )
     lines += [f"warning: {w}" for w in reg.warnings]
     sys.stdout.write("\n".join(lines) + "\n")
     return 0

@@ -184,7 +184,8 @@ def paper_iterative(
     rotation = np.eye(3)
     translation = np.zeros(3)
     iterations = 0
-    for iterations in range(1, max_iterations + 1):
+    while iterations < max_iterations:
+        iterations += 1
         r_k, t_k = paper_svd(v, robot_mm)
         v = v @ r_k.T + t_k  # step 6: the new virtual point set
         rotation = r_k @ rotation
@@ -269,7 +270,13 @@ def robust_fit(
     if math.comb(n, 3) <= _MAX_ENUMERATED_SUBSETS:
         subsets = np.array(list(itertools.combinations(range(n), 3)))
     else:
-        subsets = np.array([rng.choice(n, 3, replace=False) for _ in range(_SAMPLED_SUBSETS)])
+        # draw with replacement and drop the few subsets with a repeated marker (cheaper than n-wide shuffles)
+        subsets = rng.integers(0, n, (_SAMPLED_SUBSETS, 3))
+        subsets = subsets[
+            (subsets[:, 0] != subsets[:, 1])
+            & (subsets[:, 1] != subsets[:, 2])
+            & (subsets[:, 0] != subsets[:, 2])
+        ]
     # hypotheses are scored on at most this many markers (all of them for marker-sized sets); the
     # refinement below uses every marker
     scoring = np.arange(n) if n <= _MAX_SCORING_POINTS else rng.choice(n, _MAX_SCORING_POINTS, replace=False)
@@ -464,15 +471,20 @@ def register(
     settings = settings or RegistrationSettings()
     method = method or settings.method
     if method not in METHODS:
-        raise RegistrationError("unknown_method", f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+        raise RegistrationError(
+            "unknown_method", f"unknown method {method!r}; choose one of {', '.join(METHODS)}"
+        )
     plan = as_points_mm(plan_mm, "plan markers")
     robot = as_points_mm(robot_mm, "robot markers")
     if len(plan) != len(robot):
         raise RegistrationError(
-            "count_mismatch", f"{len(plan)} plan markers but {len(robot)} robot markers: they must correspond 1:1"
+            "count_mismatch",
+            f"{len(plan)} plan markers but {len(robot)} robot markers: they must correspond 1:1",
         )
     targets = (
-        np.zeros((0, 3)) if targets_mm is None or len(targets_mm) == 0 else as_points_mm(targets_mm, "targets")
+        np.zeros((0, 3))
+        if targets_mm is None or len(targets_mm) == 0
+        else as_points_mm(targets_mm, "targets")
     )
     warnings = check_layout(plan, "plan markers", settings)
     check_layout(robot, "robot markers", settings, warn_coplanar=False)  # the plan set says it already

@@ -174,8 +174,14 @@ class NeedleCorridor:
         """
         start = np.asarray(start_m, dtype=float)
         end = np.asarray(end_m, dtype=float)
-        if start.shape != (3,) or end.shape != (3,) or not (np.isfinite(start).all() and np.isfinite(end).all()):
-            raise NeedleError("not_finite", f"segment ends must be finite (3,) points in m, got {start}, {end}")
+        if (
+            start.shape != (3,)
+            or end.shape != (3,)
+            or not (np.isfinite(start).all() and np.isfinite(end).all())
+        ):
+            raise NeedleError(
+                "not_finite", f"segment ends must be finite (3,) points in m, got {start}, {end}"
+            )
         if not (self.inserted(start) or self.inserted(end)):
             return
         for name, p in (("start", start), ("end", end)):
@@ -184,12 +190,15 @@ class NeedleCorridor:
                 raise NeedleError(
                     "lateral_motion_inserted",
                     f"refused: the needle is inside the template/body and the segment {name} is "
-                    f"{off * 1000:.3f} mm off the needle axis (tolerance {self.lateral_tolerance_m * 1000:.3f} mm)",
+                    f"{off * 1000:.3f} mm off the needle axis "
+                    f"(tolerance {self.lateral_tolerance_m * 1000:.3f} mm)",
                 )
         for name, rv in (("start", start_rotvec), ("end", end_rotvec)):
             if rv is None:
                 continue
-            turn = (Rotation.from_rotvec(self.rotvec).inv() * Rotation.from_rotvec(np.asarray(rv, float))).magnitude()
+            turn = (
+                Rotation.from_rotvec(self.rotvec).inv() * Rotation.from_rotvec(np.asarray(rv, float))
+            ).magnitude()
             if turn > ORIENTATION_TOLERANCE_RAD:
                 raise NeedleError(
                     "lateral_motion_inserted",
@@ -264,7 +273,9 @@ def plan_sequence(
         corridor violation (which would be a bug here).
     """
     if plan_to_base is not None and getattr(plan_to_base, "is_reflection", False):
-        raise NeedleError("reflected_registration", "the registration is a reflection (det -1): refusing to plan")
+        raise NeedleError(
+            "reflected_registration", "the registration is a reflection (det -1): refusing to plan"
+        )
     if plan_to_base is None:
         entry_mm, target_mm, axis = target.entry_mm, target.point_mm, target.axis
     else:
@@ -295,7 +306,8 @@ def plan_sequence(
     sequence = NeedleSequence(target.name, target_m, standoff_m, corridor, steps)
     if corridor.inserted(start):
         raise NeedleError(
-            "start_inserted", "the tip is already past the entry face: retract along the needle before approaching"
+            "start_inserted",
+            "the tip is already past the entry face: retract along the needle before approaching",
         )
     check_sequence(sequence)
     return sequence

@@ -213,14 +213,18 @@ class Plan:
             if hole.name in paths:
                 problems.append(f"{where}: hole {hole.name} is planned twice")
             if len(p.depths_mm) > t.n_depths:
-                problems.append(f"{where}: {len(p.depths_mm)} targets but the language names only 1..{t.n_depths}")
+                problems.append(
+                    f"{where}: {len(p.depths_mm)} targets but the language names only 1..{t.n_depths}"
+                )
             d = p.depths_mm
-            if any(b <= a for a, b in zip(d, d[1:])):
+            if any(b <= a for a, b in zip(d, d[1:], strict=False)):
                 problems.append(f"{where}: depths_mm must increase along the path, got {d}")
             if d[0] <= t.thickness_mm:
                 problems.append(f"{where}: depth {d[0]} mm is inside the {t.thickness_mm} mm plate")
             if d[-1] > t.max_target_depth_mm:
-                problems.append(f"{where}: depth {d[-1]} mm exceeds max_target_depth_mm {t.max_target_depth_mm}")
+                problems.append(
+                    f"{where}: depth {d[-1]} mm exceeds max_target_depth_mm {t.max_target_depth_mm}"
+                )
             paths[hole.name] = NeedlePath(hole, tuple(float(x) for x in d), template.needle_axis)
         if problems:
             raise PlanError("invalid_plan", f"plan {spec.name!r}: " + "; ".join(problems))
@@ -261,7 +265,9 @@ class Plan:
         hole = self.template.hole(command.column, command.row)  # type: ignore[arg-type]
         path = self.paths.get(hole.name)
         if path is None:
-            raise PlanError("no_path_at_hole", f"the plan {self.name!r} has no needle path at hole {hole.name}")
+            raise PlanError(
+                "no_path_at_hole", f"the plan {self.name!r} has no needle path at hole {hole.name}"
+            )
         return path.target(int(command.depth))  # type: ignore[arg-type]
 
     def targets(self) -> list[SeedTarget]:

@@ -18,8 +18,16 @@ def breathing_mm(t, amplitude_mm=4.0, frequency_hz=0.25):
     return DIRECTION * amplitude_mm * np.sin(2 * np.pi * frequency_hz * np.asarray(t))[..., None]
 
 
-def simulate(estimator, duration_s, amplitude_mm=4.0, noise_mm=0.2, outlier_every=0, outlier_mm=15.0, seed=0,
-             stop_samples_at_s=None):
+def simulate(
+    estimator,
+    duration_s,
+    amplitude_mm=4.0,
+    noise_mm=0.2,
+    outlier_every=0,
+    outlier_mm=15.0,
+    seed=0,
+    stop_samples_at_s=None,
+):
     """Feed camera samples and query corrections at the loop rate; return per-call records."""
     rng = np.random.default_rng(seed)
     sample_times = np.arange(0.0, duration_s, 1.0 / CAMERA_HZ)
@@ -80,7 +88,9 @@ def test_outliers_are_gated_and_counted():
     filtered, raw = _errors(records, 0.08)
     assert filtered < 0.4  # mm RMS: the 15 mm outliers do not leak into the correction
     # no output step anywhere near an outlier's size
-    steps = [np.linalg.norm(b[1].offset_mm - a[1].offset_mm) for a, b in zip(records, records[1:])]
+    steps = [
+        np.linalg.norm(b[1].offset_mm - a[1].offset_mm) for a, b in zip(records, records[1:], strict=False)
+    ]
     assert max(steps) < 0.5
 
 
@@ -111,7 +121,7 @@ def test_output_is_rate_limited():
     settings = BreathingSettings(max_rate_mm_s=10.0)
     est = BreathingEstimator(settings)
     records, _ = simulate(est, 20.0, amplitude_mm=6.0)  # peak speed 9.4 mm/s plus noise
-    for (t0, c0, _), (t1, c1, _) in zip(records, records[1:]):
+    for (t0, c0, _), (t1, c1, _) in zip(records, records[1:], strict=False):
         assert np.linalg.norm(c1.offset_mm - c0.offset_mm) <= 10.0 * (t1 - t0) + 1e-9
     # engaging on a displaced patient ramps up instead of jumping
     est = BreathingEstimator(settings)

@@ -16,7 +16,9 @@ from rtctl.config import CONFIG_DIR
 
 PLANS = CONFIG_DIR / "plans"
 ROT = Rotation.from_euler("zyx", [120, -5, 178], degrees=True).as_matrix()
-TRANS_MM = np.array([-150.0, -420.0, 300.0])  # the transform config/plans/markers_robot_demo*.csv were made with
+TRANS_MM = np.array(
+    [-150.0, -420.0, 300.0]
+)  # the transform config/plans/markers_robot_demo*.csv were made with
 
 
 def _write(path, points, header=True):
@@ -37,8 +39,12 @@ def _run(capsys, *argv):
 def test_json_output_on_demo_files(capsys):
     rc, out, _ = _run(
         capsys,
-        "--from-files", str(PLANS / "markers_plan.csv"), str(PLANS / "markers_robot_demo.csv"),
-        "--plan", str(PLANS / "demo_plan.toml"), "--json",
+        "--from-files",
+        str(PLANS / "markers_plan.csv"),
+        str(PLANS / "markers_robot_demo.csv"),
+        "--plan",
+        str(PLANS / "demo_plan.toml"),
+        "--json",
     )
     assert rc == 0
     result = json.loads(out)  # exactly one JSON object
@@ -73,7 +79,9 @@ def test_robust_rejects_the_demo_outlier_and_kabsch_does_not(capsys, tmp_path):
 
 
 def test_text_output(capsys):
-    rc, out, _ = _run(capsys, "--from-files", str(PLANS / "markers_plan.csv"), str(PLANS / "markers_robot_demo.csv"))
+    rc, out, _ = _run(
+        capsys, "--from-files", str(PLANS / "markers_plan.csv"), str(PLANS / "markers_robot_demo.csv")
+    )
     assert rc == 0 and "FRE" in out and "rotation" in out
 
 

@@ -56,7 +56,7 @@ def test_paper_svd_follows_equations_3_to_11():
     robot = plan @ rotation.T + translation + rng.normal(0, 0.5, (6, 3))
     # Eq 3-11 term by term
     v_bar, r_bar = plan.mean(0), robot.mean(0)
-    h = sum(np.outer(v - v_bar, r - r_bar) for v, r in zip(plan, robot))
+    h = sum(np.outer(v - v_bar, r - r_bar) for v, r in zip(plan, robot, strict=True))
     u, _, vt = np.linalg.svd(h)
     r_expected = vt.T @ u.T
     r_got, t_got = paper_svd(plan, robot)
@@ -134,7 +134,9 @@ def test_robust_rejects_one_gross_outlier(n_markers):
     target = np.array([[0.0, 0.0, 90.0]])
     for _ in range(20):
         rotation, translation = _transform(rng)
-        plan = _coplanar_markers(rng, n_markers) + np.c_[np.zeros((n_markers, 2)), rng.normal(0, 5, n_markers)]
+        plan = (
+            _coplanar_markers(rng, n_markers) + np.c_[np.zeros((n_markers, 2)), rng.normal(0, 5, n_markers)]
+        )
         robot = plan @ rotation.T + translation + rng.normal(0, 0.5 / np.sqrt(3), plan.shape)
         bad = int(rng.integers(n_markers))
         direction = rng.normal(size=3)
@@ -198,11 +200,21 @@ def test_result_carries_fre_tre_and_applies_in_metres():
     targets = rng.uniform(-50, 50, (4, 3))
     reg = register(plan, robot, "kabsch", targets)
     assert reg.predicted_tre_mm.shape == (4,)
-    np.testing.assert_allclose(reg.point_in_base_m(targets[0]), (rotation @ targets[0] + translation) / 1000.0)
+    np.testing.assert_allclose(
+        reg.point_in_base_m(targets[0]), (rotation @ targets[0] + translation) / 1000.0
+    )
     np.testing.assert_allclose(reg.apply_direction([0, 0, 1.0]), rotation[:, 2], atol=1e-9)
     np.testing.assert_allclose(reg.as_matrix()[:3, 3], translation, atol=1e-9)
     d = reg.to_dict()
-    assert set(d) >= {"rotation", "translation_mm", "fre_mm", "predicted_tre_mm", "method", "rejected", "warnings"}
+    assert set(d) >= {
+        "rotation",
+        "translation_mm",
+        "fre_mm",
+        "predicted_tre_mm",
+        "method",
+        "rejected",
+        "warnings",
+    }
     with pytest.raises(ValueError):
         reg.apply(np.zeros((2, 2)))
 
@@ -211,7 +223,11 @@ def test_result_carries_fre_tre_and_applies_in_metres():
     "plan, robot, code",
     [
         (np.zeros((2, 3)), np.zeros((2, 3)), "too_few_markers"),
-        ([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]], [[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]], "collinear_markers"),
+        (
+            [[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]],
+            [[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]],
+            "collinear_markers",
+        ),
         ([[0, 0, 0], [10, 0, 0], [0, 10, 0]], [[0, 0, 0], [10, 0, 0]], "count_mismatch"),
         ([[0, 0, 0], [10, 0, 0], [0, np.nan, 0]], [[0, 0, 0], [10, 0, 0], [0, 10, 0]], "not_finite"),
         ([[0, 0], [10, 0], [0, 10]], [[0, 0], [10, 0], [0, 10]], "bad_shape"),

@@ -1,4 +1,4 @@
-"""Needle sequence: approach on the axis, insertion to depth, deposit, retraction; no lateral motion inside."""
+"""Needle sequence: approach on the axis, insertion, deposit, retraction; no lateral motion inside."""
 
 from __future__ import annotations
 
@@ -19,7 +19,9 @@ ARM = ArmSettings(deposit_digital_output=3, deposit_pulse_s=0.25)
 
 
 def _target(hole="FG", depth=2):
-    plan = Plan.from_dict({"name": "t", "paths": [{"hole": hole, "depths_mm": [50.0, 60.0]}]}, Template(TEMPLATE))
+    plan = Plan.from_dict(
+        {"name": "t", "paths": [{"hole": hole, "depths_mm": [50.0, 60.0]}]}, Template(TEMPLATE)
+    )
     return plan.paths[hole].target(depth)
 
 
