@@ -73,8 +73,10 @@ class ImagingSettings(_Section):
     @model_validator(mode="after")
     def _thresholds(self) -> "ImagingSettings":
         t = self.thresholds_au
-        if t and (len(t) != 5 or any(b <= a for a, b in zip(t, t[1:]))):
-            raise ValueError(f"thresholds_au must be empty (automatic) or 5 ascending values, got {t}")
+        if t and (len(t) != 5 or t[0] <= 0 or any(b <= a for a, b in zip(t[1:], t[2:]))):
+            raise ValueError(
+                f"thresholds_au must be empty (automatic) or [body, then 4 ascending class boundaries], got {t}"
+            )
         if self.median_size_vox % 2 == 0:
             raise ValueError(f"median_size_vox must be odd, got {self.median_size_vox}")
         return self

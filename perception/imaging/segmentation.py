@@ -46,7 +46,7 @@ class Segmentation:
 
 
 def automatic_thresholds(
-    array: np.ndarray, n_bins: int = 256, body: np.ndarray | None = None
+    array: np.ndarray, n_bins: int = 128, body: np.ndarray | None = None
 ) -> tuple[float, ...]:
     """Five thresholds (t0..t4, au) from the volume's histogram.
 
@@ -63,9 +63,10 @@ def automatic_thresholds(
     values = array[body]
     if values.size < 1000:
         raise SegmentationError(f"body region has only {values.size} voxels above the Otsu threshold {t0:.1f}")
-    top = float(np.percentile(values, 99.9))
+    # headroom above the 99.9th percentile so that the brightest class (urine) keeps its whole peak
+    top = 1.25 * float(np.percentile(values, 99.9))
     hist, edges = np.histogram(values, bins=n_bins, range=(0.0, top))
-    logh = ndimage.gaussian_filter1d(np.log1p(hist.astype(float)), 1.5)
+    logh = ndimage.gaussian_filter1d(np.log1p(hist.astype(float)), 1.0)
     peaks, props = signal.find_peaks(logh, prominence=0.3)
     if peaks.size < 5:
         raise SegmentationError(
@@ -98,18 +99,28 @@ def _clean(mask: np.ndarray, radius: int) -> np.ndarray:
     return ndimage.binary_opening(mask, structure=ndimage.generate_binary_structure(3, 1), iterations=radius)
 
 
-def _restore(kept: np.ndarray, class_mask: np.ndarray, box: tuple[slice, ...], radius: int) -> np.ndarray:
-    """Give back, inside the class, the boundary the opening removed (conditional dilation).
+def _restore(
+    kept: np.ndarray, arr: np.ndarray, class_mask: np.ndarray, soft_level: float, box: tuple[slice, ...], radius: int
+) -> tuple[tuple[slice, ...], np.ndarray]:
+    """Give back the boundary the opening and the class thresholds took (conditional dilation).
 
-    Works in the component's bounding box grown by ``radius`` + 1 voxels (a
-    full-volume fill costs ~10x more); returns the grown box and its mask.
+    A dark organ in soft tissue has a partial-volume rim whose values fall in
+    the next class up (rectal gas 70 au, tissue 350 au: the rim at ~200 au is
+    "bone"), so the class threshold puts the edge too far in.  The organ may
+    grow, by ``radius`` + 1 voxels, into its own class and into voxels on its
+    side of the midpoint between its median level and the soft-tissue level:
+    the 50 % point of the edge.  Works in the component's bounding box grown
+    by the same margin (a full-volume fill costs ~10x more); returns that box
+    and the mask in it.
     """
     grow = radius + 1
     big = tuple(slice(max(0, b.start - grow), min(n, b.stop + grow)) for b, n in zip(box, kept.shape))
     sub = kept[big]
-    if radius > 0:
-        sub = ndimage.binary_dilation(sub, structure=ndimage.generate_binary_structure(3, 1), iterations=radius)
-        sub &= class_mask[big]
+    level = float(np.median(arr[box][kept[box]]))
+    edge = 0.5 * (level + soft_level)
+    side = arr[big] < edge if level < soft_level else arr[big] > edge
+    sub = ndimage.binary_dilation(sub, structure=ndimage.generate_binary_structure(3, 1), iterations=grow)
+    sub &= class_mask[big] | side
     return big, ndimage.binary_fill_holes(sub)
 
 
@@ -140,8 +151,8 @@ def segment(
     ----------
     volume : Volume
         Denoised intensities (nz, ny, nx).
-    thresholds_au : 5 ascending values or None
-        t0..t4 (see module doc); None or empty = :func:`automatic_thresholds`.
+    thresholds_au : 5 values or None
+        t0 (body) then t1 < t2 < t3 < t4 (see module doc); None or empty = :func:`automatic_thresholds`.
     opening_radius_vox : int
         Opening iterations (6-connected structuring element) against partial-volume rims.
     min_component_ml : float
@@ -152,8 +163,11 @@ def segment(
         raise SegmentationError("volume holds NaN or infinite voxel values")
     if thresholds_au:
         t = tuple(float(v) for v in thresholds_au)
-        if len(t) != 5 or any(b <= a for a, b in zip(t, t[1:])):
-            raise SegmentationError(f"thresholds must be 5 ascending values (au), got {list(t)}")
+        if len(t) != 5 or t[0] <= 0 or any(b <= a for a, b in zip(t[1:], t[2:])):
+            raise SegmentationError(
+                f"thresholds must be 5 values (au): a positive body threshold, then 4 ascending class "
+                f"boundaries; got {list(t)}"
+            )
         body = _body_mask(arr, t[0])
     else:
         from skimage.filters import threshold_otsu
@@ -170,6 +184,8 @@ def segment(
         PROSTATE: body & (arr > t[3]) & (arr <= t[4]),
         BLADDER: body & (arr > t[4]),
     }
+    soft = body & (arr > t[2]) & (arr <= t[3])
+    soft_level = float(np.median(arr[soft])) if soft.any() else 0.5 * (t[2] + t[3])
     labels = np.zeros(arr.shape, dtype=np.uint8)
     for value in (RECTUM, PROSTATE, BLADDER):
         comps = _components(_clean(classes[value], r), min_vox)
@@ -177,7 +193,7 @@ def segment(
             log.warning("no %s found", STRUCTURES[value])
             continue
         comp, box, _ = comps[0]
-        _paint(labels, *_restore(comp, classes[value], box, r), value)
+        _paint(labels, *_restore(comp, arr, classes[value] & body, soft_level, box, r), value)
 
     # bones: position decides; the body's midline is the centroid of the body mask
     mid_x = volume.index_to_physical(np.array(ndimage.center_of_mass(body))[None, ::-1])[0, 0]
@@ -185,7 +201,7 @@ def segment(
         centroid_zyx = np.array(ndimage.center_of_mass(comp[box])) + [b.start for b in box]
         centroid_xyz = volume.index_to_physical(centroid_zyx[None, ::-1])[0]
         value = PUBIC_BONE if abs(centroid_xyz[0] - mid_x) < PUBIC_MIDLINE_MM else FEMUR
-        _paint(labels, *_restore(comp, classes["bone"], box, r), value)
+        _paint(labels, *_restore(comp, arr, classes["bone"] & body, soft_level, box, r), value)
 
     vols = {name: float((labels == v).sum()) * volume.voxel_ml for v, name in STRUCTURES.items()}
     return Segmentation(labels=volume.with_array(labels), thresholds_au=t, volumes_ml=vols)

@@ -72,6 +72,9 @@ def surface_of(
 ) -> OrganSurface:
     """Surface of one binary structure.
 
+    ``smoothing_iterations`` lambda/mu pairs of Taubin smoothing, lambda > 0 and
+    mu < -lambda in Taubin's notation; then decimation to ``max_faces``.
+
     Parameters
     ----------
     mask : (nz, ny, nx) bool
@@ -103,7 +106,8 @@ def surface_of(
 
     mesh = trimesh.Trimesh(verts, faces, process=True)
     if smoothing_iterations > 0:
-        trimesh.smoothing.filter_taubin(mesh, lamb=taubin_lambda, nu=taubin_mu, iterations=smoothing_iterations)
+        # trimesh takes nu > 0 (it subtracts nu * Laplacian) and counts a lambda and a mu step as two
+        trimesh.smoothing.filter_taubin(mesh, lamb=taubin_lambda, nu=-taubin_mu, iterations=2 * smoothing_iterations)
     if len(mesh.faces) > max_faces:
         import fast_simplification
 

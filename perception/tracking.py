@@ -1,0 +1,356 @@
+"""Skin-marker tracking with the stereo camera -> live registration on seed/registration/live.
+
+Per camera frame: find the bright marker blobs in both images (intensity-weighted
+centroids), pair them left-right by the epipolar constraint (Hungarian
+assignment on the epipolar distance of undistorted points), triangulate,
+move the points into the robot base frame (camera -> base extrinsic from
+config), match them to the planned markers, and register plan -> base with
+:func:`perception.registration.register`.
+
+For the simulator and the demo, :class:`SimulatedMarkers` renders the
+markers through the calibrated cameras with pixel noise and a breathing
+motion, so that detection, triangulation and registration run on images as
+they would with a real camera.  ``rtctl track`` publishes the result at the
+camera rate.
+
+Frames: camera = left camera (OpenCV: x right, y down, z forward), mm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from perception.stereo import StereoCalibration
+
+log = logging.getLogger(__name__)
+
+
+class TrackingError(ValueError):
+    """A frame that gives no usable registration (too few markers found or paired)."""
+
+
+def rigid(rotvec_rad, translation_mm) -> np.ndarray:
+    """4 x 4 homogeneous transform from a rotation vector (rad) and a translation (mm)."""
+    from scipy.spatial.transform import Rotation
+
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_rotvec(np.asarray(rotvec_rad, float)).as_matrix()
+    m[:3, 3] = np.asarray(translation_mm, float)
+    return m
+
+
+def _apply(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return pts @ m[:3, :3].T + m[:3, 3]
+
+
+# ------------------------------------------------------------------- detection
+def detect_markers(image: np.ndarray, min_area_px: int = 12, threshold: int = 60) -> np.ndarray:
+    """Centroids (n, 2) px of bright blobs in a grey uint8 image, intensity-weighted for sub-pixel accuracy."""
+    import cv2
+
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError(f"marker images must be grey uint8 (h, w), got {image.dtype} {image.shape}")
+    _, binary = cv2.threshold(image, threshold, 255, cv2.THRESH_BINARY)
+    # outer contours find the blobs ~15x faster than connectedComponentsWithStats on a 1.2 MP frame
+    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    out = []
+    for c in contours:
+        x, y, w, h = cv2.boundingRect(c)
+        if w * h < min_area_px:
+            continue
+        x0, y0 = max(0, x - 2), max(0, y - 2)
+        roi = image[y0 : y + h + 2, x0 : x + w + 2].astype(np.float64)
+        roi = np.clip(roi - float(np.median(roi[[0, -1]])), 0.0, None)  # remove the background level
+        m = cv2.moments(roi)
+        if m["m00"] <= 0:
+            continue
+        out.append((x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"]))
+    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+
+
+def _undistort(calib_cam, pts: np.ndarray) -> np.ndarray:
+    import cv2
+
+    if len(pts) == 0:
+        return pts.reshape(0, 2)
+    return cv2.undistortPoints(pts.reshape(-1, 1, 2), calib_cam.matrix, calib_cam.distortion, P=calib_cam.matrix).reshape(-1, 2)
+
+
+def fundamental_matrix(calib: StereoCalibration) -> np.ndarray:
+    """F with x_r^T F x_l = 0 for undistorted pixel coordinates."""
+    t = calib.translation_mm
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    return np.linalg.inv(calib.right.matrix).T @ tx @ calib.rotation @ np.linalg.inv(calib.left.matrix)
+
+
+def pair_and_triangulate(
+    calib: StereoCalibration, left_px: np.ndarray, right_px: np.ndarray, max_epipolar_error_px: float = 3.0
+) -> np.ndarray:
+    """Pair left/right detections and triangulate them.
+
+    Parameters
+    ----------
+    left_px, right_px : (n, 2), (m, 2) distorted pixel centroids
+
+    Returns
+    -------
+    (k, 3) points in the left-camera frame, mm, for the k pairs within the epipolar tolerance.
+    """
+    import cv2
+    from scipy.optimize import linear_sum_assignment
+
+    if len(left_px) == 0 or len(right_px) == 0:
+        return np.zeros((0, 3))
+    ul, ur = _undistort(calib.left, left_px), _undistort(calib.right, right_px)
+    f = fundamental_matrix(calib)
+    hl = np.column_stack([ul, np.ones(len(ul))])
+    hr = np.column_stack([ur, np.ones(len(ur))])
+    lines = hl @ f.T  # epipolar lines in the right image, (n, 3)
+    dist = np.abs(lines @ hr.T) / np.linalg.norm(lines[:, :2], axis=1, keepdims=True)  # (n, m) px
+    rows, cols = linear_sum_assignment(dist)
+    keep = dist[rows, cols] <= max_epipolar_error_px
+    rows, cols = rows[keep], cols[keep]
+    if len(rows) == 0:
+        return np.zeros((0, 3))
+    p1, p2 = calib.projection_matrices()
+    x = cv2.triangulatePoints(p1, p2, ul[rows].T, ur[cols].T)
+    pts = (x[:3] / x[3]).T
+    return pts[pts[:, 2] > 0]  # in front of the camera
+
+
+def match_to_plan(points_base_mm: np.ndarray, plan_mm: np.ndarray, predicted_base_mm: np.ndarray | None,
+                  gate_mm: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
+    """Which tracked point is which planned marker.
+
+    With a prediction (last registration applied to the plan markers): nearest
+    assignment within ``gate_mm``.  Without: match the sorted distances from
+    each point to the others (rigid-invariant), which needs every marker seen.
+
+    Returns
+    -------
+    plan_index (k,), point_index (k,)
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    if predicted_base_mm is not None:
+        d = np.linalg.norm(predicted_base_mm[:, None, :] - points_base_mm[None, :, :], axis=2)
+        r, c = linear_sum_assignment(d)
+        ok = d[r, c] <= gate_mm
+        return r[ok], c[ok]
+    if len(points_base_mm) != len(plan_mm):
+        return np.zeros(0, int), np.zeros(0, int)
+
+    def signature(p):
+        d = np.linalg.norm(p[:, None] - p[None], axis=2)
+        return np.sort(d, axis=1)[:, 1:]
+
+    cost = np.linalg.norm(signature(plan_mm)[:, None] - signature(points_base_mm)[None], axis=2)
+    r, c = linear_sum_assignment(cost)
+    return r, c
+
+
+@dataclass(frozen=True)
+class LiveSample:
+    """One frame's result."""
+
+    time_s: float
+    registration: object  # perception.registration.Registration
+    points_base_mm: np.ndarray  # (k, 3) matched tracked markers, base frame
+    plan_index: np.ndarray  # (k,) which plan marker each is
+    process_s: float  # detection -> registration wall time
+
+
+class MarkerTracker:
+    """Stereo frames -> plan-to-base registration."""
+
+    def __init__(self, calib: StereoCalibration, plan_markers_mm, camera_to_base: np.ndarray,
+                 tracking, registration_settings=None):
+        self.calib = calib
+        self.plan = np.asarray(plan_markers_mm, dtype=float)
+        self.camera_to_base = np.asarray(camera_to_base, dtype=float)
+        self.settings = tracking
+        self.registration_settings = registration_settings
+        self._last = None
+
+    def process(self, left: np.ndarray, right: np.ndarray, time_s: float) -> LiveSample:
+        """Detect, pair, triangulate, match and register one stereo frame."""
+        from perception.registration import register
+
+        t0 = time.perf_counter()
+        pts_cam = pair_and_triangulate(self.calib, detect_markers(left), detect_markers(right),
+                                       self.settings.max_epipolar_error_px)
+        pts = _apply(self.camera_to_base, pts_cam)
+        predicted = self._last.apply(self.plan) if self._last is not None else None
+        pi, ci = match_to_plan(pts, self.plan, predicted)
+        if len(pi) < 3:
+            self._last = None  # lost: the next frame starts again from the distance signatures
+            raise TrackingError(f"only {len(pi)} of {len(self.plan)} markers tracked (3 needed)")
+        reg = register(self.plan[pi], pts[ci], settings=self.registration_settings)
+        self._last = reg
+        return LiveSample(time_s, reg, pts[ci], pi, time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------ simulation
+class SimulatedMarkers:
+    """Skin markers of a breathing patient seen by a stereo camera.
+
+    The plan -> base transform of the simulated patient and the camera -> base
+    extrinsic come from [perception.tracking]; breathing translates the
+    markers along ``breathing_axis`` by ``A sin(2 pi t / T)``.  Each marker is
+    drawn as an anti-aliased disc at its projection (with the distortion of
+    the camera model) displaced by Gaussian pixel noise.
+    """
+
+    def __init__(self, calib: StereoCalibration, tracking, seed: int = 0):
+        self.calib = calib
+        self.settings = tracking
+        self.plan = np.asarray(tracking.markers_plan_mm, dtype=float)
+        self.plan_to_base = rigid(tracking.sim_plan_to_base_rotvec_rad, tracking.sim_plan_to_base_translation_mm)
+        self.camera_to_base = rigid(tracking.camera_to_base_rotvec_rad, tracking.camera_to_base_translation_mm)
+        self.base_to_camera = np.linalg.inv(self.camera_to_base)
+        axis = np.asarray(tracking.breathing_axis, float)
+        self.axis = axis / max(np.linalg.norm(axis), 1e-12)
+        self.rng = np.random.default_rng(seed)
+
+    def breathing_mm(self, t_s: float) -> np.ndarray:
+        """Breathing displacement (3,) mm in the base frame at time ``t_s``."""
+        s = self.settings
+        return s.breathing_amplitude_mm * math.sin(2 * math.pi * t_s / s.breathing_period_s) * self.axis
+
+    def true_plan_to_base(self, t_s: float) -> np.ndarray:
+        m = self.plan_to_base.copy()
+        m[:3, 3] += self.breathing_mm(t_s)
+        return m
+
+    def markers_camera_mm(self, t_s: float) -> np.ndarray:
+        """True marker centres (n, 3) in the left-camera frame, mm."""
+        return _apply(self.base_to_camera, _apply(self.true_plan_to_base(t_s), self.plan))
+
+    def project(self, pts_cam: np.ndarray, noise_px: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Noisy distorted pixel positions (n, 2) in the left and right images."""
+        import cv2
+
+        noise = self.settings.pixel_noise_px if noise_px is None else noise_px
+        c = self.calib
+        out = []
+        for cam, rot, t in ((c.left, np.eye(3), np.zeros(3)), (c.right, c.rotation, c.translation_mm)):
+            p, _ = cv2.projectPoints(pts_cam, cv2.Rodrigues(rot)[0], t, cam.matrix, cam.distortion)
+            p = p.reshape(-1, 2)
+            out.append(p + self.rng.normal(0.0, noise, p.shape) if noise > 0 else p)
+        return out[0], out[1]
+
+    def render(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Grey (h, w) uint8 left and right frames at time ``t_s``."""
+        import cv2
+
+        pts = self.markers_camera_mm(t_s)
+        lp, rp = self.project(pts)
+        frames = []
+        shift = 4  # cv2 sub-pixel drawing: coordinates in 1/16 px
+        for cam, px, z in ((self.calib.left, lp, pts[:, 2]), (self.calib.right, rp, pts[:, 2])):
+            w, h = cam.size
+            img = np.full((h, w), 20, np.uint8)
+            for (u, v), depth in zip(px, z):
+                r = 0.5 * self.settings.marker_diameter_mm * cam.matrix[0, 0] / depth
+                cv2.circle(img, (int(round(u * 16)), int(round(v * 16))), int(round(r * 16)), 230, -1, cv2.LINE_AA, shift)
+            frames.append(img)
+        return frames[0], frames[1]
+
+
+# ------------------------------------------------------------------ publisher
+def run_live(session, key: str, tracker: MarkerTracker, camera: SimulatedMarkers, rate_hz: float,
+             stop: threading.Event, max_frames: int | None = None, on_sample=None) -> int:
+    """Render, track and publish RegistrationLiveMessage at ``rate_hz`` until ``stop`` is set.
+
+    The pacer keeps ``next += period`` and skips frames it missed instead of
+    bursting.  Returns the number of messages published.
+    """
+    from rtctl.messages import RegistrationLiveMessage, encode
+
+    pub = session.declare_publisher(key)
+    period = 1.0 / rate_hz
+    t_start = time.monotonic()
+    nxt = t_start
+    sent = 0
+    try:
+        while not stop.is_set() and (max_frames is None or sent < max_frames):
+            now = time.monotonic()
+            if now < nxt:
+                if stop.wait(nxt - now):
+                    break
+            nxt += period
+            if time.monotonic() > nxt:  # overran: skip the missed frames
+                nxt += period * math.floor((time.monotonic() - nxt) / period + 1)
+            t_sim = time.monotonic() - t_start
+            left, right = camera.render(t_sim)
+            try:
+                sample = tracker.process(left, right, time.time())
+            except Exception as exc:  # a bad frame is skipped and logged, the stream goes on
+                log.warning("frame at %.3f s dropped: %s", t_sim, exc)
+                continue
+            reg = sample.registration
+            msg = RegistrationLiveMessage(
+                time_s=sample.time_s,
+                rotation=reg.rotation.tolist(),
+                translation_mm=reg.translation_mm.tolist(),
+                fre_mm=reg.fre_mm,
+                markers_used=reg.n_used,
+            )
+            pub.put(encode(msg))
+            sent += 1
+            if on_sample:
+                on_sample(sample, t_sim)
+    finally:
+        pub.undeclare()
+    return sent
+
+
+# ------------------------------------------------------------------ `rtctl track`
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--calibration", metavar="FILE", help="stereo calibration JSON (default: the simulated rig)")
+    parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)")
+    parser.add_argument("--frames", type=int, help="stop after this many published frames")
+
+
+def run(args: argparse.Namespace) -> int:
+    import signal
+
+    import zenoh
+
+    from perception.stereo import CalibrationError, load_calibration, synthetic_rig
+    from rtctl.bus import Keys, zenoh_config
+    from rtctl.config import ConfigError, load_config
+
+    try:
+        cfg = load_config(args.config)
+        if args.calibration:
+            calib = load_calibration(args.calibration)
+        else:
+            rig = synthetic_rig(cfg.perception.stereo)
+            calib = StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
+    except (ConfigError, CalibrationError) as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    tr = cfg.perception.tracking
+    camera = SimulatedMarkers(calib, tr)
+    tracker = MarkerTracker(calib, tr.markers_plan_mm, camera.camera_to_base, tr, cfg.perception.registration)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    conf = zenoh_config(cfg.bus, listen=args.listen, connect=args.connect)
+    key = Keys(cfg.bus.key_prefix).registration_live
+    with zenoh.open(conf) as session:
+        print(f"tracking: publishing {key} at {tr.camera_rate_hz:g} Hz (Ctrl-C to stop)")
+        n = run_live(session, key, tracker, camera, tr.camera_rate_hz, stop, args.frames)
+    print(f"tracking: {n} frames published")
+    return 0
