@@ -58,7 +58,7 @@ class CorrectionStatus(str, enum.Enum):
     DIVERGED = "diverged"  # too many consecutive rejections: frozen until reset
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # numpy fields: compare explicitly, not with ==
 class BreathingCorrection:
     """What the control loop adds to its servo target.
 

@@ -345,7 +345,7 @@ def predicted_tre_mm(plan_markers_mm: np.ndarray, targets_mm: np.ndarray, fle_mm
 
 
 # ------------------------------------------------------------------------ result
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # numpy fields: compare explicitly, not with ==
 class Registration:
     """A plan -> robot base transform with its quality figures.
 

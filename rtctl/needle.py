@@ -62,7 +62,7 @@ class StepKind(str, enum.Enum):
     RETRACT = "retract"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # numpy fields: compare explicitly, not with ==
 class NeedleStep:
     """One step.  Positions are the needle tip (the TCP) in the base frame, metres.
 
@@ -127,7 +127,7 @@ def needle_rotvec(axis, reference=(1.0, 0.0, 0.0)) -> np.ndarray:
     return Rotation.from_matrix(np.column_stack([x, y, z])).as_rotvec()
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # numpy fields: compare explicitly, not with ==
 class NeedleCorridor:
     """The needle line through a hole, base frame.
 
@@ -213,7 +213,7 @@ class NeedleCorridor:
         )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # numpy fields: compare explicitly, not with ==
 class NeedleSequence:
     """Approach, insert, deposit, retract for one target, with the corridor they must keep to."""
 

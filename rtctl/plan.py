@@ -49,7 +49,7 @@ def _unit(vec) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # numpy fields: compare explicitly, not with ==
 class TemplateHole:
     """One hole of the plate: its name letters and the centre of its entry face (plan frame, mm)."""
 
@@ -110,7 +110,7 @@ class Template:
         return [self.hole(c, r) for c in self.columns for r in self.rows]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # numpy fields: compare explicitly, not with ==
 class SeedTarget:
     """A resolved seed target in the plan frame.
 
@@ -143,7 +143,7 @@ class SeedTarget:
         return self.hole.entry_mm
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # numpy fields: compare explicitly, not with ==
 class NeedlePath:
     """A planned needle path: a hole and its targets' depths (mm, increasing)."""
 
