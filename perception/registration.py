@@ -439,7 +439,59 @@ class Registration:
             "fle_mm": self.fle_mm,
             "iterations": self.iterations,
             "is_reflection": self.is_reflection,
+            "plan_markers_used_mm": self.plan_markers_mm.tolist(),
         }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Registration":
+        """Rebuild a registration saved with :meth:`to_dict` (``rtctl register --json > FILE``).
+
+        Raises
+        ------
+        RegistrationError
+            ``bad_registration`` when a field is missing, not finite, or the
+            rotation is not a proper rotation (a saved reflection is refused too).
+        """
+        try:
+            rotation = np.asarray(data["rotation"], dtype=float)
+            translation = np.asarray(data["translation_mm"], dtype=float)
+            used = as_points_mm(data["plan_markers_used_mm"], "plan_markers_used_mm")
+            fre = float(data["fre_mm"])
+            fle = float(data["fle_mm"])
+            method = str(data["method"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise RegistrationError(
+                "bad_registration", f"saved registration is incomplete or malformed: {exc}"
+            ) from None
+        if rotation.shape != (3, 3) or translation.shape != (3,):
+            raise RegistrationError(
+                "bad_registration",
+                f"rotation must be 3 x 3 and translation_mm 3 values, got {rotation.shape}, "
+                f"{translation.shape}",
+            )
+        if not (np.isfinite(rotation).all() and np.isfinite(translation).all() and math.isfinite(fre)):
+            raise RegistrationError("bad_registration", "saved registration contains NaN or infinity")
+        if np.abs(rotation @ rotation.T - np.eye(3)).max() > 1e-6 or np.linalg.det(rotation) < 0:
+            raise RegistrationError(
+                "bad_registration", "saved rotation is not a proper rotation (orthonormal, det +1)"
+            )
+        if method not in METHODS or not 0.0 < fle <= 10.0 or len(used) < 3:
+            raise RegistrationError(
+                "bad_registration", f"saved method {method!r}, fle_mm {fle} or markers invalid"
+            )
+        return cls(
+            rotation=rotation,
+            translation_mm=translation,
+            method=method,
+            fre_mm=fre,
+            residuals_mm=np.asarray(data.get("residuals_mm", []), dtype=float),
+            rejected=tuple(int(i) for i in data.get("rejected", [])),
+            fle_mm=fle,
+            plan_markers_mm=used,
+            predicted_tre_mm=np.asarray(data.get("predicted_tre_mm", []), dtype=float),
+            warnings=tuple(str(w) for w in data.get("warnings", [])),
+            iterations=int(data.get("iterations", 1)),
+        )
 
 
 def register(

@@ -251,3 +251,24 @@ def test_collinear_robot_markers_refused_and_coplanar_warned():
     with pytest.raises(RegistrationError) as err:
         register(plan, plan, "nonsense")
     assert err.value.code == "unknown_method"
+
+
+def test_saved_registration_round_trips_and_bad_files_are_refused():
+    import json
+
+    rng = np.random.default_rng(13)
+    rotation, translation = _transform(rng)
+    plan = _volume_markers(rng, 6)
+    reg = register(plan, plan @ rotation.T + translation, "kabsch", plan[:2])
+    back = type(reg).from_dict(json.loads(json.dumps(reg.to_dict())))
+    np.testing.assert_allclose(back.rotation, reg.rotation)
+    np.testing.assert_allclose(back.predict_tre_mm(plan[:2]), reg.predicted_tre_mm)
+    mirrored = reg.to_dict() | {"rotation": (reg.rotation @ np.diag([1.0, 1.0, -1.0])).tolist()}
+    for bad in (
+        mirrored,
+        {k: v for k, v in reg.to_dict().items() if k != "translation_mm"},
+        reg.to_dict() | {"fre_mm": float("nan")},
+    ):
+        with pytest.raises(RegistrationError) as err:
+            type(reg).from_dict(bad)
+        assert err.value.code == "bad_registration"
