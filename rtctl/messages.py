@@ -139,3 +139,29 @@ def decode(model: type[M], payload: bytes | str) -> M:
 def encode(message: Message) -> bytes:
     """JSON bytes of ``message``."""
     return message.model_dump_json().encode("utf-8")
+
+
+class PlanActiveMessage(Message):
+    """The selected needle path and seed target (seed/plan/active, rtctl -> AR).
+
+    ``hole`` is column then row ("FG"), ``depth_index`` the target on that path
+    (1-based), ``target_mm`` the target in the plan frame (mm), ``needle_axis``
+    the unit insertion direction in the plan frame, ``target_pose_base`` the
+    target pose in the robot base frame (x, y, z m; rotation vector rad) when a
+    registration is known.  ``active`` false clears the selection.
+    """
+
+    time_s: FiniteFloat  # wall-clock time (s since epoch) of the selection
+    hole: str = Field(pattern=r"^[A-Z]{2}$")
+    depth_index: int = Field(ge=1, le=26)
+    target_mm: Vec3
+    needle_axis: Vec3
+    target_pose_base: Pose6 | None = None
+    active: bool = True
+
+    @field_validator("needle_axis")
+    @classmethod
+    def _unit(cls, v: list[float]) -> list[float]:
+        if not math.isclose(math.sqrt(sum(x * x for x in v)), 1.0, abs_tol=1e-3):
+            raise ValueError("needle_axis must be a unit vector")
+        return v
