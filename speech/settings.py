@@ -1,13 +1,126 @@
-"""Config section of the speech node ([speech])."""
+"""Config section of the speech node ([speech]) and its sub-sections.
+
+Every value has a unit in its name and a validated range; the defaults are
+the ones the voice benchmark (``rtctl bench voice``) led to, see speech/NOTES.md.
+"""
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
+class AudioSettings(_Section):
+    """Audio input: everything is converted to ``sample_rate_hz`` mono before processing."""
+
+    sample_rate_hz: int = Field(16000, ge=8000, le=48000)  # the acoustic model is 16 kHz
+    # the paper's anti-aliasing low-pass in preprocessing (Butterworth, zero phase on files)
+    antialias_cutoff_hz: float = Field(7000.0, ge=1000.0, le=23000.0)
+    antialias_order: int = Field(8, ge=2, le=16)
+    # a low noise floor so digital silence never reaches pocketsphinx (its noise removal and CMN break on
+    # zeros); measured on 240 clean commands, 12 voices: -80 dBFS 55 % exact, -50 dBFS 71 %;
+    # on 98 others: -50 dBFS 64 %, -40 dBFS 56 %
+    noise_floor_dbfs: float = Field(-50.0, ge=-120.0, le=-30.0)
+    block_ms: float = Field(20.0, ge=5.0, le=200.0)  # microphone callback block
+    device: str = ""  # sounddevice input device name or index; "" = system default
+
+    @model_validator(mode="after")
+    def _cutoff_below_nyquist(self) -> "AudioSettings":
+        if self.antialias_cutoff_hz >= self.sample_rate_hz / 2:
+            raise ValueError(
+                f"antialias_cutoff_hz ({self.antialias_cutoff_hz}) must be below the Nyquist frequency "
+                f"({self.sample_rate_hz / 2} Hz)"
+            )
+        return self
+
+
+class EndpointSettings(_Section):
+    """Energy endpointer that cuts utterances out of continuous audio."""
+
+    frame_ms: float = Field(10.0, ge=5.0, le=50.0)
+    threshold_db: float = Field(10.0, ge=3.0, le=30.0)  # speech = frame energy this far above the noise floor
+    min_speech_ms: float = Field(150.0, ge=20.0, le=2000.0)  # shorter bursts (clicks) are not utterances
+    # silence that ends an utterance: longer than the gaps inside "alpha alpha three" (<= ~150 ms for
+    # espeak-ng and careful speakers) and short enough to keep end-of-speech -> command under 300 ms
+    hangover_ms: float = Field(200.0, ge=50.0, le=2000.0)
+    pre_roll_ms: float = Field(300.0, ge=0.0, le=2000.0)  # audio kept before onset (leading noise for Eq 13)
+    max_utterance_s: float = Field(4.0, ge=0.5, le=30.0)
+    noise_adapt_s: float = Field(0.5, ge=0.05, le=10.0)  # time constant of the noise-floor tracker
+
+
+class SpectralSubtractionSettings(_Section):
+    """The paper's spectral subtraction (Eq 13-16) plus noise tracking during non-speech."""
+
+    frame_ms: float = Field(32.0, ge=8.0, le=128.0)
+    hop_ms: float = Field(16.0, ge=2.0, le=64.0)
+    leading_noise_ms: float = Field(200.0, ge=20.0, le=2000.0)  # fnT frames of Eq 13
+    over_subtraction_a: float = Field(2.0, ge=1.0, le=10.0)  # a >= 1 (paper)
+    # 0 < b <= 1 (paper).  Eq 15 as printed subtracts b*E below a*E, so a small b leaves that noise in;
+    # measured on a tone in white noise: b = 0.02 +1.6 dB SNR, b = 0.5 +4.1 dB, b = 1 +6.4 dB (a = 2)
+    gain_b: float = Field(1.0, gt=0.0, le=1.0)
+    track_noise: bool = True
+    noise_update_alpha: float = Field(0.9, ge=0.0, lt=1.0)  # recursive average per non-speech frame
+    speech_snr_db: float = Field(6.0, ge=0.0, le=30.0)  # a frame this far above the noise is speech
+    # noise that starts during an utterance looks like speech to the rule above; a per-bin minimum of
+    # the smoothed power over this window catches it (minimum statistics); 0 disables
+    min_window_ms: float = Field(800.0, ge=0.0, le=5000.0)
+
+    @model_validator(mode="after")
+    def _hop_within_frame(self) -> "SpectralSubtractionSettings":
+        if self.hop_ms > self.frame_ms:
+            raise ValueError(f"hop_ms ({self.hop_ms}) must not exceed frame_ms ({self.frame_ms})")
+        return self
+
+
+class DenoiseSettings(_Section):
+    """Which front end runs before the recognizer, and where the learned weights are."""
+
+    # raw | spectral | bp | fusion | enhancer
+    front_end: str = Field("raw", pattern=r"^(raw|spectral|bp|fusion|enhancer)$")
+    weights_dir: str = ""  # "" = speech/weights in the package
+    spectral: SpectralSubtractionSettings = Field(default_factory=SpectralSubtractionSettings)
+
+
+class RecognizerSettings(_Section):
+    """pocketsphinx grammar decoding and the rejection policy (asymmetric: stop is easier to accept)."""
+
+    # confidence: logistic model on decoder features (speech/confidence.py, fitted by train-denoiser)
+    min_confidence: float = Field(0.5, ge=0.0, le=1.0)  # targets, display and control words
+    min_confidence_motion: float = Field(0.6, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
+    min_confidence_stop: float = Field(0.2, ge=0.0, le=1.0)  # a missed stop is worse than a false one
+    min_frames: int = Field(15, ge=1, le=500)  # 10 ms frames; shorter utterances are rejected
+
+
+class TrainingSettings(_Section):
+    """`rtctl train-denoiser`: data building and the paper's BP training parameters."""
+
+    seed: int = Field(5, ge=0, le=2**31 - 1)
+    n_utterances: int = Field(180, ge=4, le=100000)
+    hidden_neurons: int = Field(10, ge=1, le=1000)  # the paper: H1..H10
+    learning_rate: float = Field(0.002, gt=0.0, le=1.0)  # the paper
+    momentum: float = Field(0.8, ge=0.0, lt=1.0)  # the paper
+    max_epochs: int = Field(600, ge=1, le=10000)  # the paper
+    error_goal: float = Field(0.001, gt=0.0, le=1.0)  # the paper (mean squared error)
+    batch_size: int = Field(256, ge=1, le=1 << 20)
+    max_samples: int = Field(60000, ge=100, le=10_000_000)  # time-frequency cells per network
+    enhancer_epochs: int = Field(60, ge=1, le=10000)
+
+
+class NodeSettings(_Section):
+    """The speech node on Zenoh."""
+
+    node_name: str = Field("speech", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+
+
 class SpeechSettings(_Section):
-    """Speech node settings; fields are added by the modules that use them."""
+    """Speech node settings ([speech] and its sub-tables)."""
+
+    audio: AudioSettings = Field(default_factory=AudioSettings)
+    endpoint: EndpointSettings = Field(default_factory=EndpointSettings)
+    denoise: DenoiseSettings = Field(default_factory=DenoiseSettings)
+    recognizer: RecognizerSettings = Field(default_factory=RecognizerSettings)
+    training: TrainingSettings = Field(default_factory=TrainingSettings)
+    node: NodeSettings = Field(default_factory=NodeSettings)

@@ -1,0 +1,161 @@
+"""`rtctl bench voice`: command recognition across SNRs and front ends, on held-out voices and noise.
+
+Clips: espeak-ng commands (half targets, half control words), out-of-grammar
+speech (theatre talk and partial commands such as "india alpha") and noise
+only, spoken by the held-out voices (never used for training or tuning) with
+random speed and pitch, mixed with held-out robot-noise seeds at each SNR
+after 0.5 s of leading noise.  The same clean utterances are used at every
+SNR and for every front end (paired comparison).  Each clip is one
+utterance, decoded like `rtctl recognize` does.
+
+Reported per SNR and front end: exact-command accuracy, false-command rate
+and rejection rate (in-grammar clips), out-of-grammar false-accept rate
+(out-of-grammar speech and noise), stop recall; per front end: end of
+speech -> command latency (hangover + denoise + decode, p50/p95), decode
+latency p50/p99, denoiser real-time factor, SNR after denoising, and the
+paper's figures beside ours.  Figures are wall-clock on this machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+PAPER = {
+    "accuracy_raw_pct": [75.0, 82.5], "accuracy_fusion_pct": [87.5, 95.0],
+    "delay_s": {"spectral": 0.814, "bp": 2.368, "fusion": 1.314},
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--commands", type=int, default=24, help="in-grammar clips per SNR (default 24)")
+    parser.add_argument("--oog", type=int, default=12, help="out-of-grammar / noise-only clips per SNR (default 12)")
+    parser.add_argument("--full", action="store_true", help="full run: 200 commands and 80 out-of-grammar per SNR")
+    parser.add_argument("--snrs", default="20,10,5,0,-5", help="comma-separated SNRs in dB")
+    parser.add_argument("--front-ends", default="raw,spectral,bp,fusion,enhancer", help="comma-separated")
+    parser.add_argument("--tuning", action="store_true", help="use the tuning voices and seeds (for tuning only)")
+    parser.add_argument("--seed", type=int, default=2026, help="which held-out clips (default 2026)")
+    parser.add_argument("--config", help="TOML override file")
+
+
+def _snr_db(ref, est) -> float:
+    import numpy as np
+
+    err = np.sum((ref.astype(np.float64) - est) ** 2)
+    return float(10 * np.log10(np.sum(ref.astype(np.float64) ** 2) / max(err, 1e-20)))
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from rtctl.config import load_config
+    from rtctl.language import CommandKind, CommandLanguage
+    from rtctl.report import print_table, summarize, write_json
+    from speech import corpus
+    from speech.endpointing import utterances
+    from speech.pipeline import VoicePipeline
+    from speech.recognizer import GrammarRecognizer
+    from speech.synthesis import HELD_OUT_VOICES, TUNING_VOICES, espeak_available, random_voice
+
+    if not espeak_available():
+        print("rtctl bench voice: espeak-ng is not installed (Debian: apt-get install -y espeak-ng)")
+        return 2
+    config = load_config(args.config)
+    s = config.speech
+    language = CommandLanguage.from_config(config)
+    rate = s.audio.sample_rate_hz
+    n_cmd, n_oog = (200, 80) if args.full else (args.commands, args.oog)
+    snrs = [float(v) for v in args.snrs.split(",")]
+    voices = TUNING_VOICES if args.tuning else HELD_OUT_VOICES
+    base = args.seed if args.tuning else corpus.HELD_OUT_SEED_BASE + args.seed
+    rng = np.random.default_rng(base)
+    recognizer = GrammarRecognizer(language, s.recognizer, rate)
+    pipelines = {}
+    for name in args.front_ends.split(","):
+        try:
+            pipelines[name] = VoicePipeline(s, language, name, recognizer=recognizer)
+        except ValueError as exc:
+            print(f"skipping front end {name}: {exc}")
+    bank = corpus.babble_bank(s.audio, voices, rng)
+    # the utterances: (text, command, voice), fixed across SNRs and front ends
+    items = [(language.spoken(c), c, random_voice(rng, voices)) for c in corpus.sample_commands(language, n_cmd, rng)]
+    oog_pool = corpus.OUT_OF_GRAMMAR + corpus.PARTIAL_COMMANDS
+    for k in range(n_oog):
+        text = "" if k % 4 == 3 else oog_pool[int(rng.integers(len(oog_pool)))]  # every 4th: noise only
+        items.append((text, None, random_voice(rng, voices)))
+    t_start = time.perf_counter()
+    rows, results = [], {}
+    lat = {n: {"denoise_ms": [], "decode_ms": [], "rtf": [], "e2e_ms": []} for n in pipelines}
+    snr_after = {n: {} for n in pipelines}
+    endpoint_ok = {}
+    hangover_ms = s.endpoint.hangover_ms
+    for snr in snrs:
+        clips = [corpus.make_clip(t, c, v, snr, base * 1000 + int(snr) * 7919 + k, s.audio, bank)
+                 for k, (t, c, v) in enumerate(items)]
+        ok_ep = 0
+        for clip in clips[:n_cmd]:  # endpointer check on the raw audio: one utterance that holds the speech
+            blocks = [clip.noisy[i : i + 320] for i in range(0, clip.noisy.size, 320)]
+            us = list(utterances(blocks, s.endpoint, rate))
+            ok_ep += int(len(us) == 1 and us[0].start_s <= 0.55 and us[0].speech_end_s >= clip.noisy.size / rate - 0.35)
+        endpoint_ok[snr] = ok_ep / max(1, n_cmd)
+        for name, pipe in pipelines.items():
+            correct = false = rejected = oog_accepts = stops = stops_ok = 0
+            snr_vals = []
+            for clip in clips:
+                res = pipe.process(clip.noisy)
+                r = res.recognition
+                lat[name]["denoise_ms"].append(res.denoise_ms)
+                lat[name]["decode_ms"].append(res.decode_ms)
+                lat[name]["rtf"].append(res.denoise_ms / 1000.0 / (clip.noisy.size / rate))
+                if clip.command is None:
+                    oog_accepts += int(r.command is not None)
+                    continue
+                if r.command is not None:
+                    lat[name]["e2e_ms"].append(hangover_ms + res.latency_ms)
+                if clip.command.kind is CommandKind.STOP:
+                    stops += 1
+                    stops_ok += int(r.command == clip.command)
+                if r.command is None:
+                    rejected += 1
+                elif r.command == clip.command:
+                    correct += 1
+                else:
+                    false += 1
+                if name != "raw":
+                    snr_vals.append(_snr_db(clip.clean, pipe.denoise(clip.noisy)))
+                else:
+                    snr_vals.append(_snr_db(clip.clean, clip.noisy))
+            snr_after[name][snr] = float(np.mean(snr_vals)) if snr_vals else float("nan")
+            n_in = max(1, n_cmd)
+            entry = {"accuracy_pct": 100.0 * correct / n_in, "false_command_pct": 100.0 * false / n_in,
+                     "rejection_pct": 100.0 * rejected / n_in,
+                     "oog_false_accept_pct": 100.0 * oog_accepts / max(1, n_oog),
+                     "stop_recall_pct": 100.0 * stops_ok / stops if stops else float("nan"), "n_commands": n_cmd,
+                     "n_out_of_grammar": n_oog, "snr_after_db": snr_after[name][snr]}
+            results.setdefault(name, {})[f"{snr:g}"] = entry
+            rows.append([f"{snr:g}", name, entry["accuracy_pct"], entry["false_command_pct"], entry["rejection_pct"],
+                         entry["oog_false_accept_pct"], entry["stop_recall_pct"], entry["snr_after_db"]])
+    wall_s = time.perf_counter() - t_start
+    print_table(f"voice commands, {'tuning' if args.tuning else 'held-out'} voices, {n_cmd} commands + {n_oog} "
+                f"out-of-grammar per SNR (shared 2-core machine)",
+                ["SNR dB", "front end", "exact %", "false %", "rejected %", "OOG accept %", "stop recall %",
+                 "SNR after dB"], rows)
+    timing_rows, timing = [], {}
+    for name in pipelines:
+        d = {k: summarize(v, (50, 95, 99)) for k, v in lat[name].items()}
+        timing[name] = d
+        timing_rows.append([name, d["e2e_ms"]["p50"], d["e2e_ms"]["p95"], d["decode_ms"]["p50"], d["decode_ms"]["p99"],
+                            d["denoise_ms"]["p50"], d["denoise_ms"]["p99"], d["rtf"]["p50"], d["rtf"]["p99"],
+                            PAPER["delay_s"].get(name, float("nan"))])
+    print_table(f"latency (end of speech -> command = {hangover_ms:g} ms hangover + denoise + decode)",
+                ["front end", "e2e p50 ms", "e2e p95 ms", "decode p50 ms", "decode p99 ms", "denoise p50 ms",
+                 "denoise p99 ms", "RTF p50", "RTF p99", "paper delay s"], timing_rows)
+    print_table("endpointer (raw audio): command clips cut as one utterance holding the speech",
+                ["SNR dB", "one utterance %"], [[f"{k:g}", 100.0 * v] for k, v in endpoint_ok.items()])
+    print(f"paper: recognition {PAPER['accuracy_raw_pct']} % raw, {PAPER['accuracy_fusion_pct']} % after fusion; "
+          f"denoising delay {PAPER['delay_s']} s.  Run took {wall_s:.0f} s.")
+    write_json(args.json, {"benchmark": "voice", "voices": voices, "held_out": not args.tuning, "seed": args.seed,
+                           "hangover_ms": hangover_ms, "results": results, "timing": timing,
+                           "endpointer_one_utterance": {f"{k:g}": v for k, v in endpoint_ok.items()},
+                           "paper": PAPER, "wall_s": wall_s, "machine": "shared 2-core"})
+    return 0

@@ -1,0 +1,71 @@
+"""`rtctl listen`: the speech node (microphone, or WAV files) publishing seed/voice/command.
+
+    rtctl listen                      # default microphone
+    rtctl listen --wav cmd.wav        # one file, or --wav DIR for every *.wav in it (sorted)
+    rtctl listen --front-end fusion --connect tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from speech.front_end import FRONT_ENDS
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--wav", help="WAV file or directory of WAV files instead of the microphone")
+    parser.add_argument("--realtime", action="store_true", help="pace WAV input in real time")
+    parser.add_argument("--front-end", choices=FRONT_ENDS, help="denoiser (default [speech.denoise] front_end)")
+    parser.add_argument("--config", help="TOML override file")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import logging
+    import signal
+    import threading
+    from pathlib import Path
+
+    import numpy as np
+
+    from rtctl.bus import Keys, zenoh_config
+    from rtctl.config import ConfigError, load_config
+    from rtctl.language import CommandLanguage
+    from speech.audio import AudioFormatError, MicrophoneSource, read_wav
+    from speech.node import main, wav_blocks
+    from speech.pipeline import VoicePipeline
+
+    log = logging.getLogger("speech.listen")
+    try:
+        config = load_config(args.config)
+        s = config.speech
+        pipeline = VoicePipeline(s, CommandLanguage.from_config(config), args.front_end)
+        stop = threading.Event()
+        block = max(1, int(s.audio.sample_rate_hz * s.audio.block_ms / 1000))
+        if args.wav:
+            path = Path(args.wav)
+            files = sorted(path.glob("*.wav")) if path.is_dir() else [path]
+            if not files:
+                raise AudioFormatError(f"{path}: no .wav files")
+            gap = np.zeros(int(0.5 * s.audio.sample_rate_hz), np.float32)  # files are separate utterances
+            samples = np.concatenate([np.concatenate([read_wav(f, s.audio), gap]) for f in files])
+            blocks = wav_blocks(samples, block, s.audio.sample_rate_hz, args.realtime, stop)
+        else:
+            blocks = MicrophoneSource(s.audio).blocks(stop)
+        conf = zenoh_config(config.bus, listen=args.listen, connect=args.connect)
+    except (ConfigError, AudioFormatError, ValueError) as exc:
+        print(f"rtctl listen: {exc}")
+        return 2
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    log.warning("speech node: front end %s, publishing on %s", pipeline.front_end, Keys(config.bus.key_prefix)
+                .voice_command)
+    done = main(conf, pipeline, blocks, Keys(config.bus.key_prefix), s.node.node_name)
+    for p in done:
+        r = p.result.recognition
+        if p.message:
+            print(f"seq {p.message.seq}: {p.message.command} ({r.text!r}, confidence {r.confidence:.2f})")
+        else:
+            print(f"rejected: {r.reason} ({r.text!r}, confidence {r.confidence:.2f})")
+    return 0

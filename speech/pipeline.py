@@ -1,0 +1,65 @@
+"""One utterance through the speech chain: denoise (chosen front end) -> recognise -> decision.
+
+The same object serves `rtctl recognize`, the `rtctl listen` node and the
+benchmark, so what is measured is what runs.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from rtctl.language import CommandLanguage
+from speech.front_end import build_front_end
+from speech.recognizer import GrammarRecognizer, Recognition
+from speech.settings import SpeechSettings
+
+
+@dataclass(frozen=True)
+class PipelineResult:
+    """Recognition of one utterance with the time spent denoising and decoding (ms, wall clock)."""
+
+    recognition: Recognition
+    front_end: str
+    denoise_ms: float
+    decode_ms: float
+
+    @property
+    def latency_ms(self) -> float:
+        return self.denoise_ms + self.decode_ms
+
+    def as_json(self) -> dict:
+        r = self.recognition
+        return {"command": r.canonical, "text": r.text, "confidence": round(r.confidence, 4),
+                "latency_ms": round(self.latency_ms, 2), "reason": r.reason, "front_end": self.front_end,
+                "denoise_ms": round(self.denoise_ms, 2), "decode_ms": round(self.decode_ms, 2)}
+
+
+class VoicePipeline:
+    """Denoiser + grammar recognizer for one language and settings.
+
+    Parameters
+    ----------
+    front_end : str or None
+        raw | spectral | bp | fusion | enhancer; None = ``settings.denoise.front_end``.
+    recognizer : GrammarRecognizer or None
+        share one decoder between pipelines (the benchmark compares front ends on one decoder).
+    """
+
+    def __init__(self, settings: SpeechSettings, language: CommandLanguage, front_end: str | None = None,
+                 recognizer: GrammarRecognizer | None = None):
+        self.settings = settings
+        self.front_end = front_end or settings.denoise.front_end
+        self.denoise = build_front_end(self.front_end, settings)
+        self.recognizer = recognizer or GrammarRecognizer(language, settings.recognizer,
+                                                          settings.audio.sample_rate_hz)
+
+    def process(self, samples: np.ndarray) -> PipelineResult:
+        """(n,) float32 at the configured rate -> result (never raises for odd audio content)."""
+        t0 = time.perf_counter()
+        clean = self.denoise(samples)
+        t1 = time.perf_counter()
+        rec = self.recognizer.recognize(clean)
+        return PipelineResult(rec, self.front_end, (t1 - t0) * 1000.0, rec.decode_ms)

@@ -1,0 +1,213 @@
+"""`rtctl train-denoiser`: build training data, train the paper's BP networks and our enhancer, write weights.
+
+Data: espeak-ng commands and out-of-grammar phrases spoken by the tuning
+voices (never the benchmark's held-out voices), mixed with synthetic robot
+noise (servo whine that starts and stops, gear tones, fan, clicks, babble)
+at -5..20 dB with leading noise.  Everything derives from ``--seed``; the
+same seed, code and espeak-ng version give the same weights (torch runs
+single-threaded with deterministic algorithms).
+
+Writes ``bp.npz``, ``fusion.npz``, ``enhancer.npz``, ``confidence.json`` and
+``training.json`` (parameters, losses, epochs, timings) to the weights
+directory (default: speech/weights, committed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", help="TOML override file")
+    parser.add_argument("--seed", type=int, help="random seed (default [speech.training] seed)")
+    parser.add_argument("--utterances", type=int, help="training utterances (default [speech.training])")
+    parser.add_argument("--out", help="weights directory (default speech/weights)")
+    parser.add_argument("--skip-confidence", action="store_true", help="do not refit the confidence model")
+
+
+def build_clips(settings, language, n: int, seed: int):
+    """``n`` noisy/clean training clips from the tuning voices (2/3 commands, 1/3 out-of-grammar)."""
+    import numpy as np
+
+    from speech import corpus
+    from speech.synthesis import TUNING_VOICES, random_voice
+
+    rng = np.random.default_rng(seed)
+    bank = corpus.babble_bank(settings.audio, TUNING_VOICES, rng)
+    commands = corpus.sample_commands(language, n, rng)
+    snrs = [-5.0, 0.0, 5.0, 10.0, 20.0]
+    clips = []
+    for k in range(n):
+        if k % 3 == 2:
+            phrase = corpus.OUT_OF_GRAMMAR + corpus.PARTIAL_COMMANDS
+            text, command = phrase[int(rng.integers(len(phrase)))], None
+        else:
+            command = commands[k]
+            text = language.spoken(command)
+        voice = random_voice(rng, TUNING_VOICES)
+        clips.append(corpus.make_clip(text, command, voice, snrs[k % len(snrs)], seed * 100_000 + k,
+                                      settings.audio, bank, lead_s=float(rng.uniform(0.3, 0.7))))
+    return clips
+
+
+def _bp_dataset(clips, ss, fusion: bool, max_samples: int, rng):
+    import numpy as np
+
+    from speech.bp_network import local_snr_features
+
+    feats, targets = [], []
+    for c in clips:
+        sp = ss.spectra(c.noisy)
+        s_pow = np.abs(ss.stft(c.clean.astype(np.float64))) ** 2
+        power = sp.clean_power if fusion else np.abs(sp.noisy) ** 2
+        feats.append(local_snr_features(power, sp.noise_power))
+        targets.append(np.clip(np.sqrt(s_pow / (power + 1e-12)), 0.0, 1.0).reshape(-1))
+    x, y = np.concatenate(feats), np.concatenate(targets).astype(np.float32)
+    idx = rng.choice(x.shape[0], size=min(max_samples, x.shape[0]), replace=False)
+    return x[idx], y[idx]
+
+
+def train_bp(x, y, t, seed: int):
+    """The paper's training: SGD with momentum, MSE, stop at the error goal or max epochs."""
+    import numpy as np
+    import torch
+
+    from speech.bp_network import BPNetwork
+
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], t.hidden_neurons), torch.nn.Tanh(),
+                              torch.nn.Linear(t.hidden_neurons, 1), torch.nn.Sigmoid())
+    opt = torch.optim.SGD(net.parameters(), lr=t.learning_rate, momentum=t.momentum)
+    xt, yt = torch.from_numpy(x), torch.from_numpy(y).unsqueeze(1)
+    gen = torch.Generator().manual_seed(seed)
+    mse, epoch = float("nan"), 0
+    for epoch in range(1, t.max_epochs + 1):
+        perm = torch.randperm(xt.shape[0], generator=gen)
+        total = 0.0
+        for i in range(0, xt.shape[0], t.batch_size):
+            b = perm[i : i + t.batch_size]
+            opt.zero_grad()
+            loss = torch.nn.functional.mse_loss(net(xt[b]), yt[b])
+            loss.backward()
+            opt.step()
+            total += loss.item() * b.numel()
+        mse = total / xt.shape[0]
+        if epoch % 50 == 0:
+            log.info("BP epoch %d: MSE %.5f", epoch, mse)
+        if mse <= t.error_goal:
+            break
+    w1, b1 = net[0].weight.detach().numpy().T, net[0].bias.detach().numpy()
+    w2, b2 = net[2].weight.detach().numpy().T, net[2].bias.detach().numpy()
+    return BPNetwork(w1, b1, w2, b2), {"epochs": epoch, "final_mse": mse, "samples": int(x.shape[0]),
+                                       "goal_reached": bool(mse <= t.error_goal), "mse_check": float(
+                                           np.mean((BPNetwork(w1, b1, w2, b2).gain(x) - y) ** 2))}
+
+
+def train_enhancer(clips, ss, epochs: int, seed: int):
+    """Adam on the mask MSE (target: ideal ratio mask, floored like the inference gain)."""
+    import numpy as np
+    import torch
+
+    from speech import enhancer as enh
+
+    bands = enh.band_matrix(ss.n_bins, ss.rate_hz)
+    xs, ys = [], []
+    for c in clips:
+        sp = ss.spectra(c.noisy)
+        xs.append(enh.frame_features(sp, bands))
+        s_mag = np.abs(ss.stft(c.clean.astype(np.float64)))
+        ys.append(np.clip(s_mag / (np.abs(sp.noisy) + 1e-9), enh.GAIN_FLOOR, 1.0).astype(np.float32))
+    x, y = torch.from_numpy(np.concatenate(xs)), torch.from_numpy(np.concatenate(ys))
+    torch.manual_seed(seed)
+    hidden = 128
+    net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], hidden), torch.nn.ReLU(),
+                              torch.nn.Linear(hidden, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, ss.n_bins))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    gen = torch.Generator().manual_seed(seed)
+    floor = enh.GAIN_FLOOR
+    mse = float("nan")
+    for epoch in range(1, epochs + 1):
+        perm = torch.randperm(x.shape[0], generator=gen)
+        total = 0.0
+        for i in range(0, x.shape[0], 128):
+            b = perm[i : i + 128]
+            opt.zero_grad()
+            pred = floor + (1 - floor) * torch.sigmoid(net(x[b]))
+            loss = torch.nn.functional.mse_loss(pred, y[b])
+            loss.backward()
+            opt.step()
+            total += loss.item() * b.numel()
+        mse = total / x.shape[0]
+        if epoch % 10 == 0:
+            log.info("enhancer epoch %d: MSE %.5f", epoch, mse)
+    layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
+              for m in net if isinstance(m, torch.nn.Linear)]
+    return enh.Enhancer(layers, ss), {"epochs": epochs, "final_mse": mse, "frames": int(x.shape[0]),
+                                      "parameters": int(sum(p.numel() for p in net.parameters()))}
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from rtctl.config import load_config
+    from rtctl.language import CommandLanguage
+    from speech.front_end import DEFAULT_WEIGHTS_DIR, WEIGHT_FILES
+    from speech.spectral_subtraction import SpectralSubtraction
+    from speech.synthesis import espeak_available
+
+    if not espeak_available():
+        print("rtctl train-denoiser: espeak-ng is not installed (Debian: apt-get install -y espeak-ng)")
+        return 2
+    config = load_config(args.config)
+    settings = config.speech
+    t = settings.training
+    seed = t.seed if args.seed is None else args.seed
+    n = t.n_utterances if args.utterances is None else args.utterances
+    out = Path(args.out) if args.out else DEFAULT_WEIGHTS_DIR
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True)
+    language = CommandLanguage.from_config(config)
+    ss = SpectralSubtraction(settings.denoise.spectral, settings.audio.sample_rate_hz)
+    report: dict = {"seed": seed, "utterances": n, "training": t.model_dump(),
+                    "spectral_subtraction": settings.denoise.spectral.model_dump()}
+    t0 = time.perf_counter()
+    clips = build_clips(settings, language, n, seed)
+    report["data_s"] = time.perf_counter() - t0
+    print(f"built {len(clips)} clips in {report['data_s']:.1f} s")
+    for name, fusion in (("bp", False), ("fusion", True)):
+        t1 = time.perf_counter()
+        x, y = _bp_dataset(clips, ss, fusion, t.max_samples, np.random.default_rng(seed + (1 if fusion else 0)))
+        net, stats = train_bp(x, y, t, seed)
+        net.save(out / WEIGHT_FILES[name])
+        stats["train_s"] = time.perf_counter() - t1
+        report[name] = stats
+        print(f"{name}: {stats['epochs']} epochs, MSE {stats['final_mse']:.5f} "
+              f"(goal {t.error_goal}, reached: {stats['goal_reached']}), {stats['train_s']:.1f} s")
+    t1 = time.perf_counter()
+    enh, stats = train_enhancer(clips, ss, t.enhancer_epochs, seed)
+    enh.save(out / WEIGHT_FILES["enhancer"])
+    stats["train_s"] = time.perf_counter() - t1
+    report["enhancer"] = stats
+    print(f"enhancer: {stats['epochs']} epochs, MSE {stats['final_mse']:.5f}, {stats['parameters']} parameters, "
+          f"{stats['train_s']:.1f} s")
+    if not args.skip_confidence:
+        from speech.confidence import fit_confidence
+
+        t1 = time.perf_counter()
+        model, stats = fit_confidence(clips, language, settings, seed)
+        model.save(out / "confidence.json")
+        stats["train_s"] = time.perf_counter() - t1
+        report["confidence"] = stats
+        print(f"confidence: {stats}")
+    report["total_s"] = time.perf_counter() - t0
+    (out / "training.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
+    print(f"wrote weights to {out} in {report['total_s']:.1f} s")
+    return 0
