@@ -132,9 +132,11 @@ class ArSettings(_Section):
     http_port: int = Field(8765, ge=0, le=65535)  # page and WebSocket on one port; 0 = any free port
     robot_state_forward_hz: float = Field(30.0, ge=1.0, le=200.0)  # browser needs no more than its frame rate
     scene_dir: str = ""  # output of `rtctl images`; "" = build the phantom at start
-    template_center_plan_mm: Vec3Field = Field(default_factory=lambda: [0.0, 0.0, -70.0])
-    needle_axis_plan: Vec3Field = Field(default_factory=lambda: [0.0, 0.0, 1.0])
-    max_scene_faces: int = Field(20000, ge=100, le=2_000_000)  # per structure in the scene reply
+    plan: str = "config/plans/demo_plan.toml"  # needle paths shown in the scene; "" = none
+    # image (MRI, patient LPS) frame -> plan (template) frame: puts the organs behind the template
+    image_to_plan_rotvec_rad: Vec3Field = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    image_to_plan_translation_mm: Vec3Field = Field(default_factory=lambda: [30.0, 30.0, 70.0])
+    max_scene_faces: int = Field(8000, ge=100, le=2_000_000)  # per structure in the scene reply
 
 
 class PerceptionSettings(_Section):

@@ -15,8 +15,8 @@ STRUCTURES: dict[int, str] = {
 }
 # display colours (RGBA 0..255) used by the GLB scene and the browser view
 COLOURS: dict[str, tuple[int, int, int, int]] = {
-    "prostate": (222, 120, 90, 255),
-    "bladder": (235, 205, 80, 200),
+    "prostate": (222, 120, 90, 150),  # translucent: the targets inside must show
+    "bladder": (235, 205, 80, 140),
     "rectum": (150, 90, 70, 255),
     "femur": (235, 230, 215, 255),
     "pubic_bone": (215, 210, 190, 255),
