@@ -1,26 +1,103 @@
-"""Config sections of the safety supervisor and the Zenoh bus ([safety], [bus])."""
+"""Config sections of the safety supervisor and the Zenoh bus ([safety], [bus]).
+
+Every value has a type, a unit in its name and a range; the root ``Config``
+in ``rtctl/config.py`` includes :class:`BusSettings` and
+:class:`SafetySettings`.
+"""
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+# key suffixes (under the bus prefix) that name a key of the system; access rules may only use these
+_SUFFIX_PATTERN = r"^[a-z0-9_\-]+(/[a-z0-9_\-\*]+)*$"
 
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
+class AccessSettings(_Section):
+    """Zenoh user/password authentication and access control, generated per role.
+
+    Roles are fixed (the gateway's meaning depends on them): ``operator``
+    (voice and console commands), ``safety`` (the safety officer: stop,
+    reset) and ``service`` (the rtctl service and machine-side nodes:
+    tracking, planning).  Each role may put only on the key suffixes listed
+    here (under ``bus.key_prefix``); every role may subscribe to everything
+    and declare a liveliness token only under ``alive/<role>/``.  Passwords
+    live in ``credentials_file`` (git-ignored; ``rtctl credentials`` writes
+    a fresh one).
+    """
+
+    enabled: bool = True
+    credentials_file: str = Field("config/credentials.toml", min_length=1, max_length=4096)
+    operator_put: list[str] = Field(default_factory=lambda: ["voice/command", "console/command"])
+    safety_put: list[str] = Field(default_factory=lambda: ["safety/stop", "safety/reset"])
+    service_put: list[str] = Field(
+        default_factory=lambda: [
+            "robot/state",
+            "safety/state",
+            "plan/**",
+            "ar/scene",
+            "events",
+            "registration/live",
+        ]
+    )
+
+    @field_validator("operator_put", "safety_put", "service_put")
+    @classmethod
+    def _suffixes(cls, v: list[str]) -> list[str]:
+        import re
+
+        for s in v:
+            if not re.match(_SUFFIX_PATTERN, s):
+                raise ValueError(f"{s!r} is not a key suffix like 'console/command' (lowercase, '/'-separated)")
+        return v
+
+
 class BusSettings(_Section):
-    """Zenoh: peer mode on loopback with multicast scouting off by default."""
+    """Zenoh: peer mode on loopback with multicast scouting off by default.
+
+    ``listen`` / ``connect`` are this node's own endpoints (empty: use the
+    role default: the service listens on ``service_endpoints``, every other
+    node connects there).
+    """
 
     key_prefix: str = Field("seed", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-/]+$")
     mode: str = Field("peer", pattern=r"^(peer|client|router)$")
     listen: list[str] = Field(default_factory=list)
     connect: list[str] = Field(default_factory=list)
     multicast_scouting: bool = False
+    # where the rtctl service listens; consoles, speech and tracking connect here
+    service_endpoints: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"], min_length=1)
+    # gossip off: every node talks to the service only (a star), so no node has to authenticate another node
+    gossip_scouting: bool = False
+    # Zenoh link lease: a peer that stops answering (cable pulled, process frozen) is declared gone after this;
+    # a killed process is seen at once (its TCP connection closes)
+    lease_s: float = Field(2.0, ge=0.5, le=60.0)
+    access: AccessSettings = Field(default_factory=AccessSettings)
+
+
+class StalenessSettings(_Section):
+    """Inputs the motion depends on: older than this while moving is a stop."""
+
+    robot_state_max_age_s: float = Field(0.05, gt=0.0, le=5.0)  # RTDE output arrives every 2 ms at 500 Hz
+    check_registration: bool = True  # live registration feeds the breathing correction
+    registration_max_age_s: float = Field(0.5, gt=0.0, le=30.0)  # stereo tracking runs at ~30 Hz
 
 
 class SafetySettings(_Section):
-    """The supervisor: state machine guards and stop reactions."""
+    """The supervisor: state machine guards, stop reactions and the audit log."""
 
+    # go/confirm is needed to start a motion; off = the paper's behaviour (a target in armed starts moving)
     require_confirmation: bool = True
     robot_state_rate_hz: float = Field(50.0, ge=1.0, le=500.0)
+    # arming and go need a live safety console; losing it while moving is a stop
+    require_safety_console: bool = True
+    # bound of the accumulated jog offset from the selected target, per axis
+    max_jog_offset_mm: float = Field(10.0, ge=0.0, le=50.0)
+    # command senders remembered for replay detection; a new sender beyond this is refused
+    max_senders: int = Field(256, ge=1, le=100_000)
+    audit_path: str = Field("out/audit/audit.jsonl", min_length=1, max_length=4096)
+    staleness: StalenessSettings = Field(default_factory=StalenessSettings)
