@@ -24,6 +24,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("rtctl.service", "run the control service (gateway, supervisor, control loop)"),
     "console": ("rtctl.console", "interactive operator or safety console on Zenoh"),
     "send": ("rtctl.send", "send one command on Zenoh as a role"),
+    "audit": ("safety.audit_cli", "verify or show an audit log (append-only JSON lines)"),
+    "credentials": ("safety.credentials_cli", "write fresh Zenoh credentials per role, or show the ACL"),
     "register": ("perception.register_cli", "compute a plan-to-robot registration"),
     "images": ("perception.images_cli", "MRI volume -> denoise -> segment -> organ meshes"),
     "calibrate": ("perception.calibrate_cli", "stereo camera calibration from checkerboard pairs"),
