@@ -29,7 +29,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "register": ("perception.register_cli", "compute a plan-to-robot registration"),
     "images": ("perception.images_cli", "MRI volume -> denoise -> segment -> organ meshes"),
     "calibrate": ("perception.calibrate_cli", "stereo camera calibration from checkerboard pairs"),
+    "track": ("perception.tracking", "stereo marker tracking (simulated camera) -> live registration on Zenoh"),
+    "ar": ("perception.ar.cli", "AR scene on Zenoh and the browser 3D view on localhost"),
     "listen": ("speech.cli", "speech node: audio -> denoise -> recognise -> commands on Zenoh"),
+    "recognize": ("speech.recognize_cli", "recognise one WAV file and print the command (or the rejection)"),
     "train-denoiser": ("speech.train", "build training data, train the denoising networks, write weights"),
 }
 

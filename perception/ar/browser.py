@@ -9,6 +9,7 @@ chromium prints, and the page target from ``/json/list``.  A fresh
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
 import logging
 import re
@@ -84,7 +85,8 @@ class HeadlessChromium:
         if page is None:
             self.close()
             raise BrowserError("chromium opened no page target")
-        self._ws = connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=10)
+        self._stack = contextlib.ExitStack()
+        self._ws = self._stack.enter_context(connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=10))
         return self
 
     def __exit__(self, *exc) -> None:
@@ -142,8 +144,8 @@ class HeadlessChromium:
     def close(self) -> None:
         if self._ws is not None:
             try:
-                self._ws.close()
-            except Exception:  # already gone
+                self._stack.close()
+            except Exception:  # the browser already went away
                 pass
             self._ws = None
         if self._proc is not None:

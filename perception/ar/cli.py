@@ -1,0 +1,77 @@
+"""`rtctl ar`: serve the AR scene on Zenoh (seed/ar/scene) and the browser view on localhost.
+
+Organs come from an `rtctl images` output directory (--scene-dir) or, by
+default, from the phantom run through the imaging pipeline; the needle paths
+from the plan file of [perception.ar] plan.  Open the printed URL in a browser:
+it shows the organs, the template, the paths and targets, and live the selected
+target (seed/plan/active), the needle/TCP (seed/robot/state) and the safety
+state (seed/safety/state).
+
+  rtctl images phantom --out out/ && rtctl ar --scene-dir out/
+  rtctl ar --listen tcp/127.0.0.1:7447        # other nodes connect here
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.description = __doc__
+    parser.add_argument("--scene-dir", metavar="DIR", help="output directory of `rtctl images` (default: phantom)")
+    parser.add_argument("--plan", metavar="FILE", help="plan TOML (default: [perception.ar] plan)")
+    parser.add_argument("--port", type=int, help="HTTP/WebSocket port (default: [perception.ar] http_port)")
+    parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    import zenoh
+
+    from perception.ar.bridge import ArBridge
+    from perception.ar.scene import SceneError, ScenePublisher, scene_from_config
+    from perception.imaging.io import ImageError
+    from rtctl.bus import Keys, zenoh_config
+    from rtctl.config import ConfigError, load_config
+    from rtctl.plan import PlanError
+
+    overrides: dict = {}
+    if args.scene_dir:
+        overrides["scene_dir"] = args.scene_dir
+    if args.plan:
+        overrides["plan"] = args.plan
+    if args.port is not None:
+        overrides["http_port"] = args.port
+    try:
+        cfg = load_config(args.config, overrides={"perception": {"ar": overrides}} if overrides else None)
+        print("building the scene ...", flush=True)
+        doc = scene_from_config(cfg)
+    except (ConfigError, SceneError, PlanError, ImageError, ValueError) as exc:
+        print(f"rtctl ar: {exc}", file=sys.stderr)
+        return 2
+    ar = cfg.perception.ar
+    keys = Keys(cfg.bus.key_prefix)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with zenoh.open(zenoh_config(cfg.bus, listen=args.listen, connect=args.connect)) as session:
+        publisher = ScenePublisher(session, keys, doc)
+        bridge = ArBridge(session, keys, ar.host, ar.http_port, ar.robot_state_forward_hz)
+        try:
+            bridge.start()
+        except RuntimeError as exc:
+            publisher.close()
+            print(f"rtctl ar: {exc}", file=sys.stderr)
+            return 1
+        print(f"AR scene on {keys.ar_scene}: {len(doc['meshes'])} meshes, {len(doc['paths'])} paths")
+        print(f"browser view: {bridge.url}  (Ctrl-C to stop)", flush=True)
+        stop.wait()
+        bridge.stop()
+        publisher.close()
+    return 0
