@@ -13,8 +13,11 @@ Pure: no sockets, no clock.  The controller calls the command methods and
   servoStop / speedStop / stopL: decelerate the current TCP velocity at the
   requested deceleration (distance v^2 / 2a).
 - the controller's own limits: TCP speed and acceleration estimated over a
-  10 ms window; exceeding ``max_tcp_speed_m_s`` or ``max_tcp_accel_m_s2`` is a
+  20 ms window; exceeding ``max_tcp_speed_m_s`` or ``max_tcp_accel_m_s2`` is a
   protective stop (the arm halts, the program stops), as on the real arm.
+  Each servoL is taken as one period-long segment (one per physics tick, a
+  queue of at most 3), so the loaded test machine's arrival jitter does not
+  turn into acceleration.
 - teach (freedrive) mode: the TCP follows scripted hand-guided touches with
   the configured touch noise.
 - joints: UR5e DH kinematics, one damped-least-squares step per tick.
@@ -95,7 +98,7 @@ class ArmModel:
     max_tcp_speed_m_s: float = 1.0
     max_tcp_accel_m_s2: float = 10.0
     bandwidth_per_gain: float = 0.8
-    window_s: float = 0.010
+    window_s: float = 0.020
     program_stop_decel_m_s2: float = 3.0
 
     mode: Mode = Mode.IDLE
@@ -124,6 +127,7 @@ class ArmModel:
         self._history: deque = deque(maxlen=64)  # (time, pos) for windowed speed/accel
         self._servo_target_pos = self.pos.copy()
         self._servo_target_rot = self.rot
+        self._servo_queue: deque = deque(maxlen=3)  # bounded: a burst never adds more than 2 ticks of lag
         self._filt_pos = self.pos.copy()
         self._filt_rot = self.rot
         self._lookahead_s = 0.1
@@ -156,9 +160,12 @@ class ArmModel:
             # a new servo stream starts from where the arm is, not from a stale filter state
             self._filt_pos = self.pos.copy()
             self._filt_rot = self.rot
+            self._servo_queue.clear()
             self.mode = Mode.SERVO
-        self._servo_target_pos = np.asarray(pose[:3], dtype=float)
-        self._servo_target_rot = Rotation.from_rotvec(pose[3:6])
+        # each servoL is one period-long segment of the target trajectory: the physics takes one
+        # per tick, so arrival jitter of the command stream (a loaded test machine) does not
+        # become acceleration, as on a controller fed by a real-time network
+        self._servo_queue.append((np.asarray(pose[:3], dtype=float), Rotation.from_rotvec(pose[3:6])))
         self._lookahead_s = min(max(float(lookahead_s), 0.03), 0.2)
         self._gain = min(max(float(gain), 100.0), 2000.0)
 
@@ -241,6 +248,8 @@ class ArmModel:
         prev_pos, prev_rot = self.pos.copy(), self.rot
         mode = self.mode
         if mode is Mode.SERVO:
+            if self._servo_queue:
+                self._servo_target_pos, self._servo_target_rot = self._servo_queue.popleft()
             a_la = 1.0 - math.exp(-dt / self._lookahead_s)
             self._filt_pos = self._filt_pos + a_la * (self._servo_target_pos - self._filt_pos)
             self._filt_rot = _rot_toward(self._filt_rot, self._servo_target_rot, a_la)

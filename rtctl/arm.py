@@ -1,0 +1,300 @@
+"""The arm adapter: the only module that imports ur-rtde.
+
+Everything above it sees :class:`ArmAdapter`: ``connect()``, ``read_state()``
+and the few commands the control loop needs (servoL, servoStop/stopL, moveL,
+digital outputs, teach mode, watchdog, protective-stop recovery).  Errors are
+:class:`ArmError` with a stable ``code`` and a sentence that says what is
+wrong.  Poses are UR poses: [x, y, z] in metres and a rotation vector in rad,
+base frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import socket
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+# UR constants (RTDE guide / ur-rtde)
+SAFETY_MODE_NORMAL = 1
+SAFETY_MODE_PROTECTIVE_STOP = 3
+RUNTIME_PLAYING = 2
+
+
+class ArmError(RuntimeError):
+    """A failure talking to the arm.
+
+    Codes: ``unreachable``, ``connect_failed``, ``script_not_running``,
+    ``protective_stop``, ``emergency_stop``, ``disconnected``, ``command_failed``,
+    ``recovery_failed``, ``bad_pose``.
+    """
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass(frozen=True)
+class ArmState:
+    """One reading of the arm (what the loop sees each cycle).
+
+    tcp_pose : (6,) m, rad (rotation vector); tcp_speed : (6,) m/s, rad/s;
+    q : (6,) rad.
+    """
+
+    time_s: float
+    tcp_pose: np.ndarray
+    tcp_speed: np.ndarray
+    q: np.ndarray
+    robot_mode: int
+    safety_mode: int
+    runtime_state: int
+    connected: bool
+    program_running: bool
+    protective_stopped: bool
+    emergency_stopped: bool
+    digital_out: int
+
+    @property
+    def healthy(self) -> bool:
+        """Connected, control script running, no protective or emergency stop."""
+        return self.connected and self.program_running and not self.protective_stopped and not self.emergency_stopped
+
+
+def _probe(host: str, port: int, timeout_s: float) -> None:
+    """Fail fast with a clear message when nothing listens (ur-rtde's own timeouts are long)."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        raise ArmError(
+            "unreachable",
+            f"arm controller {host}:{port} is unreachable ({exc.strerror or exc}); "
+            "is the robot on, or `rtctl sim` running?",
+        ) from None
+
+
+def _check_pose(pose) -> list[float]:
+    p = [float(v) for v in pose]
+    if len(p) != 6 or not all(math.isfinite(v) for v in p):
+        raise ArmError("bad_pose", f"pose must be 6 finite numbers (m, rad), got {pose!r}")
+    return p
+
+
+class ArmAdapter:
+    """ur-rtde control + receive + IO interfaces for one UR controller.
+
+    Parameters
+    ----------
+    arm : rtctl.config.ArmSettings
+    servo : rtctl.config.ServoSettings
+    period_s : float
+        control period; servoL's ``t`` argument.
+    """
+
+    def __init__(self, arm, servo, period_s: float):
+        self.settings = arm
+        self.servo_settings = servo
+        self.period_s = float(period_s)
+        self._control = None
+        self._receive = None
+        self._io = None
+
+    # ------------------------------------------------------------------ connection
+    def connect(self) -> None:
+        """Open the receive, control and IO interfaces and arm the RTDE watchdog.
+
+        Raises
+        ------
+        ArmError
+            ``unreachable`` when nothing listens, ``protective_stop`` /
+            ``emergency_stop`` when the arm is stopped (the control script cannot
+            start), ``script_not_running`` when it did not start, ``connect_failed``.
+        """
+        import rtde_control
+        import rtde_io
+        import rtde_receive
+
+        host = self.settings.host
+        _probe(host, self.settings.rtde_port, self.settings.connect_timeout_s)
+        _probe(host, self.settings.dashboard_port, self.settings.connect_timeout_s)
+        freq = self.settings.rtde_frequency_hz
+        try:
+            self._receive = rtde_receive.RTDEReceiveInterface(
+                host, freq, [], False, self.settings.upper_range_registers
+            )
+        except RuntimeError as exc:
+            raise ArmError("connect_failed", f"RTDE receive interface to {host} failed: {exc}") from None
+        if self._receive.isEmergencyStopped():
+            self._receive.disconnect()
+            raise ArmError("emergency_stop", f"arm at {host} is emergency-stopped: release the e-stop first")
+        if self._receive.isProtectiveStopped():
+            self._receive.disconnect()
+            raise ArmError(
+                "protective_stop",
+                f"arm at {host} is protective-stopped: inspect the cause, then recover (unlock + reupload)",
+            )
+        flags = rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT
+        if self.settings.upper_range_registers:
+            flags |= rtde_control.RTDEControlInterface.FLAG_UPPER_RANGE_REGISTERS
+        try:
+            self._control = rtde_control.RTDEControlInterface(host, freq, flags)
+        except RuntimeError as exc:
+            self._receive.disconnect()
+            msg = str(exc)
+            code = "script_not_running" if "not running" in msg or "program" in msg.lower() else "connect_failed"
+            raise ArmError(code, f"RTDE control interface to {host} failed: {msg}") from None
+        if not self._control.isProgramRunning():
+            self.disconnect()
+            raise ArmError("script_not_running", f"the RTDE control script is not running on {host}")
+        try:
+            self._io = rtde_io.RTDEIOInterface(host, False, self.settings.upper_range_registers)
+        except RuntimeError as exc:
+            self.disconnect()
+            raise ArmError("connect_failed", f"RTDE IO interface to {host} failed: {exc}") from None
+        # the arm halts if this process stops talking: no input for 1/f s stops the program
+        self._control.setWatchdog(self.settings.watchdog_min_frequency_hz)
+        log.info("connected to %s; watchdog %.1f Hz", host, self.settings.watchdog_min_frequency_hz)
+
+    @property
+    def connected(self) -> bool:
+        return self._control is not None and self._receive is not None
+
+    def disconnect(self) -> None:
+        """Close every interface (ur-rtde sleeps about 0.5 s per interface)."""
+        for name in ("_io", "_control", "_receive"):
+            iface = getattr(self, name)
+            if iface is not None:
+                try:
+                    if name == "_control":
+                        iface.stopScript()
+                    iface.disconnect()
+                except RuntimeError:
+                    pass
+                setattr(self, name, None)
+
+    # ------------------------------------------------------------------ state
+    def read_state(self) -> ArmState:
+        """Read the latest state the controller streamed (no round trip)."""
+        r = self._receive
+        if r is None:
+            raise ArmError("disconnected", "arm adapter is not connected")
+        connected = bool(r.isConnected())
+        runtime = int(r.getRuntimeState())
+        return ArmState(
+            time_s=float(r.getTimestamp()),
+            tcp_pose=np.asarray(r.getActualTCPPose(), dtype=float),
+            tcp_speed=np.asarray(r.getActualTCPSpeed(), dtype=float),
+            q=np.asarray(r.getActualQ(), dtype=float),
+            robot_mode=int(r.getRobotMode()),
+            safety_mode=int(r.getSafetyMode()),
+            runtime_state=runtime,
+            connected=connected and self._control is not None and bool(self._control.isConnected()),
+            program_running=runtime == RUNTIME_PLAYING,
+            protective_stopped=bool(r.isProtectiveStopped()),
+            emergency_stopped=bool(r.isEmergencyStopped()),
+            digital_out=int(r.getActualDigitalOutputBits()),
+        )
+
+    # ------------------------------------------------------------------ commands
+    def _ctl(self):
+        if self._control is None:
+            raise ArmError("disconnected", "arm adapter is not connected")
+        return self._control
+
+    def servo_l(self, pose) -> bool:
+        """Stream one servoL target (t = control period, configured lookahead and gain)."""
+        p = _check_pose(pose)
+        s = self.servo_settings
+        try:
+            # speed and acceleration arguments are unused by servoL on e-series
+            return bool(self._ctl().servoL(p, 0.0, 0.0, self.period_s, s.lookahead_s, s.gain))
+        except RuntimeError as exc:
+            raise ArmError("command_failed", f"servoL failed: {exc}") from None
+
+    def servo_stop(self, decel_m_s2: float) -> bool:
+        """End servoing and decelerate the TCP at ``decel_m_s2``."""
+        try:
+            return bool(self._ctl().servoStop(float(decel_m_s2)))
+        except RuntimeError as exc:
+            raise ArmError("command_failed", f"servoStop failed: {exc}") from None
+
+    def stop_l(self, decel_m_s2: float) -> None:
+        """stopL: decelerate the TCP at ``decel_m_s2`` (blocks until at rest)."""
+        try:
+            self._ctl().stopL(float(decel_m_s2), False)
+        except RuntimeError as exc:
+            raise ArmError("command_failed", f"stopL failed: {exc}") from None
+
+    def move_l(self, pose, speed_m_s: float, accel_m_s2: float, asynchronous: bool = False) -> bool:
+        """moveL (blocking unless ``asynchronous``); never from the streaming thread while servoing."""
+        p = _check_pose(pose)
+        try:
+            return bool(self._ctl().moveL(p, float(speed_m_s), float(accel_m_s2), bool(asynchronous)))
+        except RuntimeError as exc:
+            raise ArmError("command_failed", f"moveL failed: {exc}") from None
+
+    def kick_watchdog(self) -> None:
+        """Tell the controller this process is alive (needed on cycles without servoL)."""
+        try:
+            self._ctl().kickWatchdog()
+        except RuntimeError as exc:
+            raise ArmError("command_failed", f"kickWatchdog failed: {exc}") from None
+
+    def set_digital_out(self, output: int, level: bool) -> bool:
+        """Set standard digital output ``output`` (0..7), e.g. the seed deposit actuator."""
+        if not 0 <= int(output) <= 7:
+            raise ArmError("command_failed", f"standard digital output must be 0..7, got {output}")
+        if self._io is None:
+            raise ArmError("disconnected", "arm adapter is not connected")
+        return bool(self._io.setStandardDigitalOut(int(output), bool(level)))
+
+    def teach_mode(self, enabled: bool) -> bool:
+        """Enter (True) or leave (False) teach / freedrive mode."""
+        c = self._ctl()
+        return bool(c.teachMode() if enabled else c.endTeachMode())
+
+    def trigger_protective_stop(self) -> None:
+        """Ask the controller for a protective stop (ur-rtde returns False even on success)."""
+        self._ctl().triggerProtectiveStop()
+
+    def recover_protective_stop(self, timeout_s: float = 15.0) -> None:
+        """Unlock a protective stop (a controller refuses for 5 s after it) and reupload the script.
+
+        Only on explicit request (a safety officer's reset): never automatic.
+        Raises ``ArmError("recovery_failed")`` when unlock or restart fail.
+        """
+        import dashboard_client  # part of ur-rtde
+
+        host = self.settings.host
+        db = dashboard_client.DashboardClient(host, self.settings.dashboard_port, False)
+        try:
+            db.connect(int(self.settings.connect_timeout_s * 1000))
+        except RuntimeError as exc:
+            raise ArmError("recovery_failed", f"dashboard of {host} unreachable: {exc}") from None
+        deadline = time.monotonic() + timeout_s
+        try:
+            while True:
+                reply = db.unlockProtectiveStop()
+                if self._receive is not None and not self._receive.isProtectiveStopped():
+                    break
+                if time.monotonic() > deadline:
+                    raise ArmError(
+                        "recovery_failed", f"protective stop on {host} not released within {timeout_s} s ({reply})"
+                    )
+                time.sleep(0.25)  # the controller refuses unlock for 5 s after the stop; poll until it accepts
+            db.closeSafetyPopup()
+        finally:
+            db.disconnect()
+        try:
+            ok = self._ctl().reuploadScript()
+        except RuntimeError as exc:
+            raise ArmError("recovery_failed", f"reuploading the control script failed: {exc}") from None
+        if not ok or not self._ctl().isProgramRunning():
+            raise ArmError("recovery_failed", "control script did not restart after unlock")
+        self._control.setWatchdog(self.settings.watchdog_min_frequency_hz)

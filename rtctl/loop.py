@@ -1,0 +1,344 @@
+"""The fixed-rate control loop: read -> update -> write, once per period (default 500 Hz).
+
+Single writer: only the loop thread talks to the arm.  Other threads hand it
+work with :meth:`ControlLoop.post` (run at the top of the next cycle) and ask
+for a stop with :meth:`ControlLoop.request_stop` (a flag, checked *first* in
+every cycle, so a stop reaches the arm in the cycle it is seen: a servoStop
+with the configured deceleration).
+
+Each cycle:
+1. stop flag -> servoStop(deceleration) and latch "halted" (until :meth:`clear_halt`);
+2. read the arm state; run posted work (gateway, supervisor) and the hooks;
+3. built-in reactions: arm disconnected, arm state stale (frozen or delayed
+   stream), control script not running, protective / emergency stop, trajectory error, target refused by the limit
+   check, a streak of overruns -> stop with a reason code;
+4. while active: one Ruckig step + correction (breathing, bounded by its
+   provider) -> limit check -> servoL; otherwise kick the RTDE watchdog;
+5. pace to the next period (overruns counted and skipped, never bunched).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .arm import ArmError, ArmState
+from .motion import CartesianTrajectory, StepStatus, check_servo_target, validate_limits
+from .pacer import Pacer
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class StopRecord:
+    """Why and when the loop stopped the arm."""
+
+    code: str
+    reason: str
+    time_s: float  # loop clock (monotonic s)
+    cycle: int
+    tcp_pose: list[float] | None = None
+
+
+@dataclass
+class CycleRecord:
+    """What one cycle did (kept in a ring buffer for telemetry and benchmarks)."""
+
+    cycle: int
+    t_s: float
+    compute_us: float  # work of the cycle excluding the servoL / stop call
+    servo_call_us: float
+    tracking_error_mm: float
+    on_time: bool
+    target: np.ndarray | None
+    tcp_pose: np.ndarray | None
+
+
+@dataclass
+class LoopStats:
+    cycles: int = 0
+    overruns: int = 0
+    skipped: int = 0
+    max_consecutive_overruns: int = 0
+    servo_commands: int = 0
+    stops: list[StopRecord] = field(default_factory=list)
+
+
+class ControlLoop:
+    """The control loop around one :class:`~rtctl.arm.ArmAdapter`.
+
+    Parameters
+    ----------
+    config : rtctl.config.Config
+    arm : ArmAdapter (or anything with read_state/servo_l/servo_stop/kick_watchdog/set_digital_out)
+    clock : monotonic clock (s); injectable for tests.
+    record_cycles : int
+        how many :class:`CycleRecord` to keep (0: none; benchmarks keep all).
+    """
+
+    def __init__(self, config, arm, *, clock: Callable[[], float] = time.monotonic, record_cycles: int = 0):
+        self.config = config
+        self.arm = arm
+        self.period_s = 1.0 / config.loop.rate_hz
+        validate_limits(config.limits, self.period_s)
+        self.clock = clock
+        self.pacer = Pacer(self.period_s, clock=clock)
+        self.trajectory = CartesianTrajectory(config.limits, self.period_s)
+        self.stats = LoopStats()
+        self.records: deque[CycleRecord] = deque(maxlen=record_cycles or 1)
+        self._record = record_cycles > 0
+        self._inbox: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
+        self._stop_request: tuple[str, str] | None = None
+        self._halted = False
+        self.active = False  # streaming servoL (moving or holding)
+        self.last_target: np.ndarray | None = None
+        self.state: ArmState | None = None
+        self.correction_provider: Callable[[float], np.ndarray | None] | None = None
+        self.last_correction_m = np.zeros(3)
+        self.hooks: list[Callable[["ControlLoop", ArmState, float], None]] = []
+        self.on_stop: list[Callable[[StopRecord], None]] = []
+        self.motion_finished: Callable[[], None] | None = None
+        self._pulse_off: list[tuple[float, int]] = []
+        self._running = False
+        self._clock_offset: float | None = None
+        self.state_age_s = 0.0
+
+    # ------------------------------------------------------------------ API for other threads
+    def request_stop(self, code: str, reason: str) -> None:
+        """Ask for a stop (any thread).  The next cycle sends servoStop before anything else."""
+        if self._stop_request is None:
+            self._stop_request = (code, reason)
+
+    def post(self, work: Callable[[], None]) -> None:
+        """Run ``work`` in the loop thread at the top of the next cycle (thread-safe)."""
+        self._inbox.put(work)
+
+    # ------------------------------------------------------------------ API for the loop thread
+    @property
+    def halted(self) -> bool:
+        return self._halted
+
+    def clear_halt(self) -> None:
+        """Allow motion again after a stop (the supervisor calls this on a safety officer's reset)."""
+        self._halted = False
+        self._stop_request = None
+
+    def move_to(self, goal_pose) -> None:
+        """Start (or retarget) a Ruckig motion to ``goal_pose`` (6,) m, rad.  Loop thread only."""
+        if self._halted:
+            raise ArmError("command_failed", "loop is halted after a stop: reset first")
+        if not self.active:
+            if self.state is None:
+                raise ArmError("disconnected", "no arm state yet")
+            self.trajectory.reset(self.state.tcp_pose)
+            self.last_target = self.state.tcp_pose.copy()
+            self.active = True
+        self.trajectory.set_goal(goal_pose)
+
+    def pulse_output(self, output: int, seconds: float) -> None:
+        """Raise standard digital output ``output`` now and lower it after ``seconds`` (loop time)."""
+        self.arm.set_digital_out(output, True)
+        self._pulse_off.append((self.clock() + seconds, output))
+
+    @property
+    def moving(self) -> bool:
+        return self.active and self.trajectory.active
+
+    # ------------------------------------------------------------------ the cycle
+    def _halt(self, code: str, reason: str) -> float:
+        """Stop the arm first, then record; returns the time spent in the stop call (us)."""
+        t0 = self.clock()
+        try:
+            self.arm.servo_stop(self.config.stop.deceleration_m_s2)
+        except ArmError as exc:  # the arm may be gone: the watchdog / controller stop it then
+            log.error("stop command failed (%s); relying on the controller watchdog", exc)
+        dt_us = (self.clock() - t0) * 1e6
+        self._halted = True
+        self.active = False
+        self.trajectory.reset(self.state.tcp_pose if self.state is not None else self.trajectory.pose)
+        pose = None if self.state is None else [float(v) for v in self.state.tcp_pose]
+        rec = StopRecord(code, reason, t0, self.stats.cycles, pose)
+        self.stats.stops.append(rec)
+        log.warning("STOP %s: %s", code, reason)
+        for cb in self.on_stop:
+            try:
+                cb(rec)
+            except Exception:  # a failing observer must never undo a stop
+                log.exception("stop observer failed")
+        return dt_us
+
+    def cycle(self) -> CycleRecord:
+        """Run one cycle (without pacing)."""
+        t0 = self.clock()
+        call_us = 0.0
+        # 1. the stop flag first, before reading anything that could fail
+        req = self._stop_request
+        if req is not None and not self._halted:
+            call_us += self._halt(*req)
+        # 2. read
+        try:
+            state = self.arm.read_state()
+        except ArmError as exc:
+            state = None
+            if not self._halted:
+                call_us += self._halt("arm_disconnected", f"reading the arm state failed: {exc}")
+        self.state = state if state is not None else self.state
+        now = self.clock()
+        # posted work and hooks (gateway, supervisor, reactions of issue 3)
+        while True:
+            try:
+                work = self._inbox.get_nowait()
+            except queue.Empty:
+                break
+            try:
+                work()
+            except Exception:
+                log.exception("posted work failed")
+        if state is not None:
+            for hook in self.hooks:
+                try:
+                    hook(self, state, now)
+                except Exception:
+                    log.exception("loop hook failed")
+                    self.request_stop("hook_failed", "a supervisor hook raised; stopping to be safe")
+        # 3. built-in reactions
+        if state is not None and not self._halted:
+            why = self._arm_fault(state, now)
+            if why:
+                self.request_stop(*why)
+        if self.pacer.stats.consecutive_overruns >= self.config.loop.max_consecutive_overruns and not self._halted:
+            self.request_stop(
+                "overrun_streak",
+                f"{self.pacer.stats.consecutive_overruns} consecutive control cycles missed their deadline",
+            )
+        req = self._stop_request
+        if req is not None and not self._halted:
+            call_us += self._halt(*req)
+        # 4. write
+        target = None
+        tracking_mm = float("nan")
+        for item in list(self._pulse_off):
+            if now >= item[0]:
+                self._pulse_off.remove(item)
+                try:
+                    self.arm.set_digital_out(item[1], False)
+                except ArmError as exc:
+                    log.error("could not lower digital output %d: %s", item[1], exc)
+        if self.active and not self._halted and state is not None:
+            step = self.trajectory.step()
+            if step.status is StepStatus.ERROR:
+                call_us += self._halt("trajectory_error", step.detail)
+            else:
+                target = step.pose
+                if self.correction_provider is not None:
+                    corr = self.correction_provider(now)
+                    if corr is not None:
+                        self.last_correction_m = np.asarray(corr, dtype=float)
+                        target = target.copy()
+                        target[:3] += self.last_correction_m
+                refusal = check_servo_target(
+                    target, self.last_target, self.config.workspace, self.config.limits.max_step_m
+                )
+                if refusal:
+                    call_us += self._halt("limit_violation", refusal)
+                    target = None
+                else:
+                    t1 = self.clock()
+                    try:
+                        self.arm.servo_l(target)
+                        self.stats.servo_commands += 1
+                    except ArmError as exc:
+                        call_us += self._halt("arm_disconnected", str(exc))
+                    call_us += (self.clock() - t1) * 1e6
+                    self.last_target = target
+                    tracking_mm = float(np.linalg.norm(target[:3] - state.tcp_pose[:3]) * 1000.0)
+                if step.status is StepStatus.FINISHED and self.motion_finished is not None:
+                    self.motion_finished()
+        elif state is not None and state.connected:
+            try:
+                self.arm.kick_watchdog()
+            except ArmError as exc:
+                log.error("watchdog kick failed: %s", exc)
+        compute_us = (self.clock() - t0) * 1e6 - call_us
+        rec = CycleRecord(
+            self.stats.cycles, t0, compute_us, call_us, tracking_mm, True, target,
+            None if state is None else state.tcp_pose,
+        )
+        return rec
+
+    def _state_age_s(self, s: ArmState, now: float) -> float:
+        """How late the arm state is, from the controller timestamp against the loop clock.
+
+        The smallest (now - timestamp) seen is taken as the clock offset (the
+        freshest sample); a frozen or delayed stream shows as growing age.
+        """
+        offset = now - s.time_s
+        if self._clock_offset is None or offset < self._clock_offset:
+            self._clock_offset = offset
+        return offset - self._clock_offset
+
+    def _arm_fault(self, s: ArmState, now: float) -> tuple[str, str] | None:
+        age = self._state_age_s(s, now)
+        self.state_age_s = age
+        if age > self.config.loop.max_state_age_s:
+            return (
+                "arm_state_stale",
+                f"arm state is {age * 1000:.0f} ms old (limit {self.config.loop.max_state_age_s * 1000:.0f} ms): "
+                "the controller stream froze or is delayed",
+            )
+        if not s.connected:
+            return ("arm_disconnected", "the RTDE connection to the arm is lost")
+        if s.emergency_stopped:
+            return ("emergency_stop", "the arm reports an emergency stop")
+        if s.protective_stopped:
+            return ("protective_stop", "the arm reports a protective stop")
+        if not s.program_running:
+            return ("script_not_running", "the RTDE control script stopped running on the controller")
+        return None
+
+    # ------------------------------------------------------------------ running
+    def run(self, should_continue: Callable[[], bool]) -> LoopStats:
+        """Run cycles until ``should_continue()`` is False (checked every cycle)."""
+        self._running = True
+        self.pacer.start()
+        try:
+            while should_continue():
+                rec = self.cycle()
+                on_time = self.pacer.wait()
+                rec.on_time = on_time
+                if self._record:
+                    self.records.append(rec)
+                s = self.stats
+                s.cycles += 1
+                ps = self.pacer.stats
+                s.overruns, s.skipped, s.max_consecutive_overruns = (
+                    ps.overruns, ps.skipped, ps.max_consecutive_overruns
+                )
+        finally:
+            self._running = False
+        return self.stats
+
+    def run_for(self, seconds: float) -> LoopStats:
+        """Run for ``seconds`` of loop clock."""
+        end = self.clock() + seconds
+        return self.run(lambda: self.clock() < end)
+
+    def run_until(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
+        """Run until ``predicate()`` is true (True) or ``timeout_s`` passes (False)."""
+        end = self.clock() + timeout_s
+        done = [False]
+
+        def go_on() -> bool:
+            if predicate():
+                done[0] = True
+                return False
+            return self.clock() < end
+
+        self.run(go_on)
+        return done[0]

@@ -1,0 +1,202 @@
+"""Pure motion pieces of the control loop: a Cartesian Ruckig trajectory and the limit check.
+
+No I/O and no clock: the loop calls :meth:`CartesianTrajectory.step` once per
+control cycle and :func:`check_servo_target` on what it is about to send.
+
+Orientation is planned as a rotation vector relative to the orientation at the
+moment the goal was set, so the three rotational degrees of freedom are nearly
+geodesic for the moderate rotations of a needle approach.  Per-axis Ruckig
+limits are scaled by the direction of the remaining move, so that a straight
+move from rest (Ruckig phase synchronisation keeps it straight) respects the
+configured *Cartesian* speed, acceleration and jerk norms rather than per-axis
+ones (which would allow sqrt(3) times more on a diagonal).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import ruckig
+from scipy.spatial.transform import Rotation
+
+# per-axis limits never drop below this fraction of the norm limit: Ruckig needs
+# positive limits, and a small cross-axis allowance lets a retarget mid-motion brake
+_AXIS_FLOOR = 0.02
+
+
+class StepStatus(enum.Enum):
+    IDLE = "idle"  # no goal: hold
+    WORKING = "working"
+    FINISHED = "finished"
+    ERROR = "error"
+
+
+def validate_limits(limits, period_s: float) -> None:
+    """Raise ValueError if Ruckig refuses the configured limits (called when config loads)."""
+    otg = ruckig.Ruckig(6, period_s)
+    inp = ruckig.InputParameter(6)
+    inp.current_position = [0.0] * 6
+    inp.target_position = [0.01, 0.0, 0.0, 0.01, 0.0, 0.0]
+    inp.max_velocity = [limits.max_speed_m_s] * 3 + [limits.max_rot_speed_rad_s] * 3
+    inp.max_acceleration = [limits.max_accel_m_s2] * 3 + [limits.max_rot_accel_rad_s2] * 3
+    inp.max_jerk = [limits.max_jerk_m_s3] * 3 + [limits.max_rot_jerk_rad_s3] * 3
+    out = ruckig.OutputParameter(6)
+    try:
+        res = otg.update(inp, out)
+    except RuntimeError as exc:
+        raise ValueError(f"Ruckig refuses the [limits]: {exc}") from None
+    if res not in (ruckig.Result.Working, ruckig.Result.Finished):
+        raise ValueError(f"Ruckig refuses the [limits]: {res}")
+
+
+@dataclass
+class TrajectoryStep:
+    pose: np.ndarray  # (6,) m, rad rotation vector
+    velocity: np.ndarray  # (6,) m/s (translation) and rad/s of the planned coordinates
+    status: StepStatus
+    detail: str = ""
+
+
+class CartesianTrajectory:
+    """Jerk-limited Cartesian trajectory of the TCP, one Ruckig step per control cycle.
+
+    Parameters
+    ----------
+    limits : rtctl.config.LimitSettings
+    period_s : float
+        control period (s).
+    """
+
+    def __init__(self, limits, period_s: float):
+        self.limits = limits
+        self.period_s = float(period_s)
+        self._otg = ruckig.Ruckig(6, self.period_s)
+        self._inp = ruckig.InputParameter(6)
+        self._out = ruckig.OutputParameter(6)
+        self._inp.synchronization = ruckig.Synchronization.Phase
+        self._ref_rot = Rotation.identity()
+        self._goal: np.ndarray | None = None
+        self._pose = np.zeros(6)
+        self.active = False
+
+    def reset(self, pose) -> None:
+        """Start at rest at ``pose`` (6,) with no goal (after a stop or at connect)."""
+        pose = np.asarray(pose, dtype=float)
+        self._ref_rot = Rotation.from_rotvec(pose[3:])
+        self._inp.current_position = list(pose[:3]) + [0.0, 0.0, 0.0]
+        self._inp.current_velocity = [0.0] * 6
+        self._inp.current_acceleration = [0.0] * 6
+        self._pose = pose.copy()
+        self._goal = None
+        self.active = False
+
+    @property
+    def pose(self) -> np.ndarray:
+        """The last commanded pose (6,)."""
+        return self._pose.copy()
+
+    @property
+    def goal(self) -> np.ndarray | None:
+        return None if self._goal is None else self._goal.copy()
+
+    def set_goal(self, goal_pose) -> None:
+        """Plan from the current commanded state (position, velocity, acceleration) to ``goal_pose`` at rest."""
+        goal = np.asarray(goal_pose, dtype=float)
+        if goal.shape != (6,) or not np.all(np.isfinite(goal)):
+            raise ValueError(f"goal pose must be 6 finite numbers (m, rad), got {goal_pose!r}")
+        inp = self._inp
+        # re-anchor orientation coordinates at the current commanded orientation
+        cur_rot = Rotation.from_rotvec(self._pose[3:])
+        rv_vel = list(inp.current_velocity)[3:]
+        rv_acc = list(inp.current_acceleration)[3:]
+        self._ref_rot = cur_rot
+        target_rv = (Rotation.from_rotvec(goal[3:]) * cur_rot.inv()).as_rotvec()
+        inp.current_position = list(self._pose[:3]) + [0.0, 0.0, 0.0]
+        inp.current_velocity = list(inp.current_velocity)[:3] + rv_vel
+        inp.current_acceleration = list(inp.current_acceleration)[:3] + rv_acc
+        inp.target_position = list(goal[:3]) + list(target_rv)
+        inp.target_velocity = [0.0] * 6
+        inp.target_acceleration = [0.0] * 6
+        lim = self.limits
+        d_pos = goal[:3] - self._pose[:3]
+        u = np.abs(d_pos) / (np.linalg.norm(d_pos) or 1.0)
+        w = np.abs(target_rv) / (np.linalg.norm(target_rv) or 1.0)
+        u = np.maximum(u, _AXIS_FLOOR)
+        w = np.maximum(w, _AXIS_FLOOR)
+        inp.max_velocity = list(lim.max_speed_m_s * u) + list(lim.max_rot_speed_rad_s * w)
+        inp.max_acceleration = list(lim.max_accel_m_s2 * u) + list(lim.max_rot_accel_rad_s2 * w)
+        inp.max_jerk = list(lim.max_jerk_m_s3 * u) + list(lim.max_rot_jerk_rad_s3 * w)
+        self._goal = goal.copy()
+        self.active = True
+
+    def step(self) -> TrajectoryStep:
+        """Advance one control period; the pose to command this cycle."""
+        if not self.active:
+            return TrajectoryStep(self._pose.copy(), np.zeros(6), StepStatus.IDLE)
+        try:
+            res = self._otg.update(self._inp, self._out)
+        except RuntimeError as exc:
+            self.active = False
+            return TrajectoryStep(self._pose.copy(), np.zeros(6), StepStatus.ERROR, f"Ruckig: {exc}")
+        if res not in (ruckig.Result.Working, ruckig.Result.Finished):
+            self.active = False
+            return TrajectoryStep(self._pose.copy(), np.zeros(6), StepStatus.ERROR, f"Ruckig result {res}")
+        p = np.asarray(self._out.new_position, dtype=float)
+        v = np.asarray(self._out.new_velocity, dtype=float)
+        rot = Rotation.from_rotvec(p[3:]) * self._ref_rot
+        self._pose = np.concatenate([p[:3], rot.as_rotvec()])
+        self._out.pass_to_input(self._inp)
+        if res == ruckig.Result.Finished:
+            self.active = False
+            return TrajectoryStep(self._pose.copy(), np.zeros(6), StepStatus.FINISHED)
+        return TrajectoryStep(self._pose.copy(), v, StepStatus.WORKING)
+
+
+def check_servo_target(target, last_target, workspace, max_step_m: float) -> str | None:
+    """Why ``target`` must not be sent (a sentence), or None when it is fine.
+
+    target, last_target : (6,) m, rad; workspace : rtctl.config.WorkspaceSettings.
+    """
+    t = np.asarray(target, dtype=float)
+    if t.shape != (6,) or not np.all(np.isfinite(t)):
+        return f"servo target is not 6 finite numbers: {target!r}"
+    if not workspace.contains(t[:3]):
+        return (
+            f"servo target ({t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}) m is outside the workspace box "
+            f"x [{workspace.x_min_m}, {workspace.x_max_m}] y [{workspace.y_min_m}, {workspace.y_max_m}] "
+            f"z [{workspace.z_min_m}, {workspace.z_max_m}] m"
+        )
+    if last_target is not None:
+        step = float(np.linalg.norm(t[:3] - np.asarray(last_target)[:3]))
+        if step > max_step_m:
+            return f"servo target jumps {step * 1000:.2f} mm in one cycle (limit {max_step_m * 1000:.2f} mm)"
+    return None
+
+
+def rotation_angle_rad(pose_a, pose_b) -> float:
+    """Angle (rad) between the orientations of two poses."""
+    ra = Rotation.from_rotvec(np.asarray(pose_a)[3:6])
+    rb = Rotation.from_rotvec(np.asarray(pose_b)[3:6])
+    return float(np.linalg.norm((rb * ra.inv()).as_rotvec()))
+
+
+def offset_pose(pose, dxyz_m) -> np.ndarray:
+    """``pose`` translated by ``dxyz_m`` (3,) m in the base frame."""
+    p = np.asarray(pose, dtype=float).copy()
+    p[:3] += np.asarray(dxyz_m, dtype=float)
+    return p
+
+
+__all__ = [
+    "CartesianTrajectory",
+    "StepStatus",
+    "TrajectoryStep",
+    "check_servo_target",
+    "offset_pose",
+    "rotation_angle_rad",
+    "validate_limits",
+    "math",
+]
