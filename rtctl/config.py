@@ -88,7 +88,7 @@ class LoopSettings(Section):
 
     rate_hz: float = Field(500.0, ge=10.0, le=500.0)
     max_consecutive_overruns: int = Field(10, ge=1, le=1000)
-    max_state_age_s: float = Field(0.05, ge=0.004, le=1.0)  # older arm state (frozen/late stream) is a stop
+    max_state_age_s: float = Field(0.1, ge=0.004, le=2.0)  # older arm state (frozen/late stream) is a stop
     cpu_affinity: int = Field(-1, ge=-1, le=255)  # -1: leave to the OS
     realtime_priority: int = Field(0, ge=0, le=99)  # 0: no SCHED_FIFO (needs privileges)
 
