@@ -95,9 +95,12 @@ class ArmAdapter:
     servo : rtctl.config.ServoSettings
     period_s : float
         control period; servoL's ``t`` argument.
+    rt_priority : int
+        SCHED_FIFO priority for ur-rtde's receive threads (needs privileges; 0 leaves ur-rtde's default).
     """
 
-    def __init__(self, arm, servo, period_s: float):
+    def __init__(self, arm, servo, period_s: float, rt_priority: int = 0):
+        self.rt_priority = int(rt_priority)  # for ur-rtde's own receive threads (0: ur-rtde's default)
         self.settings = arm
         self.servo_settings = servo
         self.period_s = float(period_s)
@@ -126,7 +129,7 @@ class ArmAdapter:
         freq = self.settings.rtde_frequency_hz
         try:
             self._receive = rtde_receive.RTDEReceiveInterface(
-                host, freq, [], False, self.settings.upper_range_registers
+                host, freq, [], False, self.settings.upper_range_registers, self.rt_priority
             )
         except RuntimeError as exc:
             raise ArmError("connect_failed", f"RTDE receive interface to {host} failed: {exc}") from None
@@ -143,7 +146,7 @@ class ArmAdapter:
         if self.settings.upper_range_registers:
             flags |= rtde_control.RTDEControlInterface.FLAG_UPPER_RANGE_REGISTERS
         try:
-            self._control = rtde_control.RTDEControlInterface(host, freq, flags)
+            self._control = rtde_control.RTDEControlInterface(host, freq, flags, 50002, self.rt_priority)
         except RuntimeError as exc:
             self._receive.disconnect()
             msg = str(exc)

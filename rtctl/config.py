@@ -75,6 +75,7 @@ class SimulatorSettings(Section):
         max_length=6,
     )
     teach_noise_mm: float = Field(0.1, ge=0.0, le=5.0)
+    realtime_priority: int = Field(70, ge=0, le=99)  # SCHED_FIFO for the physics thread; 0: normal
 
     @model_validator(mode="after")
     def _finite_home(self) -> "SimulatorSettings":
@@ -90,7 +91,7 @@ class LoopSettings(Section):
     max_consecutive_overruns: int = Field(10, ge=1, le=1000)
     max_state_age_s: float = Field(0.1, ge=0.004, le=2.0)  # older arm state (frozen/late stream) is a stop
     cpu_affinity: int = Field(-1, ge=-1, le=255)  # -1: leave to the OS
-    realtime_priority: int = Field(0, ge=0, le=99)  # 0: no SCHED_FIFO (needs privileges)
+    realtime_priority: int = Field(80, ge=0, le=99)  # SCHED_FIFO priority of the loop thread; 0: normal
 
 
 class LimitSettings(Section):

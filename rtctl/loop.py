@@ -20,6 +20,7 @@ Each cycle:
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import time
 from collections import deque
@@ -106,6 +107,7 @@ class ControlLoop:
         self.motion_finished: Callable[[], None] | None = None
         self._pulse_off: list[tuple[float, int]] = []
         self._running = False
+        self._scheduling_applied = False
         self._clock_offset: float | None = None
         self.state_age_s = 0.0
 
@@ -303,8 +305,32 @@ class ControlLoop:
         return None
 
     # ------------------------------------------------------------------ running
+    def _apply_scheduling(self) -> None:
+        """Real-time priority and CPU pinning of the loop thread, as configured ([loop]).
+
+        Needs CAP_SYS_NICE (root on this machine); without it the loop runs at
+        normal priority and says so once.  SCHED_FIFO is safe here because the
+        loop sleeps for most of every period.
+        """
+        if self._scheduling_applied:
+            return
+        self._scheduling_applied = True
+        lc = self.config.loop
+        if lc.cpu_affinity >= 0:
+            try:
+                os.sched_setaffinity(0, {lc.cpu_affinity})
+            except (OSError, ValueError) as exc:
+                log.warning("could not pin the control loop to CPU %d: %s", lc.cpu_affinity, exc)
+        if lc.realtime_priority > 0:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(lc.realtime_priority))
+                log.info("control loop thread at SCHED_FIFO priority %d", lc.realtime_priority)
+            except (OSError, AttributeError) as exc:
+                log.warning("no real-time priority for the control loop (%s); running at normal priority", exc)
+
     def run(self, should_continue: Callable[[], bool]) -> LoopStats:
         """Run cycles until ``should_continue()`` is False (checked every cycle)."""
+        self._apply_scheduling()
         self._running = True
         self.pacer.start()
         try:

@@ -22,9 +22,16 @@ import numpy as np
 import ruckig
 from scipy.spatial.transform import Rotation
 
+from .rotations import compose_rotvec
+
 # per-axis limits never drop below this fraction of the norm limit: Ruckig needs
 # positive limits, and a small cross-axis allowance lets a retarget mid-motion brake
 _AXIS_FLOOR = 0.02
+
+
+def _quat_of(rot: Rotation) -> tuple[float, float, float, float]:
+    x, y, z, w = (float(c) for c in rot.as_quat())  # scipy order is (x, y, z, w)
+    return (w, x, y, z)
 
 
 class StepStatus(enum.Enum):
@@ -78,6 +85,7 @@ class CartesianTrajectory:
         self._out = ruckig.OutputParameter(6)
         self._inp.synchronization = ruckig.Synchronization.Phase
         self._ref_rot = Rotation.identity()
+        self._ref_quat = (1.0, 0.0, 0.0, 0.0)
         self._goal: np.ndarray | None = None
         self._pose = np.zeros(6)
         self.active = False
@@ -86,6 +94,7 @@ class CartesianTrajectory:
         """Start at rest at ``pose`` (6,) with no goal (after a stop or at connect)."""
         pose = np.asarray(pose, dtype=float)
         self._ref_rot = Rotation.from_rotvec(pose[3:])
+        self._ref_quat = _quat_of(self._ref_rot)
         self._inp.current_position = list(pose[:3]) + [0.0, 0.0, 0.0]
         self._inp.current_velocity = [0.0] * 6
         self._inp.current_acceleration = [0.0] * 6
@@ -113,6 +122,7 @@ class CartesianTrajectory:
         rv_vel = list(inp.current_velocity)[3:]
         rv_acc = list(inp.current_acceleration)[3:]
         self._ref_rot = cur_rot
+        self._ref_quat = _quat_of(cur_rot)
         target_rv = (Rotation.from_rotvec(goal[3:]) * cur_rot.inv()).as_rotvec()
         inp.current_position = list(self._pose[:3]) + [0.0, 0.0, 0.0]
         inp.current_velocity = list(inp.current_velocity)[:3] + rv_vel
@@ -144,10 +154,9 @@ class CartesianTrajectory:
         if res not in (ruckig.Result.Working, ruckig.Result.Finished):
             self.active = False
             return TrajectoryStep(self._pose.copy(), np.zeros(6), StepStatus.ERROR, f"Ruckig result {res}")
-        p = np.asarray(self._out.new_position, dtype=float)
+        p = self._out.new_position
         v = np.asarray(self._out.new_velocity, dtype=float)
-        rot = Rotation.from_rotvec(p[3:]) * self._ref_rot
-        self._pose = np.concatenate([p[:3], rot.as_rotvec()])
+        self._pose = np.array([p[0], p[1], p[2], *compose_rotvec((p[3], p[4], p[5]), self._ref_quat)])
         self._out.pass_to_input(self._inp)
         if res == ruckig.Result.Finished:
             self.active = False
@@ -160,17 +169,21 @@ def check_servo_target(target, last_target, workspace, max_step_m: float) -> str
 
     target, last_target : (6,) m, rad; workspace : rtctl.config.WorkspaceSettings.
     """
-    t = np.asarray(target, dtype=float)
-    if t.shape != (6,) or not np.all(np.isfinite(t)):
+    # plain float arithmetic: this runs every cycle (numpy's per-call overhead is larger than the work)
+    try:
+        t = [float(v) for v in target]
+    except (TypeError, ValueError):
+        return f"servo target is not 6 numbers: {target!r}"
+    if len(t) != 6 or not all(math.isfinite(v) for v in t):
         return f"servo target is not 6 finite numbers: {target!r}"
-    if not workspace.contains(t[:3]):
+    w = workspace
+    if not (w.x_min_m <= t[0] <= w.x_max_m and w.y_min_m <= t[1] <= w.y_max_m and w.z_min_m <= t[2] <= w.z_max_m):
         return (
             f"servo target ({t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}) m is outside the workspace box "
-            f"x [{workspace.x_min_m}, {workspace.x_max_m}] y [{workspace.y_min_m}, {workspace.y_max_m}] "
-            f"z [{workspace.z_min_m}, {workspace.z_max_m}] m"
+            f"x [{w.x_min_m}, {w.x_max_m}] y [{w.y_min_m}, {w.y_max_m}] z [{w.z_min_m}, {w.z_max_m}] m"
         )
     if last_target is not None:
-        step = float(np.linalg.norm(t[:3] - np.asarray(last_target)[:3]))
+        step = math.sqrt(sum((t[i] - float(last_target[i])) ** 2 for i in range(3)))
         if step > max_step_m:
             return f"servo target jumps {step * 1000:.2f} mm in one cycle (limit {max_step_m * 1000:.2f} mm)"
     return None
@@ -198,5 +211,4 @@ __all__ = [
     "offset_pose",
     "rotation_angle_rad",
     "validate_limits",
-    "math",
 ]

@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import queue
 import random
 import re
@@ -136,6 +137,10 @@ class ControllerSimulator:
         self.servo_commands = 0
         self.ticks = 0
         self.overrun_ticks = 0
+        # simulated time: the sum of integrated tick lengths (s).  The arm model's speed/accel
+        # windows must use this, not wall time: positions advance by exactly dt per tick, so
+        # wall-clock tick jitter would otherwise show up as spurious speed/acceleration.
+        self.sim_time_s = 0.0
         self.started = threading.Event()
 
     # ------------------------------------------------------------------ lifecycle
@@ -580,6 +585,12 @@ class ControllerSimulator:
 
     # ------------------------------------------------------------------ physics
     def _physics_loop(self) -> None:
+        prio = getattr(self.settings, "realtime_priority", 0)
+        if prio > 0:
+            try:  # a real controller is hard real-time; without privileges the sim still works, with jitter
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            except (OSError, AttributeError) as exc:
+                log.warning("simulator physics at normal priority (%s)", exc)
         period = self.period_s
         next_t = time.monotonic()
         while not self._stop.is_set():
@@ -601,7 +612,8 @@ class ControllerSimulator:
     def _tick(self, dt: float) -> None:
         now = self.now_s()
         self.ticks += 1
-        reason = self.arm.step(dt, now)
+        self.sim_time_s += dt
+        reason = self.arm.step(dt, self.sim_time_s)
         if reason and self.safety_mode == SAFETY_NORMAL:
             self._protective_stop(reason)
         self._finish_commands()

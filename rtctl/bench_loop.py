@@ -1,0 +1,131 @@
+"""`rtctl bench loop`: the 500 Hz servoL loop against the simulator in another process.
+
+Streams back-and-forth Cartesian moves (20 mm, the configured limits) for
+``--seconds`` idle, then again with the machine loaded by one CPU-bound
+process, and reports per phase: achieved rate, deadline misses, cycle compute
+time (the loop's own work: state read, Ruckig step, checks; the servoL call
+excluded), servoL call time, and tracking error (distance between the
+commanded target and the measured TCP; during motion it includes the servo
+lag of lookahead + 1/bandwidth, about 34 ms x speed).  The simulator's own
+timing is not a benchmark of a real controller; the loop's figures are.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import time
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seconds", type=float, default=60.0, help="streaming time per phase (default 60)")
+    parser.add_argument("--config", metavar="FILE", help="override file merged on config/default.toml")
+    parser.add_argument("--no-load", action="store_true", help="skip the loaded phase")
+
+
+def _burn() -> None:  # pragma: no cover - runs in a child process
+    x = 0
+    while True:
+        x += 1
+
+
+def _phase(loop, seconds: float, amplitude_m: float) -> dict:
+    import numpy as np
+
+    from rtctl.report import summarize
+
+    loop.records.clear()
+    home = loop.state.tcp_pose.copy()
+    goals = [home.copy(), home.copy()]
+    goals[0][0] += amplitude_m
+    k = [0]
+
+    def next_goal() -> None:
+        k[0] += 1
+        loop.move_to(goals[k[0] % 2])
+
+    loop.motion_finished = lambda: loop.post(next_goal)
+    loop.post(lambda: loop.move_to(goals[0]))
+    c0, o0, s0 = loop.stats.cycles, loop.stats.overruns, loop.stats.skipped
+    t0 = time.monotonic()
+    loop.run_for(seconds)
+    elapsed = time.monotonic() - t0
+    loop.motion_finished = None
+    recs = list(loop.records)
+    cycles = loop.stats.cycles - c0
+    compute = [r.compute_us for r in recs]
+    servo = [r.servo_call_us for r in recs if r.target is not None]
+    track = [r.tracking_error_mm for r in recs if r.target is not None and np.isfinite(r.tracking_error_mm)]
+    out = {
+        "seconds": elapsed,
+        "cycles": cycles,
+        "rate_hz": cycles / elapsed,
+        "deadline_miss_pct": 100.0 * (loop.stats.overruns - o0) / max(cycles, 1),
+        "skipped_cycles": loop.stats.skipped - s0,
+        "max_consecutive_overruns": loop.stats.max_consecutive_overruns,
+        "cycle_compute_us": summarize(compute),
+        "servol_call_us": summarize(servo),
+        "tracking_error_mm": summarize(track),
+        "moves": k[0] + 1,
+        "stops": [s.code for s in loop.stats.stops],
+    }
+    # return home gently for the next phase
+    loop.post(lambda: loop.move_to(home))
+    loop.run_until(lambda: not loop.moving, timeout_s=5.0)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from rtctl.arm import ArmAdapter
+    from rtctl.config import load_config
+    from rtctl.loop import ControlLoop
+    from rtctl.report import print_table, write_json
+    from rtctl.sim.process import SimulatorProcess
+
+    cfg = load_config(args.config)
+    results: dict = {"config": {"rate_hz": cfg.loop.rate_hz, "lookahead_s": cfg.servo.lookahead_s,
+                                "gain": cfg.servo.gain, "realtime_priority": cfg.loop.realtime_priority,
+                                "max_speed_m_s": cfg.limits.max_speed_m_s,
+                                "max_accel_m_s2": cfg.limits.max_accel_m_s2},
+                     "cpu_count": os.cpu_count()}
+    with SimulatorProcess(config=args.config) as sim:
+        cfg.arm.host = sim.host
+        arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
+        arm.connect()
+        try:
+            loop = ControlLoop(cfg, arm, record_cycles=int(cfg.loop.rate_hz * args.seconds * 1.2) + 10)
+            loop.run_for(0.2)
+            idle = _phase(loop, args.seconds, 0.02)
+            results.update(idle)
+            if not args.no_load:
+                burner = multiprocessing.get_context("spawn").Process(target=_burn, daemon=True)
+                burner.start()
+                try:
+                    results["loaded"] = _phase(loop, args.seconds, 0.02)
+                finally:
+                    burner.terminate()
+                    burner.join(5)
+        finally:
+            arm.disconnect()
+    phases = [("idle", results)] + ([("loaded", results["loaded"])] if "loaded" in results else [])
+    rows = []
+    for name, r in phases:
+        rows.append([
+            name, r["rate_hz"], r["deadline_miss_pct"], r["cycle_compute_us"]["p50"], r["cycle_compute_us"]["p99"],
+            r["cycle_compute_us"]["max"], r["servol_call_us"]["p50"], r["servol_call_us"]["p99"],
+            r["tracking_error_mm"]["p50"], r["tracking_error_mm"]["p99"], r["tracking_error_mm"]["max"],
+            ",".join(r["stops"]) or "-",
+        ])
+    print_table(
+        f"rtctl bench loop: {args.seconds:.0f} s per phase, {cfg.loop.rate_hz:.0f} Hz servoL against the simulator",
+        ["phase", "rate Hz", "miss %", "compute p50 us", "p99 us", "max us", "servoL p50 us", "p99 us",
+         "track p50 mm", "p99 mm", "max mm", "stops"],
+        rows,
+    )
+    if "loaded" in results:
+        ratio = results["loaded"]["cycle_compute_us"]["p99"] / max(results["cycle_compute_us"]["p99"], 1e-9)
+        results["loaded_vs_idle_compute_p99_ratio"] = ratio
+        print(f"loaded / idle compute p99: {ratio:.2f}x")
+    write_json(args.json, results)
+    return 0
