@@ -155,8 +155,9 @@ def acl_config(keys: Keys, access: "AccessSettings", credentials: Credentials) -
          "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": everything},
         {"id": "query", "messages": ["query", "liveliness_query"], "flows": ["ingress", "egress"],
          "permission": "allow", "key_exprs": everything},
-        {"id": "receive", "messages": ["put", "delete", "reply", "liveliness_token"], "flows": ["egress"],
-         "permission": "allow", "key_exprs": everything},
+        # what the service sends: its publications, replies, tokens, and its own queryables (seed/safety/state)
+        {"id": "receive", "messages": ["put", "delete", "reply", "liveliness_token", "declare_queryable"],
+         "flows": ["egress"], "permission": "allow", "key_exprs": everything},
     ]
     policies = []
     for role, suffixes in _role_puts(access).items():

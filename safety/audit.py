@@ -316,3 +316,22 @@ def verify_file(path: str | Path, max_errors: int = 20) -> AuditReport:
                 expect_seq = seq + 1
             prev_digest = _digest(body)
     return report
+
+
+# audit kinds -> seed/events kinds (an admitted command or a selection change is "info")
+_EVENT_KIND = {"command": "info", "refusal": "refusal", "transition": "transition", "stop": "stop",
+               "fault": "fault", "info": "info"}
+
+
+def event_of(record: dict[str, Any]):
+    """The seed/events message of a durable audit record (publish it from ``AuditWriter.on_durable``).
+
+    ``details`` carries the record's details plus ``audit_seq``; a command's
+    outcome has the sender's ``sender`` and ``seq`` in its details.
+    """
+    from rtctl.messages import EventMessage
+
+    details = dict(record.get("details") or {})
+    details["audit_seq"] = record["seq"]
+    return EventMessage(time_s=record["time_s"], kind=_EVENT_KIND.get(record["kind"], "info"), code=record["code"],
+                        message=record["message"], details=details)

@@ -281,6 +281,7 @@ class Decision:
     code: str
     message: str
     start_motion: ActiveSelection | None = None
+    event: SafetyEvent | None = None  # the supervisor event asked for, if any (RESET accepted: clear the halt)
 
 
 TargetCheck = Callable[[ActiveSelection], "str | None"]
@@ -349,7 +350,7 @@ class CommandDispatcher:
         kind = cmd.kind
         if kind is CommandKind.STOP:
             out = self.supervisor.stop(StopReason("stop_command", f"stop from {req.sender!r}", req.channel))
-            return Decision(True, out.code, out.message)
+            return Decision(True, out.code, out.message, None, SafetyEvent.STOP)
         if state is SafetyState.MOVING:
             return self._refuse("only_stop_while_moving",
                                 f"{cmd.canonical!r} refused: only stop is accepted while moving", details)
@@ -389,11 +390,11 @@ class CommandDispatcher:
         if problem:
             detail["target_problem"] = problem
         out = self.supervisor.request(SafetyEvent.GO, inputs, role=req.role, detail=detail)
-        return Decision(out.accepted, out.code, out.message, sel if out.accepted else None)
+        return Decision(out.accepted, out.code, out.message, sel if out.accepted else None, SafetyEvent.GO)
 
     def _event(self, event: SafetyEvent, req: Request, inputs: SupervisorInputs) -> Decision:
         out = self.supervisor.request(event, inputs, role=req.role, detail=req.details)
-        return Decision(out.accepted, out.code, out.message)
+        return Decision(out.accepted, out.code, out.message, None, event)
 
     def _refuse(self, code: str, message: str, details: dict[str, Any]) -> Decision:
         d = dict(details, state=self.supervisor.state.value)

@@ -16,7 +16,7 @@ reaction, drains it at the top of the next cycle.
 from __future__ import annotations
 
 import collections
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
@@ -54,16 +54,22 @@ class StopLatch:
     """Stop requests handed from any thread to the loop, without locks.
 
     ``request`` may be called from Zenoh callback threads; ``take`` only from
-    the loop.  A burst of stops between two cycles becomes one stop (the
+    the loop.  ``on_request`` (optional) is called on the requesting thread
+    right away: pass the loop's own stop flag so the halt does not wait for
+    the supervisor's turn in the cycle.  A burst of stops between two cycles becomes one stop (the
     first reason) plus a count of the others.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, on_request: Callable[[StopReason], None] | None = None) -> None:
         self._pending: collections.deque[StopReason] = collections.deque()
         self.extra_taken = 0
+        # e.g. the control loop's own stop flag, raised on the requesting thread (lock-free, checked first)
+        self.on_request = on_request
 
     def request(self, reason: StopReason) -> None:
         self._pending.append(reason)
+        if self.on_request is not None:
+            self.on_request(reason)
 
     def __bool__(self) -> bool:
         return bool(self._pending)

@@ -1,0 +1,238 @@
+"""The safety room assembled for the service: what `rtctl run` builds once and calls per cycle.
+
+:class:`Supervision` owns the pieces and their wiring, so the service only
+connects it to the control loop:
+
+- Zenoh side (callback threads): subscribers on the command keys feed the
+  :class:`CommandIntake`; a stop is latched *and* raised on the loop's own
+  stop flag (``stop_flag``) right on the callback thread; the liveliness
+  subscriber feeds the :class:`PresenceTracker`; the service declares its
+  own token; a queryable answers the current seed/safety/state.
+- Audit thread: every record is fsynced, then published on seed/events.
+- Publisher thread (:meth:`start_publisher`): seed/safety/state on change,
+  and ``on_selection`` on every change of the active selection (the service
+  turns it into seed/plan/active: it knows the plan and registration).
+- Loop thread: :meth:`cycle` once per cycle (stop reactions, then at most
+  ``max_per_cycle`` commands), :meth:`on_loop_stop` from the loop's stop
+  observers.  Nothing here blocks or does I/O on the loop thread: records
+  are enqueued, publications happen on the other threads.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+from rtctl.bus import Keys
+from rtctl.language import CommandLanguage
+from safety.access import roles_by_key
+from safety.audit import AuditLog, AuditWriter, event_of
+from safety.gateway import CommandDispatcher, CommandIntake, Decision, TargetCheck
+from safety.liveliness import PresenceTracker, declare_node_token, watch
+from safety.machine import Role, SafetyState, SafetySupervisor, StopReason, SupervisorInputs
+from safety.reactions import StopLatch, default_reactions
+from safety.selection import ActiveSelection
+
+if TYPE_CHECKING:  # pragma: no cover
+    import zenoh
+
+    from rtctl.config import Config
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class CycleResult:
+    """What :meth:`Supervision.cycle` did: the stop of this cycle (if any) and the command decisions."""
+
+    stop: StopReason | None = None
+    decisions: list[Decision] = field(default_factory=list)
+
+
+class Supervision:
+    """Supervisor, gateway, audit and liveliness of the service, wired to one Zenoh session.
+
+    Parameters
+    ----------
+    config : rtctl.config.Config
+    session : zenoh.Session or None
+        the service's session (``safety.access.open_session(cfg.bus, Role.SERVICE)``);
+        None = no bus (tests of the loop side; feed ``intake.admit`` directly).
+    halt : callable(StopReason) -> None
+        stops the arm; called on the loop thread on entering stopped (e.g.
+        ``lambda r: loop.request_stop(r.code, r.message)`` from a loop hook,
+        which the loop executes later in the same cycle).
+    stop_flag : callable(StopReason) -> None, optional
+        called on the Zenoh thread the moment a stop command is admitted
+        (e.g. ``lambda r: loop.request_stop(r.code, r.message)``): the loop
+        checks that flag first in its next cycle.
+    target_check : callable(ActiveSelection) -> str | None, optional
+        None if a go towards the selection is possible, else why not (on go only).
+    on_selection : callable(ActiveSelection) -> None, optional
+        called on the publisher thread after every selection change.
+    audit_path : str, optional
+        default ``config.safety.audit_path`` (relative to the working directory).
+    node_name : str
+        this service's liveliness token: ``<prefix>/alive/service/<node_name>``.
+    clock : callable() -> float
+        monotonic seconds (the loop's clock).
+    """
+
+    def __init__(
+        self,
+        config: "Config",
+        session: "zenoh.Session | None",
+        halt: Callable[[StopReason], None],
+        *,
+        stop_flag: Callable[[StopReason], None] | None = None,
+        target_check: TargetCheck | None = None,
+        on_selection: Callable[[ActiveSelection], None] | None = None,
+        audit_path: str | None = None,
+        node_name: str = "rtctl",
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.config = config
+        self.session = session
+        self.keys = Keys(config.bus.key_prefix)
+        self.on_selection = on_selection
+        self.audit = AuditWriter(AuditLog(audit_path or config.safety.audit_path), on_durable=self._publish_event)
+        record = self.audit.submit
+        self.latch = StopLatch(on_request=stop_flag)
+        self.supervisor = SafetySupervisor(config.safety, halt, record=record,
+                                           reactions=default_reactions(config, self.latch), clock=clock)
+        language = CommandLanguage.from_config(config)
+        self.intake = CommandIntake(self.keys, language, self.latch, record,
+                                    roles_by_key=roles_by_key(self.keys, config.bus.access),
+                                    max_senders=config.safety.max_senders, clock=clock)
+        self.dispatcher = CommandDispatcher(self.supervisor, language,
+                                            require_confirmation=config.safety.require_confirmation,
+                                            jog_step_mm=config.language.jog_step_mm,
+                                            max_jog_offset_mm=config.safety.max_jog_offset_mm,
+                                            target_check=target_check, record=record)
+        self.tracker = PresenceTracker(self.keys, on_change=self._presence_changed)
+        self.inputs = SupervisorInputs()
+        self._bus_objects: list[Any] = []
+        self._publisher: threading.Thread | None = None
+        self._stop_publisher = threading.Event()
+        record("info", "service_start", "safety supervision started",
+               {"state": self.supervisor.state.value, "require_confirmation": config.safety.require_confirmation,
+                "require_safety_console": config.safety.require_safety_console})
+        if session is not None:
+            self._declare(session, node_name)
+
+    # ------------------------------------------------------------------ bus side
+    def _declare(self, session, node_name: str) -> None:
+        for key in self.intake.keys_listened:
+            self._bus_objects.append(session.declare_subscriber(key, self.intake.on_sample))
+        self._bus_objects.append(watch(session, self.keys, self.tracker))
+        self._bus_objects.append(declare_node_token(session, self.keys, Role.SERVICE, node_name))
+        self._bus_objects.append(session.declare_queryable(self.keys.safety_state, self._answer_state))
+
+    def _answer_state(self, query) -> None:
+        query.reply(self.keys.safety_state, self._state_payload())
+
+    def _state_payload(self) -> bytes:
+        from rtctl.messages import SafetyStateMessage, encode
+
+        snap = self.supervisor.snapshot
+        return encode(SafetyStateMessage(state=snap.state.value, reason=snap.reason, code=snap.code,
+                                         since_s=snap.since_s))
+
+    def _publish_event(self, record: dict[str, Any]) -> None:
+        if self.session is None:
+            return
+        from rtctl.messages import encode
+
+        self.session.put(self.keys.events, encode(event_of(record)))
+
+    def _presence_changed(self, role: Role, node: str, present: bool) -> None:
+        self.audit.submit("info", "node_appeared" if present else "node_left",
+                          f"{role.value} node {node} {'appeared' if present else 'left'}",
+                          {"role": role.value, "node": node})
+
+    def start_publisher(self, rate_hz: float | None = None) -> None:
+        """Publish seed/safety/state on change (and call ``on_selection``), polled at ``rate_hz``."""
+        period_s = 1.0 / (rate_hz or self.config.safety.robot_state_rate_hz)
+
+        def run() -> None:
+            state_version, selection_version = -1, 0
+            while not self._stop_publisher.wait(period_s):
+                snap = self.supervisor.snapshot
+                if snap.version != state_version and self.session is not None:
+                    state_version = snap.version
+                    self.session.put(self.keys.safety_state, self._state_payload())
+                sel = self.dispatcher.selection
+                if sel.version != selection_version:
+                    selection_version = sel.version
+                    if self.on_selection is not None:
+                        try:
+                            self.on_selection(sel)
+                        except Exception:
+                            log.exception("on_selection failed")
+
+        self._publisher = threading.Thread(target=run, name="safety-publisher", daemon=True)
+        self._publisher.start()
+
+    # ------------------------------------------------------------------ loop side
+    def update_from_arm(self, arm_state, now_s: float, overrun_streak: int = 0, state_age_s: float = 0.0) -> None:
+        """Copy one arm reading (``rtctl.arm.ArmState``) into :attr:`inputs` (loop thread)."""
+        i = self.inputs
+        i.arm_connected = bool(arm_state.connected)
+        i.arm_running = bool(arm_state.program_running)
+        i.protective_stopped = bool(arm_state.protective_stopped)
+        i.emergency_stopped = bool(arm_state.emergency_stopped)
+        i.overrun_streak = int(overrun_streak)
+        i.input_times_s["robot_state"] = now_s - state_age_s
+
+    def cycle(self, now_s: float, max_per_cycle: int = 8) -> CycleResult:
+        """Once per loop cycle, after :meth:`update_from_arm`: stop reactions first, then commands.
+
+        Fill the rest of :attr:`inputs` before (``registration_valid``,
+        ``fault_active``, ``motion_finished``, ``input_times_s["registration"]``).
+        An accepted go returns its ``Decision.start_motion``: start the
+        motion towards it in this cycle; an accepted reset (``Decision.event``
+        RESET, ``accepted``): clear the loop's halt.
+        """
+        self.inputs.safety_console_alive = self.tracker.alive(Role.SAFETY)
+        stop = self.supervisor.cycle(self.inputs, now_s)
+        decisions = self.dispatcher.drain(self.intake.inbox, self.inputs, max_per_cycle)
+        return CycleResult(stop, decisions)
+
+    def on_loop_stop(self, code: str, message: str) -> None:
+        """The loop halted the arm by itself (its own reactions): bring the supervisor to stopped.
+
+        A latched stop command is the reason if one is pending (the loop
+        acted on ``stop_flag``).
+        """
+        reason = self.latch.take() or StopReason(code, message, "loop")
+        if self.supervisor.state is not SafetyState.STOPPED:
+            self.supervisor.stop(reason)
+
+    def arrived(self) -> Decision:
+        """The motion finished (and the deposit is done): moving -> armed."""
+        from safety.machine import SafetyEvent
+
+        self.inputs.motion_finished = True
+        out = self.supervisor.request(SafetyEvent.ARRIVED, self.inputs)
+        self.inputs.motion_finished = False
+        return Decision(out.accepted, out.code, out.message, None, SafetyEvent.ARRIVED)
+
+    # ------------------------------------------------------------------ teardown
+    def close(self) -> None:
+        """Stop the publisher, undeclare bus objects, write and close the audit log."""
+        self._stop_publisher.set()
+        if self._publisher is not None:
+            self._publisher.join(2.0)
+        for obj in reversed(self._bus_objects):
+            try:
+                obj.undeclare()
+            except Exception:  # the session may be closed already
+                pass
+        self._bus_objects.clear()
+        self.audit.submit("info", "service_stop", "safety supervision stopped",
+                          {"state": self.supervisor.state.value})
+        self.audit.close()
