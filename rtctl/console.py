@@ -190,8 +190,11 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         cfg = load_config(args.config)
-        creds = load_credentials(args.credentials or cfg.bus.access.credentials_file) if cfg.bus.access.enabled \
+        creds = (
+            load_credentials(args.credentials or cfg.bus.access.credentials_file)
+            if cfg.bus.access.enabled
             else None
+        )
     except (ConfigError, AccessError) as exc:
         print(exc)
         return 2
@@ -205,7 +208,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         token = declare_node_token(session, keys, role, sender)
         subs = [
-            session.declare_subscriber(keys.safety_state, lambda s: screen.line(describe_state(s.payload.to_bytes()))),
+            session.declare_subscriber(
+                keys.safety_state, lambda s: screen.line(describe_state(s.payload.to_bytes()))
+            ),
             session.declare_subscriber(keys.events, lambda s: _event_line(screen, s, sender)),
         ]
         target_key = keys.console_command if role is Role.OPERATOR else keys.safety_stop

@@ -24,17 +24,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--credentials", help="credentials file (default: [bus.access] credentials_file)")
     parser.add_argument("--sender", help="sender name (default: send-<role>)")
     parser.add_argument("--connect", action="append", help="endpoint of the service (default: [bus])")
-    parser.add_argument("--wait-s", type=float, default=5.0, help="wait this long for the service and the outcome")
+    parser.add_argument(
+        "--wait-s", type=float, default=5.0, help="wait this long for the service and the outcome"
+    )
     parser.add_argument("--no-wait", action="store_true", help="do not wait for the outcome")
 
 
 def outcome_of(event, sender: str, seq: int) -> tuple[bool, str] | None:
     """(accepted, line) if ``event`` (EventMessage) decides this sender's command ``seq``, else None."""
     d = event.details
-    if d.get("sender") != sender or d.get("seq") != seq or (event.kind == "info" and event.code == "admitted"):
+    if (
+        d.get("sender") != sender
+        or d.get("seq") != seq
+        or (event.kind == "info" and event.code == "admitted")
+    ):
         return None
-    return event.kind != "refusal", f"{'accepted' if event.kind != 'refusal' else 'REFUSED'}: {event.message}" + (
-        f" <{event.code}>" if event.kind == "refusal" else "")
+    return (
+        event.kind != "refusal",
+        f"{'accepted' if event.kind != 'refusal' else 'REFUSED'}: {event.message}"
+        + (f" <{event.code}>" if event.kind == "refusal" else ""),
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -48,8 +57,11 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         cfg = load_config(args.config)
-        creds = load_credentials(args.credentials or cfg.bus.access.credentials_file) if cfg.bus.access.enabled \
+        creds = (
+            load_credentials(args.credentials or cfg.bus.access.credentials_file)
+            if cfg.bus.access.enabled
             else None
+        )
     except (ConfigError, AccessError) as exc:
         print(exc)
         return 2

@@ -53,8 +53,17 @@ if TYPE_CHECKING:  # pragma: no cover
 _REPO = Path(__file__).resolve().parent.parent
 
 # every message type of the Zenoh 1.x ACL
-ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
-                "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
+ALL_MESSAGES = (
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+)
 
 
 class AccessError(ValueError):
@@ -106,7 +115,9 @@ def load_credentials(path: str | Path) -> Credentials:
         with open(p, "rb") as fh:
             data = tomllib.load(fh)
     except FileNotFoundError:
-        raise AccessError(f"credentials file {p} not found; make one with `rtctl credentials --out {p}`") from None
+        raise AccessError(
+            f"credentials file {p} not found; make one with `rtctl credentials --out {p}`"
+        ) from None
     except tomllib.TOMLDecodeError as exc:
         raise AccessError(f"credentials file {p} is not valid TOML: {exc}") from None
     try:
@@ -133,7 +144,11 @@ def generate_credentials(path: str | Path, force: bool = False) -> Path:
 
 
 def _role_puts(access: "AccessSettings") -> dict[Role, list[str]]:
-    return {Role.OPERATOR: access.operator_put, Role.SAFETY: access.safety_put, Role.SERVICE: access.service_put}
+    return {
+        Role.OPERATOR: access.operator_put,
+        Role.SAFETY: access.safety_put,
+        Role.SERVICE: access.service_put,
+    }
 
 
 def roles_by_key(keys: Keys, access: "AccessSettings") -> dict[str, frozenset[Role]]:
@@ -151,32 +166,78 @@ def acl_config(keys: Keys, access: "AccessSettings", credentials: Credentials) -
     everything = [f"{keys.prefix}/**"]
     rules: list[dict[str, Any]] = [
         # everyone may subscribe and query; the service's own subscribers and tokens must reach everyone
-        {"id": "subscribe", "messages": ["declare_subscriber", "declare_liveliness_subscriber"],
-         "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": everything},
-        {"id": "query", "messages": ["query", "liveliness_query"], "flows": ["ingress", "egress"],
-         "permission": "allow", "key_exprs": everything},
-        # what the service sends: its publications, replies, tokens, and its own queryables (seed/safety/state)
-        {"id": "receive", "messages": ["put", "delete", "reply", "liveliness_token", "declare_queryable"],
-         "flows": ["egress"], "permission": "allow", "key_exprs": everything},
+        {
+            "id": "subscribe",
+            "messages": ["declare_subscriber", "declare_liveliness_subscriber"],
+            "flows": ["ingress", "egress"],
+            "permission": "allow",
+            "key_exprs": everything,
+        },
+        {
+            "id": "query",
+            "messages": ["query", "liveliness_query"],
+            "flows": ["ingress", "egress"],
+            "permission": "allow",
+            "key_exprs": everything,
+        },
+        # what the service sends: publications, replies, tokens and its own queryables (seed/safety/state)
+        {
+            "id": "receive",
+            "messages": ["put", "delete", "reply", "liveliness_token", "declare_queryable"],
+            "flows": ["egress"],
+            "permission": "allow",
+            "key_exprs": everything,
+        },
     ]
     policies = []
     for role, suffixes in _role_puts(access).items():
         rid = f"{role.value}_put"
-        rules.append({"id": rid, "messages": ["put"], "flows": ["ingress"], "permission": "allow",
-                      "key_exprs": [f"{keys.prefix}/{s}" for s in suffixes]})
+        rules.append(
+            {
+                "id": rid,
+                "messages": ["put"],
+                "flows": ["ingress"],
+                "permission": "allow",
+                "key_exprs": [f"{keys.prefix}/{s}" for s in suffixes],
+            }
+        )
         tid = f"{role.value}_token"
-        rules.append({"id": tid, "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow",
-                      "key_exprs": [keys.alive(f"{role.value}/**")]})
+        rules.append(
+            {
+                "id": tid,
+                "messages": ["liveliness_token"],
+                "flows": ["ingress"],
+                "permission": "allow",
+                "key_exprs": [keys.alive(f"{role.value}/**")],
+            }
+        )
         own = [rid, tid]
         if role is Role.SERVICE:  # machine-side nodes serve queries (seed/ar/scene)
-            rules.append({"id": "service_serve", "messages": ["declare_queryable", "reply"], "flows": ["ingress"],
-                          "permission": "allow", "key_exprs": everything})
+            rules.append(
+                {
+                    "id": "service_serve",
+                    "messages": ["declare_queryable", "reply"],
+                    "flows": ["ingress"],
+                    "permission": "allow",
+                    "key_exprs": everything,
+                }
+            )
             own.append("service_serve")
-        policies.append({"id": f"{role.value}_policy", "subjects": [role.value],
-                         "rules": ["subscribe", "query", "receive", *own]})
+        policies.append(
+            {
+                "id": f"{role.value}_policy",
+                "subjects": [role.value],
+                "rules": ["subscribe", "query", "receive", *own],
+            }
+        )
     subjects = [{"id": r.value, "usernames": [credentials.of(r).user]} for r in Role]
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
 
 
 def node_token_key(keys: Keys, role: Role, node: str) -> str:

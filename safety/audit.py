@@ -106,14 +106,18 @@ class AuditLog:
                 # bytes after the last newline: a write cut by a kill, never acknowledged
                 self.trimmed_bytes = size - good_len
                 os.truncate(self.path, good_len)
-                log.warning("audit log %s: trimmed a torn last line of %d bytes", self.path, self.trimmed_bytes)
+                log.warning(
+                    "audit log %s: trimmed a torn last line of %d bytes", self.path, self.trimmed_bytes
+                )
             if last is not None:
                 try:
                     rec = json.loads(last)
                     self.next_seq = int(rec["seq"]) + 1
                 except (ValueError, KeyError, TypeError) as exc:
-                    raise AuditError(f"audit log {self.path}: last record does not parse ({exc}); "
-                                     "run `rtctl audit verify` on it and start a new file") from None
+                    raise AuditError(
+                        f"audit log {self.path}: last record does not parse ({exc}); "
+                        "run `rtctl audit verify` on it and start a new file"
+                    ) from None
                 self._prev = _digest(last)
         self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o640)
         if created:
@@ -132,8 +136,15 @@ class AuditLog:
         chunks: list[bytes] = []
         seq, prev = self.next_seq, self._prev
         for time_s, kind, code, message, details in items:
-            rec = {"seq": seq, "time_s": time_s, "kind": kind, "code": code, "message": message,
-                   "details": details, "prev": prev}
+            rec = {
+                "seq": seq,
+                "time_s": time_s,
+                "kind": kind,
+                "code": code,
+                "message": message,
+                "details": details,
+                "prev": prev,
+            }
             line = json.dumps(rec, separators=(",", ":"), default=str, allow_nan=False).encode("utf-8")
             chunks.append(line + b"\n")
             prev = _digest(line)
@@ -148,10 +159,18 @@ class AuditLog:
         self.next_seq, self._prev = seq, prev
         return out
 
-    def append(self, kind: str, code: str, message: str, details: dict[str, Any] | None = None,
-               time_s: float | None = None) -> int:
+    def append(
+        self,
+        kind: str,
+        code: str,
+        message: str,
+        details: dict[str, Any] | None = None,
+        time_s: float | None = None,
+    ) -> int:
         """Write one record durably; return its ``seq``."""
-        rec = self.append_batch([(time.time() if time_s is None else time_s, kind, code, message, details or {})])
+        rec = self.append_batch(
+            [(time.time() if time_s is None else time_s, kind, code, message, details or {})]
+        )
         return rec[0]["seq"]
 
     def close(self) -> None:
@@ -303,9 +322,13 @@ def verify_file(path: str | Path, max_errors: int = 20) -> AuditReport:
             if not isinstance(seq, int) or isinstance(seq, bool):
                 report.errors.append(f"line {n}: seq {seq!r} is not an integer")
             elif expect_seq is not None and seq != expect_seq:
-                report.errors.append(f"line {n}: seq {seq} follows {expect_seq - 1} (records missing or reordered)")
+                report.errors.append(
+                    f"line {n}: seq {seq} follows {expect_seq - 1} (records missing or reordered)"
+                )
             if rec["prev"] != prev_digest:
-                report.errors.append(f"line {n}: prev hash does not match line {n - 1} (edited or removed line)")
+                report.errors.append(
+                    f"line {n}: prev hash does not match line {n - 1} (edited or removed line)"
+                )
             if rec["kind"] not in KINDS:
                 report.errors.append(f"line {n}: unknown kind {rec['kind']!r}")
             report.records += 1
@@ -319,8 +342,14 @@ def verify_file(path: str | Path, max_errors: int = 20) -> AuditReport:
 
 
 # audit kinds -> seed/events kinds (an admitted command or a selection change is "info")
-_EVENT_KIND = {"command": "info", "refusal": "refusal", "transition": "transition", "stop": "stop",
-               "fault": "fault", "info": "info"}
+_EVENT_KIND = {
+    "command": "info",
+    "refusal": "refusal",
+    "transition": "transition",
+    "stop": "stop",
+    "fault": "fault",
+    "info": "info",
+}
 
 
 def event_of(record: dict[str, Any]):
@@ -333,5 +362,10 @@ def event_of(record: dict[str, Any]):
 
     details = dict(record.get("details") or {})
     details["audit_seq"] = record["seq"]
-    return EventMessage(time_s=record["time_s"], kind=_EVENT_KIND.get(record["kind"], "info"), code=record["code"],
-                        message=record["message"], details=details)
+    return EventMessage(
+        time_s=record["time_s"],
+        kind=_EVENT_KIND.get(record["kind"], "info"),
+        code=record["code"],
+        message=record["message"],
+        details=details,
+    )

@@ -13,7 +13,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     v.add_argument("--json", action="store_true", help="print the report as JSON")
     s = sub.add_parser("show", help="print records (one line each)")
     s.add_argument("file")
-    s.add_argument("--kind", action="append", help="only this kind (repeatable): command, refusal, transition, ...")
+    s.add_argument(
+        "--kind", action="append", help="only this kind (repeatable): command, refusal, transition, ..."
+    )
     s.add_argument("--last", type=int, default=0, help="only the last N records")
 
 
@@ -30,7 +32,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"{report.path}: {report.records} records, seq {report.first_seq}..{report.last_seq}")
             print("  kinds: " + ", ".join(f"{k}={n}" for k, n in sorted(report.kinds.items())))
             if report.torn_tail_bytes:
-                print(f"  torn last line of {report.torn_tail_bytes} bytes (never acknowledged; trimmed on reopen)")
+                print(
+                    f"  torn last line of {report.torn_tail_bytes} bytes (unacknowledged, trimmed on reopen)"
+                )
             for e in report.errors:
                 print(f"  ERROR {e}")
             print("  OK" if report.ok else f"  FAILED ({len(report.errors)} errors)")

@@ -9,7 +9,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="override TOML merged on config/default.toml")
     parser.add_argument("--out", help="file to write (default: [bus.access] credentials_file)")
     parser.add_argument("--force", action="store_true", help="replace an existing file")
-    parser.add_argument("--show-acl", action="store_true", help="print the Zenoh ACL generated for the service")
+    parser.add_argument(
+        "--show-acl", action="store_true", help="print the Zenoh ACL generated for the service"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -32,5 +34,7 @@ def run(args: argparse.Namespace) -> int:
     except AccessError as exc:
         print(exc)
         return 1
-    print(f"wrote {written} (mode 0600): users operator, safety, service; copy it to every node, never commit it")
+    print(
+        f"wrote {written} (mode 0600): users operator, safety, service; copy it to each node, never commit it"
+    )
     return 0

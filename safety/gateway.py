@@ -52,8 +52,15 @@ from safety.selection import ActiveSelection, SelectionError
 log = logging.getLogger(__name__)
 
 _DISPLAY_KINDS = frozenset(
-    {CommandKind.TARGET, CommandKind.NEXT, CommandKind.BACK, CommandKind.JOG, CommandKind.SHOW_PATH,
-     CommandKind.HIDE_PATH, CommandKind.CANCEL}
+    {
+        CommandKind.TARGET,
+        CommandKind.NEXT,
+        CommandKind.BACK,
+        CommandKind.JOG,
+        CommandKind.SHOW_PATH,
+        CommandKind.HIDE_PATH,
+        CommandKind.CANCEL,
+    }
 )
 # a change of the pending goal; with require_confirmation off it also starts the motion (the paper's way)
 _GOAL_KINDS = frozenset({CommandKind.TARGET, CommandKind.NEXT, CommandKind.BACK, CommandKind.JOG})
@@ -101,8 +108,13 @@ class Request:
 
     @property
     def details(self) -> dict[str, Any]:
-        return {"channel": self.channel, "sender": self.sender, "seq": self.seq, "role": self.role.value,
-                "text": self.text}
+        return {
+            "channel": self.channel,
+            "sender": self.sender,
+            "seq": self.seq,
+            "role": self.role.value,
+            "text": self.text,
+        }
 
 
 @dataclass(frozen=True, slots=True)
@@ -171,7 +183,9 @@ class CommandIntake:
         try:
             payload = sample.payload.to_bytes()
         except Exception as exc:  # a payload Zenoh cannot hand over is refused like any other
-            self._refuse(str(sample.key_expr), Refusal("payload_unreadable", f"payload unreadable: {exc!r}"), {})
+            self._refuse(
+                str(sample.key_expr), Refusal("payload_unreadable", f"payload unreadable: {exc!r}"), {}
+            )
             return
         self.admit(str(sample.key_expr), payload)
 
@@ -209,11 +223,18 @@ class CommandIntake:
             ident = (channel.name, msg.sender)
             last = self._last_seq.get(ident)
             if last is None and len(self._last_seq) >= self.max_senders:
-                return self._refuse(key, Refusal("too_many_senders",
-                                                 f"more than {self.max_senders} senders; {msg.sender!r} refused"), base)
+                return self._refuse(
+                    key,
+                    Refusal(
+                        "too_many_senders", f"more than {self.max_senders} senders; {msg.sender!r} refused"
+                    ),
+                    base,
+                )
             if last is not None and msg.seq <= last:
-                dup = Refusal("duplicate" if msg.seq == last else "replay",
-                              f"seq {msg.seq} from {msg.sender!r} on {channel.name} already seen (last {last})")
+                dup = Refusal(
+                    "duplicate" if msg.seq == last else "replay",
+                    f"seq {msg.seq} from {msg.sender!r} on {channel.name} already seen (last {last})",
+                )
                 if command is None or command.kind is not CommandKind.STOP:
                     return self._refuse(key, dup, base)
                 base["seq_problem"] = dup.code  # a stop is honoured anyway (see module docstring)
@@ -225,17 +246,22 @@ class CommandIntake:
         if command is not None and command.kind is CommandKind.STOP:
             source = {"voice": "voice", "console": "operator_console"}.get(channel.name, "safety_officer")
             detail = f": {msg.reason}" if getattr(msg, "reason", "") else ""
-            self.latch.request(StopReason("stop_command", f"stop from {source} {msg.sender!r}{detail}", source))
+            self.latch.request(
+                StopReason("stop_command", f"stop from {source} {msg.sender!r}{detail}", source)
+            )
             self._admitted("stop", f"stop from {msg.sender!r} latched", base)
             return req
         if self.inbox.qsize() >= self.max_queued:
-            return self._refuse(key, Refusal("flooded", f"{self.max_queued} commands already wait for the loop"),
-                                base)
+            return self._refuse(
+                key, Refusal("flooded", f"{self.max_queued} commands already wait for the loop"), base
+            )
         self.inbox.put(req)
         self._admitted("admitted", f"{text!r} from {msg.sender!r} admitted", base)
         return req
 
-    def _interpret(self, channel: Channel, msg) -> tuple[Command | None, SafetyEvent | None, str, Refusal | None]:
+    def _interpret(
+        self, channel: Channel, msg
+    ) -> tuple[Command | None, SafetyEvent | None, str, Refusal | None]:
         """(command, event, text, problem) of a decoded message."""
         if channel.name == "safety_stop":
             return Command(CommandKind.STOP), None, "stop", None
@@ -281,7 +307,9 @@ class Decision:
     code: str
     message: str
     start_motion: ActiveSelection | None = None
-    event: SafetyEvent | None = None  # the supervisor event asked for, if any (RESET accepted: clear the halt)
+    event: SafetyEvent | None = (
+        None  # the supervisor event asked for, if any (RESET accepted: clear the halt)
+    )
 
 
 TargetCheck = Callable[[ActiveSelection], "str | None"]
@@ -325,7 +353,9 @@ class CommandDispatcher:
         self._record = record or (lambda kind, code, message, details: None)
         self.selection = ActiveSelection()  # replaced, never mutated: other threads may read it
 
-    def drain(self, inbox: queue.SimpleQueue, inputs: SupervisorInputs, max_per_cycle: int = 8) -> list[Decision]:
+    def drain(
+        self, inbox: queue.SimpleQueue, inputs: SupervisorInputs, max_per_cycle: int = 8
+    ) -> list[Decision]:
         """Apply up to ``max_per_cycle`` queued requests (call after ``supervisor.cycle``)."""
         out = []
         for _ in range(max_per_cycle):
@@ -352,8 +382,11 @@ class CommandDispatcher:
             out = self.supervisor.stop(StopReason("stop_command", f"stop from {req.sender!r}", req.channel))
             return Decision(True, out.code, out.message, None, SafetyEvent.STOP)
         if state is SafetyState.MOVING:
-            return self._refuse("only_stop_while_moving",
-                                f"{cmd.canonical!r} refused: only stop is accepted while moving", details)
+            return self._refuse(
+                "only_stop_while_moving",
+                f"{cmd.canonical!r} refused: only stop is accepted while moving",
+                details,
+            )
         if kind is CommandKind.ARM:
             return self._event(SafetyEvent.ARM, req, inputs)
         if kind is CommandKind.DISARM:
@@ -362,17 +395,28 @@ class CommandDispatcher:
             return self._go(req, inputs)
         if kind in _DISPLAY_KINDS:
             if state not in _DISPLAY_STATES:
-                return self._refuse(f"display_in_{state.value}",
-                                    f"{cmd.canonical!r} refused in {state.value}: selection changes only in idle "
-                                    "and armed", details)
+                return self._refuse(
+                    f"display_in_{state.value}",
+                    f"{cmd.canonical!r} refused in {state.value}: selection changes only in idle and armed",
+                    details,
+                )
             try:
-                new = self.selection.apply(cmd, self.language.n_depths, self.jog_step_mm, self.max_jog_offset_mm)
+                new = self.selection.apply(
+                    cmd, self.language.n_depths, self.jog_step_mm, self.max_jog_offset_mm
+                )
             except SelectionError as err:
                 return self._refuse(err.code, str(err), details)
             self.selection = new
-            d = dict(details, target=new.target, jog_offset_mm=list(new.jog_offset_mm),
-                     path_visible=new.path_visible, version=new.version)
-            self._record("command", "selection", f"{cmd.canonical}: active selection {new.target or 'none'}", d)
+            d = dict(
+                details,
+                target=new.target,
+                jog_offset_mm=list(new.jog_offset_mm),
+                path_visible=new.path_visible,
+                version=new.version,
+            )
+            self._record(
+                "command", "selection", f"{cmd.canonical}: active selection {new.target or 'none'}", d
+            )
             if not self.require_confirmation and kind in _GOAL_KINDS and state is SafetyState.ARMED:
                 return self._go(req, inputs)
             return Decision(True, "selection", f"active selection {new.target or 'none'}")

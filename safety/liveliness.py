@@ -45,7 +45,7 @@ class PresenceTracker:
     def _parse(self, key: str) -> tuple[Role, str] | None:
         if not key.startswith(self._base):
             return None
-        parts = key[len(self._base):].split("/")
+        parts = key[len(self._base) :].split("/")
         if len(parts) != 2:
             return None
         try:

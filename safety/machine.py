@@ -169,7 +169,7 @@ class SafetySnapshot:
 
 @dataclass(frozen=True, slots=True)
 class Guard:
-    """A named condition of a transition: ``holds(supervisor, role, inputs)``; ``code``/``sentence`` on refusal."""
+    """A named transition condition ``holds(supervisor, role, inputs)``; ``code``, ``sentence`` if not."""
 
     name: str
     code: str
@@ -184,25 +184,61 @@ def _g(name: str, code: str, sentence: str, holds) -> tuple[str, Guard]:
 GUARDS: dict[str, Guard] = dict(
     (
         _g("arm_connected", "arm_not_connected", "the arm is not connected", lambda s, r, i: i.arm_connected),
-        _g("arm_running", "arm_not_running", "the arm is not running (power on, brakes released)",
-           lambda s, r, i: i.arm_running),
-        _g("no_protective_stop", "protective_stop", "the arm is protective-stopped; recover it on the pendant",
-           lambda s, r, i: not i.protective_stopped),
-        _g("no_emergency_stop", "emergency_stop", "the arm is emergency-stopped; release the e-stop",
-           lambda s, r, i: not i.emergency_stopped),
-        _g("registration_valid", "no_registration", "no valid plan-to-robot registration",
-           lambda s, r, i: i.registration_valid),
+        _g(
+            "arm_running",
+            "arm_not_running",
+            "the arm is not running (power on, brakes released)",
+            lambda s, r, i: i.arm_running,
+        ),
+        _g(
+            "no_protective_stop",
+            "protective_stop",
+            "the arm is protective-stopped; recover it on the pendant",
+            lambda s, r, i: not i.protective_stopped,
+        ),
+        _g(
+            "no_emergency_stop",
+            "emergency_stop",
+            "the arm is emergency-stopped; release the e-stop",
+            lambda s, r, i: not i.emergency_stopped,
+        ),
+        _g(
+            "registration_valid",
+            "no_registration",
+            "no valid plan-to-robot registration",
+            lambda s, r, i: i.registration_valid,
+        ),
         _g("no_fault", "fault_active", "a fault is active", lambda s, r, i: not i.fault_active),
-        _g("safety_console_present", "no_safety_console", "no safety console is on the bus",
-           lambda s, r, i: i.safety_console_alive or not s.settings.require_safety_console),
-        _g("target_selected", "no_target", "no target is selected (say a hole and depth, e.g. AA3)",
-           lambda s, r, i: i.target_selected),
-        _g("target_reachable", "target_unreachable", "the selected target is outside the workspace or template",
-           lambda s, r, i: i.target_reachable),
-        _g("motion_finished", "motion_not_finished", "the motion has not finished",
-           lambda s, r, i: i.motion_finished),
-        _g("safety_officer", "not_safety_officer", "only the safety officer may reset",
-           lambda s, r, i: r is Role.SAFETY),
+        _g(
+            "safety_console_present",
+            "no_safety_console",
+            "no safety console is on the bus",
+            lambda s, r, i: i.safety_console_alive or not s.settings.require_safety_console,
+        ),
+        _g(
+            "target_selected",
+            "no_target",
+            "no target is selected (say a hole and depth, e.g. AA3)",
+            lambda s, r, i: i.target_selected,
+        ),
+        _g(
+            "target_reachable",
+            "target_unreachable",
+            "the selected target is outside the workspace or template",
+            lambda s, r, i: i.target_reachable,
+        ),
+        _g(
+            "motion_finished",
+            "motion_not_finished",
+            "the motion has not finished",
+            lambda s, r, i: i.motion_finished,
+        ),
+        _g(
+            "safety_officer",
+            "not_safety_officer",
+            "only the safety officer may reset",
+            lambda s, r, i: r is Role.SAFETY,
+        ),
     )
 )
 
@@ -227,7 +263,9 @@ TABLE: tuple[Row, ...] = (
         (S.ARMED,),
         E.GO,
         S.MOVING,
-        ("target_selected", "target_reachable") + _ARM_OK + ("registration_valid", "no_fault", "safety_console_present"),
+        ("target_selected", "target_reachable")
+        + _ARM_OK
+        + ("registration_valid", "no_fault", "safety_console_present"),
     ),
     Row((S.MOVING,), E.ARRIVED, S.ARMED, ("motion_finished",)),
     Row((S.IDLE, S.ARMED, S.MOVING), E.STOP, S.STOPPED),
@@ -372,15 +410,24 @@ class SafetySupervisor:
         detail = dict(detail or {})
         if (source, event) not in self._pairs:
             hint = _REFUSAL_HINTS.get((source, event), f"{event.value} is not accepted in {source.value}")
-            return self._refuse(event, source, f"{event.value}_in_{source.value}",
-                                f"{event.value} refused in {source.value}: {hint}", role, detail)
+            return self._refuse(
+                event,
+                source,
+                f"{event.value}_in_{source.value}",
+                f"{event.value} refused in {source.value}: {hint}",
+                role,
+                detail,
+            )
         self._refusal = None
         ok = self._model.trigger(event.value, role=role, inputs=inputs, detail=detail)
         if not ok:
             code, sentence = self._refusal or ("refused", "refused")
-            return self._refuse(event, source, code, f"{event.value} refused in {source.value}: {sentence}",
-                                role, detail)
-        return Outcome(True, event, source, self.state, "ok", f"{source.value} -> {self.state.value} on {event.value}")
+            return self._refuse(
+                event, source, code, f"{event.value} refused in {source.value}: {sentence}", role, detail
+            )
+        return Outcome(
+            True, event, source, self.state, "ok", f"{source.value} -> {self.state.value} on {event.value}"
+        )
 
     def stop(self, reason: StopReason) -> Outcome:
         """Stop from any state: halt the arm first, then become (or stay) stopped. Never refused."""
@@ -418,14 +465,22 @@ class SafetySupervisor:
         self.last_stop = reason
         source = SafetyState[event_data.transition.source].value  # transitions names states by enum name
         self._set_snapshot(reason.code, reason.message)
-        self._record("stop", reason.code, reason.message,
-                     {"source": reason.source, "from": source, "to": SafetyState.STOPPED.value})
+        self._record(
+            "stop",
+            reason.code,
+            reason.message,
+            {"source": reason.source, "from": source, "to": SafetyState.STOPPED.value},
+        )
 
     def _on_repeated_stop(self, event_data) -> None:
         reason = self._pending_stop or StopReason("stop_requested", "stop requested", "service")
         self._do_halt(reason)
-        self._record("stop", reason.code, f"{reason.message} (already stopped: halt sent again)",
-                     {"source": reason.source, "from": "stopped", "to": "stopped"})
+        self._record(
+            "stop",
+            reason.code,
+            f"{reason.message} (already stopped: halt sent again)",
+            {"source": reason.source, "from": "stopped", "to": "stopped"},
+        )
 
     def _do_halt(self, reason: StopReason) -> None:
         self.halt_count += 1
@@ -441,8 +496,12 @@ class SafetySupervisor:
         source = SafetyState[event_data.transition.source].value
         event = event_data.event.name
         self._set_snapshot(event, f"{source} -> {self.state.value} on {event}")
-        details = {"from": source, "to": self.state.value, "event": event,
-                   "role": event_data.kwargs["role"].value}
+        details = {
+            "from": source,
+            "to": self.state.value,
+            "event": event,
+            "role": event_data.kwargs["role"].value,
+        }
         details.update(event_data.kwargs.get("detail") or {})
         self._record("transition", event, f"{source} -> {self.state.value} on {event}", details)
 

@@ -156,7 +156,9 @@ class SafetyConsoleReaction:
 
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
         if not inputs.safety_console_alive:
-            return StopReason("safety_console_lost", "the safety console left the bus while moving", "liveliness")
+            return StopReason(
+                "safety_console_lost", "the safety console left the bus while moving", "liveliness"
+            )
         return None
 
 
@@ -181,7 +183,9 @@ class StaleInputReaction:
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
         t = inputs.input_times_s.get(self.input_name)
         if t is None:
-            return StopReason(f"stale_{self.input_name}", f"{self.input_name} was never received", "staleness")
+            return StopReason(
+                f"stale_{self.input_name}", f"{self.input_name} was never received", "staleness"
+            )
         age_s = now_s - t
         if age_s > self.max_age_s:
             return StopReason(

@@ -68,7 +68,9 @@ class ActiveSelection:
         """Template hole ("AA") of the selected path, or None."""
         return None if self.column is None else f"{self.column}{self.row}"
 
-    def apply(self, command: Command, n_depths: int, jog_step_mm: float, max_jog_offset_mm: float) -> "ActiveSelection":
+    def apply(
+        self, command: Command, n_depths: int, jog_step_mm: float, max_jog_offset_mm: float
+    ) -> "ActiveSelection":
         """The selection after a display command (target, next, back, jog, show/hide path, cancel).
 
         Raises
@@ -82,30 +84,43 @@ class ActiveSelection:
         if k is CommandKind.TARGET:
             same_path = (command.column, command.row) == (self.column, self.row)
             offset = self.jog_offset_mm if same_path else (0.0, 0.0, 0.0)  # an offset belongs to one path
-            return replace(self, column=command.column, row=command.row, depth=command.depth,
-                           jog_offset_mm=offset, version=self.version + 1)
+            return replace(
+                self,
+                column=command.column,
+                row=command.row,
+                depth=command.depth,
+                jog_offset_mm=offset,
+                version=self.version + 1,
+            )
         if k is CommandKind.SHOW_PATH or k is CommandKind.HIDE_PATH:
             return replace(self, path_visible=k is CommandKind.SHOW_PATH, version=self.version + 1)
         if k is CommandKind.CANCEL:
             return ActiveSelection(path_visible=self.path_visible, version=self.version + 1)
         if k not in (CommandKind.NEXT, CommandKind.BACK, CommandKind.JOG):
-            raise SelectionError("not_a_display_command", f"{command.canonical!r} does not change the selection")
+            raise SelectionError(
+                "not_a_display_command", f"{command.canonical!r} does not change the selection"
+            )
         if self.column is None:
-            raise SelectionError("no_target", f"{command.canonical}: no target is selected (say e.g. AA3 first)")
+            raise SelectionError(
+                "no_target", f"{command.canonical}: no target is selected (say e.g. AA3 first)"
+            )
         if k is CommandKind.NEXT:
             if self.depth >= n_depths:  # type: ignore[operator]
-                raise SelectionError("no_next_target", f"next: {self.target} is the last target on path {self.hole}")
+                raise SelectionError(
+                    "no_next_target", f"next: {self.target} is the last target on path {self.hole}"
+                )
             return replace(self, depth=self.depth + 1, version=self.version + 1)  # type: ignore[operator]
         if k is CommandKind.BACK:
             if self.depth <= 1:  # type: ignore[operator]
-                raise SelectionError("no_previous_target",
-                                     f"back: {self.target} is the first target on path {self.hole}")
+                raise SelectionError(
+                    "no_previous_target", f"back: {self.target} is the first target on path {self.hole}"
+                )
             return replace(self, depth=self.depth - 1, version=self.version + 1)  # type: ignore[operator]
         axis = JOG_AXES_MM[command.direction]  # type: ignore[index]
         offset = tuple(o + a * jog_step_mm for o, a in zip(self.jog_offset_mm, axis, strict=True))
         if any(abs(o) > max_jog_offset_mm + 1e-9 for o in offset):
             raise SelectionError(
                 "jog_limit",
-                f"{command.canonical}: offset {offset} mm would exceed the jog limit of {max_jog_offset_mm} mm",
+                f"{command.canonical}: offset {offset} mm would exceed the jog limit {max_jog_offset_mm} mm",
             )
         return replace(self, jog_offset_mm=offset, version=self.version + 1)  # type: ignore[arg-type]

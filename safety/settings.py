@@ -52,7 +52,9 @@ class AccessSettings(_Section):
 
         for s in v:
             if not re.match(_SUFFIX_PATTERN, s):
-                raise ValueError(f"{s!r} is not a key suffix like 'console/command' (lowercase, '/'-separated)")
+                raise ValueError(
+                    f"{s!r} is not a key suffix like 'console/command' (lowercase, '/'-separated)"
+                )
         return v
 
 
@@ -73,7 +75,7 @@ class BusSettings(_Section):
     service_endpoints: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"], min_length=1)
     # gossip off: every node talks to the service only (a star), so no node has to authenticate another node
     gossip_scouting: bool = False
-    # Zenoh link lease: a peer that stops answering (cable pulled, process frozen) is declared gone after this;
+    # Zenoh link lease: a peer that stops answering (cable pulled, process frozen) is gone after this;
     # a killed process is seen at once (its TCP connection closes)
     lease_s: float = Field(2.0, ge=0.5, le=60.0)
     access: AccessSettings = Field(default_factory=AccessSettings)

@@ -99,28 +99,48 @@ class Supervision:
         self.session = session
         self.keys = Keys(config.bus.key_prefix)
         self.on_selection = on_selection
-        self.audit = AuditWriter(AuditLog(audit_path or config.safety.audit_path), on_durable=self._publish_event)
+        self.audit = AuditWriter(
+            AuditLog(audit_path or config.safety.audit_path), on_durable=self._publish_event
+        )
         record = self.audit.submit
         self.latch = StopLatch(on_request=stop_flag)
-        self.supervisor = SafetySupervisor(config.safety, halt, record=record,
-                                           reactions=default_reactions(config, self.latch), clock=clock)
+        self.supervisor = SafetySupervisor(
+            config.safety, halt, record=record, reactions=default_reactions(config, self.latch), clock=clock
+        )
         language = CommandLanguage.from_config(config)
-        self.intake = CommandIntake(self.keys, language, self.latch, record,
-                                    roles_by_key=roles_by_key(self.keys, config.bus.access),
-                                    max_senders=config.safety.max_senders, clock=clock)
-        self.dispatcher = CommandDispatcher(self.supervisor, language,
-                                            require_confirmation=config.safety.require_confirmation,
-                                            jog_step_mm=config.language.jog_step_mm,
-                                            max_jog_offset_mm=config.safety.max_jog_offset_mm,
-                                            target_check=target_check, record=record)
+        self.intake = CommandIntake(
+            self.keys,
+            language,
+            self.latch,
+            record,
+            roles_by_key=roles_by_key(self.keys, config.bus.access),
+            max_senders=config.safety.max_senders,
+            clock=clock,
+        )
+        self.dispatcher = CommandDispatcher(
+            self.supervisor,
+            language,
+            require_confirmation=config.safety.require_confirmation,
+            jog_step_mm=config.language.jog_step_mm,
+            max_jog_offset_mm=config.safety.max_jog_offset_mm,
+            target_check=target_check,
+            record=record,
+        )
         self.tracker = PresenceTracker(self.keys, on_change=self._presence_changed)
         self.inputs = SupervisorInputs()
         self._bus_objects: list[Any] = []
         self._publisher: threading.Thread | None = None
         self._stop_publisher = threading.Event()
-        record("info", "service_start", "safety supervision started",
-               {"state": self.supervisor.state.value, "require_confirmation": config.safety.require_confirmation,
-                "require_safety_console": config.safety.require_safety_console})
+        record(
+            "info",
+            "service_start",
+            "safety supervision started",
+            {
+                "state": self.supervisor.state.value,
+                "require_confirmation": config.safety.require_confirmation,
+                "require_safety_console": config.safety.require_safety_console,
+            },
+        )
         if session is not None:
             self._declare(session, node_name)
 
@@ -139,8 +159,11 @@ class Supervision:
         from rtctl.messages import SafetyStateMessage, encode
 
         snap = self.supervisor.snapshot
-        return encode(SafetyStateMessage(state=snap.state.value, reason=snap.reason, code=snap.code,
-                                         since_s=snap.since_s))
+        return encode(
+            SafetyStateMessage(
+                state=snap.state.value, reason=snap.reason, code=snap.code, since_s=snap.since_s
+            )
+        )
 
     def _publish_event(self, record: dict[str, Any]) -> None:
         if self.session is None:
@@ -150,9 +173,12 @@ class Supervision:
         self.session.put(self.keys.events, encode(event_of(record)))
 
     def _presence_changed(self, role: Role, node: str, present: bool) -> None:
-        self.audit.submit("info", "node_appeared" if present else "node_left",
-                          f"{role.value} node {node} {'appeared' if present else 'left'}",
-                          {"role": role.value, "node": node})
+        self.audit.submit(
+            "info",
+            "node_appeared" if present else "node_left",
+            f"{role.value} node {node} {'appeared' if present else 'left'}",
+            {"role": role.value, "node": node},
+        )
 
     def start_publisher(self, rate_hz: float | None = None) -> None:
         """Publish seed/safety/state on change (and call ``on_selection``), polled at ``rate_hz``."""
@@ -178,7 +204,9 @@ class Supervision:
         self._publisher.start()
 
     # ------------------------------------------------------------------ loop side
-    def update_from_arm(self, arm_state, now_s: float, overrun_streak: int = 0, state_age_s: float = 0.0) -> None:
+    def update_from_arm(
+        self, arm_state, now_s: float, overrun_streak: int = 0, state_age_s: float = 0.0
+    ) -> None:
         """Copy one arm reading (``rtctl.arm.ArmState``) into :attr:`inputs` (loop thread)."""
         i = self.inputs
         i.arm_connected = bool(arm_state.connected)
@@ -233,6 +261,7 @@ class Supervision:
             except Exception:  # the session may be closed already
                 pass
         self._bus_objects.clear()
-        self.audit.submit("info", "service_stop", "safety supervision stopped",
-                          {"state": self.supervisor.state.value})
+        self.audit.submit(
+            "info", "service_stop", "safety supervision stopped", {"state": self.supervisor.state.value}
+        )
         self.audit.close()

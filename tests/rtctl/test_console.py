@@ -9,21 +9,25 @@ import sys
 import threading
 
 import pytest
+from test_send import REPO, TIMEOUT_S, ServiceRig  # noqa: E402
 
 from rtctl.console import describe_event, describe_state
 from rtctl.messages import EventMessage, SafetyStateMessage, encode
 from safety.machine import Role, SafetyState
 from safety.supervision import Supervision  # noqa: F401  (the service side the console talks to)
 
-from test_send import REPO, TIMEOUT_S, ServiceRig  # noqa: E402
-
 
 def test_describe_state_and_events():
     st = encode(SafetyStateMessage(state="armed", reason="idle -> armed on arm", code="arm", since_s=1.0))
     assert describe_state(st) == "[state] ARMED  (idle -> armed on arm)"
     assert "undecodable" in describe_state(b"{}")
-    ref = EventMessage(time_s=1.0, kind="refusal", code="go_in_idle", message="go refused in idle: arm first",
-                       details={"sender": "me", "seq": 1})
+    ref = EventMessage(
+        time_s=1.0,
+        kind="refusal",
+        code="go_in_idle",
+        message="go refused in idle: arm first",
+        details={"sender": "me", "seq": 1},
+    )
     assert describe_event(encode(ref), "me") == "[REFUSED] go refused in idle: arm first  <go_in_idle>"
     assert describe_event(encode(ref), "someone-else") is None  # other consoles' refusals are theirs
     stop = ref.model_copy(update={"kind": "stop", "code": "stop_command", "message": "stop from voice"})
@@ -33,9 +37,23 @@ def test_describe_state_and_events():
 class ConsoleProcess:
     def __init__(self, rig: ServiceRig, role: str):
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "rtctl.cli", "console", "--role", role, "--config", str(rig.override),
-             "--sender", f"test-{role}"],
-            cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            [
+                sys.executable,
+                "-m",
+                "rtctl.cli",
+                "console",
+                "--role",
+                role,
+                "--config",
+                str(rig.override),
+                "--sender",
+                f"test-{role}",
+            ],
+            cwd=REPO,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
             env=dict(os.environ, PYTHONPATH=str(REPO)),
         )
         self.lines: queue.Queue = queue.Queue()

@@ -53,8 +53,9 @@ def test_default_seq_survives_restarts():
 def test_outcome_matching():
     from rtctl.messages import EventMessage
 
-    ev = EventMessage(time_s=1.0, kind="refusal", code="go_in_idle", message="go refused", details={"sender": "s",
-                                                                                                  "seq": 5})
+    ev = EventMessage(
+        time_s=1.0, kind="refusal", code="go_in_idle", message="go refused", details={"sender": "s", "seq": 5}
+    )
     assert outcome_of(ev, "s", 5) == (False, "REFUSED: go refused <go_in_idle>")
     assert outcome_of(ev, "s", 6) is None and outcome_of(ev, "x", 5) is None
     admitted = ev.model_copy(update={"kind": "info", "code": "admitted"})
@@ -77,7 +78,9 @@ class ServiceRig:
         self.cfg = load_config(self.override, overrides={"safety": safety} if safety else None)
         self.session = open_session(self.cfg.bus, Role.SERVICE, load_credentials(self.creds_path))
         self.halts = []
-        self.sup = Supervision(self.cfg, self.session, self.halts.append, audit_path=str(tmp_path / "audit.jsonl"))
+        self.sup = Supervision(
+            self.cfg, self.session, self.halts.append, audit_path=str(tmp_path / "audit.jsonl")
+        )
         self.sup.start_publisher(rate_hz=200.0)
         i = self.sup.inputs
         i.arm_connected = i.arm_running = i.registration_valid = True
@@ -91,9 +94,16 @@ class ServiceRig:
             self.sup.cycle(0.0)
 
     def cli(self, *args, stdin=None, **kw):
-        return subprocess.run([sys.executable, "-m", "rtctl.cli", *args, "--config", str(self.override)],
-                              cwd=REPO, capture_output=True, text=True, timeout=TIMEOUT_S, input=stdin,
-                              env=dict(os.environ, PYTHONPATH=str(REPO)), **kw)
+        return subprocess.run(
+            [sys.executable, "-m", "rtctl.cli", *args, "--config", str(self.override)],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=TIMEOUT_S,
+            input=stdin,
+            env=dict(os.environ, PYTHONPATH=str(REPO)),
+            **kw,
+        )
 
     def close(self):
         self._stop.set()
@@ -125,7 +135,9 @@ def test_send_reports_acceptance_and_refusal(service):
 def test_send_safety_stop_and_reset(service):
     r = service.cli("send", "safety", "stop", "--reason", "pedal")
     assert r.returncode == 0, r.stdout + r.stderr
-    assert service.sup.supervisor.state is SafetyState.STOPPED and service.halts[-1].source == "safety_officer"
+    assert (
+        service.sup.supervisor.state is SafetyState.STOPPED and service.halts[-1].source == "safety_officer"
+    )
     r = service.cli("send", "operator", "reset")
     assert r.returncode == 2 and "safety officer" in r.stdout
     r = service.cli("send", "safety", "reset")
@@ -140,9 +152,26 @@ def test_send_without_service(tmp_path):
         port = s.getsockname()[1]
     creds = generate_credentials(tmp_path / "credentials.toml")
     override = tmp_path / "o.toml"
-    override.write_text(f'[bus]\nservice_endpoints = ["tcp/127.0.0.1:{port}"]\n'
-                        f'[bus.access]\ncredentials_file = "{creds}"\n')
-    r = subprocess.run([sys.executable, "-m", "rtctl.cli", "send", "operator", "arm", "--wait-s", "0.5",
-                        "--config", str(override)], cwd=REPO, capture_output=True, text=True, timeout=TIMEOUT_S)
+    override.write_text(
+        f'[bus]\nservice_endpoints = ["tcp/127.0.0.1:{port}"]\n[bus.access]\ncredentials_file = "{creds}"\n'
+    )
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rtctl.cli",
+            "send",
+            "operator",
+            "arm",
+            "--wait-s",
+            "0.5",
+            "--config",
+            str(override),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT_S,
+    )
     assert r.returncode == 3 and "no service" in r.stdout
     assert json.loads(json.dumps(r.stdout))  # printable

@@ -57,7 +57,9 @@ def test_bad_credentials_named(tmp_path):
     with pytest.raises(AccessError, match="rtctl credentials"):
         load_credentials(tmp_path / "missing.toml")
     bad = tmp_path / "bad.toml"
-    bad.write_text('[operator]\nuser = "op"\npassword = "short"\n[safety]\nuser="s"\npassword="x:yyyyyyyyyyyyy"\n')
+    bad.write_text(
+        '[operator]\nuser = "op"\npassword = "short"\n[safety]\nuser="s"\npassword="x:yyyyyyyyyyyyy"\n'
+    )
     with pytest.raises(AccessError) as err:
         load_credentials(bad)
     msg = str(err.value)
@@ -85,7 +87,7 @@ def test_acl_generated_from_config():
 # ---------------------------------------------------------------- real peers
 @pytest.fixture
 def bus_rig(tmp_path):
-    """A service session (enforcing auth + ACL) on a free loopback port; yields (bus, creds, service, opened)."""
+    """A service session (enforcing auth + ACL) on a free loopback port: (bus, creds, service, peer)."""
     creds = load_credentials(generate_credentials(tmp_path / "credentials.toml"))
     bus = BusSettings(service_endpoints=[f"tcp/127.0.0.1:{free_port()}"])
     service = open_session(bus, Role.SERVICE, creds)
@@ -116,7 +118,9 @@ def _wait_matching(publisher) -> None:
 def test_operator_put_on_safety_keys_is_dropped_at_ingress(bus_rig):
     bus, creds, service, peer = bus_rig
     got: queue.Queue = queue.Queue()
-    sub = service.declare_subscriber(f"{KEYS.prefix}/**", lambda s: got.put((str(s.key_expr), s.payload.to_string())))
+    sub = service.declare_subscriber(
+        f"{KEYS.prefix}/**", lambda s: got.put((str(s.key_expr), s.payload.to_string()))
+    )
     operator = peer(Role.OPERATOR)
     console = operator.declare_publisher(KEYS.console_command)
     _wait_matching(console)
@@ -144,8 +148,13 @@ def test_operator_put_on_safety_keys_is_dropped_at_ingress(bus_rig):
 def test_operator_reset_never_reaches_the_gateway(bus_rig):
     bus, creds, service, peer = bus_rig
     records = []
-    intake = CommandIntake(KEYS, CommandLanguage(), StopLatch(), lambda *r: records.append(r),
-                           roles_by_key=roles_by_key(KEYS, bus.access))
+    intake = CommandIntake(
+        KEYS,
+        CommandLanguage(),
+        StopLatch(),
+        lambda *r: records.append(r),
+        roles_by_key=roles_by_key(KEYS, bus.access),
+    )
     subs = [service.declare_subscriber(k, intake.on_sample) for k in intake.keys_listened]
     operator = peer(Role.OPERATOR)
     console = operator.declare_publisher(KEYS.console_command)
@@ -209,7 +218,9 @@ def _wait_for(tracker: PresenceTracker, predicate) -> bool:
 
 
 @pytest.mark.integration
-def test_liveliness_loss_of_killed_safety_console_stops_a_moving_arm(bus_rig, tmp_path, make_rig, drive_to, ready):
+def test_liveliness_loss_of_killed_safety_console_stops_a_moving_arm(
+    bus_rig, tmp_path, make_rig, drive_to, ready
+):
     bus, creds, service, peer = bus_rig
     tracker = PresenceTracker(KEYS)
     live = watch(service, KEYS, tracker)
@@ -218,9 +229,12 @@ def test_liveliness_loss_of_killed_safety_console_stops_a_moving_arm(bus_rig, tm
     fake = operator.liveliness().declare_token(KEYS.alive("safety/fake"))
     own = declare_node_token(operator, KEYS, Role.OPERATOR, "op-1")
     assert _wait_for(tracker, lambda: tracker.alive(Role.OPERATOR))
-    proc = subprocess.Popen([sys.executable, "-c", TOKEN_HOLDER, bus.service_endpoints[0],
-                             str(tmp_path / "credentials.toml")], cwd=REPO, stdout=subprocess.PIPE,
-                            env=dict(os.environ, PYTHONPATH=str(REPO)))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", TOKEN_HOLDER, bus.service_endpoints[0], str(tmp_path / "credentials.toml")],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
     try:
         assert proc.stdout.readline().strip() == b"ready"
         assert _wait_for(tracker, lambda: tracker.alive(Role.SAFETY))

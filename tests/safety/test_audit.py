@@ -19,7 +19,9 @@ REPO = Path(__file__).resolve().parents[2]
 
 def _write(path, n, start_kind="info"):
     log = AuditLog(path)
-    seqs = [log.append(start_kind if i == 0 else "command", f"c{i}", f"record {i}", {"i": i}) for i in range(n)]
+    seqs = [
+        log.append(start_kind if i == 0 else "command", f"c{i}", f"record {i}", {"i": i}) for i in range(n)
+    ]
     log.close()
     return seqs
 
@@ -56,13 +58,16 @@ def test_torn_tail_reported_then_trimmed_on_reopen(tmp_path):
     assert report.ok and report.records == 4 and report.torn_tail_bytes == 0
 
 
-@pytest.mark.parametrize("tamper,needle", [
-    (lambda lines: lines[:2] + lines[3:], "seq 3 follows 1"),
-    (lambda lines: [lines[0], lines[2], lines[1]] + lines[3:], "follows"),
-    (lambda lines: lines[:1] + [lines[1].replace(b"record 1", b"record X")] + lines[2:], "prev hash"),
-    (lambda lines: lines[:1] + [b"not json\n"] + lines[2:], "not JSON"),
-    (lambda lines: lines[:1] + [b'{"seq": 1}\n'] + lines[2:], "not an audit record"),
-])
+@pytest.mark.parametrize(
+    "tamper,needle",
+    [
+        (lambda lines: lines[:2] + lines[3:], "seq 3 follows 1"),
+        (lambda lines: [lines[0], lines[2], lines[1]] + lines[3:], "follows"),
+        (lambda lines: lines[:1] + [lines[1].replace(b"record 1", b"record X")] + lines[2:], "prev hash"),
+        (lambda lines: lines[:1] + [b"not json\n"] + lines[2:], "not JSON"),
+        (lambda lines: lines[:1] + [b'{"seq": 1}\n'] + lines[2:], "not an audit record"),
+    ],
+)
 def test_tampering_is_detected(tmp_path, tamper, needle):
     path = tmp_path / "audit.jsonl"
     _write(path, 5)
@@ -93,8 +98,10 @@ def test_writer_thread_acknowledges_after_disk(tmp_path):
         on_disk_at_ack.append(any(r["seq"] == rec["seq"] for r in read_records(path)))
 
     writer = AuditWriter(AuditLog(path), on_durable=on_durable)
-    threads = [threading.Thread(target=lambda k=k: [writer.submit("command", f"t{k}", str(j)) for j in range(50)])
-               for k in range(4)]
+    threads = [
+        threading.Thread(target=lambda k=k: [writer.submit("command", f"t{k}", str(j)) for j in range(50)])
+        for k in range(4)
+    ]
     for t in threads:
         t.start()
     for t in threads:
@@ -117,7 +124,10 @@ WRITER = r"""
 import sys
 from safety.audit import AuditLog, AuditWriter
 path = sys.argv[1]
-w = AuditWriter(AuditLog(path), on_durable=lambda r: (sys.stdout.write(f"ack {r['seq']}\n"), sys.stdout.flush()))
+def ack(r):
+    sys.stdout.write(f"ack {r['seq']}\n")
+    sys.stdout.flush()
+w = AuditWriter(AuditLog(path), on_durable=ack)
 i = 0
 while True:  # until killed
     w.submit("command", "flood", f"record {i}", {"i": i, "pad": "x" * (i % 300)})
@@ -130,8 +140,12 @@ while True:  # until killed
 @pytest.mark.integration
 def test_kill_9_loses_no_acknowledged_record(tmp_path):
     path = tmp_path / "audit.jsonl"
-    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], cwd=REPO, stdout=subprocess.PIPE,
-                            env=dict(os.environ, PYTHONPATH=str(REPO)))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WRITER, str(path)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
     acked = []
     try:
         for line in proc.stdout:

@@ -30,16 +30,30 @@ class Gate:
         self.latch = StopLatch()
         record = lambda kind, code, message, details: rig.records.append((kind, code, message, details))  # noqa: E731
         rig.supervisor.reactions = (CommandStopReaction(self.latch),)
-        self.intake = CommandIntake(KEYS, LANG, self.latch, record,
-                                    roles_by_key=roles_by_key(KEYS, AccessSettings()), clock=lambda: NOW_S)
-        self.dispatcher = CommandDispatcher(rig.supervisor, LANG, require_confirmation=require_confirmation,
-                                            jog_step_mm=1.0, max_jog_offset_mm=3.0, target_check=target_check,
-                                            record=record)
+        self.intake = CommandIntake(
+            KEYS,
+            LANG,
+            self.latch,
+            record,
+            roles_by_key=roles_by_key(KEYS, AccessSettings()),
+            clock=lambda: NOW_S,
+        )
+        self.dispatcher = CommandDispatcher(
+            rig.supervisor,
+            LANG,
+            require_confirmation=require_confirmation,
+            jog_step_mm=1.0,
+            max_jog_offset_mm=3.0,
+            target_check=target_check,
+            record=record,
+        )
         self.seq = 0
 
     def console(self, text, seq=None, sender="console-1"):
         self.seq = self.seq + 1 if seq is None else seq
-        return self.intake.admit(KEYS.console_command, json.dumps({"seq": self.seq, "text": text, "sender": sender}))
+        return self.intake.admit(
+            KEYS.console_command, json.dumps({"seq": self.seq, "text": text, "sender": sender})
+        )
 
     def safety(self, what, seq, sender="safety-console"):
         key = KEYS.safety_stop if what == "stop" else KEYS.safety_reset
@@ -93,8 +107,15 @@ def test_voice_payload_with_nan_confidence_refused(gate):
     _nothing_changed(gate)
 
 
-@pytest.mark.parametrize("text,code", [("dance", "unknown_command"), ("ZZ3", "unknown_column"),
-                                       ("AA99", "depth_out_of_range"), ("reset", "wrong_role")])
+@pytest.mark.parametrize(
+    "text,code",
+    [
+        ("dance", "unknown_command"),
+        ("ZZ3", "unknown_column"),
+        ("AA99", "depth_out_of_range"),
+        ("reset", "wrong_role"),
+    ],
+)
 def test_unknown_command_refused_and_audited(gate, text, code):
     out = gate.console(text)
     assert isinstance(out, Refusal) and out.code == code
@@ -152,8 +173,18 @@ def test_stop_latched_and_stops_next_cycle(gate, drive_to, ready, source):
     elif source == "console":
         out = gate.console("stop")
     else:
-        out = gate.intake.admit(KEYS.voice_command, json.dumps(
-            {"seq": 1, "text": "no please stop", "command": "AA3", "confidence": 0.3, "audio_end_time_s": 1.0}))
+        out = gate.intake.admit(
+            KEYS.voice_command,
+            json.dumps(
+                {
+                    "seq": 1,
+                    "text": "no please stop",
+                    "command": "AA3",
+                    "confidence": 0.3,
+                    "audio_end_time_s": 1.0,
+                }
+            ),
+        )
     assert isinstance(out, Request)
     assert gate.latch and gate.intake.inbox.empty()  # latched, not queued
     assert gate.rig.records[-1][:2] == ("command", "stop")
@@ -230,14 +261,30 @@ def test_selection_errors_refused(gate, ready):
     for text in ("next", "AA9", "next", "up", "up", "up", "up"):
         gate.console(text)
     codes = [d.code for d in gate.run_cycle(ready())]
-    assert codes == ["no_target", "selection", "no_next_target", "selection", "selection", "selection", "jog_limit"]
+    assert codes == [
+        "no_target",
+        "selection",
+        "no_next_target",
+        "selection",
+        "selection",
+        "selection",
+        "jog_limit",
+    ]
     assert gate.dispatcher.selection.jog_offset_mm == (0.0, 3.0, 0.0)
 
 
 def test_operator_reset_never_reaches_supervisor_as_safety(gate, drive_to, ready):
     drive_to(gate.rig, SafetyState.STOPPED)
-    req = Request(Role.OPERATOR, "console", "c", 1, "reset", None,
-                  __import__("safety.machine").machine.SafetyEvent.RESET, NOW_S)
+    req = Request(
+        Role.OPERATOR,
+        "console",
+        "c",
+        1,
+        "reset",
+        None,
+        __import__("safety.machine").machine.SafetyEvent.RESET,
+        NOW_S,
+    )
     d = gate.dispatcher.dispatch(req, ready())
     assert (d.accepted, d.code) == (False, "not_safety_officer")
     assert gate.rig.supervisor.state is SafetyState.STOPPED
@@ -254,8 +301,14 @@ def test_flood_is_bounded(make_rig, ready):
 
 # ------------------------------------------------------------------ property-based
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=300),
-    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=10), children, max_size=5),
+    st.none()
+    | st.booleans()
+    | st.integers()
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=300),
+    lambda children: (
+        st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=10), children, max_size=5)
+    ),
     max_leaves=12,
 )
 
@@ -265,13 +318,15 @@ def _fuzz_payload(kind, data):
         return data.draw(st.binary(max_size=400))
     if kind == "json":
         return json.dumps(data.draw(json_values), allow_nan=True)
-    fields = {"seq": data.draw(st.integers(-5, 2**70) | st.floats() | st.text(max_size=5)),
-              "text": data.draw(st.text(max_size=250) | st.integers()),
-              "command": data.draw(st.text(max_size=70)),
-              "confidence": data.draw(st.floats(allow_nan=True)),
-              "audio_end_time_s": data.draw(st.floats(allow_nan=True, allow_infinity=True)),
-              "reason": data.draw(st.text(max_size=250)),
-              "sender": data.draw(st.text(max_size=80))}
+    fields = {
+        "seq": data.draw(st.integers(-5, 2**70) | st.floats() | st.text(max_size=5)),
+        "text": data.draw(st.text(max_size=250) | st.integers()),
+        "command": data.draw(st.text(max_size=70)),
+        "confidence": data.draw(st.floats(allow_nan=True)),
+        "audio_end_time_s": data.draw(st.floats(allow_nan=True, allow_infinity=True)),
+        "reason": data.draw(st.text(max_size=250)),
+        "sender": data.draw(st.text(max_size=80)),
+    }
     keep = data.draw(st.sets(st.sampled_from(sorted(fields))))
     return json.dumps({k: fields[k] for k in keep}, allow_nan=True)
 
@@ -282,8 +337,11 @@ def test_fuzzed_payloads_never_crash_and_never_move(make_rig, drive_to, ready, d
     gate = Gate(make_rig())
     start = data.draw(st.sampled_from([SafetyState.IDLE, SafetyState.ARMED]))
     drive_to(gate.rig, start)
-    key = data.draw(st.sampled_from([KEYS.voice_command, KEYS.console_command, KEYS.safety_reset,
-                                     KEYS.safety_stop, "seed/other"]))
+    key = data.draw(
+        st.sampled_from(
+            [KEYS.voice_command, KEYS.console_command, KEYS.safety_reset, KEYS.safety_stop, "seed/other"]
+        )
+    )
     payload = _fuzz_payload(data.draw(st.sampled_from(["bytes", "json", "fields"])), data)
     n_records = len(gate.rig.records)
     out = gate.intake.admit(key, payload)
@@ -295,8 +353,28 @@ def test_fuzzed_payloads_never_crash_and_never_move(make_rig, drive_to, ready, d
         assert d.start_motion is None or (start is SafetyState.ARMED and out.command.canonical == "go")
 
 
-OPERATOR_TEXTS = ["arm", "disarm", "go", "confirm", "cancel", "up", "down", "left", "right", "next", "back",
-                  "show path", "hide path", "AA3", "BC7", "MM9", "ZZ1", "stop", "reset", "banana"]
+OPERATOR_TEXTS = [
+    "arm",
+    "disarm",
+    "go",
+    "confirm",
+    "cancel",
+    "up",
+    "down",
+    "left",
+    "right",
+    "next",
+    "back",
+    "show path",
+    "hide path",
+    "AA3",
+    "BC7",
+    "MM9",
+    "ZZ1",
+    "stop",
+    "reset",
+    "banana",
+]
 
 
 @pytest.mark.parametrize("require_confirmation", [True, False])
@@ -322,8 +400,10 @@ def _random_session(make_rig, ready, seed, require_confirmation):
         else:
             text = rng.choice(OPERATOR_TEXTS + ["arm", "AA3", "go", "go"])
             if rng.random() < 0.15:  # a duplicate or replay of an earlier seq
-                out = gate.intake.admit(KEYS.console_command, json.dumps(
-                    {"seq": gate.seq - rng.randrange(0, 3), "text": text, "sender": "console-1"}))
+                out = gate.intake.admit(
+                    KEYS.console_command,
+                    json.dumps({"seq": gate.seq - rng.randrange(0, 3), "text": text, "sender": "console-1"}),
+                )
                 assert isinstance(out, Refusal) or out.command.canonical == "stop"
             else:
                 gate.console(text)
@@ -333,9 +413,13 @@ def _random_session(make_rig, ready, seed, require_confirmation):
         halts_before = len(gate.rig.halts)
         stop = gate.rig.supervisor.cycle(inputs, NOW_S)
         if stop is not None:
-            assert gate.rig.supervisor.state is SafetyState.STOPPED and len(gate.rig.halts) == halts_before + 1
+            assert (
+                gate.rig.supervisor.state is SafetyState.STOPPED and len(gate.rig.halts) == halts_before + 1
+            )
             continue
-        for req_state, d in zip([before], gate.dispatcher.drain(gate.intake.inbox, inputs, max_per_cycle=1)):
+        for req_state, d in zip(
+            [before], gate.dispatcher.drain(gate.intake.inbox, inputs, max_per_cycle=1), strict=False
+        ):
             if d.start_motion is not None:
                 moving_starts += 1
                 assert req_state is SafetyState.ARMED

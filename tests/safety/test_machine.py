@@ -73,8 +73,9 @@ def test_other_pair_is_refused_with_reason_and_no_change(state, event, make_rig,
     assert rig.supervisor.state is state and out.state is state
     assert rig.supervisor.snapshot is before
     assert rig.halts == []
-    assert rig.records == [("refusal", out.code, out.message, {"state": state.value, "event": event.value,
-                                                                "role": "safety"})]
+    assert rig.records == [
+        ("refusal", out.code, out.message, {"state": state.value, "event": event.value, "role": "safety"})
+    ]
 
 
 # how to make each guard fail: mutate the inputs, or ask as another role
@@ -180,7 +181,7 @@ def test_no_auto_transitions(make_rig, drive_to, ready):
     rig = make_rig()
     model = rig.supervisor._model
     assert not any(name.startswith("to_") for name in dir(model))
-    with pytest.raises(Exception):
+    with pytest.raises(AttributeError, match="to_moving"):
         model.trigger("to_moving")
     assert rig.supervisor.state is SafetyState.IDLE
 

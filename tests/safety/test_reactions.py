@@ -110,7 +110,9 @@ def test_default_reactions_follow_config():
     names = reaction_names(default_reactions(cfg, StopLatch()))
     assert names[0] == "command_stop"  # the stop flag is checked first
     assert "safety_console" in names and "stale_registration" in names
-    cfg = load_config(overrides={"safety": {"require_safety_console": False, "staleness": {"check_registration": False}}})
+    cfg = load_config(
+        overrides={"safety": {"require_safety_console": False, "staleness": {"check_registration": False}}}
+    )
     names = reaction_names(default_reactions(cfg, StopLatch()))
     assert "safety_console" not in names and "stale_registration" not in names
     assert "stale_robot_state" in names

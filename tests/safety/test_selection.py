@@ -33,11 +33,23 @@ def test_offset_kept_on_same_path_reset_on_new_hole():
 def test_cancel_clears_target_keeps_display():
     s = _apply(_apply(ActiveSelection(), "AA3"), "hide path")
     c = _apply(s, "cancel")
-    assert (c.target, c.path_visible, c.jog_offset_mm, c.version) == (None, False, (0.0, 0.0, 0.0), s.version + 1)
+    assert (c.target, c.path_visible, c.jog_offset_mm, c.version) == (
+        None,
+        False,
+        (0.0, 0.0, 0.0),
+        s.version + 1,
+    )
 
 
-@pytest.mark.parametrize("start,text,code", [(None, "next", "no_target"), ("AA9", "next", "no_next_target"),
-                                             ("AA1", "back", "no_previous_target"), (None, "go", "not_a_display_command")])
+@pytest.mark.parametrize(
+    "start,text,code",
+    [
+        (None, "next", "no_target"),
+        ("AA9", "next", "no_next_target"),
+        ("AA1", "back", "no_previous_target"),
+        (None, "go", "not_a_display_command"),
+    ],
+)
 def test_refusals(start, text, code):
     s = ActiveSelection() if start is None else _apply(ActiveSelection(), start)
     with pytest.raises(SelectionError) as err:

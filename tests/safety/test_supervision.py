@@ -1,4 +1,4 @@
-"""Supervision wired to a real service session: commands from a peer reach the supervisor, events come back."""
+"""Supervision on a real service session: a peer's commands reach the supervisor, events come back."""
 
 from __future__ import annotations
 
@@ -66,8 +66,12 @@ def test_commands_over_zenoh_and_events_back(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    cfg = load_config(overrides={"bus": {"service_endpoints": [f"tcp/127.0.0.1:{port}"]},
-                                 "safety": {"require_safety_console": False}})
+    cfg = load_config(
+        overrides={
+            "bus": {"service_endpoints": [f"tcp/127.0.0.1:{port}"]},
+            "safety": {"require_safety_console": False},
+        }
+    )
     creds = load_credentials(generate_credentials(tmp_path / "credentials.toml"))
     service = open_session(cfg.bus, Role.SERVICE, creds)
     sup = Supervision(cfg, service, lambda r: None, audit_path=str(tmp_path / "audit.jsonl"))
@@ -85,9 +89,12 @@ def test_commands_over_zenoh_and_events_back(tmp_path):
     try:
         events: queue.Queue = queue.Queue()
         states: queue.Queue = queue.Queue()
-        operator.declare_subscriber(KEYS.events, lambda s: events.put(decode(EventMessage, s.payload.to_bytes())))
-        operator.declare_subscriber(KEYS.safety_state,
-                                    lambda s: states.put(decode(SafetyStateMessage, s.payload.to_bytes())))
+        operator.declare_subscriber(
+            KEYS.events, lambda s: events.put(decode(EventMessage, s.payload.to_bytes()))
+        )
+        operator.declare_subscriber(
+            KEYS.safety_state, lambda s: states.put(decode(SafetyStateMessage, s.payload.to_bytes()))
+        )
         pub = operator.declare_publisher(KEYS.console_command)
         ready = threading.Event()
         pub.declare_matching_listener(lambda st: st.matching and ready.set())
@@ -100,8 +107,12 @@ def test_commands_over_zenoh_and_events_back(tmp_path):
             if e.details.get("sender") == "t":
                 seen.append((e.kind, e.code, e.details["seq"]))
         # per command: admitted at intake (Zenoh thread), then decided by the loop
-        assert sorted(seen, key=lambda e: e[2]) == [("info", "admitted", 1), ("refusal", "go_in_idle", 1),
-                                                    ("info", "admitted", 2), ("transition", "arm", 2)]
+        assert sorted(seen, key=lambda e: e[2]) == [
+            ("info", "admitted", 1),
+            ("refusal", "go_in_idle", 1),
+            ("info", "admitted", 2),
+            ("transition", "arm", 2),
+        ]
         st = states.get(timeout=TIMEOUT_S)
         while st.state != "armed":
             st = states.get(timeout=TIMEOUT_S)
