@@ -283,7 +283,11 @@ class ArmAdapter:
         deadline = time.monotonic() + timeout_s
         try:
             while True:
-                reply = db.unlockProtectiveStop()
+                try:
+                    db.unlockProtectiveStop()
+                    reply = "unlock accepted"
+                except RuntimeError as exc:  # refused during the controller's 5 s hold-off
+                    reply = str(exc)
                 if self._receive is not None and not self._receive.isProtectiveStopped():
                     break
                 if time.monotonic() > deadline:
@@ -298,6 +302,13 @@ class ArmAdapter:
             ok = self._ctl().reuploadScript()
         except RuntimeError as exc:
             raise ArmError("recovery_failed", f"reuploading the control script failed: {exc}") from None
-        if not ok or not self._ctl().isProgramRunning():
-            raise ArmError("recovery_failed", "control script did not restart after unlock")
+        # reuploadScript returns once the script is sent; the controller reports it running a moment later
+        restart_deadline = time.monotonic() + 5.0
+        while ok and not self._ctl().isProgramRunning():
+            if time.monotonic() > restart_deadline:
+                ok = False
+                break
+            time.sleep(0.01)
+        if not ok:
+            raise ArmError("recovery_failed", "control script did not restart after unlock (5 s)")
         self._control.setWatchdog(self.settings.watchdog_min_frequency_hz)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import os
 import queue
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -108,6 +109,9 @@ class ControlLoop:
         self._pulse_off: list[tuple[float, int]] = []
         self._running = False
         self._scheduling_applied = False
+        self._thread: threading.Thread | None = None
+        self._shutdown = threading.Event()
+        self._waiters: list[tuple[Callable[["ControlLoop"], bool], threading.Event]] = []
         self._clock_offset: float | None = None
         self.state_age_s = 0.0
 
@@ -149,6 +153,11 @@ class ControlLoop:
         self._pulse_off.append((self.clock() + seconds, output))
 
     @property
+    def pulses_pending(self) -> bool:
+        """True while a digital-output pulse is waiting to be lowered."""
+        return bool(self._pulse_off)
+
+    @property
     def moving(self) -> bool:
         return self.active and self.trajectory.active
 
@@ -157,7 +166,9 @@ class ControlLoop:
         """Stop the arm first, then record; returns the time spent in the stop call (us)."""
         t0 = self.clock()
         try:
-            self.arm.servo_stop(self.config.stop.deceleration_m_s2)
+            if self.state is None or self.state.program_running:
+                self.arm.servo_stop(self.config.stop.deceleration_m_s2)
+            # else: the control script is not running, so the controller has already halted the arm
         except ArmError as exc:  # the arm may be gone: the watchdog / controller stop it then
             log.error("stop command failed (%s); relying on the controller watchdog", exc)
         dt_us = (self.clock() - t0) * 1e6
@@ -262,7 +273,7 @@ class ControlLoop:
                     tracking_mm = float(np.linalg.norm(target[:3] - state.tcp_pose[:3]) * 1000.0)
                 if step.status is StepStatus.FINISHED and self.motion_finished is not None:
                     self.motion_finished()
-        elif state is not None and state.connected:
+        elif state is not None and state.connected and state.program_running:
             try:
                 self.arm.kick_watchdog()
             except ArmError as exc:
@@ -340,6 +351,8 @@ class ControlLoop:
                 rec.on_time = on_time
                 if self._record:
                     self.records.append(rec)
+                if self._waiters:
+                    self._check_waiters()
                 s = self.stats
                 s.cycles += 1
                 ps = self.pacer.stats
@@ -349,6 +362,64 @@ class ControlLoop:
         finally:
             self._running = False
         return self.stats
+
+    # ------------------------------------------------------------------ running in a thread
+    def start(self) -> threading.Thread:
+        """Run the loop in a background thread until :meth:`shutdown` (it must never pause:
+        the RTDE watchdog stops the arm when the loop stops talking)."""
+        if self._thread is not None and self._thread.is_alive():
+            raise RuntimeError("control loop already running")
+        self._shutdown.clear()
+        self._thread = threading.Thread(
+            target=self.run, args=(lambda: not self._shutdown.is_set(),), name="control-loop", daemon=True
+        )
+        self._thread.start()
+        return self._thread
+
+    def shutdown(self, timeout_s: float = 2.0) -> None:
+        """Stop the background thread (the arm keeps its last state; stop it first if it moves)."""
+        self._shutdown.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+
+    def call(self, fn: Callable[[], object], timeout_s: float = 2.0) -> object:
+        """Run ``fn`` in the loop thread and return its result (re-raising its exception)."""
+        done = threading.Event()
+        box: list = [None, None]
+
+        def work() -> None:
+            try:
+                box[0] = fn()
+            except BaseException as exc:  # handed back to the caller
+                box[1] = exc
+            finally:
+                done.set()
+
+        self.post(work)
+        if not done.wait(timeout_s):
+            raise TimeoutError(f"control loop did not run the call within {timeout_s} s")
+        if box[1] is not None:
+            raise box[1]
+        return box[0]
+
+    def wait_until(self, predicate: Callable[["ControlLoop"], bool], timeout_s: float) -> bool:
+        """Block until ``predicate(loop)`` is true at the end of a cycle (evaluated in the loop thread)."""
+        ev = threading.Event()
+        self.post(lambda: self._waiters.append((predicate, ev)))
+        return ev.wait(timeout_s)
+
+    def _check_waiters(self) -> None:
+        for item in list(self._waiters):
+            pred, ev = item
+            try:
+                hit = bool(pred(self))
+            except Exception:
+                log.exception("wait_until predicate failed")
+                hit = True
+            if hit:
+                self._waiters.remove(item)
+                ev.set()
 
     def run_for(self, seconds: float) -> LoopStats:
         """Run for ``seconds`` of loop clock."""

@@ -16,7 +16,7 @@ Pure: no sockets, no clock.  The controller calls the command methods and
   20 ms window; exceeding ``max_tcp_speed_m_s`` or ``max_tcp_accel_m_s2`` is a
   protective stop (the arm halts, the program stops), as on the real arm.
   Each servoL is taken as one period-long segment (one per physics tick, a
-  queue of at most 3), so the loaded test machine's arrival jitter does not
+  queue of at most 4), so the loaded test machine's arrival jitter does not
   turn into acceleration.
 - teach (freedrive) mode: the TCP follows scripted hand-guided touches with
   the configured touch noise.
@@ -127,7 +127,7 @@ class ArmModel:
         self._history: deque = deque(maxlen=64)  # (time, pos) for windowed speed/accel
         self._servo_target_pos = self.pos.copy()
         self._servo_target_rot = self.rot
-        self._servo_queue: deque = deque(maxlen=3)  # bounded: a burst never adds more than 2 ticks of lag
+        self._servo_queue: deque = deque(maxlen=4)  # bounded: a burst never adds more than 3 ticks of lag
         self._filt_pos = self.pos.copy()
         self._filt_rot = self.rot
         self._lookahead_s = 0.1

@@ -501,7 +501,7 @@ class ControllerSimulator:
                 self._set_o(0, 1)
             return
         if cmd in REALTIME_CMDS:
-            self._realtime(cmd)
+            self._realtime_command(cmd)
             return
         if self._busy_cmd or self._o(0) != 1:
             return  # the client writes a command once per handshake; repeats while busy are ignored
@@ -517,7 +517,7 @@ class ControllerSimulator:
                     self.digital_log.append((self.now_s(), bit, level))
                 self.digital_out = (self.digital_out | (1 << bit)) if level else (self.digital_out & ~(1 << bit))
 
-    def _realtime(self, cmd: int) -> None:
+    def _realtime_command(self, cmd: int) -> None:
         if cmd == CMD_SERVOL:
             pose = [self._d(k) for k in range(6)]
             if not all(math.isfinite(v) for v in pose):
@@ -584,13 +584,21 @@ class ControllerSimulator:
             self._set_o(2, -1)
 
     # ------------------------------------------------------------------ physics
-    def _physics_loop(self) -> None:
-        prio = getattr(self.settings, "realtime_priority", 0)
+    def _realtime(self, offset: int = 0) -> None:
+        """Put the calling thread at SCHED_FIFO (configured priority - offset) when permitted.
+
+        A real controller is hard real-time; without privileges the simulator
+        still works, with the host's scheduling jitter.
+        """
+        prio = getattr(self.settings, "realtime_priority", 0) - offset
         if prio > 0:
-            try:  # a real controller is hard real-time; without privileges the sim still works, with jitter
+            try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
             except (OSError, AttributeError) as exc:
-                log.warning("simulator physics at normal priority (%s)", exc)
+                log.debug("simulator thread at normal priority (%s)", exc)
+
+    def _physics_loop(self) -> None:
+        self._realtime()
         period = self.period_s
         next_t = time.monotonic()
         while not self._stop.is_set():
@@ -628,6 +636,7 @@ class ControllerSimulator:
 
     # ------------------------------------------------------------------ RTDE
     def _serve_rtde(self, sock: socket.socket, addr) -> None:
+        self._realtime(offset=5)  # commands must reach the physics on time, as on a real-time controller
         conn = _Conn(sock, addr)
         with self._lock:
             self._conns.append(conn)
@@ -811,6 +820,7 @@ class ControllerSimulator:
             self._close_conn(conn)
 
     def _writer(self, conn: _Conn) -> None:
+        self._realtime(offset=5)
         while conn.alive and not self._stop.is_set():
             try:
                 release, pkt = conn.sendq.get(timeout=0.2)
