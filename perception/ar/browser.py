@@ -49,8 +49,10 @@ def find_chromium() -> str | None:
 class HeadlessChromium:
     """One headless chromium showing ``url``; use as a context manager."""
 
-    def __init__(self, url: str, width: int = 1280, height: int = 800, start_timeout_s: float = 60.0):
+    def __init__(self, url: str, width: int = 1280, height: int = 800, start_timeout_s: float = 60.0,
+                 extra_flags: list[str] | None = None):
         self.url, self.width, self.height = url, width, height
+        self.extra_flags = list(extra_flags or [])
         self.start_timeout_s = start_timeout_s
         self._proc: subprocess.Popen | None = None
         self._ws = None
@@ -67,7 +69,7 @@ class HeadlessChromium:
         if exe is None:
             raise BrowserError("chromium not found: apt-get install -y chromium (listed in .ci/setup)")
         self._profile = tempfile.mkdtemp(prefix="rtctl-chromium-")
-        cmd = [exe, *FLAGS, f"--user-data-dir={self._profile}", "--remote-debugging-port=0",
+        cmd = [exe, *FLAGS, *self.extra_flags, f"--user-data-dir={self._profile}", "--remote-debugging-port=0",
                "--remote-allow-origins=*", f"--window-size={self.width},{self.height}", self.url]
         self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         threading.Thread(target=self._drain, daemon=True).start()

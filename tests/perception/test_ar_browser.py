@@ -75,7 +75,7 @@ def test_browser_shows_scene_selection_tcp_and_safety(tmp_path):
                 assert st["meshNames"] == ["prostate", "bladder", "rectum", "femur", "pubic_bone"]
                 assert st["holes"] == 169 and st["paths"] == len(plan.paths)
                 assert st["selection"] is None and not st["errors"]
-                browser.wait_for("window.arState.frames > 2", PAGE_TIMEOUT_S)  # WebGL is drawing
+                browser.wait_for("window.arState.frames >= 1", PAGE_TIMEOUT_S)  # WebGL has drawn the scene
 
                 rot = Rotation.from_euler("z", 30, degrees=True).as_matrix()
                 trans = np.array([400.0, -100.0, 200.0])

@@ -12,8 +12,14 @@ const state = window.arState = {
 const $ = (id) => document.getElementById(id);
 const lastTime = {};  // topic -> bridge_time_s of the envelope shown
 
-const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
-renderer.setPixelRatio(window.devicePixelRatio || 1);
+// no MSAA: with software WebGL (headless, or a PC without a GPU) fill rate is the frame time
+const renderer = new THREE.WebGLRenderer({ antialias: false });
+// software WebGL (SwiftShader: headless, or no GPU) pays per pixel in drawing and compositing:
+// draw at half resolution there and let the browser scale the canvas up
+const glInfo = renderer.getContext().getExtension('WEBGL_debug_renderer_info');
+const glRenderer = glInfo ? String(renderer.getContext().getParameter(glInfo.UNMASKED_RENDERER_WEBGL)) : '';
+state.software = /SwiftShader|llvmpipe|Software/i.test(glRenderer);
+renderer.setPixelRatio(state.software ? 0.5 : (window.devicePixelRatio || 1));
 renderer.setSize(window.innerWidth, window.innerHeight);
 $('view').appendChild(renderer.domElement);
 const scene = new THREE.Scene();
@@ -34,7 +40,7 @@ const selectedGroup = new THREE.Group(); scene.add(selectedGroup);
 // needle / TCP: a thin cylinder along the tool z axis, tip at the TCP
 const needle = new THREE.Group();
 const shaft = new THREE.Mesh(new THREE.CylinderGeometry(0.6, 0.6, 120, 12),
-                             new THREE.MeshStandardMaterial({ color: 0x9fd8ff, metalness: 0.6, roughness: 0.3 }));
+                             new THREE.MeshLambertMaterial({ color: 0x9fd8ff }));
 shaft.rotation.x = Math.PI / 2; shaft.position.z = -60;  // tool z forward: the shaft trails behind the tip
 needle.add(shaft);
 needle.add(new THREE.Mesh(new THREE.SphereGeometry(1.8, 16, 12), new THREE.MeshBasicMaterial({ color: 0x9fd8ff })));
@@ -75,8 +81,9 @@ function loadScene(doc) {
     geom.setIndex(new THREE.BufferAttribute(b64ToArray(m.faces_b64, Uint32Array), 1));
     geom.computeVertexNormals();
     const [r, g, b, a] = m.colour_rgba;
-    const mat = new THREE.MeshStandardMaterial({ color: new THREE.Color(r / 255, g / 255, b / 255),
-      roughness: 0.7, metalness: 0.0, transparent: a < 255, opacity: a / 255, depthWrite: a >= 255 });
+    // Lambert shading: a fraction of the cost of PBR per pixel, enough to read shapes
+    const mat = new THREE.MeshLambertMaterial({ color: new THREE.Color(r / 255, g / 255, b / 255),
+      transparent: a < 255, opacity: a / 255, depthWrite: a >= 255 });
     const mesh = new THREE.Mesh(geom, mat);
     mesh.name = m.name;
     organs.add(mesh);
@@ -187,6 +194,26 @@ function showSafety(s) {
 }
 
 function onEnvelope(env) {
+  handle(env);
+  drawNow();
+  if (pendingAck && ws && ws.readyState === WebSocket.OPEN) {
+    // the selection is in the canvas once the GPU (software or not) has finished it: shown_s.
+    // The browser composites it in its next frame: a task queued from the next animation-frame
+    // callback runs after that frame's paint was handed to the compositor: frame_s.
+    const ack = pendingAck;
+    pendingAck = null;
+    renderer.getContext().finish();
+    ack.shown_s = wallNow();
+    requestAnimationFrame(() => setTimeout(() => {
+      ack.frame_s = wallNow();
+      if (ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify(ack));
+    }, 0));
+  }
+}
+
+const wallNow = () => (performance.timeOrigin + performance.now()) / 1000;
+
+function handle(env) {
   const { topic, data } = env;
   if (topic === 'scene') { loadScene(data); return; }
   if (topic === 'scene_error') { state.errors.push(data.message); $('status').textContent = data.message; return; }
@@ -211,20 +238,23 @@ function connect() {
 }
 connect();
 
+// Render on demand: a frame when something changed (data, camera), not continuously.  A live
+// message is drawn at once, inside its handler, so that it never waits behind a frame in progress.
+let framePending = false;
+function drawNow() {
+  renderer.render(scene, camera);
+  state.frames++;
+}
+function requestDraw() {
+  if (framePending) return;
+  framePending = true;
+  requestAnimationFrame(() => { framePending = false; drawNow(); });
+}
+controls.addEventListener('change', requestDraw);
+
 window.addEventListener('resize', () => {
   camera.aspect = window.innerWidth / window.innerHeight;
   camera.updateProjectionMatrix();
   renderer.setSize(window.innerWidth, window.innerHeight);
-});
-
-renderer.setAnimationLoop(() => {
-  controls.update();
-  renderer.render(scene, camera);
-  state.frames++;
-  if (pendingAck && ws && ws.readyState === WebSocket.OPEN) {
-    // the frame that shows the selection has been drawn: report when (wall clock, s)
-    pendingAck.shown_s = (performance.timeOrigin + performance.now()) / 1000;
-    ws.send(JSON.stringify(pendingAck));
-    pendingAck = null;
-  }
+  requestDraw();
 });
