@@ -14,6 +14,7 @@ Target (issue 6): <= 50 ms p95 (the paper's AR system took 0.25 s).
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,8 +23,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--warmup", type=int, default=10, help="selections not counted (default 10)")
     parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
     parser.add_argument("--screenshot", metavar="PNG", help="save the view at the end")
-    parser.add_argument("--chromium-flag", action="append", default=[], metavar="FLAG",
-                        help="extra chromium flag (repeatable), e.g. --chromium-flag=--disable-gpu-vsync")
+    parser.add_argument(
+        "--chromium-flag",
+        action="append",
+        default=[],
+        metavar="FLAG",
+        help="extra chromium flag (repeatable), e.g. --chromium-flag=--disable-gpu-vsync",
+    )
 
 
 def _free_port() -> int:
@@ -60,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     plan = Plan.load(CONFIG_DIR.parent / cfg.perception.ar.plan, template) if cfg.perception.ar.plan else None
     targets = plan.targets() if plan else []
     if not targets:
-        print("rtctl bench ar: the configured plan has no targets to select")
+        sys.stdout.write("rtctl bench ar: the configured plan has no targets to select\n")
         return 2
 
     keys = Keys(cfg.bus.key_prefix)
@@ -76,11 +82,19 @@ def run(args: argparse.Namespace) -> int:
 
     def selection(k: int) -> PlanActiveMessage:
         tg = targets[k % len(targets)]
-        return PlanActiveMessage(time_s=time.time(), hole=tg.hole.name, depth_index=tg.depth_index,
-                                 target_mm=tg.point_mm.tolist(), needle_axis=tg.axis.tolist())
+        return PlanActiveMessage(
+            time_s=time.time(),
+            hole=tg.hole.name,
+            depth_index=tg.depth_index,
+            target_mm=tg.point_mm.tolist(),
+            needle_axis=tg.axis.tolist(),
+        )
 
     results: dict = {}
-    with zenoh.open(zenoh_config(cfg.bus, listen=[ep])) as s1, zenoh.open(zenoh_config(cfg.bus, connect=[ep])) as s2:
+    with (
+        zenoh.open(zenoh_config(cfg.bus, listen=[ep])) as s1,
+        zenoh.open(zenoh_config(cfg.bus, connect=[ep])) as s2,
+    ):
         pub = ScenePublisher(s1, keys, doc)
         # baseline 1: Zenoh put -> subscriber on the bridge's peer
         zlat: list[float] = []
@@ -101,7 +115,9 @@ def run(args: argparse.Namespace) -> int:
             time.sleep(period)  # pacing of the publisher, not synchronisation
         zsub.undeclare()
 
-        bridge = ArBridge(s1, keys, cfg.perception.ar.host, 0, cfg.perception.ar.robot_state_forward_hz, on_ack=on_ack)
+        bridge = ArBridge(
+            s1, keys, cfg.perception.ar.host, 0, cfg.perception.ar.robot_state_forward_hz, on_ack=on_ack
+        )
         bridge.start()
         try:
             # baseline 2: Zenoh -> bridge -> Python WebSocket client
@@ -156,9 +172,15 @@ def run(args: argparse.Namespace) -> int:
     pct = (50, 95, 99)
     z, w, b, f = summarize(zlat, pct), summarize(wlat, pct), summarize(blat, pct), summarize(flat, pct)
     results = {
-        "benchmark": "ar", "machine": platform.machine(), "note": "shared 2-core machine; software WebGL",
-        "selections": args.selections, "rate_hz": args.rate_hz, "chromium_flags": args.chromium_flag,
-        "scene_build_s": scene_build_s, "scene_json_bytes": scene_bytes, "page_load_to_scene_s": page_load_s,
+        "benchmark": "ar",
+        "machine": platform.machine(),
+        "note": "shared 2-core machine; software WebGL",
+        "selections": args.selections,
+        "rate_hz": args.rate_hz,
+        "chromium_flags": args.chromium_flag,
+        "scene_build_s": scene_build_s,
+        "scene_json_bytes": scene_bytes,
+        "page_load_to_scene_s": page_load_s,
         "zenoh_ms": {k: v * 1000 if k != "n" else v for k, v in z.items()},
         "zenoh_websocket_ms": {k: v * 1000 if k != "n" else v for k, v in w.items()},
         "browser_shown_ms": {k: v * 1000 if k != "n" else v for k, v in b.items()},
@@ -168,21 +190,31 @@ def run(args: argparse.Namespace) -> int:
         "page_draws": fps,
     }
     rows = []
-    for name, s in (("Zenoh put -> subscriber", z), ("Zenoh -> bridge -> WebSocket client", w),
-                    ("Zenoh -> bridge -> browser: drawn (GPU finished)", b),
-                    ("... -> browser: next frame to compositor", f)):
+    for name, s in (
+        ("Zenoh put -> subscriber", z),
+        ("Zenoh -> bridge -> WebSocket client", w),
+        ("Zenoh -> bridge -> browser: drawn (GPU finished)", b),
+        ("... -> browser: next frame to compositor", f),
+    ):
         rows.append([name, s["n"], s["p50"] * 1000, s["p95"] * 1000, s["p99"] * 1000, s["max"] * 1000])
-    print_table(f"published selection -> shown (ms), {args.selections} at {args.rate_hz:g} Hz, shared 2-core machine",
-                ["path", "n", "p50 ms", "p95 ms", "p99 ms", "max ms"], rows)
-    print_table("context", ["quantity", "value"], [
-        ["target: browser p95 <= 50 ms (drawn)", "met" if b["p95"] * 1000 <= 50 else "NOT met"],
-        ["target: browser p95 <= 50 ms (next frame)", "met" if f["p95"] * 1000 <= 50 else "NOT met"],
-        ["paper's AR system", "250 ms"],
-        ["browser / Zenoh p50 ratio", results["ratio_browser_over_zenoh_p50"]],
-        ["lost acks", results["lost_acks"]],
-        ["scene build s (phantom -> meshes -> JSON)", scene_build_s],
-        ["scene JSON MB", scene_bytes / 1e6],
-        ["page load -> scene shown s", page_load_s],
-    ])
+    print_table(
+        f"published selection -> shown (ms), {args.selections} at {args.rate_hz:g} Hz, shared 2-core machine",
+        ["path", "n", "p50 ms", "p95 ms", "p99 ms", "max ms"],
+        rows,
+    )
+    print_table(
+        "context",
+        ["quantity", "value"],
+        [
+            ["target: browser p95 <= 50 ms (drawn)", "met" if b["p95"] * 1000 <= 50 else "NOT met"],
+            ["target: browser p95 <= 50 ms (next frame)", "met" if f["p95"] * 1000 <= 50 else "NOT met"],
+            ["paper's AR system", "250 ms"],
+            ["browser / Zenoh p50 ratio", results["ratio_browser_over_zenoh_p50"]],
+            ["lost acks", results["lost_acks"]],
+            ["scene build s (phantom -> meshes -> JSON)", scene_build_s],
+            ["scene JSON MB", scene_bytes / 1e6],
+            ["page load -> scene shown s", page_load_s],
+        ],
+    )
     write_json(args.json, results)
     return 0

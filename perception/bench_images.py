@@ -35,8 +35,11 @@ def _pipeline(args, cfg):
     t = time.perf_counter()
     ph = phantom_from_settings(imaging)
     phantom_s = time.perf_counter() - t
-    out: dict = {"shape_xyz": list(ph.image.array.shape[::-1]), "spacing_mm": list(ph.image.spacing_mm),
-                 "phantom_build_s": phantom_s}
+    out: dict = {
+        "shape_xyz": list(ph.image.array.shape[::-1]),
+        "spacing_mm": list(ph.image.spacing_mm),
+        "phantom_build_s": phantom_s,
+    }
     for mode in ("slice", "3d"):
         settings = imaging.model_copy(update={"median_mode": mode})
         times, stages, result = [], [], None
@@ -82,22 +85,40 @@ def _stereo(args, cfg):
     detect_s = time.perf_counter() - t
     ok = [i for i in range(len(pairs)) if lc[i] is not None and rc[i] is not None]
     t = time.perf_counter()
-    calib = calibrate_stereo([lc[i] for i in ok], [rc[i] for i in ok], board, rig.left.size, min(st.min_pairs, len(ok)),
-                             max_rms_px=1e6)
+    calib = calibrate_stereo(
+        [lc[i] for i in ok],
+        [rc[i] for i in ok],
+        board,
+        rig.left.size,
+        min(st.min_pairs, len(ok)),
+        max_rms_px=1e6,
+    )
     calib_s = time.perf_counter() - t
     d_rot = float(np.degrees(np.linalg.norm(cv2.Rodrigues(calib.rotation @ rig.rotation.T)[0])))
-    return calib, rig, {
-        "pairs_rendered": len(pairs), "pairs_used": len(ok),
-        "stereo_rms_px": calib.rms_px,
-        "left_mean_error_px": float(np.mean(calib.left_errors_px)),
-        "right_mean_error_px": float(np.mean(calib.right_errors_px)),
-        "focal_error_pct": float(100 * np.max(np.abs(np.diag(calib.left.matrix)[:2] / np.diag(rig.left.matrix)[:2] - 1))),
-        "principal_point_error_px": float(np.max(np.abs(calib.left.matrix[:2, 2] - rig.left.matrix[:2, 2]))),
-        "baseline_mm": calib.baseline_mm, "baseline_truth_mm": float(np.linalg.norm(rig.translation_mm)),
-        "baseline_error_mm": abs(calib.baseline_mm - float(np.linalg.norm(rig.translation_mm))),
-        "rotation_error_deg": d_rot,
-        "render_s": render_s, "detect_s": detect_s, "calibrate_s": calib_s,
-    }
+    return (
+        calib,
+        rig,
+        {
+            "pairs_rendered": len(pairs),
+            "pairs_used": len(ok),
+            "stereo_rms_px": calib.rms_px,
+            "left_mean_error_px": float(np.mean(calib.left_errors_px)),
+            "right_mean_error_px": float(np.mean(calib.right_errors_px)),
+            "focal_error_pct": float(
+                100 * np.max(np.abs(np.diag(calib.left.matrix)[:2] / np.diag(rig.left.matrix)[:2] - 1))
+            ),
+            "principal_point_error_px": float(
+                np.max(np.abs(calib.left.matrix[:2, 2] - rig.left.matrix[:2, 2]))
+            ),
+            "baseline_mm": calib.baseline_mm,
+            "baseline_truth_mm": float(np.linalg.norm(rig.translation_mm)),
+            "baseline_error_mm": abs(calib.baseline_mm - float(np.linalg.norm(rig.translation_mm))),
+            "rotation_error_deg": d_rot,
+            "render_s": render_s,
+            "detect_s": detect_s,
+            "calibrate_s": calib_s,
+        },
+    )
 
 
 def _triangulation(args, cfg, calib, rig):
@@ -109,9 +130,11 @@ def _triangulation(args, cfg, calib, rig):
     truth_calib = StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
     tr = cfg.perception.tracking
     out = {}
-    for label, tri_calib, noise in (("truth rig, 0.2 px", truth_calib, 0.2),
-                                    ("calibrated rig, 0.2 px", calib, 0.2),
-                                    ("calibrated rig, 0 px", calib, 0.0)):
+    for label, tri_calib, noise in (
+        ("truth rig, 0.2 px", truth_calib, 0.2),
+        ("calibrated rig, 0.2 px", calib, 0.2),
+        ("calibrated rig, 0 px", calib, 0.0),
+    ):
         # pixels come from the true cameras; triangulation uses the rig under test
         cam = SimulatedMarkers(truth_calib, tr.model_copy(update={"pixel_noise_px": noise}), seed=args.seed)
         errs, depth = [], []
@@ -129,9 +152,14 @@ def _triangulation(args, cfg, calib, rig):
             depth.extend(pts[:, 2].tolist())
             n += len(tri)
         e = np.asarray(errs)
-        out[label] = {"n": int(e.size), "rms_mm": float(np.sqrt(np.mean(e**2))), "p50_mm": float(np.median(e)),
-                      "p95_mm": float(np.percentile(e, 95)), "max_mm": float(e.max()),
-                      "mean_depth_mm": float(np.mean(depth))}
+        out[label] = {
+            "n": int(e.size),
+            "rms_mm": float(np.sqrt(np.mean(e**2))),
+            "p50_mm": float(np.median(e)),
+            "p95_mm": float(np.percentile(e, 95)),
+            "max_mm": float(e.max()),
+            "mean_depth_mm": float(np.mean(depth)),
+        }
     return out
 
 
@@ -150,29 +178,76 @@ def run(args: argparse.Namespace) -> int:
     rows = []
     for mode in ("slice", "3d"):
         e = pipe[mode]["end_to_end_s"]
-        rows.append([f"{mode} median", e["p50"], e["p99"], e["max"], "<= 3 s", "yes" if e["p99"] <= 3.0 else "NO"])
-    print_table(f"phantom {nx} x {ny} x {nz} -> five meshes, end to end (s), {args.runs} runs, shared 2-core machine",
-                ["pipeline", "p50 s", "p99 s", "max s", "target", "met"], rows)
+        rows.append(
+            [f"{mode} median", e["p50"], e["p99"], e["max"], "<= 3 s", "yes" if e["p99"] <= 3.0 else "NO"]
+        )
+    print_table(
+        f"phantom {nx} x {ny} x {nz} -> five meshes, end to end (s), {args.runs} runs, shared 2-core machine",
+        ["pipeline", "p50 s", "p99 s", "max s", "target", "met"],
+        rows,
+    )
     st = pipe["slice"]["stage_s_median"]
     print_table("stage times, per-slice median (s, median of runs)", list(st), [[v for v in st.values()]])
     d = pipe["slice"]
-    print_table("segmentation vs phantom truth (per-slice median)",
-                ["structure", "Dice", "labels ml", "mesh ml", "faces", "watertight", "Dice >= 0.95"],
-                [[k, v, d["label_volume_ml"][k], d["mesh_volume_ml"].get(k, float("nan")), d["faces"].get(k, 0),
-                  d["watertight"].get(k, False), "yes" if v >= 0.95 else "NO"] for k, v in d["dice"].items()])
-    print_table(f"stereo calibration, {stereo['pairs_used']} synthetic pairs",
-                ["quantity", "value", "target"],
-                [["stereo RMS px", stereo["stereo_rms_px"], "<= 0.3"],
-                 ["left / right mean error px", f"{stereo['left_mean_error_px']:.3f} / {stereo['right_mean_error_px']:.3f}", ""],
-                 ["focal error %", stereo["focal_error_pct"], ""],
-                 ["principal point error px", stereo["principal_point_error_px"], ""],
-                 ["baseline error mm", stereo["baseline_error_mm"], ""],
-                 ["rotation error deg", stereo["rotation_error_deg"], ""],
-                 ["calibrate s", stereo["calibrate_s"], ""]])
-    print_table("triangulation error of marker centroids (mm)",
-                ["rig, pixel noise", "n", "mean depth mm", "RMS", "p50", "p95", "max", "RMS <= 0.5"],
-                [[k, v["n"], v["mean_depth_mm"], v["rms_mm"], v["p50_mm"], v["p95_mm"], v["max_mm"],
-                  "yes" if v["rms_mm"] <= 0.5 else "NO"] for k, v in tri.items()])
-    write_json(args.json, {"benchmark": "images", "machine": platform.machine(), "note": "shared 2-core machine",
-                           "pipeline": pipe, "stereo": stereo, "triangulation": tri})
+    print_table(
+        "segmentation vs phantom truth (per-slice median)",
+        ["structure", "Dice", "labels ml", "mesh ml", "faces", "watertight", "Dice >= 0.95"],
+        [
+            [
+                k,
+                v,
+                d["label_volume_ml"][k],
+                d["mesh_volume_ml"].get(k, float("nan")),
+                d["faces"].get(k, 0),
+                d["watertight"].get(k, False),
+                "yes" if v >= 0.95 else "NO",
+            ]
+            for k, v in d["dice"].items()
+        ],
+    )
+    print_table(
+        f"stereo calibration, {stereo['pairs_used']} synthetic pairs",
+        ["quantity", "value", "target"],
+        [
+            ["stereo RMS px", stereo["stereo_rms_px"], "<= 0.3"],
+            [
+                "left / right mean error px",
+                f"{stereo['left_mean_error_px']:.3f} / {stereo['right_mean_error_px']:.3f}",
+                "",
+            ],
+            ["focal error %", stereo["focal_error_pct"], ""],
+            ["principal point error px", stereo["principal_point_error_px"], ""],
+            ["baseline error mm", stereo["baseline_error_mm"], ""],
+            ["rotation error deg", stereo["rotation_error_deg"], ""],
+            ["calibrate s", stereo["calibrate_s"], ""],
+        ],
+    )
+    print_table(
+        "triangulation error of marker centroids (mm)",
+        ["rig, pixel noise", "n", "mean depth mm", "RMS", "p50", "p95", "max", "RMS <= 0.5"],
+        [
+            [
+                k,
+                v["n"],
+                v["mean_depth_mm"],
+                v["rms_mm"],
+                v["p50_mm"],
+                v["p95_mm"],
+                v["max_mm"],
+                "yes" if v["rms_mm"] <= 0.5 else "NO",
+            ]
+            for k, v in tri.items()
+        ],
+    )
+    write_json(
+        args.json,
+        {
+            "benchmark": "images",
+            "machine": platform.machine(),
+            "note": "shared 2-core machine",
+            "pipeline": pipe,
+            "stereo": stereo,
+            "triangulation": tri,
+        },
+    )
     return 0

@@ -5,7 +5,7 @@ Left and right images are paired by sorted file name.  Writes the calibration
 Figure 9) as PNG.
 
   rtctl calibrate --left cams/left --right cams/right --out calib.json --histogram fig9.png
-  rtctl calibrate --synthetic 20 --write-pairs pairs/ --out calib.json   # simulated rig of [perception.stereo]
+  rtctl calibrate --synthetic 20 --write-pairs pairs/ --out calib.json  # rig of [perception.stereo]
 """
 
 from __future__ import annotations
@@ -20,17 +20,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.description = __doc__
     parser.add_argument("--left", metavar="DIR", help="directory of left-camera checkerboard images")
-    parser.add_argument("--right", metavar="DIR", help="directory of right-camera images (same count and order)")
-    parser.add_argument("--synthetic", type=int, metavar="N", help="render N pairs from the simulated rig instead")
-    parser.add_argument("--write-pairs", metavar="DIR", help="with --synthetic: save the rendered pairs as PNG")
+    parser.add_argument(
+        "--right", metavar="DIR", help="directory of right-camera images (same count and order)"
+    )
+    parser.add_argument(
+        "--synthetic", type=int, metavar="N", help="render N pairs from the simulated rig instead"
+    )
+    parser.add_argument(
+        "--write-pairs", metavar="DIR", help="with --synthetic: save the rendered pairs as PNG"
+    )
     parser.add_argument("--out", metavar="FILE", default="calibration.json", help="calibration JSON to write")
-    parser.add_argument("--histogram", metavar="PNG", help="per-pair reprojection error chart (default: next to --out)")
+    parser.add_argument(
+        "--histogram", metavar="PNG", help="per-pair reprojection error chart (default: next to --out)"
+    )
     parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
 
 
 def _images(folder: str):
-    import cv2
     from pathlib import Path
+
+    import cv2
 
     files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     out = []
@@ -49,8 +58,14 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from perception.stereo import (
-        Board, CalibrationError, calibrate_stereo, detect_corners, error_histogram_png,
-        save_calibration, synthetic_pairs, synthetic_rig,
+        Board,
+        CalibrationError,
+        calibrate_stereo,
+        detect_corners,
+        error_histogram_png,
+        save_calibration,
+        synthetic_pairs,
+        synthetic_rig,
     )
     from rtctl.config import ConfigError, load_config
     from rtctl.report import print_table
@@ -58,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         st = load_config(args.config).perception.stereo
     except ConfigError as exc:
-        print(exc, file=sys.stderr)
+        sys.stderr.write(f"{exc}\n")
         return 2
     board = Board(st.board_columns, st.board_rows, st.square_mm)
     truth = None
@@ -78,9 +93,9 @@ def run(args: argparse.Namespace) -> int:
             left, right = _images(args.left), _images(args.right)
             if len(left) != len(right):
                 raise CalibrationError(f"{len(left)} left images but {len(right)} right images")
-            pairs = [(a[0], a[1], b[1]) for a, b in zip(left, right)]
+            pairs = [(a[0], a[1], b[1]) for a, b in zip(left, right, strict=True)]
         else:
-            print("rtctl calibrate: give --left DIR --right DIR, or --synthetic N", file=sys.stderr)
+            sys.stderr.write("rtctl calibrate: give --left DIR --right DIR, or --synthetic N\n")
             return 2
         if not pairs:
             raise CalibrationError("no images found")
@@ -89,16 +104,20 @@ def run(args: argparse.Namespace) -> int:
         for name, lft, rgt in pairs:
             if (lft.shape[1], lft.shape[0]) != size or (rgt.shape[1], rgt.shape[0]) != size:
                 raise CalibrationError(f"{name}: image size differs from the first pair's {size}")
-            a, b = detect_corners(lft, board, st.subpixel_window_px), detect_corners(rgt, board, st.subpixel_window_px)
+            a, b = (
+                detect_corners(lft, board, st.subpixel_window_px),
+                detect_corners(rgt, board, st.subpixel_window_px),
+            )
             if a is None or b is None:
-                print(f"  {name}: board not found in {'left' if a is None else 'right'} image, pair skipped")
+                side = "left" if a is None else "right"
+                sys.stdout.write(f"  {name}: board not found in the {side} image, pair skipped\n")
                 continue
             lc.append(a)
             rc.append(b)
             used.append(name)
         calib = calibrate_stereo(lc, rc, board, size, st.min_pairs, st.max_rms_px)
     except (CalibrationError, ValueError, OSError) as exc:
-        print(f"rtctl calibrate: {exc}", file=sys.stderr)
+        sys.stderr.write(f"rtctl calibrate: {exc}\n")
         return 1
 
     out = save_calibration(calib, args.out)
@@ -109,12 +128,21 @@ def run(args: argparse.Namespace) -> int:
         ["left mean error px", float(np.mean(calib.left_errors_px)), ""],
         ["right mean error px", float(np.mean(calib.right_errors_px)), ""],
         ["baseline mm", calib.baseline_mm, float(np.linalg.norm(truth.translation_mm)) if truth else "-"],
-        ["left fx, fy px", f"{calib.left.matrix[0, 0]:.2f}, {calib.left.matrix[1, 1]:.2f}",
-         f"{truth.left.matrix[0, 0]:.2f}, {truth.left.matrix[1, 1]:.2f}" if truth else "-"],
-        ["left cx, cy px", f"{calib.left.matrix[0, 2]:.2f}, {calib.left.matrix[1, 2]:.2f}",
-         f"{truth.left.matrix[0, 2]:.2f}, {truth.left.matrix[1, 2]:.2f}" if truth else "-"],
-        ["right fx, fy px", f"{calib.right.matrix[0, 0]:.2f}, {calib.right.matrix[1, 1]:.2f}",
-         f"{truth.right.matrix[0, 0]:.2f}, {truth.right.matrix[1, 1]:.2f}" if truth else "-"],
+        [
+            "left fx, fy px",
+            f"{calib.left.matrix[0, 0]:.2f}, {calib.left.matrix[1, 1]:.2f}",
+            f"{truth.left.matrix[0, 0]:.2f}, {truth.left.matrix[1, 1]:.2f}" if truth else "-",
+        ],
+        [
+            "left cx, cy px",
+            f"{calib.left.matrix[0, 2]:.2f}, {calib.left.matrix[1, 2]:.2f}",
+            f"{truth.left.matrix[0, 2]:.2f}, {truth.left.matrix[1, 2]:.2f}" if truth else "-",
+        ],
+        [
+            "right fx, fy px",
+            f"{calib.right.matrix[0, 0]:.2f}, {calib.right.matrix[1, 1]:.2f}",
+            f"{truth.right.matrix[0, 0]:.2f}, {truth.right.matrix[1, 1]:.2f}" if truth else "-",
+        ],
     ]
     print_table(f"rtctl calibrate -> {out} (error chart {hist})", ["quantity", "calibrated", "truth"], rows)
     return 0

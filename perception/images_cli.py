@@ -20,11 +20,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.description = __doc__
     parser.add_argument("input", nargs="?", help="volume file, DICOM directory, or 'phantom'")
-    parser.add_argument("--out", metavar="DIR", help="output directory for scene.glb, STL files, manifest.json")
+    parser.add_argument(
+        "--out", metavar="DIR", help="output directory for scene.glb, STL files, manifest.json"
+    )
     parser.add_argument("--labels-out", metavar="LABELS.nii.gz", help="write the label map (input grid)")
     parser.add_argument("--truth", metavar="TRUTH.nii.gz", help="truth label map: Dice per structure")
-    parser.add_argument("--write-phantom", metavar="OUT.nii.gz", help="write the synthetic phantom image and exit")
-    parser.add_argument("--write-phantom-truth", metavar="TRUTH.nii.gz", help="with --write-phantom: its labels")
+    parser.add_argument(
+        "--write-phantom", metavar="OUT.nii.gz", help="write the synthetic phantom image and exit"
+    )
+    parser.add_argument(
+        "--write-phantom-truth", metavar="TRUTH.nii.gz", help="with --write-phantom: its labels"
+    )
     parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -35,10 +41,10 @@ def _write_phantom(args, imaging) -> int:
 
     ph = phantom_from_settings(imaging)
     write_volume(ph.image, args.write_phantom)
-    print(f"phantom image {ph.image.array.shape[::-1]} voxels (x, y, z) -> {args.write_phantom}")
+    sys.stdout.write(f"phantom image {ph.image.array.shape[::-1]} voxels (x, y, z) -> {args.write_phantom}\n")
     if args.write_phantom_truth:
         write_volume(ph.labels, args.write_phantom_truth)
-        print(f"phantom truth labels -> {args.write_phantom_truth}")
+        sys.stdout.write(f"phantom truth labels -> {args.write_phantom_truth}\n")
     return 0
 
 
@@ -60,13 +66,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         imaging = load_config(args.config).perception.imaging
     except ConfigError as exc:
-        print(exc, file=sys.stderr)
+        sys.stderr.write(f"{exc}\n")
         return 2
     try:
         if args.write_phantom:
             return _write_phantom(args, imaging)
         if not args.input or not args.out:
-            print("rtctl images: give INPUT and --out DIR (or --write-phantom FILE)", file=sys.stderr)
+            sys.stderr.write("rtctl images: give INPUT and --out DIR (or --write-phantom FILE)\n")
             return 2
         truth = None
         if args.input == "phantom":
@@ -77,10 +83,16 @@ def run(args: argparse.Namespace) -> int:
         if args.truth:
             truth = read_volume(args.truth)
             if truth.array.shape != volume.array.shape:
-                raise ImageError(f"{args.truth}: truth grid {truth.array.shape} differs from the input's {volume.array.shape}")
+                raise ImageError(
+                    f"{args.truth}: truth grid {truth.array.shape} differs from the input's "
+                    f"{volume.array.shape}"
+                )
 
         t0 = time.perf_counter()
-        with tqdm(total=len(STAGES), desc="images", unit="stage", disable=args.no_progress, file=sys.stderr) as bar:
+        with tqdm(
+            total=len(STAGES), desc="images", unit="stage", disable=args.no_progress, file=sys.stderr
+        ) as bar:
+
             def stage(name: str) -> None:
                 bar.set_postfix_str(name)
                 bar.update(1)
@@ -92,19 +104,32 @@ def run(args: argparse.Namespace) -> int:
         if args.labels_out:
             write_volume(result.segmentation.labels, args.labels_out)
     except (ImageError, SegmentationError, ValueError) as exc:
-        print(f"rtctl images: {exc}", file=sys.stderr)
+        sys.stderr.write(f"rtctl images: {exc}\n")
         return 1
 
     scores = dice(result.segmentation.labels.array, truth.array) if truth is not None else {}
-    rows, manifest = [], {"input": str(args.input), "thresholds_au": list(result.segmentation.thresholds_au),
-                          "elapsed_s": elapsed, "structures": {}}
+    rows, manifest = (
+        [],
+        {
+            "input": str(args.input),
+            "thresholds_au": list(result.segmentation.thresholds_au),
+            "elapsed_s": elapsed,
+            "structures": {},
+        },
+    )
     for s in result.surfaces:
         vox_ml = result.segmentation.volumes_ml[s.name]
         d = scores.get(s.name, float("nan"))
-        rows.append([s.name, vox_ml, s.volume_ml, len(s.faces), "yes" if s.watertight else "NO", d if scores else "-"])
+        rows.append(
+            [s.name, vox_ml, s.volume_ml, len(s.faces), "yes" if s.watertight else "NO", d if scores else "-"]
+        )
         manifest["structures"][s.name] = {
-            "stl": paths[s.name].name, "colour_rgba": list(s.colour), "voxel_volume_ml": vox_ml,
-            "mesh_volume_ml": s.volume_ml, "faces": int(len(s.faces)), "watertight": s.watertight,
+            "stl": paths[s.name].name,
+            "colour_rgba": list(s.colour),
+            "voxel_volume_ml": vox_ml,
+            "mesh_volume_ml": s.volume_ml,
+            "faces": int(len(s.faces)),
+            "watertight": s.watertight,
             "dice": scores.get(s.name),
         }
     manifest["scene"] = paths["scene"].name

@@ -94,7 +94,10 @@ class StereoCalibration:
         return p1, p2
 
     def to_json(self) -> dict:
-        cam = lambda c: {"matrix": c.matrix.tolist(), "distortion": c.distortion.ravel().tolist(), "size": list(c.size)}  # noqa: E731
+        def cam(c: CameraModel) -> dict:
+            dist = c.distortion.ravel().tolist()
+            return {"matrix": c.matrix.tolist(), "distortion": dist, "size": list(c.size)}
+
         return {
             "version": CALIBRATION_VERSION,
             "left": cam(self.left),
@@ -192,7 +195,7 @@ def _view_errors(obj, img_pts, rvecs, tvecs, cam: CameraModel) -> np.ndarray:
     import cv2
 
     errs = []
-    for o, p, r, t in zip(obj, img_pts, rvecs, tvecs):
+    for o, p, r, t in zip(obj, img_pts, rvecs, tvecs, strict=True):
         proj, _ = cv2.projectPoints(o, r, t, cam.matrix, cam.distortion)
         errs.append(float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - p.reshape(-1, 2)) ** 2, axis=1)))))
     return np.asarray(errs)
@@ -218,18 +221,32 @@ def calibrate_stereo(
     if len(left_corners) != len(right_corners):
         raise CalibrationError(f"{len(left_corners)} left views but {len(right_corners)} right views")
     if len(left_corners) < min_pairs:
-        raise CalibrationError(f"{len(left_corners)} usable checkerboard pairs; at least {min_pairs} are needed")
+        raise CalibrationError(
+            f"{len(left_corners)} usable checkerboard pairs; at least {min_pairs} are needed"
+        )
     obj = [board.object_points()] * len(left_corners)
     # k3 stays 0: with ~20 views of a flat board it only fits noise
     flags = cv2.CALIB_FIX_K3
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-9)
-    rms_l, k1, d1, rv1, tv1 = cv2.calibrateCamera(obj, left_corners, image_size, None, None, flags=flags, criteria=crit)
-    rms_r, k2, d2, rv2, tv2 = cv2.calibrateCamera(obj, right_corners, image_size, None, None, flags=flags, criteria=crit)
+    rms_l, k1, d1, rv1, tv1 = cv2.calibrateCamera(
+        obj, left_corners, image_size, None, None, flags=flags, criteria=crit
+    )
+    rms_r, k2, d2, rv2, tv2 = cv2.calibrateCamera(
+        obj, right_corners, image_size, None, None, flags=flags, criteria=crit
+    )
     left = CameraModel(k1, d1.ravel()[:5], tuple(image_size))
     right = CameraModel(k2, d2.ravel()[:5], tuple(image_size))
     rms, _, _, _, _, rot, trans, _e, _f = cv2.stereoCalibrate(
-        obj, left_corners, right_corners, k1, d1, k2, d2, image_size,
-        flags=cv2.CALIB_FIX_INTRINSIC, criteria=crit,
+        obj,
+        left_corners,
+        right_corners,
+        k1,
+        d1,
+        k2,
+        d2,
+        image_size,
+        flags=cv2.CALIB_FIX_INTRINSIC,
+        criteria=crit,
     )
     r1, r2, p1, p2, q, _roi1, _roi2 = cv2.stereoRectify(k1, d1, k2, d2, image_size, rot, trans, alpha=0)
     calib = StereoCalibration(
@@ -242,21 +259,29 @@ def calibrate_stereo(
         right_errors_px=_view_errors(obj, right_corners, rv2, tv2, right),
         rectification={"R1": r1, "R2": r2, "P1": p1, "P2": p2, "Q": q},
     )
-    log.info("stereo RMS %.3f px (left %.3f, right %.3f), baseline %.2f mm", rms, rms_l, rms_r, calib.baseline_mm)
+    log.info(
+        "stereo RMS %.3f px (left %.3f, right %.3f), baseline %.2f mm", rms, rms_l, rms_r, calib.baseline_mm
+    )
     if not np.isfinite(rms) or rms > max_rms_px:
         raise CalibrationError(f"stereo reprojection RMS {rms:.3f} px exceeds the allowed {max_rms_px} px")
     return calib
 
 
-def rectify_maps(calib: StereoCalibration) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+def rectify_maps(
+    calib: StereoCalibration,
+) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
     """cv2.remap maps ((map1x, map1y), (map2x, map2y)) that rectify left and right images."""
     import cv2
 
     if not calib.rectification:
         raise CalibrationError("calibration has no rectification")
     r = calib.rectification
-    m1 = cv2.initUndistortRectifyMap(calib.left.matrix, calib.left.distortion, r["R1"], r["P1"], calib.left.size, cv2.CV_32FC1)
-    m2 = cv2.initUndistortRectifyMap(calib.right.matrix, calib.right.distortion, r["R2"], r["P2"], calib.right.size, cv2.CV_32FC1)
+    m1 = cv2.initUndistortRectifyMap(
+        calib.left.matrix, calib.left.distortion, r["R1"], r["P1"], calib.left.size, cv2.CV_32FC1
+    )
+    m2 = cv2.initUndistortRectifyMap(
+        calib.right.matrix, calib.right.distortion, r["R2"], r["P2"], calib.right.size, cv2.CV_32FC1
+    )
     return m1, m2
 
 
@@ -273,7 +298,9 @@ def error_histogram_png(calib: StereoCalibration, path: str | Path) -> Path:
     fig, ax = plt.subplots(figsize=(7, 3.5), dpi=110)
     ax.bar(x - 0.2, calib.left_errors_px, 0.4, label="camera 1 (left)", color="#3b6fb6")
     ax.bar(x + 0.2, calib.right_errors_px, 0.4, label="camera 2 (right)", color="#e0a030")
-    mean = float(np.mean(np.concatenate([calib.left_errors_px, calib.right_errors_px]))) if n else float("nan")
+    mean = (
+        float(np.mean(np.concatenate([calib.left_errors_px, calib.right_errors_px]))) if n else float("nan")
+    )
     ax.axhline(mean, ls="--", color="k", lw=1, label=f"overall mean {mean:.3f} px")
     ax.set_xlabel("image pair")
     ax.set_ylabel("mean error (pixels)")
@@ -321,7 +348,11 @@ class BoardRenderer:
         u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
         und = cv2.undistortPoints(
-            pts, camera.matrix, camera.distortion, R=None, P=camera.matrix,
+            pts,
+            camera.matrix,
+            camera.distortion,
+            R=None,
+            P=camera.matrix,
             criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 1e-6),
         )
         self.map_x = und[:, 0, 0].reshape(h, w).astype(np.float32)
@@ -337,8 +368,12 @@ class BoardRenderer:
         ss = np.array([[2.0, 0, 0.5], [0, 2.0, 0.5], [0, 0, 1.0]])  # full-res centres -> 2x centres
         warp = ss @ hom @ np.linalg.inv(self.tex_from_board)
         big = cv2.warpPerspective(
-            self.texture, warp, (2 * w, 2 * h), flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT, borderValue=160,
+            self.texture,
+            warp,
+            (2 * w, 2 * h),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=160,
         )
         ideal = cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
         img = cv2.remap(ideal, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -391,17 +426,27 @@ def synthetic_pairs(rig: SyntheticRig, board: Board, n_pairs: int, seed: int = 0
     while len(out) < n_pairs:
         ang = np.deg2rad(rng.uniform(-35, 35, 3) * np.array([1.0, 1.0, 0.5]))
         rot, _ = cv2.Rodrigues(ang)
-        pos = np.array([rng.uniform(-120, 120) + rig.translation_mm[0] / -2, rng.uniform(-90, 90), rng.uniform(550, 950)])
+        pos = np.array(
+            [rng.uniform(-120, 120) + rig.translation_mm[0] / -2, rng.uniform(-90, 90), rng.uniform(550, 950)]
+        )
         t = pos - rot @ centre
         rvec, _ = cv2.Rodrigues(rot)
         ok = True
-        for cam, r_extra, t_extra in ((rig.left, np.eye(3), np.zeros(3)), (rig.right, rig.rotation, rig.translation_mm)):
+        for cam, r_extra, t_extra in (
+            (rig.left, np.eye(3), np.zeros(3)),
+            (rig.right, rig.rotation, rig.translation_mm),
+        ):
             r2 = r_extra @ rot
             t2 = r_extra @ t + t_extra
             p, _ = cv2.projectPoints(obj, cv2.Rodrigues(r2)[0], t2, cam.matrix, cam.distortion)
             p = p.reshape(-1, 2)
             w, h = cam.size
-            if (p[:, 0] < 60).any() or (p[:, 0] > w - 60).any() or (p[:, 1] < 60).any() or (p[:, 1] > h - 60).any():
+            if (
+                (p[:, 0] < 60).any()
+                or (p[:, 0] > w - 60).any()
+                or (p[:, 1] < 60).any()
+                or (p[:, 1] > h - 60).any()
+            ):
                 ok = False
         if not ok:
             continue

@@ -53,7 +53,7 @@ def _apply(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------- detection
 def detect_markers(image: np.ndarray, min_area_px: int = 12, threshold: int = 60) -> np.ndarray:
-    """Centroids (n, 2) px of bright blobs in a grey uint8 image, intensity-weighted for sub-pixel accuracy."""
+    """Centroids (n, 2) px of bright blobs in a grey uint8 image (intensity-weighted: sub-pixel)."""
     import cv2
 
     if image.ndim != 2 or image.dtype != np.uint8:
@@ -81,7 +81,9 @@ def _undistort(calib_cam, pts: np.ndarray) -> np.ndarray:
 
     if len(pts) == 0:
         return pts.reshape(0, 2)
-    return cv2.undistortPoints(pts.reshape(-1, 1, 2), calib_cam.matrix, calib_cam.distortion, P=calib_cam.matrix).reshape(-1, 2)
+    return cv2.undistortPoints(
+        pts.reshape(-1, 1, 2), calib_cam.matrix, calib_cam.distortion, P=calib_cam.matrix
+    ).reshape(-1, 2)
 
 
 def fundamental_matrix(calib: StereoCalibration) -> np.ndarray:
@@ -126,8 +128,12 @@ def pair_and_triangulate(
     return pts[pts[:, 2] > 0]  # in front of the camera
 
 
-def match_to_plan(points_base_mm: np.ndarray, plan_mm: np.ndarray, predicted_base_mm: np.ndarray | None,
-                  gate_mm: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
+def match_to_plan(
+    points_base_mm: np.ndarray,
+    plan_mm: np.ndarray,
+    predicted_base_mm: np.ndarray | None,
+    gate_mm: float = 15.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Which tracked point is which planned marker.
 
     With a prediction (last registration applied to the plan markers): nearest
@@ -171,8 +177,14 @@ class LiveSample:
 class MarkerTracker:
     """Stereo frames -> plan-to-base registration."""
 
-    def __init__(self, calib: StereoCalibration, plan_markers_mm, camera_to_base: np.ndarray,
-                 tracking, registration_settings=None):
+    def __init__(
+        self,
+        calib: StereoCalibration,
+        plan_markers_mm,
+        camera_to_base: np.ndarray,
+        tracking,
+        registration_settings=None,
+    ):
         self.calib = calib
         self.plan = np.asarray(plan_markers_mm, dtype=float)
         self.camera_to_base = np.asarray(camera_to_base, dtype=float)
@@ -185,8 +197,9 @@ class MarkerTracker:
         from perception.registration import register
 
         t0 = time.perf_counter()
-        pts_cam = pair_and_triangulate(self.calib, detect_markers(left), detect_markers(right),
-                                       self.settings.max_epipolar_error_px)
+        pts_cam = pair_and_triangulate(
+            self.calib, detect_markers(left), detect_markers(right), self.settings.max_epipolar_error_px
+        )
         pts = _apply(self.camera_to_base, pts_cam)
         predicted = self._last.apply(self.plan) if self._last is not None else None
         pi, ci = match_to_plan(pts, self.plan, predicted)
@@ -213,8 +226,12 @@ class SimulatedMarkers:
         self.calib = calib
         self.settings = tracking
         self.plan = np.asarray(tracking.markers_plan_mm, dtype=float)
-        self.plan_to_base = rigid(tracking.sim_plan_to_base_rotvec_rad, tracking.sim_plan_to_base_translation_mm)
-        self.camera_to_base = rigid(tracking.camera_to_base_rotvec_rad, tracking.camera_to_base_translation_mm)
+        self.plan_to_base = rigid(
+            tracking.sim_plan_to_base_rotvec_rad, tracking.sim_plan_to_base_translation_mm
+        )
+        self.camera_to_base = rigid(
+            tracking.camera_to_base_rotvec_rad, tracking.camera_to_base_translation_mm
+        )
         self.base_to_camera = np.linalg.inv(self.camera_to_base)
         axis = np.asarray(tracking.breathing_axis, float)
         self.axis = axis / max(np.linalg.norm(axis), 1e-12)
@@ -258,16 +275,32 @@ class SimulatedMarkers:
         for cam, px, z in ((self.calib.left, lp, pts[:, 2]), (self.calib.right, rp, pts[:, 2])):
             w, h = cam.size
             img = np.full((h, w), 20, np.uint8)
-            for (u, v), depth in zip(px, z):
+            for (u, v), depth in zip(px, z, strict=True):
                 r = 0.5 * self.settings.marker_diameter_mm * cam.matrix[0, 0] / depth
-                cv2.circle(img, (int(round(u * 16)), int(round(v * 16))), int(round(r * 16)), 230, -1, cv2.LINE_AA, shift)
+                cv2.circle(
+                    img,
+                    (int(round(u * 16)), int(round(v * 16))),
+                    int(round(r * 16)),
+                    230,
+                    -1,
+                    cv2.LINE_AA,
+                    shift,
+                )
             frames.append(img)
         return frames[0], frames[1]
 
 
 # ------------------------------------------------------------------ publisher
-def run_live(session, key: str, tracker: MarkerTracker, camera: SimulatedMarkers, rate_hz: float,
-             stop: threading.Event, max_frames: int | None = None, on_sample=None) -> int:
+def run_live(
+    session,
+    key: str,
+    tracker: MarkerTracker,
+    camera: SimulatedMarkers,
+    rate_hz: float,
+    stop: threading.Event,
+    max_frames: int | None = None,
+    on_sample=None,
+) -> int:
     """Render, track and publish RegistrationLiveMessage at ``rate_hz`` until ``stop`` is set.
 
     The pacer keeps ``next += period`` and skips frames it missed instead of
@@ -315,10 +348,16 @@ def run_live(session, key: str, tracker: MarkerTracker, camera: SimulatedMarkers
 
 # ------------------------------------------------------------------ `rtctl track`
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--calibration", metavar="FILE", help="stereo calibration JSON (default: the simulated rig)")
+    parser.add_argument(
+        "--calibration", metavar="FILE", help="stereo calibration JSON (default: the simulated rig)"
+    )
     parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
-    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)")
+    parser.add_argument(
+        "--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)"
+    )
+    parser.add_argument(
+        "--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)"
+    )
     parser.add_argument("--frames", type=int, help="stop after this many published frames")
 
 
@@ -339,7 +378,7 @@ def run(args: argparse.Namespace) -> int:
             rig = synthetic_rig(cfg.perception.stereo)
             calib = StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
     except (ConfigError, CalibrationError) as exc:
-        print(exc, file=sys.stderr)
+        sys.stderr.write(f"{exc}\n")
         return 2
     tr = cfg.perception.tracking
     camera = SimulatedMarkers(calib, tr)
@@ -350,7 +389,7 @@ def run(args: argparse.Namespace) -> int:
     conf = zenoh_config(cfg.bus, listen=args.listen, connect=args.connect)
     key = Keys(cfg.bus.key_prefix).registration_live
     with zenoh.open(conf) as session:
-        print(f"tracking: publishing {key} at {tr.camera_rate_hz:g} Hz (Ctrl-C to stop)")
+        sys.stdout.write(f"tracking: publishing {key} at {tr.camera_rate_hz:g} Hz (Ctrl-C to stop)\n")
         n = run_live(session, key, tracker, camera, tr.camera_rate_hz, stop, args.frames)
-    print(f"tracking: {n} frames published")
+    sys.stdout.write(f"tracking: {n} frames published\n")
     return 0

@@ -37,7 +37,12 @@ SCENE_QUERY_TIMEOUT_S = 5.0
 
 
 def _topics(keys):
-    from rtctl.messages import PlanActiveMessage, RegistrationLiveMessage, RobotStateMessage, SafetyStateMessage
+    from rtctl.messages import (
+        PlanActiveMessage,
+        RegistrationLiveMessage,
+        RobotStateMessage,
+        SafetyStateMessage,
+    )
 
     return {
         "plan_active": (keys.plan_active, PlanActiveMessage),
@@ -59,9 +64,16 @@ class ArBridge:
     on_ack : called with each ack dict a browser sends (bench, tests)
     """
 
-    def __init__(self, session, keys, host: str = "127.0.0.1", port: int = 0,
-                 robot_state_forward_hz: float = 30.0, on_ack: Callable[[dict], None] | None = None,
-                 static_dir: Path = STATIC_DIR):
+    def __init__(
+        self,
+        session,
+        keys,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        robot_state_forward_hz: float = 30.0,
+        on_ack: Callable[[dict], None] | None = None,
+        static_dir: Path = STATIC_DIR,
+    ):
         self.session, self.keys = session, keys
         self.host, self.port = host, port
         self.static_dir = Path(static_dir).resolve()
@@ -116,8 +128,9 @@ class ArBridge:
         self._loop = asyncio.get_running_loop()
         self._stopped = asyncio.Event()
         # no per-message compression: selections are small, and deflate would only add latency
-        async with serve(self._handler, self.host, self.port, process_request=self._http,
-                         compression=None, max_size=2**16) as server:
+        async with serve(
+            self._handler, self.host, self.port, process_request=self._http, compression=None, max_size=2**16
+        ) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
             await self._stopped.wait()
@@ -138,10 +151,21 @@ class ArBridge:
         target = (self.static_dir / rel).resolve()
         if not target.is_relative_to(self.static_dir) or not target.is_file():
             body = b"not found\n"
-            return Response(404, "Not Found", Headers([("Content-Type", "text/plain"), ("Content-Length", str(len(body)))]), body)
+            return Response(
+                404,
+                "Not Found",
+                Headers([("Content-Type", "text/plain"), ("Content-Length", str(len(body)))]),
+                body,
+            )
         body = target.read_bytes()
-        ctype = "text/javascript" if target.suffix == ".js" else (mimetypes.guess_type(target.name)[0] or "application/octet-stream")
-        headers = Headers([("Content-Type", ctype), ("Content-Length", str(len(body))), ("Cache-Control", "no-store")])
+        ctype = (
+            "text/javascript"
+            if target.suffix == ".js"
+            else (mimetypes.guess_type(target.name)[0] or "application/octet-stream")
+        )
+        headers = Headers(
+            [("Content-Type", ctype), ("Content-Length", str(len(body))), ("Cache-Control", "no-store")]
+        )
         return Response(int(HTTPStatus.OK), "OK", headers, body)
 
     # ----------------------------------------------------------------- WebSocket

@@ -24,12 +24,19 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 FLAGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
     # software WebGL: newer chromium wants the opt-in for SwiftShader
     "--enable-unsafe-swiftshader",
     # keep animation frames coming although no window is visible
-    "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
+    "--disable-background-timer-throttling",
+    "--disable-renderer-backgrounding",
     "--disable-backgrounding-occluded-windows",
 ]
 
@@ -49,8 +56,14 @@ def find_chromium() -> str | None:
 class HeadlessChromium:
     """One headless chromium showing ``url``; use as a context manager."""
 
-    def __init__(self, url: str, width: int = 1280, height: int = 800, start_timeout_s: float = 60.0,
-                 extra_flags: list[str] | None = None):
+    def __init__(
+        self,
+        url: str,
+        width: int = 1280,
+        height: int = 800,
+        start_timeout_s: float = 60.0,
+        extra_flags: list[str] | None = None,
+    ):
         self.url, self.width, self.height = url, width, height
         self.extra_flags = list(extra_flags or [])
         self.start_timeout_s = start_timeout_s
@@ -69,8 +82,16 @@ class HeadlessChromium:
         if exe is None:
             raise BrowserError("chromium not found: apt-get install -y chromium (listed in .ci/setup)")
         self._profile = tempfile.mkdtemp(prefix="rtctl-chromium-")
-        cmd = [exe, *FLAGS, *self.extra_flags, f"--user-data-dir={self._profile}", "--remote-debugging-port=0",
-               "--remote-allow-origins=*", f"--window-size={self.width},{self.height}", self.url]
+        cmd = [
+            exe,
+            *FLAGS,
+            *self.extra_flags,
+            f"--user-data-dir={self._profile}",
+            "--remote-debugging-port=0",
+            "--remote-allow-origins=*",
+            f"--window-size={self.width},{self.height}",
+            self.url,
+        ]
         self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         threading.Thread(target=self._drain, daemon=True).start()
         if not self._devtools.wait(self.start_timeout_s) or not self._devtools_url:
@@ -88,7 +109,9 @@ class HeadlessChromium:
             self.close()
             raise BrowserError("chromium opened no page target")
         self._stack = contextlib.ExitStack()
-        self._ws = self._stack.enter_context(connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=10))
+        self._ws = self._stack.enter_context(
+            connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=10)
+        )
         return self
 
     def __exit__(self, *exc) -> None:
@@ -121,7 +144,9 @@ class HeadlessChromium:
 
     def evaluate(self, expression: str):
         """Value of a JavaScript expression in the page (JSON-serialisable values)."""
-        r = self.call("Runtime.evaluate", {"expression": expression, "returnByValue": True, "awaitPromise": True})
+        r = self.call(
+            "Runtime.evaluate", {"expression": expression, "returnByValue": True, "awaitPromise": True}
+        )
         if "exceptionDetails" in r:
             raise BrowserError(f"page raised: {r['exceptionDetails'].get('text')} {r['exceptionDetails']}")
         return r.get("result", {}).get("value")

@@ -20,12 +20,18 @@ import sys
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.description = __doc__
-    parser.add_argument("--scene-dir", metavar="DIR", help="output directory of `rtctl images` (default: phantom)")
+    parser.add_argument(
+        "--scene-dir", metavar="DIR", help="output directory of `rtctl images` (default: phantom)"
+    )
     parser.add_argument("--plan", metavar="FILE", help="plan TOML (default: [perception.ar] plan)")
     parser.add_argument("--port", type=int, help="HTTP/WebSocket port (default: [perception.ar] http_port)")
     parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
-    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)")
+    parser.add_argument(
+        "--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)"
+    )
+    parser.add_argument(
+        "--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,10 +56,11 @@ def run(args: argparse.Namespace) -> int:
         overrides["http_port"] = args.port
     try:
         cfg = load_config(args.config, overrides={"perception": {"ar": overrides}} if overrides else None)
-        print("building the scene ...", flush=True)
+        sys.stdout.write("building the scene ...\n")
+        sys.stdout.flush()
         doc = scene_from_config(cfg)
     except (ConfigError, SceneError, PlanError, ImageError, ValueError) as exc:
-        print(f"rtctl ar: {exc}", file=sys.stderr)
+        sys.stderr.write(f"rtctl ar: {exc}\n")
         return 2
     ar = cfg.perception.ar
     keys = Keys(cfg.bus.key_prefix)
@@ -67,10 +74,12 @@ def run(args: argparse.Namespace) -> int:
             bridge.start()
         except RuntimeError as exc:
             publisher.close()
-            print(f"rtctl ar: {exc}", file=sys.stderr)
+            sys.stderr.write(f"rtctl ar: {exc}\n")
             return 1
-        print(f"AR scene on {keys.ar_scene}: {len(doc['meshes'])} meshes, {len(doc['paths'])} paths")
-        print(f"browser view: {bridge.url}  (Ctrl-C to stop)", flush=True)
+        n_meshes, n_paths = len(doc["meshes"]), len(doc["paths"])
+        sys.stdout.write(f"AR scene on {keys.ar_scene}: {n_meshes} meshes, {n_paths} paths\n")
+        sys.stdout.write(f"browser view: {bridge.url}  (Ctrl-C to stop)\n")
+        sys.stdout.flush()
         stop.wait()
         bridge.stop()
         publisher.close()

@@ -63,7 +63,9 @@ def surfaces_from_dir(out_dir: str | Path) -> list[OrganSurface]:
         manifest = json.loads((out_dir / "manifest.json").read_text())
         entries = manifest["structures"]
     except FileNotFoundError:
-        raise SceneError(f"{out_dir}: no manifest.json (run `rtctl images INPUT --out {out_dir}` first)") from None
+        raise SceneError(
+            f"{out_dir}: no manifest.json (run `rtctl images INPUT --out {out_dir}` first)"
+        ) from None
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
         raise SceneError(f"{out_dir}/manifest.json is not an images manifest ({exc})") from None
     out = []
@@ -73,8 +75,15 @@ def surfaces_from_dir(out_dir: str | Path) -> list[OrganSurface]:
             mesh = trimesh.load(path, file_type="stl", force="mesh")
         except (OSError, ValueError) as exc:
             raise SceneError(f"{path}: cannot read the mesh ({exc})") from None
-        out.append(OrganSurface(name, np.asarray(mesh.vertices), np.asarray(mesh.faces), bool(mesh.is_watertight),
-                                float(mesh.volume) / 1000.0))
+        out.append(
+            OrganSurface(
+                name,
+                np.asarray(mesh.vertices),
+                np.asarray(mesh.faces),
+                bool(mesh.is_watertight),
+                float(mesh.volume) / 1000.0,
+            )
+        )
     return out
 
 
@@ -119,16 +128,24 @@ def build_scene(
     for s in surfaces:
         v, f = _decimated(s, max_faces)
         v = np.asarray(v) @ m[:3, :3].T + m[:3, 3]
-        meshes.append({
-            "name": s.name,
-            "colour_rgba": list(COLOURS.get(s.name, s.colour)),
-            "n_vertices": int(len(v)),
-            "n_faces": int(len(f)),
-            "vertices_b64": _b64(v, "<f4"),
-            "faces_b64": _b64(f, "<u4"),
-        })
-    scene: dict = {"version": SCENE_VERSION, "frame": "plan", "units": "mm", "time_s": time.time(),
-                   "meshes": meshes, "structures": list(STRUCTURES.values())}
+        meshes.append(
+            {
+                "name": s.name,
+                "colour_rgba": list(COLOURS.get(s.name, s.colour)),
+                "n_vertices": int(len(v)),
+                "n_faces": int(len(f)),
+                "vertices_b64": _b64(v, "<f4"),
+                "faces_b64": _b64(f, "<u4"),
+            }
+        )
+    scene: dict = {
+        "version": SCENE_VERSION,
+        "frame": "plan",
+        "units": "mm",
+        "time_s": time.time(),
+        "meshes": meshes,
+        "structures": list(STRUCTURES.values()),
+    }
     if template is not None:
         scene["template"] = {
             "holes": [{"name": h.name, "entry_mm": h.entry_mm.tolist()} for h in template.holes()],
@@ -145,19 +162,28 @@ def build_scene(
     if plan is not None:
         for hole, path in plan.paths.items():
             targets = [path.target(i) for i in range(1, len(path.depths_mm) + 1)]
-            scene["paths"].append({
-                "hole": hole,
-                "entry_mm": path.hole.entry_mm.tolist(),
-                "axis": path.axis.tolist(),
-                "targets": [{"name": t.name, "depth_index": t.depth_index, "depth_mm": t.depth_mm,
-                             "point_mm": t.point_mm.tolist()} for t in targets],
-            })
+            scene["paths"].append(
+                {
+                    "hole": hole,
+                    "entry_mm": path.hole.entry_mm.tolist(),
+                    "axis": path.axis.tolist(),
+                    "targets": [
+                        {
+                            "name": t.name,
+                            "depth_index": t.depth_index,
+                            "depth_mm": t.depth_mm,
+                            "point_mm": t.point_mm.tolist(),
+                        }
+                        for t in targets
+                    ],
+                }
+            )
     scene["registration"] = registration
     return scene
 
 
 def scene_from_config(cfg) -> dict:
-    """The scene of a configuration: organs from [perception.ar] scene_dir or the phantom, template and plan."""
+    """The scene of a configuration: organs ([perception.ar] scene_dir, else the phantom), template, plan."""
     from rtctl.plan import Plan, Template
 
     ar = cfg.perception.ar
@@ -205,8 +231,13 @@ class ScenePublisher:
         except MessageError as exc:
             log.warning("registration/live refused: %s", exc)
             return
-        reg = {"rotation": msg.rotation, "translation_mm": msg.translation_mm, "fre_mm": msg.fre_mm,
-               "time_s": msg.time_s, "source": "live"}
+        reg = {
+            "rotation": msg.rotation,
+            "translation_mm": msg.translation_mm,
+            "fre_mm": msg.fre_mm,
+            "time_s": msg.time_s,
+            "source": "live",
+        }
         payload = self._encode(reg)
         with self._lock:
             self._scene["registration"] = reg

@@ -85,9 +85,13 @@ def _from_sitk(img) -> Volume:
     if img.GetDimension() != 3:
         raise ImageError(f"expected a 3-D image, got {img.GetDimension()}-D")
     if img.GetNumberOfComponentsPerPixel() != 1:
-        raise ImageError(f"expected a scalar image, got {img.GetNumberOfComponentsPerPixel()} components per voxel")
+        raise ImageError(
+            f"expected a scalar image, got {img.GetNumberOfComponentsPerPixel()} components per voxel"
+        )
     arr = sitk.GetArrayFromImage(img)
-    return Volume(arr, tuple(img.GetSpacing()), tuple(img.GetOrigin()), np.asarray(img.GetDirection()).reshape(3, 3))
+    return Volume(
+        arr, tuple(img.GetSpacing()), tuple(img.GetOrigin()), np.asarray(img.GetDirection()).reshape(3, 3)
+    )
 
 
 def read_volume(path: str | Path) -> Volume:
@@ -118,7 +122,9 @@ def read_volume(path: str | Path) -> Volume:
         else:
             name = path.name.lower()
             if not (name.endswith(SUFFIXES) or name.endswith(".dcm")):
-                raise ImageError(f"{path}: unsupported format (use {', '.join(SUFFIXES)}, .dcm or a DICOM directory)")
+                raise ImageError(
+                    f"{path}: unsupported format (use {', '.join(SUFFIXES)}, .dcm or a DICOM directory)"
+                )
             img = sitk.ReadImage(str(path))
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "unreadable"

@@ -52,7 +52,9 @@ def _grid(shape_zyx: tuple[int, int, int], spacing_xyz: tuple[float, float, floa
 
 
 def _ellipsoid(x, y, z, centre, semi) -> np.ndarray:
-    return ((x - centre[0]) / semi[0]) ** 2 + ((y - centre[1]) / semi[1]) ** 2 + ((z - centre[2]) / semi[2]) ** 2 <= 1.0
+    return ((x - centre[0]) / semi[0]) ** 2 + ((y - centre[1]) / semi[1]) ** 2 + (
+        (z - centre[2]) / semi[2]
+    ) ** 2 <= 1.0
 
 
 def _capsule(x, y, z, a, b, radius_mm: float) -> np.ndarray:
@@ -67,7 +69,7 @@ def _capsule(x, y, z, a, b, radius_mm: float) -> np.ndarray:
 
 def _polyline_tube(x, y, z, points: np.ndarray, radius_mm: float) -> np.ndarray:
     out = np.zeros(np.broadcast_shapes(x.shape, y.shape, z.shape), dtype=bool)
-    for a, b in zip(points[:-1], points[1:]):
+    for a, b in zip(points[:-1], points[1:], strict=False):
         out |= _capsule(x, y, z, a, b, radius_mm)
     return out
 
@@ -98,7 +100,13 @@ def truth_labels(
     prostate = _ellipsoid(x, y, z, (0.0, 0.0, -10.0), (22.0, 17.0, 18.0))
 
     # later assignments win where solids touch
-    for value, mask in ((RECTUM, rectum), (PUBIC_BONE, pubic), (FEMUR, femur), (BLADDER, bladder), (PROSTATE, prostate)):
+    for value, mask in (
+        (RECTUM, rectum),
+        (PUBIC_BONE, pubic),
+        (FEMUR, femur),
+        (BLADDER, bladder),
+        (PROSTATE, prostate),
+    ):
         labels[mask & body] = value
     return labels, np.ascontiguousarray(body)
 
@@ -143,9 +151,8 @@ def make_phantom(
         x, y, z = _grid(shape, spacing, origin)
         ext = np.array([columns * pixel_mm, rows * pixel_mm, slices * slice_mm], dtype=np.float32)
         ph = rng.uniform(0, 2 * np.pi, size=3)
-        field = (
-            np.cos(np.pi * x / ext[0] + ph[0]) * np.cos(np.pi * y / ext[1] + ph[1])
-            + 0.5 * np.cos(np.pi * z / ext[2] + ph[2])
+        field = np.cos(np.pi * x / ext[0] + ph[0]) * np.cos(np.pi * y / ext[1] + ph[1]) + 0.5 * np.cos(
+            np.pi * z / ext[2] + ph[2]
         )
         field /= max(float(np.abs(field).max()), 1e-6)
         image *= 1.0 + bias_fraction * field

@@ -34,7 +34,9 @@ def process_volume(volume: Volume, imaging, on_stage: Callable[[str], None] | No
     if on_stage:
         on_stage("denoise")
     t = time.perf_counter()
-    seg = segment(denoised, imaging.thresholds_au or None, imaging.opening_radius_vox, imaging.min_component_ml)
+    seg = segment(
+        denoised, imaging.thresholds_au or None, imaging.opening_radius_vox, imaging.min_component_ml
+    )
     times["segment"] = time.perf_counter() - t
     if on_stage:
         on_stage("segment")

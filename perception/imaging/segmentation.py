@@ -62,7 +62,9 @@ def automatic_thresholds(
         body = _body_mask(array, t0)
     values = array[body]
     if values.size < 1000:
-        raise SegmentationError(f"body region has only {values.size} voxels above the Otsu threshold {t0:.1f}")
+        raise SegmentationError(
+            f"body region has only {values.size} voxels above the Otsu threshold {t0:.1f}"
+        )
     # headroom above the 99.9th percentile so that the brightest class (urine) keeps its whole peak
     top = 1.25 * float(np.percentile(values, 99.9))
     hist, edges = np.histogram(values, bins=n_bins, range=(0.0, top))
@@ -75,7 +77,8 @@ def automatic_thresholds(
         )
     best = np.sort(peaks[np.argsort(props["prominences"])[-5:]])
     centres = 0.5 * (edges[:-1] + edges[1:])
-    valleys = [float(centres[a + int(np.argmin(logh[a : b + 1]))]) for a, b in zip(best[:-1], best[1:])]
+    pairs = zip(best[:-1], best[1:], strict=True)
+    valleys = [float(centres[a + int(np.argmin(logh[a : b + 1]))]) for a, b in pairs]
     return (t0, *valleys)
 
 
@@ -100,7 +103,12 @@ def _clean(mask: np.ndarray, radius: int) -> np.ndarray:
 
 
 def _restore(
-    kept: np.ndarray, arr: np.ndarray, class_mask: np.ndarray, soft_level: float, box: tuple[slice, ...], radius: int
+    kept: np.ndarray,
+    arr: np.ndarray,
+    class_mask: np.ndarray,
+    soft_level: float,
+    box: tuple[slice, ...],
+    radius: int,
 ) -> tuple[tuple[slice, ...], np.ndarray]:
     """Give back the boundary the opening and the class thresholds took (conditional dilation).
 
@@ -114,7 +122,9 @@ def _restore(
     and the mask in it.
     """
     grow = radius + 1
-    big = tuple(slice(max(0, b.start - grow), min(n, b.stop + grow)) for b, n in zip(box, kept.shape))
+    big = tuple(
+        slice(max(0, b.start - grow), min(n, b.stop + grow)) for b, n in zip(box, kept.shape, strict=True)
+    )
     sub = kept[big]
     level = float(np.median(arr[box][kept[box]]))
     edge = 0.5 * (level + soft_level)
@@ -163,7 +173,7 @@ def segment(
         raise SegmentationError("volume holds NaN or infinite voxel values")
     if thresholds_au:
         t = tuple(float(v) for v in thresholds_au)
-        if len(t) != 5 or t[0] <= 0 or any(b <= a for a, b in zip(t[1:], t[2:])):
+        if len(t) != 5 or t[0] <= 0 or any(b <= a for a, b in zip(t[1:], t[2:], strict=False)):
             raise SegmentationError(
                 f"thresholds must be 5 values (au): a positive body threshold, then 4 ascending class "
                 f"boundaries; got {list(t)}"

@@ -107,12 +107,16 @@ def surface_of(
     mesh = trimesh.Trimesh(verts, faces, process=True)
     if smoothing_iterations > 0:
         # trimesh takes nu > 0 (it subtracts nu * Laplacian) and counts a lambda and a mu step as two
-        trimesh.smoothing.filter_taubin(mesh, lamb=taubin_lambda, nu=-taubin_mu, iterations=2 * smoothing_iterations)
+        trimesh.smoothing.filter_taubin(
+            mesh, lamb=taubin_lambda, nu=-taubin_mu, iterations=2 * smoothing_iterations
+        )
     if len(mesh.faces) > max_faces:
         import fast_simplification
 
         v, f = fast_simplification.simplify(
-            np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64), 1.0 - max_faces / len(mesh.faces)
+            np.asarray(mesh.vertices, np.float64),
+            np.asarray(mesh.faces, np.int64),
+            1.0 - max_faces / len(mesh.faces),
         )
         mesh = trimesh.Trimesh(v, f, process=True)
     watertight = bool(mesh.is_watertight)

@@ -98,16 +98,33 @@ def test_scene_first_then_validated_live_topics(rig):
         assert first["topic"] == "scene" and first["data"]["frame"] == "plan"
         _warm_up(ws, s2, keys)
         s2.put(keys.plan_active, b'{"hole": "F", "depth_index": 0}')  # malformed: dropped
-        sel = PlanActiveMessage(time_s=time.time(), hole="FG", depth_index=2, target_mm=[25.0, 30.0, 55.0],
-                                needle_axis=[0.0, 0.0, 1.0])
+        sel = PlanActiveMessage(
+            time_s=time.time(),
+            hole="FG",
+            depth_index=2,
+            target_mm=[25.0, 30.0, 55.0],
+            needle_axis=[0.0, 0.0, 1.0],
+        )
         s2.put(keys.plan_active, encode(sel))
         env = _recv_topic(ws, "plan_active")
         assert env["data"]["hole"] == "FG" and env["data"]["depth_index"] == 2
         assert bridge.refused.get("plan_active") == 1
-        s2.put(keys.safety_state, encode(SafetyStateMessage(state="stopped", reason="pedal", since_s=time.time())))
+        s2.put(
+            keys.safety_state,
+            encode(SafetyStateMessage(state="stopped", reason="pedal", since_s=time.time())),
+        )
         assert _recv_topic(ws, "safety_state")["data"]["state"] == "stopped"
-        ws.send(json.dumps({"type": "ack", "topic": "plan_active", "name": "FG2", "time_s": sel.time_s,
-                            "shown_s": time.time()}))
+        ws.send(
+            json.dumps(
+                {
+                    "type": "ack",
+                    "topic": "plan_active",
+                    "name": "FG2",
+                    "time_s": sel.time_s,
+                    "shown_s": time.time(),
+                }
+            )
+        )
         ws.send("not json")  # ignored
         deadline = time.monotonic() + RECV_TIMEOUT_S
         while not acks and time.monotonic() < deadline:
@@ -133,7 +150,10 @@ def test_robot_state_is_throttled_and_the_newest_sample_wins(rig):
         _warm_up(ws, s2, keys)
         n = 60
         for k in range(n):
-            s2.put(keys.robot_state, encode(RobotStateMessage(time_s=float(k), tcp_pose=[0.1, 0.2, 0.3, 0, 0, 0])))
+            s2.put(
+                keys.robot_state,
+                encode(RobotStateMessage(time_s=float(k), tcp_pose=[0.1, 0.2, 0.3, 0, 0, 0])),
+            )
         got = []
         while not got or got[-1] != n - 1:
             got.append(_recv_topic(ws, "robot_state")["data"]["time_s"])

@@ -44,7 +44,7 @@ def _free_port() -> int:
 
 
 def _republish_until(browser, put, expression, timeout_s=20.0):
-    """Put until the page shows it: the first puts can precede the bridge's subscription reaching this peer."""
+    """Put until the page shows it: the first puts can precede the bridge's subscription reaching us."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         put()
@@ -71,7 +71,9 @@ def test_browser_shows_scene_selection_tcp_and_safety(tmp_path):
         bridge.start()
         try:
             with HeadlessChromium(bridge.url, width=1280, height=800) as browser:
-                st = browser.wait_for("window.arState && window.arState.sceneLoaded && window.arState", PAGE_TIMEOUT_S)
+                st = browser.wait_for(
+                    "window.arState && window.arState.sceneLoaded && window.arState", PAGE_TIMEOUT_S
+                )
                 assert st["meshNames"] == ["prostate", "bladder", "rectum", "femur", "pubic_bone"]
                 assert st["holes"] == 169 and st["paths"] == len(plan.paths)
                 assert st["selection"] is None and not st["errors"]
@@ -79,20 +81,41 @@ def test_browser_shows_scene_selection_tcp_and_safety(tmp_path):
 
                 rot = Rotation.from_euler("z", 30, degrees=True).as_matrix()
                 trans = np.array([400.0, -100.0, 200.0])
-                reg = RegistrationLiveMessage(time_s=time.time(), rotation=rot.tolist(), translation_mm=trans.tolist(),
-                                              fre_mm=0.3, markers_used=6)
-                _republish_until(browser, lambda: s2.put(keys.registration_live, encode(reg)),
-                                 "window.arState.registration")
+                reg = RegistrationLiveMessage(
+                    time_s=time.time(),
+                    rotation=rot.tolist(),
+                    translation_mm=trans.tolist(),
+                    fre_mm=0.3,
+                    markers_used=6,
+                )
+                _republish_until(
+                    browser,
+                    lambda: s2.put(keys.registration_live, encode(reg)),
+                    "window.arState.registration",
+                )
 
                 target = plan.paths["FG"].target(2)
-                s2.put(keys.safety_state, encode(SafetyStateMessage(state="armed", reason="armed by operator",
-                                                                      since_s=time.time())))
+                s2.put(
+                    keys.safety_state,
+                    encode(
+                        SafetyStateMessage(state="armed", reason="armed by operator", since_s=time.time())
+                    ),
+                )
                 tcp_plan = target.point_mm - 30.0 * target.axis  # 30 mm before the target on the needle axis
                 tcp_base_m = (rot @ tcp_plan + trans) / 1000.0
-                s2.put(keys.robot_state, encode(RobotStateMessage(time_s=time.time(),
-                                                                  tcp_pose=[*tcp_base_m.tolist(), 0.0, 0.0, 0.0])))
-                sel = PlanActiveMessage(time_s=time.time(), hole="FG", depth_index=2,
-                                        target_mm=target.point_mm.tolist(), needle_axis=target.axis.tolist())
+                s2.put(
+                    keys.robot_state,
+                    encode(
+                        RobotStateMessage(time_s=time.time(), tcp_pose=[*tcp_base_m.tolist(), 0.0, 0.0, 0.0])
+                    ),
+                )
+                sel = PlanActiveMessage(
+                    time_s=time.time(),
+                    hole="FG",
+                    depth_index=2,
+                    target_mm=target.point_mm.tolist(),
+                    needle_axis=target.axis.tolist(),
+                )
                 s2.put(keys.plan_active, encode(sel))
                 name = browser.wait_for("window.arState.selection && window.arState.selection.name", 20.0)
                 assert name == "FG2"
@@ -100,7 +123,9 @@ def test_browser_shows_scene_selection_tcp_and_safety(tmp_path):
                 browser.wait_for("window.arState.safety === 'armed' && window.arState.tcpPlanMm", 20.0)
                 assert browser.evaluate("document.getElementById('safety').textContent") == "ARMED"
                 tcp = browser.evaluate("window.arState.tcpPlanMm")
-                np.testing.assert_allclose(tcp, tcp_plan, atol=TCP_ATOL_MM)  # base -> plan through the registration
+                np.testing.assert_allclose(
+                    tcp, tcp_plan, atol=TCP_ATOL_MM
+                )  # base -> plan through the registration
 
                 deadline = time.monotonic() + 20.0
                 while not acks and time.monotonic() < deadline:
@@ -115,8 +140,12 @@ def test_browser_shows_scene_selection_tcp_and_safety(tmp_path):
                 assert green.sum() > 20  # the selected target (and the HUD label) are drawn
 
                 # clearing the selection removes it
-                s2.put(keys.plan_active, encode(sel.model_copy(update={"active": False, "time_s": time.time()})))
-                browser.wait_for("window.arState.selection && window.arState.selection.active === false", 20.0)
+                s2.put(
+                    keys.plan_active, encode(sel.model_copy(update={"active": False, "time_s": time.time()}))
+                )
+                browser.wait_for(
+                    "window.arState.selection && window.arState.selection.active === false", 20.0
+                )
         finally:
             bridge.stop()
             pub.close()

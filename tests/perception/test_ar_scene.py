@@ -76,7 +76,9 @@ def test_scene_template_and_paths(surfaces, template_and_plan):
 
 def test_surfaces_from_images_output_dir(surfaces, tmp_path):
     write_surfaces(surfaces, tmp_path)
-    (tmp_path / "manifest.json").write_text(json.dumps({"structures": {s.name: {"stl": f"{s.name}.stl"} for s in surfaces}}))
+    (tmp_path / "manifest.json").write_text(
+        json.dumps({"structures": {s.name: {"stl": f"{s.name}.stl"} for s in surfaces}})
+    )
     back = surfaces_from_dir(tmp_path)
     assert [s.name for s in back] == [s.name for s in surfaces]
     assert back[0].watertight
@@ -108,6 +110,7 @@ def test_scene_queryable_serves_the_scene_and_follows_live_registration(surfaces
     with zenoh.open(zenoh_config(bus, listen=[ep])) as s1, zenoh.open(zenoh_config(bus, connect=[ep])) as s2:
         pub = ScenePublisher(s1, keys, doc)
         try:
+
             def query():
                 for reply in s2.get(keys.ar_scene, timeout=10.0):
                     if reply.ok is not None:
@@ -124,8 +127,13 @@ def test_scene_queryable_serves_the_scene_and_follows_live_registration(surfaces
 
             rot = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
             s2.put(keys.registration_live, b'{"not": "a registration"}')  # refused, changes nothing
-            msg = RegistrationLiveMessage(time_s=time.time(), rotation=rot, translation_mm=[400.0, -100.0, 200.0],
-                                          fre_mm=0.4, markers_used=6)
+            msg = RegistrationLiveMessage(
+                time_s=time.time(),
+                rotation=rot,
+                translation_mm=[400.0, -100.0, 200.0],
+                fre_mm=0.4,
+                markers_used=6,
+            )
             # a put before the subscription has propagated is lost: repeat it until the scene has it
             deadline = time.monotonic() + 10.0
             retry = threading.Event()  # never set: a timed wait between retries

@@ -20,14 +20,19 @@ def coarse():
 
 
 def test_phantom_grid_defaults_match_the_paper_series():
-    labels_only = make_phantom(rows=64, columns=64, slices=60, pixel_mm=5.0, noise_sigma_au=0, salt_pepper_fraction=0)
+    labels_only = make_phantom(
+        rows=64, columns=64, slices=60, pixel_mm=5.0, noise_sigma_au=0, salt_pepper_fraction=0
+    )
     assert labels_only.image.array.shape == (60, 64, 64)
     assert labels_only.image.spacing_mm[2] == pytest.approx(1.5)
     assert set(np.unique(labels_only.labels.array)) == {0, 1, 2, 3, 4, 5}
 
 
 def test_phantom_organ_volumes_are_anatomical(coarse):
-    ml = {name: float((coarse.labels.array == v).sum()) * coarse.labels.voxel_ml for v, name in STRUCTURES.items()}
+    ml = {
+        name: float((coarse.labels.array == v).sum()) * coarse.labels.voxel_ml
+        for v, name in STRUCTURES.items()
+    }
     assert 20.0 < ml["prostate"] < 40.0  # adult prostate, ml
     assert 40.0 < ml["bladder"] < 150.0
     # the volume is centred on the prostate (plan frame origin near the gland)

@@ -18,13 +18,14 @@ from perception.imaging.surfaces import scene_glb, surface_of, surfaces_from_lab
 RADIUS_MM = 20.0
 
 
-def _sphere(direction=np.eye(3), origin=(10.0, -20.0, 30.0), spacing=(1.0, 1.0, 1.5)):
+def _sphere(direction=None, origin=(10.0, -20.0, 30.0), spacing=(1.0, 1.0, 1.5)):
     n = (40, 60, 60)  # z, y, x
     z, y, x = np.indices(n).astype(float)
     c = np.array([30.0, 30.0, 20.0])  # x, y, z index of the centre
     d2 = ((x - c[0]) * spacing[0]) ** 2 + ((y - c[1]) * spacing[1]) ** 2 + ((z - c[2]) * spacing[2]) ** 2
     mask = d2 <= RADIUS_MM**2
-    vol = Volume(mask.astype(np.uint8), spacing, origin, np.asarray(direction))
+    direction = np.eye(3) if direction is None else np.asarray(direction)
+    vol = Volume(mask.astype(np.uint8), spacing, origin, direction)
     return mask, vol, vol.index_to_physical(c[None])[0]
 
 
@@ -34,7 +35,9 @@ def test_sphere_surface_is_watertight_with_the_right_volume_and_place():
     assert s.watertight
     analytic_ml = 4.0 / 3.0 * math.pi * RADIUS_MM**3 / 1000.0
     assert s.volume_ml == pytest.approx(analytic_ml, rel=0.03)  # 3 % of the sphere's volume
-    np.testing.assert_allclose(s.vertices_mm.mean(axis=0), centre, atol=0.3)  # mm: placed by origin + direction
+    np.testing.assert_allclose(
+        s.vertices_mm.mean(axis=0), centre, atol=0.3
+    )  # mm: placed by origin + direction
     r = np.linalg.norm(s.vertices_mm - centre, axis=1)
     assert np.abs(r - RADIUS_MM).max() < 1.5  # mm: within a voxel of the true surface
     # outward normals: the mesh volume is positive, face normals point away from the centre
@@ -101,12 +104,31 @@ def test_images_command_on_a_small_phantom(tmp_path):
     out = tmp_path / "out"
     ph, truth = tmp_path / "t2.nii.gz", tmp_path / "truth.nii.gz"
     cmd = [sys.executable, "-m", "rtctl.cli", "images"]
-    r = subprocess.run(cmd + ["--write-phantom", str(ph), "--write-phantom-truth", str(truth), "--config", str(cfg)],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        cmd + ["--write-phantom", str(ph), "--write-phantom-truth", str(truth), "--config", str(cfg)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
-    r = subprocess.run(cmd + [str(ph), "--out", str(out), "--truth", str(truth), "--labels-out",
-                              str(tmp_path / "labels.nii.gz"), "--config", str(cfg), "--no-progress"],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        cmd
+        + [
+            str(ph),
+            "--out",
+            str(out),
+            "--truth",
+            str(truth),
+            "--labels-out",
+            str(tmp_path / "labels.nii.gz"),
+            "--config",
+            str(cfg),
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     assert "Dice" in r.stdout and "pubic_bone" in r.stdout
     manifest = json.loads((out / "manifest.json").read_text())
@@ -119,6 +141,8 @@ def test_images_command_on_a_small_phantom(tmp_path):
     # a corrupt input is a clear error, nothing written
     bad = tmp_path / "bad.nrrd"
     bad.write_text("NRRD0004\ngarbage")
-    r = subprocess.run(cmd + [str(bad), "--out", str(tmp_path / "none")], capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        cmd + [str(bad), "--out", str(tmp_path / "none")], capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 1 and "bad.nrrd" in r.stderr
     assert not (tmp_path / "none").exists()

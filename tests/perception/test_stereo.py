@@ -52,7 +52,7 @@ def calib(rig_and_views):
 def test_corners_are_found_at_their_true_projections(rig_and_views):
     st, board, rig, pairs, left, _ = rig_and_views
     assert all(c is not None for c in left)
-    for (img, _r, rvec, tvec), corners in zip(pairs[:5], left[:5]):
+    for (_img, _r, rvec, tvec), corners in zip(pairs[:5], left[:5], strict=True):
         truth, _ = cv2.projectPoints(board.object_points(), rvec, tvec, rig.left.matrix, rig.left.distortion)
         err = np.linalg.norm(corners.reshape(-1, 2) - truth.reshape(-1, 2), axis=1)
         assert err.max() < 0.5  # px
@@ -80,9 +80,9 @@ def test_per_image_errors_and_figure9_png(calib, tmp_path):
 def test_rectification_puts_corresponding_corners_on_one_row(calib, rig_and_views):
     _st, board, _rig, pairs, *_ = rig_and_views
     (m1x, m1y), (m2x, m2y) = rectify_maps(calib)
-    l = cv2.remap(pairs[0][0], m1x, m1y, cv2.INTER_LINEAR)
-    r = cv2.remap(pairs[0][1], m2x, m2y, cv2.INTER_LINEAR)
-    cl, cr = detect_corners(l, board), detect_corners(r, board)
+    left = cv2.remap(pairs[0][0], m1x, m1y, cv2.INTER_LINEAR)
+    right = cv2.remap(pairs[0][1], m2x, m2y, cv2.INTER_LINEAR)
+    cl, cr = detect_corners(left, board), detect_corners(right, board)
     assert cl is not None and cr is not None
     dy = np.abs(cl.reshape(-1, 2)[:, 1] - cr.reshape(-1, 2)[:, 1])
     assert dy.max() < 0.5  # px
@@ -133,9 +133,23 @@ def test_calibrate_command_on_image_folders(rig_and_views, tmp_path):
             cv2.imwrite(str(tmp_path / side / f"{i:02d}.png"), p[k])
     out = tmp_path / "calib.json"
     r = subprocess.run(
-        [sys.executable, "-m", "rtctl.cli", "calibrate", "--left", str(tmp_path / "left"), "--right",
-         str(tmp_path / "right"), "--out", str(out), "--histogram", str(tmp_path / "fig9.png")],
-        capture_output=True, text=True, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "rtctl.cli",
+            "calibrate",
+            "--left",
+            str(tmp_path / "left"),
+            "--right",
+            str(tmp_path / "right"),
+            "--out",
+            str(out),
+            "--histogram",
+            str(tmp_path / "fig9.png"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert r.returncode == 0, r.stderr
     assert "stereo RMS px" in r.stdout
@@ -143,8 +157,20 @@ def test_calibrate_command_on_image_folders(rig_and_views, tmp_path):
     assert (tmp_path / "fig9.png").stat().st_size > 0
     (tmp_path / "right" / "00.png").unlink()
     r = subprocess.run(
-        [sys.executable, "-m", "rtctl.cli", "calibrate", "--left", str(tmp_path / "left"), "--right",
-         str(tmp_path / "right"), "--out", str(tmp_path / "c2.json")],
-        capture_output=True, text=True, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "rtctl.cli",
+            "calibrate",
+            "--left",
+            str(tmp_path / "left"),
+            "--right",
+            str(tmp_path / "right"),
+            "--out",
+            str(tmp_path / "c2.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert r.returncode == 1 and "20 left images but 19 right" in r.stderr

@@ -132,10 +132,15 @@ def test_registration_live_is_published_on_zenoh(calib):
         if len(got) >= 5:
             enough.set()
 
-    with zenoh.open(zenoh_config(bus, listen=[ep])) as sub_s, zenoh.open(zenoh_config(bus, connect=[ep])) as pub_s:
+    with (
+        zenoh.open(zenoh_config(bus, listen=[ep])) as sub_s,
+        zenoh.open(zenoh_config(bus, connect=[ep])) as pub_s,
+    ):
         sub = sub_s.declare_subscriber(key, on_sample)
         stop = threading.Event()
-        th = threading.Thread(target=run_live, args=(pub_s, key, tracker, cam, tr.camera_rate_hz, stop), daemon=True)
+        th = threading.Thread(
+            target=run_live, args=(pub_s, key, tracker, cam, tr.camera_rate_hz, stop), daemon=True
+        )
         th.start()
         try:
             assert enough.wait(20.0), f"only {len(got)} live registrations arrived"
