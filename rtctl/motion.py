@@ -53,7 +53,8 @@ def validate_limits(limits, period_s: float) -> None:
     out = ruckig.OutputParameter(6)
     try:
         res = otg.update(inp, out)
-    except RuntimeError as exc:
+    # ruckig (0.19 here) raises ruckig.RuckigError, which is not a RuntimeError
+    except (RuntimeError, ruckig.RuckigError) as exc:
         raise ValueError(f"Ruckig refuses the [limits]: {exc}") from None
     if res not in (ruckig.Result.Working, ruckig.Result.Finished):
         raise ValueError(f"Ruckig refuses the [limits]: {res}")
@@ -148,7 +149,7 @@ class CartesianTrajectory:
             return TrajectoryStep(self._pose.copy(), np.zeros(6), StepStatus.IDLE)
         try:
             res = self._otg.update(self._inp, self._out)
-        except RuntimeError as exc:
+        except (RuntimeError, ruckig.RuckigError) as exc:  # RuckigError is not a RuntimeError
             self.active = False
             return TrajectoryStep(self._pose.copy(), np.zeros(6), StepStatus.ERROR, f"Ruckig: {exc}")
         if res not in (ruckig.Result.Working, ruckig.Result.Finished):
