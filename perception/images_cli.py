@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
         ) as bar:
 
             def stage(name: str) -> None:
-                bar.set_postfix_str(name)
+                bar.set_postfix_str(f"{name} done")
                 bar.update(1)
 
             result = process_volume(volume, imaging, on_stage=stage)
