@@ -15,6 +15,7 @@ import importlib.util
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "loop": ("rtctl.bench_loop", "500 Hz servoL loop against the simulator in another process, idle and loaded"),
     "stop": ("safety.bench_stop", "stop latency: Zenoh stop message -> servoStop at the arm"),
+    "command": ("safety.bench_command", "go latency: Zenoh go message -> first servoL towards the goal"),
     "registration": ("perception.bench_registration", "registration accuracy (FRE/TRE) of the methods"),
     "images": ("perception.bench_images", "MRI phantom -> meshes, Dice, stereo calibration, triangulation"),
     "ar": ("perception.bench_ar", "published selection -> browser AR view latency"),

@@ -8,10 +8,12 @@ connects it to the control loop:
   stop flag (``stop_flag``) right on the callback thread; the liveliness
   subscriber feeds the :class:`PresenceTracker`; the service declares its
   own token; a queryable answers the current seed/safety/state.
-- Audit thread: every record is fsynced, then published on seed/events.
-- Publisher thread (:meth:`start_publisher`): seed/safety/state on change,
-  and ``on_selection`` on every change of the active selection (the service
-  turns it into seed/plan/active: it knows the plan and registration).
+- Audit thread: every record is fsynced, then published on seed/events;
+  every transition and stop also on seed/safety/state (so no state change
+  is skipped, and what is published is on disk).
+- Publisher thread (:meth:`start_publisher`): ``on_selection`` on every
+  change of the active selection (the service turns it into
+  seed/plan/active: it knows the plan and registration).
 - Loop thread: :meth:`cycle` once per cycle (stop reactions, then at most
   ``max_per_cycle`` commands), :meth:`on_loop_stop` from the loop's stop
   observers.  Nothing here blocks or does I/O on the loop thread: records
@@ -97,6 +99,7 @@ class Supervision:
     ):
         self.config = config
         self.session = session
+        self._clock = clock
         self.keys = Keys(config.bus.key_prefix)
         self.on_selection = on_selection
         self.audit = AuditWriter(
@@ -159,18 +162,29 @@ class Supervision:
         from rtctl.messages import SafetyStateMessage, encode
 
         snap = self.supervisor.snapshot
+        since_wall_s = time.time() - (self._clock() - snap.since_s)  # other processes compare wall clocks
         return encode(
             SafetyStateMessage(
-                state=snap.state.value, reason=snap.reason, code=snap.code, since_s=snap.since_s
+                state=snap.state.value, reason=snap.reason, code=snap.code, since_s=since_wall_s
             )
         )
 
     def _publish_event(self, record: dict[str, Any]) -> None:
+        """Audit thread, after fsync: seed/events, and seed/safety/state for every state change, in order."""
         if self.session is None:
             return
-        from rtctl.messages import encode
+        from rtctl.messages import SafetyStateMessage, encode
 
-        self.session.put(self.keys.events, encode(event_of(record)))
+        try:
+            self.session.put(self.keys.events, encode(event_of(record)))
+            to = (record.get("details") or {}).get("to")
+            if record["kind"] in ("transition", "stop") and to != (record.get("details") or {}).get("from"):
+                msg = SafetyStateMessage(
+                    state=to, reason=record["message"], code=record["code"], since_s=record["time_s"]
+                )
+                self.session.put(self.keys.safety_state, encode(msg))
+        except Exception as exc:  # a closed session at shutdown: the record is on disk anyway
+            log.debug("publishing audit record %s failed: %s", record.get("seq"), exc)
 
     def _presence_changed(self, role: Role, node: str, present: bool) -> None:
         self.audit.submit(
@@ -181,16 +195,16 @@ class Supervision:
         )
 
     def start_publisher(self, rate_hz: float | None = None) -> None:
-        """Publish seed/safety/state on change (and call ``on_selection``), polled at ``rate_hz``."""
+        """Call ``on_selection`` after each selection change (polled at ``rate_hz``, default robot-state rate).
+
+        seed/safety/state needs no thread: it is published from the audit
+        thread for every transition and stop, after the record is on disk.
+        """
         period_s = 1.0 / (rate_hz or self.config.safety.robot_state_rate_hz)
 
         def run() -> None:
-            state_version, selection_version = -1, 0
+            selection_version = 0
             while not self._stop_publisher.wait(period_s):
-                snap = self.supervisor.snapshot
-                if snap.version != state_version and self.session is not None:
-                    state_version = snap.version
-                    self.session.put(self.keys.safety_state, self._state_payload())
                 sel = self.dispatcher.selection
                 if sel.version != selection_version:
                     selection_version = sel.version

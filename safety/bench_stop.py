@@ -1,0 +1,377 @@
+"""`rtctl bench stop` / `rtctl bench command`: command path latency, Zenoh put -> arm command.
+
+Setup (all real): the controller simulator in its own process, ur-rtde
+through :class:`rtctl.arm.ArmAdapter`, the 500 Hz :class:`rtctl.loop.ControlLoop`
+with :class:`safety.supervision.Supervision` wired as the service wires it
+(see :func:`wire`), the service's Zenoh session enforcing passwords and the
+ACL, and a console process (operator and safety sessions) that drives
+trials: reset, arm, select, go, wait until moving, then stop.
+
+Measured per trial, on ``time.monotonic`` (one system-wide clock on Linux,
+so comparable across the two processes):
+
+- stop: the console's ``put`` on seed/safety/stop -> the loop's
+  ``servoStop`` call to the arm adapter returned (the RTDE register write to
+  the simulator is done);
+- command: the console's ``put`` of ``go`` on seed/console/command -> the
+  first ``servoL`` towards the new goal returned.
+
+Not included: the simulator's reading of that register (its 500 Hz physics
+tick, at most one period); the simulator does not timestamp it.  Targets
+(issue 3): stop p99 <= 4 ms (two cycles), go p99 <= 10 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+# each go moves the TCP between two poses this far apart (m); diagonal, because a single-axis
+# Cartesian move raises RuckigError out of rtctl.motion (reported to the motion core)
+JOG_M = (0.008, 0.005, 0.003)
+STOP_DELAY_S = 0.03  # the console stops this long after it saw "moving"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--trials", type=int, default=200, help="stop/go trials (default 200)")
+    parser.add_argument("--config", metavar="FILE", help="override file merged on config/default.toml")
+
+
+def wire(loop, supervision, goal_of) -> None:
+    """Connect a :class:`Supervision` to a :class:`ControlLoop` (what `rtctl run` does).
+
+    ``goal_of(selection, tcp_pose) -> (6,) pose`` turns an accepted go into
+    the loop's goal.  Stops: the supervisor's halt and the gateway's stop
+    flag both raise the loop's stop flag (checked first in each cycle); the
+    loop's own stops bring the supervisor to stopped; an accepted reset
+    clears the loop's halt; a finished motion is ``arrived``.
+    """
+    from safety.machine import SafetyEvent
+
+    def hook(lp, state, now_s: float) -> None:
+        supervision.update_from_arm(state, now_s, lp.pacer.stats.consecutive_overruns, lp.state_age_s)
+        result = supervision.cycle(now_s)
+        for d in result.decisions:
+            if d.start_motion is not None:
+                lp.move_to(goal_of(d.start_motion, state.tcp_pose))
+            elif d.accepted and d.event is SafetyEvent.RESET:
+                lp.clear_halt()
+
+    loop.hooks.append(hook)
+    loop.on_stop.append(lambda rec: supervision.on_loop_stop(rec.code, rec.reason))
+    loop.motion_finished = supervision.arrived
+
+
+def _console(bus_json: str, creds_path: str, trials: int, out_q) -> None:  # pragma: no cover - child process
+    """The driving console (other process): returns put times of go and stop per trial."""
+    import queue
+    import threading
+
+    from rtctl.bus import Keys
+    from rtctl.messages import CommandMessage, SafetyMessage, SafetyStateMessage, decode, encode
+    from safety.access import load_credentials, open_session
+    from safety.liveliness import declare_node_token
+    from safety.machine import Role
+    from safety.settings import BusSettings
+
+    bus = BusSettings.model_validate_json(bus_json)
+    creds = load_credentials(creds_path)
+    keys = Keys(bus.key_prefix)
+    op = open_session(bus, Role.OPERATOR, creds)
+    sf = open_session(bus, Role.SAFETY, creds)
+    token = declare_node_token(sf, keys, Role.SAFETY, "bench-console")
+    states: queue.Queue = queue.Queue()
+    sub = op.declare_subscriber(
+        keys.safety_state, lambda s: states.put(decode(SafetyStateMessage, s.payload.to_bytes()).state)
+    )
+    console = op.declare_publisher(keys.console_command)
+    stop_pub = sf.declare_publisher(keys.safety_stop)
+    reset_pub = sf.declare_publisher(keys.safety_reset)
+    for pub in (console, stop_pub, reset_pub):
+        ready = threading.Event()
+        listener = pub.declare_matching_listener(lambda st, ev=ready: st.matching and ev.set())
+        if not (pub.matching_status.matching or ready.wait(10.0)):
+            out_q.put({"error": "the service never became visible"})
+            return
+        listener.undeclare()
+    seq = time.time_ns() // 1000
+
+    def send(pub, msg) -> float:
+        t = time.monotonic()
+        pub.put(encode(msg))
+        return t
+
+    def wait_state(want: str, timeout_s: float = 2.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            try:
+                if states.get(timeout=left) == want:
+                    return True
+            except queue.Empty:
+                return False
+
+    go_t, stop_t, failures = [], [], 0
+    send(console, CommandMessage(seq=seq, text="AA3", sender="bench"))
+    # warm-up: arming needs the service to have seen this console's safety token
+    deadline = time.monotonic() + 10.0
+    armed = False
+    while not armed and time.monotonic() < deadline:
+        seq += 1
+        send(console, CommandMessage(seq=seq, text="arm", sender="bench"))
+        armed = wait_state("armed", timeout_s=0.5)
+    seq += 1
+    send(console, CommandMessage(seq=seq, text="disarm", sender="bench"))
+    if not (armed and wait_state("idle")):
+        out_q.put({"error": "the service never armed (safety token not seen?)"})
+        return
+    state = "idle"
+    for _ in range(trials):
+        if state != "idle":
+            # reset and arm come from two sessions (no order between them): wait for idle
+            seq += 1
+            send(reset_pub, SafetyMessage(seq=seq, reason="bench", sender="bench-safety"))
+            if not wait_state("idle"):
+                failures += 1
+                continue
+            state = "idle"
+        seq += 1
+        send(console, CommandMessage(seq=seq, text="arm", sender="bench"))
+        if not wait_state("armed"):
+            failures += 1
+            state = "unknown"
+            continue
+        state = "armed"
+        seq += 1
+        t_go = send(console, CommandMessage(seq=seq, text="go", sender="bench"))
+        if not wait_state("moving"):
+            failures += 1
+            state = "unknown"
+            continue
+        time.sleep(STOP_DELAY_S)  # let the motion run a little: a stop of a moving arm is what is measured
+        seq += 1
+        t_stop = send(stop_pub, SafetyMessage(seq=seq, reason="bench", sender="bench-safety"))
+        state = "stopped"
+        if not wait_state("stopped"):
+            failures += 1
+            continue
+        go_t.append(t_go)
+        stop_t.append(t_stop)
+    out_q.put({"go_put_s": go_t, "stop_put_s": stop_t, "failures": failures})
+    sub.undeclare()
+    token.undeclare()
+    op.close()
+    sf.close()
+
+
+def _match(puts: list[float], events: list[float], max_gap_s: float = 1.0) -> list[float]:
+    """Latency of each put to the first event at or after it (within ``max_gap_s``), in ms."""
+    out, j = [], 0
+    for t in puts:
+        while j < len(events) and events[j] < t:
+            j += 1
+        if j < len(events) and events[j] - t <= max_gap_s:
+            out.append((events[j] - t) * 1000.0)
+    return out
+
+
+def measure(trials: int, config: str | None) -> dict[str, Any]:
+    """Run the trials; returns go and stop latencies (ms) and the loop's figures."""
+    import threading
+
+    import numpy as np
+
+    from rtctl.arm import ArmAdapter
+    from rtctl.config import load_config
+    from rtctl.loop import ControlLoop
+    from rtctl.sim.process import SimulatorProcess
+    from safety.access import generate_credentials, load_credentials, open_session
+    from safety.machine import Role, SafetyState
+    from safety.supervision import Supervision
+
+    cfg = load_config(config)
+    tmp = tempfile.TemporaryDirectory(prefix="rtctl-bench-stop-")
+    creds_path = generate_credentials(Path(tmp.name) / "credentials.toml")
+    creds = load_credentials(creds_path)
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        cfg.bus.service_endpoints = [f"tcp/127.0.0.1:{s.getsockname()[1]}"]
+    stop_calls: list[float] = []
+    stop_issued: list[float] = []
+    first_servo: list[float] = []
+    with SimulatorProcess(config=config) as sim:
+        cfg.arm.host = sim.host
+        arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
+        arm.connect()
+        session = open_session(cfg.bus, Role.SERVICE, creds)
+        try:
+            loop = ControlLoop(cfg, arm)
+            awaiting = [False]
+            real_stop, real_servo = arm.servo_stop, arm.servo_l
+
+            def servo_stop(decel):
+                stop_issued.append(time.monotonic())
+                r = real_stop(decel)  # ur-rtde waits for the controller's "done" of this command
+                stop_calls.append(time.monotonic())
+                return r
+
+            def servo_l(pose):
+                r = real_servo(pose)
+                if awaiting[0]:
+                    awaiting[0] = False
+                    first_servo.append(time.monotonic())
+                return r
+
+            arm.servo_stop, arm.servo_l = servo_stop, servo_l
+            sup = Supervision(
+                cfg,
+                session,
+                lambda r: loop.request_stop(r.code, r.message),
+                stop_flag=lambda r: loop.request_stop(r.code, r.message),
+                audit_path=str(Path(tmp.name) / "audit.jsonl"),
+                node_name="bench-service",
+            )
+            sup.inputs.registration_valid = True
+            sup.start_publisher(rate_hz=500.0)
+            home: list = []
+            k = [0]
+
+            def goal_of(selection, tcp_pose):
+                # alternate between two fixed poses JOG_M apart (a stop leaves the arm somewhere between)
+                awaiting[0] = True
+                if not home:
+                    home.append(np.array(tcp_pose, dtype=float))
+                k[0] += 1
+                goal = home[0].copy()
+                goal[:3] += np.asarray(JOG_M) * (k[0] % 2)
+                return goal
+
+            wire(loop, sup, goal_of)
+            # the registration input is not part of this bench: keep it fresh
+            loop.hooks.insert(
+                0, lambda lp, st, now: sup.inputs.input_times_s.__setitem__("registration", now)
+            )
+            out_q = multiprocessing.get_context("spawn").Queue()
+            child = multiprocessing.get_context("spawn").Process(
+                target=_console, args=(cfg.bus.model_dump_json(), str(creds_path), trials, out_q), daemon=True
+            )
+            child.start()
+            result: dict[str, Any] = {}
+            done = threading.Event()
+
+            def collect():
+                result.update(out_q.get())
+                done.set()
+
+            threading.Thread(target=collect, daemon=True).start()
+            loop.run(lambda: not done.is_set() and child.is_alive())
+            done.wait(10.0)  # the console may exit right after handing over its results
+            child.join(10)
+            stats = loop.stats
+            final_state = sup.supervisor.state
+            sup.close()
+            from collections import Counter
+
+            from safety.audit import read_records
+
+            records = list(read_records(Path(tmp.name) / "audit.jsonl"))
+            refusals = Counter(r["code"] for r in records if r["kind"] == "refusal")
+            stop_codes = Counter(r["code"] for r in records if r["kind"] == "stop")
+        finally:
+            session.close()
+            arm.disconnect()
+    if "error" in result:
+        raise RuntimeError(result["error"])
+    stop_ms = _match(result.get("stop_put_s", []), stop_calls)
+    stop_issued_ms = _match(result.get("stop_put_s", []), stop_issued)
+    go_ms = _match(result.get("go_put_s", []), first_servo)
+    return {
+        "trials_requested": trials,
+        "trial_failures": result.get("failures", 0),
+        "stop_ms": stop_ms,
+        "stop_issued_ms": stop_issued_ms,
+        "go_ms": go_ms,
+        "loop": {
+            "cycles": stats.cycles,
+            "overruns": stats.overruns,
+            "max_consecutive_overruns": stats.max_consecutive_overruns,
+            "rate_hz": cfg.loop.rate_hz,
+        },
+        "refusals": dict(refusals),
+        "stops": dict(stop_codes),
+        "final_state": final_state.value if isinstance(final_state, SafetyState) else str(final_state),
+        "cpu_count": os.cpu_count(),
+    }
+
+
+def report(kind: str, data: dict[str, Any], json_path: str | None) -> int:
+    """Print the table of ``kind`` ("stop" or "command") and write its JSON."""
+    from rtctl.report import print_table, summarize, write_json
+
+    target_ms = 4.0 if kind == "stop" else 10.0
+    if kind == "stop":
+        rows_in = [
+            ("put -> servoStop acknowledged by the controller", data["stop_ms"]),
+            ("put -> servoStop issued by the loop", data["stop_issued_ms"]),
+        ]
+    else:
+        rows_in = [("put of go -> first servoL towards the goal returned", data["go_ms"])]
+    rows, stats = [], []
+    for what, samples in rows_in:
+        lat = summarize(samples, (50, 99))
+        stats.append(lat)
+        rows.append(
+            [
+                what,
+                len(samples),
+                lat["p50"],
+                lat["p99"],
+                lat["max"],
+                target_ms,
+                data["trial_failures"],
+                data["loop"]["overruns"],
+            ]
+        )
+    print_table(
+        f"rtctl bench {kind}: Zenoh put in another process -> the arm adapter (500 Hz loop, simulator)",
+        [
+            "measured",
+            "trials",
+            "p50 ms",
+            "p99 ms",
+            "max ms",
+            "target p99 ms",
+            "failed trials",
+            "loop overruns",
+        ],
+        rows,
+    )
+    samples = rows_in[0][1]
+    lat = stats[0]
+    out = {
+        "trials": len(samples),
+        "latency_ms": {"p50": lat["p50"], "p99": lat["p99"], "max": lat["max"]},
+        "target_p99_ms": target_ms,
+        "measured": rows_in[0][0],
+        "samples_ms": samples,
+        "other": {k: v for k, v in data.items() if k not in ("stop_ms", "go_ms")},
+    }
+    if kind == "stop":
+        issued = stats[1]
+        out["issued_latency_ms"] = {"p50": issued["p50"], "p99": issued["p99"], "max": issued["max"]}
+    write_json(json_path, out)
+    return 0 if samples else 1
+
+
+def run(args: argparse.Namespace) -> int:
+    data = measure(args.trials, args.config)
+    return report("stop", data, args.json)
