@@ -1,0 +1,283 @@
+"""ControlLoop against a scripted fake arm and a fake clock: stop-first cycle, built-in reactions,
+limit checks before sending, overrun streaks, pulses.  (The real ur-rtde + simulator runs are in
+test_loop_integration.py and test_faults_integration.py.)"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rtctl.arm import ArmError, ArmState
+from rtctl.config import load_config
+from rtctl.loop import ControlLoop
+from rtctl.motion import offset_pose
+from rtctl.pacer import Pacer
+
+HOME = np.array([-0.4919, -0.1333, 0.4879, 2.2214, 2.2214, 0.0])
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, seconds: float) -> None:
+        self.t += seconds
+
+
+class FakeArm:
+    """Records every call in order; its TCP follows the last servo target at once."""
+
+    def __init__(self, clock: FakeClock):
+        self.clock = clock
+        self.calls: list[tuple] = []
+        self.pose = HOME.copy()
+        self.frozen_time_s: float | None = None
+        self.protective = False
+        self.estop = False
+        self.running = True
+        self.connected = True
+        self.read_error: ArmError | None = None
+        self.work_s = 0.0  # how long each read takes (fake clock), to force overruns
+        self.digital = 0
+
+    def read_state(self) -> ArmState:
+        self.calls.append(("read_state",))
+        self.clock.t += self.work_s
+        if self.read_error is not None:
+            raise self.read_error
+        return ArmState(
+            time_s=self.clock() if self.frozen_time_s is None else self.frozen_time_s,
+            tcp_pose=self.pose.copy(), tcp_speed=np.zeros(6), q=np.zeros(6), robot_mode=7,
+            safety_mode=3 if self.protective else 1, runtime_state=2 if self.running else 1,
+            connected=self.connected, program_running=self.running, protective_stopped=self.protective,
+            emergency_stopped=self.estop, digital_out=self.digital,
+        )
+
+    def servo_l(self, pose) -> bool:
+        self.calls.append(("servo_l", np.array(pose)))
+        self.pose = np.array(pose, dtype=float)
+        return True
+
+    def servo_stop(self, decel_m_s2: float) -> bool:
+        self.calls.append(("servo_stop", decel_m_s2))
+        return True
+
+    def kick_watchdog(self) -> None:
+        self.calls.append(("kick_watchdog",))
+
+    def set_digital_out(self, output: int, level: bool) -> bool:
+        self.calls.append(("set_digital_out", output, level))
+        self.digital = (self.digital | (1 << output)) if level else (self.digital & ~(1 << output))
+        return True
+
+    def names(self) -> list[str]:
+        return [c[0] for c in self.calls]
+
+    def servo_targets(self) -> list[np.ndarray]:
+        return [c[1] for c in self.calls if c[0] == "servo_l"]
+
+
+@pytest.fixture
+def cfg():
+    return load_config(overrides={"limits": {"max_speed_m_s": 0.05}, "stop": {"deceleration_m_s2": 1.5},
+                                  "loop": {"realtime_priority": 0}})
+
+
+@pytest.fixture
+def rig(cfg):
+    clock = FakeClock()
+    arm = FakeArm(clock)
+    loop = ControlLoop(cfg, arm, clock=clock)
+    loop.pacer = Pacer(loop.period_s, clock=clock, sleep=clock.sleep)  # no real sleeping
+    loop.run_for(0.01)  # a few idle cycles: state read, watchdog kicked
+    return loop, arm, clock
+
+
+def _cycles(loop: ControlLoop, n: int) -> None:
+    c0 = loop.stats.cycles
+    loop.run(lambda: loop.stats.cycles < c0 + n)
+
+
+def test_idle_loop_reads_and_kicks_the_watchdog_every_cycle(rig):
+    loop, arm, _ = rig
+    names = arm.names()
+    assert names.count("read_state") == loop.stats.cycles == names.count("kick_watchdog")
+    assert "servo_l" not in names and not loop.stats.stops
+
+
+def test_move_streams_one_servo_per_cycle_and_arrives(rig, cfg):
+    loop, arm, _ = rig
+    goal = offset_pose(HOME, [0.02, 0.0, 0.0])
+    loop.move_to(goal)
+    assert loop.run_until(lambda: not loop.moving, timeout_s=5.0)
+    targets = arm.servo_targets()
+    assert len(targets) == loop.stats.servo_commands
+    np.testing.assert_allclose(targets[-1], goal, atol=1e-9)
+    steps = np.linalg.norm(np.diff(np.array(targets)[:, :3], axis=0), axis=1)
+    assert steps.max() <= cfg.limits.max_speed_m_s * loop.period_s * (1 + 1e-6)
+    assert not loop.stats.stops
+
+
+def test_a_requested_stop_is_the_first_thing_the_next_cycle_does(rig, cfg):
+    loop, arm, _ = rig
+    loop.move_to(offset_pose(HOME, [0.05, 0.0, 0.0]))
+    _cycles(loop, 50)
+    loop.request_stop("operator_stop", "test stop")
+    mark = len(arm.calls)
+    _cycles(loop, 1)
+    assert arm.calls[mark] == ("servo_stop", cfg.stop.deceleration_m_s2)  # before even reading the state
+    assert loop.halted and [s.code for s in loop.stats.stops] == ["operator_stop"]
+    assert loop.stats.stops[0].reason == "test stop"
+
+
+def test_after_a_stop_nothing_moves_until_cleared(rig):
+    loop, arm, _ = rig
+    loop.move_to(offset_pose(HOME, [0.05, 0.0, 0.0]))
+    _cycles(loop, 20)
+    loop.request_stop("operator_stop", "test stop")
+    _cycles(loop, 1)
+    n = len(arm.servo_targets())
+    with pytest.raises(ArmError) as info:
+        loop.move_to(offset_pose(HOME, [0.0, 0.01, 0.0]))
+    assert info.value.code == "command_failed"
+    loop.request_stop("operator_stop", "again")  # a second request while halted records nothing new
+    _cycles(loop, 100)
+    assert len(arm.servo_targets()) == n
+    assert len(loop.stats.stops) == 1
+    assert arm.names()[-1] == "kick_watchdog"  # still alive for the watchdog
+    loop.clear_halt()
+    goal = offset_pose(arm.pose, [0.0, 0.005, 0.0])
+    loop.move_to(goal)
+    assert loop.run_until(lambda: not loop.moving, timeout_s=5.0)
+    np.testing.assert_allclose(arm.pose, goal, atol=1e-9)
+
+
+@pytest.mark.parametrize("fault,code,words", [
+    ("protective", "protective_stop", "protective stop"),
+    ("estop", "emergency_stop", "emergency stop"),
+    ("not_running", "script_not_running", "control script stopped"),
+    ("disconnected", "arm_disconnected", "connection to the arm is lost"),
+    ("read_error", "arm_disconnected", "reading the arm state failed"),
+    ("frozen", "arm_state_stale", "ms old"),
+])
+def test_arm_faults_stop_with_a_code_and_no_further_servo(rig, fault, code, words):
+    loop, arm, _ = rig
+    loop.move_to(offset_pose(HOME, [0.05, 0.0, 0.0]))
+    _cycles(loop, 30)
+    if fault == "protective":
+        arm.protective = True
+    elif fault == "estop":
+        arm.estop = True
+    elif fault == "not_running":
+        arm.running = False
+    elif fault == "disconnected":
+        arm.connected = False
+    elif fault == "read_error":
+        arm.read_error = ArmError("disconnected", "socket closed")
+    elif fault == "frozen":
+        arm.frozen_time_s = arm.clock()
+    n = len(arm.servo_targets())
+    _cycles(loop, 200)  # 0.4 s: longer than max_state_age_s
+    assert [s.code for s in loop.stats.stops] == [code]
+    assert words in loop.stats.stops[0].reason
+    sent_after = len(arm.servo_targets()) - n
+    if fault == "frozen":  # a stale stream is only known as such after max_state_age_s
+        assert sent_after <= round(loop.config.loop.max_state_age_s / loop.period_s) + 1
+    else:
+        assert sent_after == 0
+
+
+def test_stale_state_limit_is_the_configured_age(rig, cfg):
+    loop, arm, clock = rig
+    arm.frozen_time_s = clock()
+    t0 = clock()
+    loop.run_until(lambda: loop.halted, timeout_s=2.0)
+    stop = loop.stats.stops[0]
+    assert stop.code == "arm_state_stale"
+    age = stop.time_s - t0
+    assert cfg.loop.max_state_age_s < age <= cfg.loop.max_state_age_s + 2 * loop.period_s
+
+
+def test_a_target_jump_is_refused_before_it_is_sent(rig, cfg):
+    loop, arm, _ = rig
+    loop.move_to(offset_pose(HOME, [0.02, 0.0, 0.0]))
+    _cycles(loop, 20)
+    jump = np.array([0.0, 0.0, 0.005])  # 5 mm correction appears at once (limit max_step_m = 2 mm)
+    loop.correction_provider = lambda now: jump
+    _cycles(loop, 5)
+    assert [s.code for s in loop.stats.stops] == ["limit_violation"]
+    assert "jumps" in loop.stats.stops[0].reason
+    for t in arm.servo_targets():
+        assert t[2] < HOME[2] + 0.001  # the jumped target never reached the arm
+
+
+def test_a_goal_outside_the_workspace_stops_at_the_box(rig, cfg):
+    loop, arm, _ = rig
+    ws = cfg.workspace
+    goal = HOME.copy()
+    goal[2] = ws.z_min_m - 0.02  # 20 mm below the box
+    arm.pose[2] = ws.z_min_m + 0.003  # start close to the floor of the box so that the run is short
+    _cycles(loop, 2)
+    loop.move_to(goal)
+    loop.run_until(lambda: loop.halted, timeout_s=5.0)
+    assert [s.code for s in loop.stats.stops] == ["limit_violation"]
+    assert "outside the workspace box" in loop.stats.stops[0].reason
+    assert arm.servo_targets() and all(ws.contains(t[:3]) for t in arm.servo_targets())
+
+
+def test_consecutive_overruns_stop_the_arm(rig, cfg):
+    loop, arm, _ = rig
+    loop.move_to(offset_pose(HOME, [0.05, 0.0, 0.0]))
+    _cycles(loop, 10)
+    arm.work_s = 1.5 * loop.period_s  # every cycle now misses its deadline
+    c0 = loop.stats.cycles
+    loop.run_until(lambda: loop.halted, timeout_s=5.0)
+    stop = loop.stats.stops[0]
+    assert stop.code == "overrun_streak"
+    assert f"{cfg.loop.max_consecutive_overruns} consecutive" in stop.reason
+    # stopped in the cycle after the N-th overrun in a row (that cycle overran as well)
+    assert stop.cycle - c0 == cfg.loop.max_consecutive_overruns
+
+
+def test_occasional_overruns_are_counted_but_do_not_stop(rig, cfg):
+    loop, arm, _ = rig
+    loop.move_to(offset_pose(HOME, [0.05, 0.0, 0.0]))
+    for _ in range(5):
+        arm.work_s = 1.5 * loop.period_s
+        _cycles(loop, cfg.loop.max_consecutive_overruns - 1)
+        arm.work_s = 0.0
+        _cycles(loop, 2)
+    assert not loop.stats.stops
+    assert loop.stats.overruns >= 5 * (cfg.loop.max_consecutive_overruns - 1)
+    assert loop.stats.skipped >= loop.stats.overruns  # missed wake-ups skipped, not run late
+
+
+def test_a_failing_hook_stops_and_a_failing_observer_does_not_undo_it(rig):
+    loop, arm, _ = rig
+    seen = []
+    loop.on_stop.append(lambda rec: (_ for _ in ()).throw(RuntimeError("observer broke")))
+    loop.on_stop.append(seen.append)
+
+    def hook(lp, state, now):
+        raise ValueError("supervisor bug")
+
+    loop.hooks.append(hook)
+    loop.move_to(offset_pose(HOME, [0.05, 0.0, 0.0]))
+    _cycles(loop, 2)
+    assert loop.halted and loop.stats.stops[0].code == "hook_failed"
+    assert [r.code for r in seen] == ["hook_failed"]
+
+
+def test_pulse_output_rises_now_and_falls_after_the_time(rig):
+    loop, arm, clock = rig
+    t0 = clock()
+    loop.post(lambda: loop.pulse_output(3, 0.2))
+    _cycles(loop, 1)
+    assert ("set_digital_out", 3, True) in arm.calls and arm.digital == 1 << 3
+    assert loop.pulses_pending
+    loop.run_until(lambda: not loop.pulses_pending, timeout_s=1.0)
+    assert arm.digital == 0
+    assert clock() - t0 == pytest.approx(0.2, abs=2 * loop.period_s)
