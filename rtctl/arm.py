@@ -150,7 +150,11 @@ class ArmAdapter:
         except RuntimeError as exc:
             self._receive.disconnect()
             msg = str(exc)
-            code = "script_not_running" if "not running" in msg or "program" in msg.lower() else "connect_failed"
+            # ur-rtde 1.6.5 says "Failed to start control script, before timeout of 5 seconds" when the
+            # controller does not run the uploaded script (e.g. powered off): that is script_not_running
+            low = msg.lower()
+            code = "script_not_running" if any(w in low for w in ("not running", "program", "control script")) \
+                else "connect_failed"
             raise ArmError(code, f"RTDE control interface to {host} failed: {msg}") from None
         if not self._control.isProgramRunning():
             self.disconnect()
