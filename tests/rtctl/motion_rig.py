@@ -1,0 +1,61 @@
+"""Helpers of the motion-core integration tests (real ur-rtde against `rtctl sim` children).
+
+A plain module (imported by the test modules next to it), not a conftest: helpers, not fixtures."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
+import numpy as np
+
+# waiting on conditions: generous deadlines, since the machine is shared and loaded
+CONDITION_TIMEOUT_S = 5.0
+
+
+@contextmanager
+def connected_loop(cfg, *, record_cycles: int = 0) -> Iterator:
+    """Connect an ArmAdapter, start its ControlLoop thread at once (the RTDE watchdog runs from connect),
+    yield (arm, loop); shut the loop down and disconnect afterwards."""
+    from rtctl.arm import ArmAdapter
+    from rtctl.loop import ControlLoop
+
+    arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
+    loop = ControlLoop(cfg, arm, record_cycles=record_cycles)  # built before connect: no gap after it
+    arm.connect()
+    loop.start()
+    try:
+        assert loop.wait_until(lambda lp: lp.state is not None, CONDITION_TIMEOUT_S), "no arm state"
+        yield arm, loop
+    finally:
+        loop.shutdown()
+        arm.disconnect()
+
+
+def poll(fetch: Callable[[], object], predicate: Callable[[object], bool], timeout_s: float = CONDITION_TIMEOUT_S,
+         what: str = "condition"):
+    """Call ``fetch()`` until ``predicate(value)`` holds; return the value (AssertionError on timeout)."""
+    deadline = time.monotonic() + timeout_s
+    value = fetch()
+    while not predicate(value):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what} not reached within {timeout_s} s; last value: {value!r}")
+        time.sleep(0.01)
+        value = fetch()
+    return value
+
+
+def at_rest(state: dict) -> bool:
+    """The simulated TCP does not move (`sim state`)."""
+    return state["tcp_speed_m_s"] < 1e-9 and state["mode"] in ("idle", "halted", "teach")
+
+
+def wait_sim_time(sim, seconds: float) -> dict:
+    """Let ``seconds`` of controller time pass (a condition on the simulator's clock, not a sleep)."""
+    t0 = sim.state()["time_s"]
+    return poll(sim.state, lambda s: s["time_s"] >= t0 + seconds, what=f"{seconds} s of simulator time")
+
+
+def distance_mm(a, b) -> float:
+    return float(np.linalg.norm(np.asarray(a)[:3] - np.asarray(b)[:3]) * 1000.0)
