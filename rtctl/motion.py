@@ -132,11 +132,21 @@ class CartesianTrajectory:
         inp.target_velocity = [0.0] * 6
         inp.target_acceleration = [0.0] * 6
         lim = self.limits
-        d_pos = goal[:3] - self._pose[:3]
-        u = np.abs(d_pos) / (np.linalg.norm(d_pos) or 1.0)
-        w = np.abs(target_rv) / (np.linalg.norm(target_rv) or 1.0)
-        u = np.maximum(u, _AXIS_FLOOR)
-        w = np.maximum(w, _AXIS_FLOOR)
+        at_rest = max(abs(v) for v in list(inp.current_velocity) + list(inp.current_acceleration)) < 1e-9
+        if at_rest:
+            # from rest, phase synchronisation keeps the path straight: scale the per-axis limits
+            # by the direction so that the Cartesian norms are exactly the configured ones
+            d_pos = goal[:3] - self._pose[:3]
+            u = np.abs(d_pos) / (np.linalg.norm(d_pos) or 1.0)
+            w = np.abs(target_rv) / (np.linalg.norm(target_rv) or 1.0)
+            u = np.maximum(u, _AXIS_FLOOR)
+            w = np.maximum(w, _AXIS_FLOOR)
+        else:
+            # a retarget while moving: the path bends, so use the box inscribed in the limit
+            # sphere on every axis (norm <= limit) -- direction-scaled limits would leave an axis
+            # that must brake with only the floor's deceleration, i.e. a long overshoot
+            u = np.full(3, 1.0 / math.sqrt(3.0))
+            w = np.full(3, 1.0 / math.sqrt(3.0))
         inp.max_velocity = list(lim.max_speed_m_s * u) + list(lim.max_rot_speed_rad_s * w)
         inp.max_acceleration = list(lim.max_accel_m_s2 * u) + list(lim.max_rot_accel_rad_s2 * w)
         inp.max_jerk = list(lim.max_jerk_m_s3 * u) + list(lim.max_rot_jerk_rad_s3 * w)
