@@ -24,6 +24,7 @@ tick, at most one period); the simulator does not timestamp it.  Targets
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing
 import os
 import tempfile
@@ -211,7 +212,6 @@ def measure(trials: int, config: str | None) -> dict[str, Any]:
     with SimulatorProcess(config=config) as sim:
         cfg.arm.host = sim.host
         arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
-        arm.connect()
         session = open_session(cfg.bus, Role.SERVICE, creds)
         try:
             loop = ControlLoop(cfg, arm)
@@ -256,6 +256,16 @@ def measure(trials: int, config: str | None) -> dict[str, Any]:
                 return goal
 
             wire(loop, sup, goal_of)
+            recoveries = [0]
+
+            def recover() -> None:
+                # the simulator's RTDE watchdog sometimes stops the control script although the loop kept
+                # its rate (reported to the motion core); reconnecting uploads the script again
+                recoveries[0] += 1
+                arm.disconnect()
+                arm.connect()
+
+            loop.on_stop.append(lambda rec: rec.code == "script_not_running" and loop.post(recover))
             # the registration input is not part of this bench: keep it fresh
             loop.hooks.insert(
                 0, lambda lp, st, now: sup.inputs.input_times_s.__setitem__("registration", now)
@@ -273,6 +283,9 @@ def measure(trials: int, config: str | None) -> dict[str, Any]:
                 done.set()
 
             threading.Thread(target=collect, daemon=True).start()
+            # connect last: the controller's RTDE watchdog (10 Hz) stops the script if the loop does not
+            # start within 100 ms (spawning the console process takes longer than that on a loaded machine)
+            arm.connect()
             loop.run(lambda: not done.is_set() and child.is_alive())
             done.wait(10.0)  # the console may exit right after handing over its results
             child.join(10)
@@ -286,11 +299,20 @@ def measure(trials: int, config: str | None) -> dict[str, Any]:
             records = list(read_records(Path(tmp.name) / "audit.jsonl"))
             refusals = Counter(r["code"] for r in records if r["kind"] == "refusal")
             stop_codes = Counter(r["code"] for r in records if r["kind"] == "stop")
+            try:  # what the controller saw (protective stops, program stops), for the report
+                from rtctl.sim.process import dashboard
+
+                sim_events = json.loads(dashboard(sim.host, "sim events").removeprefix("ok "))[-20:]
+            except Exception as exc:  # diagnostics only
+                sim_events = [f"could not read sim events: {exc}"]
         finally:
             session.close()
             arm.disconnect()
     if "error" in result:
-        raise RuntimeError(result["error"])
+        raise RuntimeError(
+            f"{result['error']}; refusals {dict(refusals)}, stops {dict(stop_codes)}, "
+            f"controller events {sim_events}"
+        )
     stop_ms = _match(result.get("stop_put_s", []), stop_calls)
     stop_issued_ms = _match(result.get("stop_put_s", []), stop_issued)
     go_ms = _match(result.get("go_put_s", []), first_servo)
@@ -308,6 +330,8 @@ def measure(trials: int, config: str | None) -> dict[str, Any]:
         },
         "refusals": dict(refusals),
         "stops": dict(stop_codes),
+        "sim_events": sim_events,
+        "arm_reconnects": recoveries[0],
         "final_state": final_state.value if isinstance(final_state, SafetyState) else str(final_state),
         "cpu_count": os.cpu_count(),
     }
