@@ -2,8 +2,8 @@
 
 A scene publisher, the bridge and headless Chromium run on this machine; a
 second Zenoh peer publishes selections.  The page reports, for every
-selection, the wall-clock time at which it had drawn it (after
-``gl.finish()``) and the time at which the browser had handed its next frame
+selection, the wall-clock time at which it had drawn it (its pixels read
+back: a sync point) and the time at which the browser had handed its next frame
 to the compositor (a task queued from the next animation-frame callback);
 latency = that time - the selection's ``time_s`` (one clock, one machine).
 Baselines in the same process and with the same peers: Zenoh put -> Python
@@ -169,6 +169,9 @@ def run(args: argparse.Namespace) -> int:
             bridge.stop()
             pub.close()
 
+    import os
+
+    load_1min = os.getloadavg()[0]  # the machine is shared: say how busy it was
     pct = (50, 95, 99)
     z, w, b, f = summarize(zlat, pct), summarize(wlat, pct), summarize(blat, pct), summarize(flat, pct)
     results = {
@@ -188,12 +191,13 @@ def run(args: argparse.Namespace) -> int:
         "lost_acks": len(sent) - len(blat),
         "ratio_browser_over_zenoh_p50": b["p50"] / z["p50"] if z["n"] else float("nan"),
         "page_draws": fps,
+        "load_average_1min": load_1min,
     }
     rows = []
     for name, s in (
         ("Zenoh put -> subscriber", z),
         ("Zenoh -> bridge -> WebSocket client", w),
-        ("Zenoh -> bridge -> browser: drawn (GPU finished)", b),
+        ("Zenoh -> bridge -> browser: drawn (pixels read back)", b),
         ("... -> browser: next frame to compositor", f),
     ):
         rows.append([name, s["n"], s["p50"] * 1000, s["p95"] * 1000, s["p99"] * 1000, s["max"] * 1000])
@@ -214,6 +218,7 @@ def run(args: argparse.Namespace) -> int:
             ["scene build s (phantom -> meshes -> JSON)", scene_build_s],
             ["scene JSON MB", scene_bytes / 1e6],
             ["page load -> scene shown s", page_load_s],
+            ["load average (1 min, 2 cores) at the end", load_1min],
         ],
     )
     write_json(args.json, results)

@@ -11,6 +11,7 @@ the calibrated rig against the truth rig).
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -12,30 +12,46 @@ const state = window.arState = {
 const $ = (id) => document.getElementById(id);
 const lastTime = {};  // topic -> bridge_time_s of the envelope shown
 
-// no MSAA: with software WebGL (headless, or a PC without a GPU) fill rate is the frame time
-const renderer = new THREE.WebGLRenderer({ antialias: false });
+// Two canvases, one over the other.  The static layer (organs, plate, paths) changes only with the
+// scene or the camera; the live layer (selection, needle) is a transparent canvas on top.  A live
+// update then redraws a few small meshes on a cleared canvas instead of every organ (with software
+// WebGL: ~50 ms against a few ms), and the browser's compositor stacks the two.  Live objects lie
+// over the organs, as an AR overlay should: the selected target stays visible inside the gland.
+// No MSAA: with software WebGL (headless, or a PC without a GPU) fill rate is the frame time.
+const renderer = new THREE.WebGLRenderer({ antialias: false });  // static layer
+const liveRenderer = new THREE.WebGLRenderer({ antialias: false, alpha: true });
+liveRenderer.setClearColor(0x000000, 0);
 // software WebGL (SwiftShader: headless, or no GPU) pays per pixel in drawing and compositing:
-// draw at half resolution there and let the browser scale the canvas up
+// draw at half resolution there and let the browser scale the canvases up
 const glInfo = renderer.getContext().getExtension('WEBGL_debug_renderer_info');
 const glRenderer = glInfo ? String(renderer.getContext().getParameter(glInfo.UNMASKED_RENDERER_WEBGL)) : '';
 state.software = /SwiftShader|llvmpipe|Software/i.test(glRenderer);
-renderer.setPixelRatio(state.software ? 0.5 : (window.devicePixelRatio || 1));
-renderer.setSize(window.innerWidth, window.innerHeight);
-$('view').appendChild(renderer.domElement);
-const scene = new THREE.Scene();
+for (const r of [renderer, liveRenderer]) {
+  r.setPixelRatio(state.software ? 0.5 : (window.devicePixelRatio || 1));
+  r.setSize(window.innerWidth, window.innerHeight);
+  r.domElement.style.position = 'absolute';
+  r.domElement.style.inset = '0';
+  $('view').appendChild(r.domElement);
+}
+liveRenderer.domElement.style.pointerEvents = 'none';  // mouse goes to the orbit controls below
+const scene = new THREE.Scene();  // static layer
 scene.background = new THREE.Color(0x10141a);
+const live = new THREE.Scene();  // live layer
+let staticDirty = true;
 const camera = new THREE.PerspectiveCamera(40, window.innerWidth / window.innerHeight, 1, 5000);
 camera.up.set(0, -1, 0);  // plan y (template rows, posterior in the MRI) points down the screen
 const controls = new OrbitControls(camera, renderer.domElement);
-scene.add(new THREE.HemisphereLight(0xffffff, 0x303040, 1.6));
-const sun = new THREE.DirectionalLight(0xffffff, 1.4);
-sun.position.set(-200, -300, -400);
-scene.add(sun);
+for (const layer of [scene, live]) {
+  layer.add(new THREE.HemisphereLight(0xffffff, 0x303040, 1.6));
+  const sun = new THREE.DirectionalLight(0xffffff, 1.4);
+  sun.position.set(-200, -300, -400);
+  layer.add(sun);
+}
 
 const organs = new THREE.Group(); scene.add(organs);
 const plate = new THREE.Group(); scene.add(plate);
 const pathsGroup = new THREE.Group(); scene.add(pathsGroup);
-const selectedGroup = new THREE.Group(); scene.add(selectedGroup);
+const selectedGroup = new THREE.Group(); live.add(selectedGroup);
 
 // needle / TCP: a thin cylinder along the tool z axis, tip at the TCP
 const needle = new THREE.Group();
@@ -45,7 +61,7 @@ shaft.rotation.x = Math.PI / 2; shaft.position.z = -60;  // tool z forward: the 
 needle.add(shaft);
 needle.add(new THREE.Mesh(new THREE.SphereGeometry(1.8, 16, 12), new THREE.MeshBasicMaterial({ color: 0x9fd8ff })));
 needle.visible = false;
-scene.add(needle);
+live.add(needle);
 
 function b64ToArray(b64, Type) {
   const bin = atob(b64);
@@ -125,6 +141,7 @@ function loadScene(doc) {
   camera.position.set(c.x + 0.35 * r, c.y - 0.55 * r, c.z - 0.75 * r);
   controls.update();
   state.meshNames = doc.meshes.map((m) => m.name);
+  staticDirty = true;
   state.sceneLoaded = true;
 }
 
@@ -197,12 +214,13 @@ function onEnvelope(env) {
   handle(env);
   drawNow();
   if (pendingAck && ws && ws.readyState === WebSocket.OPEN) {
-    // the selection is in the canvas once the GPU (software or not) has finished it: shown_s.
-    // The browser composites it in its next frame: a task queued from the next animation-frame
-    // callback runs after that frame's paint was handed to the compositor: frame_s.
+    // shown_s: the selection's pixels exist.  Reading one pixel back is a true sync point (gl.finish()
+    // is not: Chromium may return before a software rasteriser has run).  frame_s: the browser has
+    // produced its next frame with it (a task queued from the next animation-frame callback).
     const ack = pendingAck;
     pendingAck = null;
-    renderer.getContext().finish();
+    const gl = liveRenderer.getContext();
+    gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, onePixel);
     ack.shown_s = wallNow();
     requestAnimationFrame(() => setTimeout(() => {
       ack.frame_s = wallNow();
@@ -212,6 +230,7 @@ function onEnvelope(env) {
 }
 
 const wallNow = () => (performance.timeOrigin + performance.now()) / 1000;
+const onePixel = new Uint8Array(4);
 
 function handle(env) {
   const { topic, data } = env;
@@ -242,7 +261,12 @@ connect();
 // message is drawn at once, inside its handler, so that it never waits behind a frame in progress.
 let framePending = false;
 function drawNow() {
-  renderer.render(scene, camera);
+  if (staticDirty) {
+    renderer.render(scene, camera);
+    staticDirty = false;
+    state.staticDraws = (state.staticDraws || 0) + 1;
+  }
+  liveRenderer.render(live, camera);
   state.frames++;
 }
 function requestDraw() {
@@ -250,11 +274,14 @@ function requestDraw() {
   framePending = true;
   requestAnimationFrame(() => { framePending = false; drawNow(); });
 }
-controls.addEventListener('change', requestDraw);
+controls.addEventListener('change', () => { staticDirty = true; requestDraw(); });
+window.arDraw = drawNow;  // for the benchmark and tests: one synchronous frame
 
 window.addEventListener('resize', () => {
   camera.aspect = window.innerWidth / window.innerHeight;
   camera.updateProjectionMatrix();
   renderer.setSize(window.innerWidth, window.innerHeight);
+  liveRenderer.setSize(window.innerWidth, window.innerHeight);
+  staticDirty = true;
   requestDraw();
 });
