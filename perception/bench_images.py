@@ -240,12 +240,17 @@ def run(args: argparse.Namespace) -> int:
             for k, v in tri.items()
         ],
     )
+    import os
+
+    load = os.getloadavg()[0]  # the machine is shared: say how busy it was
+    sys.stdout.write(f"\nload average (1 min, 2 cores) at the end: {load:.2f}\n")
     write_json(
         args.json,
         {
             "benchmark": "images",
             "machine": platform.machine(),
             "note": "shared 2-core machine",
+            "load_average_1min": load,
             "pipeline": pipe,
             "stereo": stereo,
             "triangulation": tri,
