@@ -33,7 +33,7 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
-SCENE_QUERY_TIMEOUT_S = 5.0
+SCENE_QUERY_TIMEOUT_S = 15.0  # a ~1 MB reply on a loaded machine
 
 
 def _topics(keys):

@@ -93,26 +93,34 @@ class HeadlessChromium:
             self.url,
         ]
         self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            self._attach(connect)
+        except BaseException:
+            self.close()  # never leave a browser behind
+            raise
+        return self
+
+    def _attach(self, connect) -> None:
         threading.Thread(target=self._drain, daemon=True).start()
         if not self._devtools.wait(self.start_timeout_s) or not self._devtools_url:
-            self.close()
             raise BrowserError(f"chromium did not open its DevTools endpoint within {self.start_timeout_s} s")
         port = re.search(r":(\d+)/", self._devtools_url).group(1)
         deadline = time.monotonic() + self.start_timeout_s
         page = None
         while page is None and time.monotonic() < deadline:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=5) as r:
-                page = next((t for t in json.load(r) if t.get("type") == "page"), None)
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as r:
+                    page = next((t for t in json.load(r) if t.get("type") == "page"), None)
+            except (OSError, ValueError) as exc:  # a loaded machine: the endpoint answers late
+                log.debug("DevTools /json/list not ready: %s", exc)
             if page is None:
                 time.sleep(0.05)  # the page target appears a moment after the browser endpoint
         if page is None:
-            self.close()
-            raise BrowserError("chromium opened no page target")
+            raise BrowserError(f"chromium opened no page target within {self.start_timeout_s} s")
         self._stack = contextlib.ExitStack()
         self._ws = self._stack.enter_context(
-            connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=10)
+            connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=30)
         )
-        return self
 
     def __exit__(self, *exc) -> None:
         self.close()
