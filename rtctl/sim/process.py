@@ -43,6 +43,22 @@ def free_loopback_host(rng: random.Random | None = None) -> str:
     raise RuntimeError("no free loopback address with the UR ports (29999, 30003, 30004) found")
 
 
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """Linux: SIGTERM the simulator when the process that started it dies.
+
+    Without this a parent that crashes (e.g. ur-rtde aborting in a test) leaves the simulator
+    running for ever, holding its loopback address and a share of the CPU.  (The kernel ties
+    this to the thread that started the child: start simulators from a long-lived thread.)
+    """
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def dashboard(host: str, line: str, timeout_s: float = 5.0) -> str:
     """Send one dashboard line and return the reply line."""
     with socket.create_connection((host, 29999), timeout=timeout_s) as s:
@@ -74,7 +90,10 @@ class SimulatorProcess:
         if self.config:
             cmd += ["--config", self.config]
         self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=dict(os.environ))
+        self.proc = subprocess.Popen(
+            cmd, stdout=self._log, stderr=subprocess.STDOUT, env=dict(os.environ),
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+        )
         deadline = time.monotonic() + timeout_s
         while not ready.exists():  # the child writes this file atomically once its servers listen
             if self.proc.poll() is not None:
