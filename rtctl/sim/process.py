@@ -43,20 +43,25 @@ def free_loopback_host(rng: random.Random | None = None) -> str:
     raise RuntimeError("no free loopback address with the UR ports (29999, 30003, 30004) found")
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
-    """Linux: SIGTERM the simulator when the process that started it dies.
+def _die_with_parent_hook():
+    """Linux: a preexec_fn that makes the kernel SIGTERM the simulator when its parent dies.
 
     Without this a parent that crashes (e.g. ur-rtde aborting in a test) leaves the simulator
     running for ever, holding its loopback address and a share of the CPU.  (The kernel ties
     this to the thread that started the child: start simulators from a long-lived thread.)
+    libc is resolved here, in the parent: between fork and exec the child only calls prctl.
     """
+    if not sys.platform.startswith("linux"):
+        return None
     try:
         import ctypes
         import signal
 
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
     except (OSError, AttributeError):
-        pass
+        return None
+    sigterm = int(signal.SIGTERM)
+    return lambda: prctl(1, sigterm)  # 1 = PR_SET_PDEATHSIG
 
 
 def dashboard(host: str, line: str, timeout_s: float = 5.0) -> str:
@@ -92,7 +97,7 @@ class SimulatorProcess:
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(
             cmd, stdout=self._log, stderr=subprocess.STDOUT, env=dict(os.environ),
-            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+            preexec_fn=_die_with_parent_hook(),
         )
         deadline = time.monotonic() + timeout_s
         while not ready.exists():  # the child writes this file atomically once its servers listen
