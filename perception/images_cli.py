@@ -3,7 +3,8 @@
 INPUT is a NIfTI/NRRD/MetaImage file, a DICOM series directory, or the word
 ``phantom`` for the synthetic pelvic MRI of [perception.imaging] (its truth is
 then used for Dice).  Output DIR gets scene.glb (one named, coloured node per
-structure, mm, plan frame), <structure>.stl and manifest.json.
+structure, mm, in the image's patient frame; `rtctl ar` maps it to the plan frame with
+[perception.ar] image_to_plan_*), <structure>.stl and manifest.json.
 
   rtctl images phantom --out out/                     # demo on the phantom
   rtctl images t2.nii.gz --out out/ --labels-out labels.nii.gz --truth truth.nii.gz

@@ -1,6 +1,6 @@
 """Organ surfaces: marching cubes per structure, Taubin smoothing, face budget, export.
 
-Vertices are in the plan (patient) frame in mm: marching cubes runs on the
+Vertices are in the image's patient frame (LPS) in mm: marching cubes runs on the
 voxel grid with the voxel spacing, and the volume's origin and direction
 place the result.  Taubin's lambda/mu smoothing removes the voxel staircase
 without the shrinkage of plain Laplacian smoothing.  A quadric decimation
@@ -28,7 +28,7 @@ class OrganSurface:
     Attributes
     ----------
     name : str
-    vertices_mm : (n, 3) float, plan frame, mm
+    vertices_mm : (n, 3) float, patient (image) frame, mm
     faces : (m, 3) int, counter-clockwise seen from outside
     watertight : bool
     volume_ml : float
@@ -146,7 +146,7 @@ def surfaces_from_labels(labels: Volume, on_structure=None, **kwargs) -> list[Or
 
 
 def scene_glb(surfaces: list[OrganSurface]) -> bytes:
-    """A GLB scene with one named, coloured node per structure (units: mm, plan frame)."""
+    """A GLB scene with one named, coloured node per structure (units: mm, patient frame)."""
     import trimesh
 
     scene = trimesh.Scene()
