@@ -135,8 +135,10 @@ class ControlLoop:
         self._halted = False
         self._stop_request = None
 
-    def move_to(self, goal_pose) -> None:
-        """Start (or retarget) a Ruckig motion to ``goal_pose`` (6,) m, rad.  Loop thread only."""
+    def move_to(self, goal_pose, max_speed_m_s: float | None = None) -> None:
+        """Start (or retarget) a Ruckig motion to ``goal_pose`` (6,) m, rad.  Loop thread only.
+
+        ``max_speed_m_s`` lowers the speed limit for this motion (needle insertion)."""
         if self._halted:
             raise ArmError("command_failed", "loop is halted after a stop: reset first")
         if not self.active:
@@ -145,7 +147,7 @@ class ControlLoop:
             self.trajectory.reset(self.state.tcp_pose)
             self.last_target = self.state.tcp_pose.copy()
             self.active = True
-        self.trajectory.set_goal(goal_pose)
+        self.trajectory.set_goal(goal_pose, max_speed_m_s)
 
     def pulse_output(self, output: int, seconds: float) -> None:
         """Raise standard digital output ``output`` now and lower it after ``seconds`` (loop time)."""

@@ -112,8 +112,12 @@ class CartesianTrajectory:
     def goal(self) -> np.ndarray | None:
         return None if self._goal is None else self._goal.copy()
 
-    def set_goal(self, goal_pose) -> None:
-        """Plan from the current commanded state (position, velocity, acceleration) to ``goal_pose`` at rest."""
+    def set_goal(self, goal_pose, max_speed_m_s: float | None = None) -> None:
+        """Plan from the current commanded state (position, velocity, acceleration) to ``goal_pose`` at rest.
+
+        ``max_speed_m_s`` lowers the translation speed limit for this motion
+        (e.g. the needle insertion speed); it never raises it above [limits].
+        """
         goal = np.asarray(goal_pose, dtype=float)
         if goal.shape != (6,) or not np.all(np.isfinite(goal)):
             raise ValueError(f"goal pose must be 6 finite numbers (m, rad), got {goal_pose!r}")
@@ -147,7 +151,10 @@ class CartesianTrajectory:
             # that must brake with only the floor's deceleration, i.e. a long overshoot
             u = np.full(3, 1.0 / math.sqrt(3.0))
             w = np.full(3, 1.0 / math.sqrt(3.0))
-        inp.max_velocity = list(lim.max_speed_m_s * u) + list(lim.max_rot_speed_rad_s * w)
+        v_max = lim.max_speed_m_s if max_speed_m_s is None else min(float(max_speed_m_s), lim.max_speed_m_s)
+        if not v_max > 0:
+            raise ValueError(f"max_speed_m_s must be > 0, got {max_speed_m_s}")
+        inp.max_velocity = list(v_max * u) + list(lim.max_rot_speed_rad_s * w)
         inp.max_acceleration = list(lim.max_accel_m_s2 * u) + list(lim.max_rot_accel_rad_s2 * w)
         inp.max_jerk = list(lim.max_jerk_m_s3 * u) + list(lim.max_rot_jerk_rad_s3 * w)
         self._goal = goal.copy()

@@ -1,0 +1,272 @@
+"""`rtctl run`: the control service, one process that owns the arm.
+
+Wiring (see shared/docs/architecture.md):
+
+- Zenoh callbacks never touch the arm: the safety side (safety.supervision)
+  admits commands into its inbox and raises the loop's stop flag directly for
+  a stop; live registration samples are posted to the loop.
+- The loop thread (rtctl.loop, 500 Hz, SCHED_FIFO when permitted) runs one
+  hook per cycle: arm state -> supervisor inputs -> stop reactions and at most
+  a few commands -> an accepted ``go`` starts the needle sequence (approach,
+  insert, deposit, retract) towards the selection; an accepted reset clears
+  the halt.  The loop's own stops bring the supervisor to stopped.
+- Breathing: the live registration's translation relative to the accepted
+  one feeds the Kalman estimator (perception.breathing); its bounded,
+  rate-limited prediction is added to servo targets while a needle sequence
+  runs, ramped in and out so that switching it on never jumps.
+- Telemetry thread: seed/robot/state at [safety] robot_state_rate_hz,
+  seed/plan/active on every selection change.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+class CorrectionRamp:
+    """Rate-limits the applied correction toward the estimator's (or zero when disabled).
+
+    Pure: ``update(wanted_m, dt_s)`` returns the (3,) m correction to apply.
+    """
+
+    def __init__(self, max_rate_m_s: float):
+        self.max_rate_m_s = float(max_rate_m_s)
+        self.value_m = np.zeros(3)
+
+    def update(self, wanted_m, dt_s: float) -> np.ndarray:
+        d = np.asarray(wanted_m, dtype=float) - self.value_m
+        n = float(np.linalg.norm(d))
+        lim = self.max_rate_m_s * dt_s
+        if n > lim:
+            d *= lim / n
+        self.value_m = self.value_m + d
+        return self.value_m
+
+
+class Service:
+    """The service's parts, wired.  ``start()`` connects and runs the loop thread; ``close()`` ends it.
+
+    Parameters
+    ----------
+    config : rtctl.config.Config
+    targeting : rtctl.targeting.Targeting
+    session : zenoh.Session or None (None: no bus, for tests that drive the intake directly)
+    """
+
+    def __init__(self, config, targeting, session=None, *, audit_path: str | None = None):
+        from perception.breathing import BreathingEstimator
+        from rtctl.arm import ArmAdapter
+        from rtctl.bus import Keys
+        from rtctl.loop import ControlLoop
+        from rtctl.needle_runner import NeedleRunner
+        from safety.supervision import Supervision
+
+        self.config = config
+        self.targeting = targeting
+        self.session = session
+        self.keys = Keys(config.bus.key_prefix)
+        self.arm = ArmAdapter(config.arm, config.servo, 1.0 / config.loop.rate_hz,
+                              rt_priority=config.loop.realtime_priority)
+        self.loop = ControlLoop(config, self.arm)
+        stop = lambda r: self.loop.request_stop(r.code, r.message)  # noqa: E731 - both paths raise the flag
+        self.supervision = Supervision(
+            config, session, halt=stop, stop_flag=stop, target_check=targeting.check,
+            on_selection=self._publish_selection, audit_path=audit_path,
+        )
+        self.runner = NeedleRunner(self.loop, on_done=self._arrived, on_step=self._step_started)
+        self.deposit_tip_m: np.ndarray | None = None  # TCP position when the last seed was released
+        self.breathing = BreathingEstimator(config.perception.breathing)
+        self.ramp = CorrectionRamp(config.perception.breathing.max_rate_mm_s / 1000.0)
+        self._subs: list = []
+        self._telemetry: threading.Thread | None = None
+        self._closing = threading.Event()
+        self.loop.hooks.append(self._hook)
+        self.loop.on_stop.append(self._loop_stopped)
+        self.loop.motion_finished = self.runner.on_motion_finished
+        self.loop.correction_provider = self._correction
+
+    # ------------------------------------------------------------------ loop thread
+    def _hook(self, loop, state, now_s: float) -> None:
+        from safety.machine import SafetyEvent
+
+        sup = self.supervision
+        sup.update_from_arm(state, now_s, loop.pacer.stats.consecutive_overruns, loop.state_age_s)
+        sup.inputs.registration_valid = self.targeting.valid
+        result = sup.cycle(now_s)
+        for d in result.decisions:
+            if d.start_motion is not None:
+                try:
+                    seq = self.targeting.sequence_for(d.start_motion, state.tcp_pose)
+                    self.runner.start(seq)
+                except Exception as exc:  # planning was checked on go; a failure here is a fault
+                    loop.request_stop("planning_failed", f"could not start the needle sequence: {exc}")
+            elif d.accepted and d.event is SafetyEvent.RESET:
+                self.runner.abort()
+                loop.clear_halt()
+        self.runner.cycle()
+
+    def _step_started(self, kind) -> None:
+        from rtctl.needle import StepKind
+
+        if kind is StepKind.DEPOSIT and self.loop.state is not None:
+            self.deposit_tip_m = self.loop.state.tcp_pose[:3].copy()
+        self.supervision.audit.submit("info", f"needle_{kind.value}", f"needle step {kind.value} started", {})
+
+    def _arrived(self) -> None:
+        self.supervision.arrived()
+
+    def _loop_stopped(self, rec) -> None:
+        self.runner.abort()
+        self.supervision.on_loop_stop(rec.code, rec.reason)
+
+    def _correction(self, now_s: float):
+        """Breathing correction (m) for this cycle: on while a needle sequence runs, ramped."""
+        want = np.zeros(3)
+        if self.runner.running:
+            corr = self.breathing.correction(time.time())
+            if corr.fresh:
+                want = corr.offset_m
+        return self.ramp.update(want, self.loop.period_s)
+
+    def _live_registration(self, msg) -> None:
+        """Loop thread: one live registration sample."""
+        from perception.breathing import live_displacement_mm
+
+        reg = self.targeting.registration
+        if reg is None:
+            return
+        disp = live_displacement_mm(reg.rotation, reg.translation_mm, msg.rotation, msg.translation_mm)
+        res = self.breathing.update(msg.time_s, disp)
+        if res.accepted:
+            self.supervision.inputs.input_times_s["registration"] = self.loop.clock()
+
+    # ------------------------------------------------------------------ bus threads
+    def _on_registration_sample(self, sample) -> None:
+        from rtctl.messages import MessageError, RegistrationLiveMessage, decode
+
+        try:
+            msg = decode(RegistrationLiveMessage, sample.payload.to_bytes())
+        except MessageError as exc:
+            self.supervision.audit.submit("refusal", exc.code, f"seed/registration/live refused: {exc}", {})
+            return
+        self.loop.post(lambda: self._live_registration(msg))
+
+    def _publish_selection(self, selection) -> None:
+        if self.session is None:
+            return
+        from rtctl.messages import encode
+
+        msg = self.targeting.plan_active(selection)
+        if msg is not None:
+            self.session.put(self.keys.plan_active, encode(msg))
+
+    def _telemetry_loop(self) -> None:
+        from rtctl.messages import RobotStateMessage, encode
+
+        period = 1.0 / self.config.safety.robot_state_rate_hz
+        pub = self.session.declare_publisher(self.keys.robot_state)
+        next_t = time.monotonic()
+        while not self._closing.is_set():
+            next_t += period
+            self._closing.wait(max(0.0, next_t - time.monotonic()))
+            st = self.loop.state  # one attribute read: a consistent (immutable) ArmState
+            if st is None:
+                continue
+            target = self.loop.last_target
+            stats = self.loop.stats
+            try:
+                pub.put(encode(RobotStateMessage(
+                    time_s=time.time(),
+                    tcp_pose=[float(v) for v in st.tcp_pose],
+                    target_pose=None if target is None else [float(v) for v in target],
+                    correction_mm=[float(v) * 1000 for v in self.loop.last_correction_m],
+                    safety_state=self.supervision.supervisor.state.value,
+                    loop={"cycles": float(stats.cycles), "overruns": float(stats.overruns),
+                          "state_age_ms": self.loop.state_age_s * 1000.0},
+                )))
+            except Exception as exc:  # NaN from a broken arm reading, closed session at shutdown
+                log.debug("robot state not published: %s", exc)
+        pub.undeclare()
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Connect the arm, subscribe, start the loop and the telemetry threads."""
+        self.arm.connect()
+        self.loop.start()
+        if self.session is not None:
+            self._subs.append(
+                self.session.declare_subscriber(self.keys.registration_live, self._on_registration_sample)
+            )
+            self.supervision.start_publisher()
+            self._telemetry = threading.Thread(target=self._telemetry_loop, name="telemetry", daemon=True)
+            self._telemetry.start()
+
+    def close(self) -> None:
+        """Stop the arm if it moves, end the threads, close the audit log and the arm connection."""
+        self._closing.set()
+        if self.loop.moving:
+            self.loop.request_stop("service_shutdown", "the service is shutting down")
+            self.loop.wait_until(lambda lp: lp.halted, 1.0)
+        for s in self._subs:
+            s.undeclare()
+        if self._telemetry is not None:
+            self._telemetry.join(2.0)
+        self.loop.shutdown()
+        self.supervision.close()
+        self.arm.disconnect()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE", help="override file merged on config/default.toml")
+    parser.add_argument("--plan", metavar="FILE", help="implant plan TOML (default [service] plan_file)")
+    parser.add_argument("--registration", metavar="FILE",
+                        help="accepted registration JSON from `rtctl register --json`")
+    parser.add_argument("--credentials", metavar="FILE", help="role credentials (default [bus.access])")
+    parser.add_argument("--seconds", type=float, default=math.inf, help="run this long, then stop (default: until Ctrl-C)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rtctl.arm import ArmError
+    from rtctl.config import ConfigError, load_config
+    from rtctl.targeting import Targeting
+    from safety.access import AccessError, load_credentials, open_session
+    from safety.machine import Role
+
+    try:
+        cfg = load_config(args.config)
+        targeting = Targeting.from_files(cfg, args.plan, args.registration)
+        creds = None
+        if cfg.bus.access.enabled:
+            creds = load_credentials(args.credentials or cfg.bus.access.credentials_file)
+    except (ConfigError, ValueError, AccessError, OSError) as exc:
+        print(f"rtctl run: {exc}", file=sys.stderr)
+        return 2
+    session = open_session(cfg.bus, Role.SERVICE, creds)
+    service = Service(cfg, targeting, session)
+    try:
+        service.start()
+    except ArmError as exc:
+        print(f"rtctl run: {exc}", file=sys.stderr)
+        service.supervision.close()
+        session.close()
+        return 1
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    signal.signal(signal.SIGINT, lambda *_: done.set())
+    print(f"rtctl run: service up on {cfg.bus.service_endpoints}, arm {cfg.arm.host}; "
+          f"plan {'loaded' if targeting.plan else 'none'}, registration "
+          f"{'accepted' if targeting.registration else 'none'}", flush=True)
+    done.wait(None if math.isinf(args.seconds) else args.seconds)
+    service.close()
+    session.close()
+    return 0

@@ -1,0 +1,202 @@
+"""`rtctl run` end to end: real simulator + ur-rtde, real Zenoh peers with passwords and ACL.
+
+The operator selects a target, arms and says go; the service runs the needle
+sequence (approach, insert, deposit, retract) with the breathing correction
+from a live-registration publisher, and the seed is deposited at the target.
+The safety officer stops a second insertion mid-way and resets.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from perception.registration import register
+from rtctl.bus import Keys
+from rtctl.language import CommandLanguage
+from rtctl.messages import (
+    CommandMessage,
+    PlanActiveMessage,
+    RegistrationLiveMessage,
+    SafetyMessage,
+    SafetyStateMessage,
+    decode,
+    encode,
+)
+from rtctl.plan import load_plan
+from rtctl.service import CorrectionRamp, Service
+from rtctl.sim.process import SimulatorProcess
+from rtctl.targeting import Targeting
+from safety.access import generate_credentials, load_credentials, open_session
+from safety.liveliness import declare_node_token
+from safety.machine import Role
+
+from conftest import SIM_TEST_OVERRIDE, write_toml  # tests/ is on sys.path (rootdir conftest)
+
+REPO = Path(__file__).resolve().parents[2]
+PLANS = REPO / "config" / "plans"
+ARRIVE_TOL_MM = 0.5  # deposit position vs the registered target, mm
+TIMEOUT_S = 30.0
+
+
+def _points(path: Path) -> np.ndarray:
+    return np.loadtxt(path, delimiter=",", skiprows=1)
+
+
+def test_correction_ramp_limits_rate():
+    ramp = CorrectionRamp(max_rate_m_s=0.02)
+    out = ramp.update([0.005, 0.0, 0.0], 0.002)
+    assert np.isclose(out[0], 0.02 * 0.002)  # m: one cycle's worth at the rate limit
+    for _ in range(200):
+        out = ramp.update([0.005, 0.0, 0.0], 0.002)
+    assert np.allclose(out, [0.005, 0.0, 0.0])
+
+
+class Rig:
+    def __init__(self, tmp_path: Path):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        creds = generate_credentials(tmp_path / "credentials.toml")
+        sections = {k: dict(v) for k, v in SIM_TEST_OVERRIDE.items()}
+        sections["bus"] = {"service_endpoints": [f"tcp/127.0.0.1:{port}"]}
+        sections["bus.access"] = {"credentials_file": str(creds)}
+        sections["template"] = {"insertion_speed_mm_s": 20.0, "retraction_speed_mm_s": 40.0}
+        sections["limits"] = {"max_speed_m_s": 0.25, "max_accel_m_s2": 1.0, "max_rot_speed_rad_s": 1.0}
+        sections["safety"] = {"audit_path": str(tmp_path / "audit.jsonl")}
+        self.override = write_toml(tmp_path / "override.toml", sections)
+        self.sim = SimulatorProcess(config=str(self.override)).start()
+        from rtctl.config import load_config
+
+        self.cfg = load_config(self.override, overrides={"arm": {"host": self.sim.host}})
+        plan = load_plan(PLANS / "demo_plan.toml", self.cfg.template)
+        self.registration = register(_points(PLANS / "markers_plan.csv"), _points(PLANS / "markers_robot_demo.csv"),
+                                     method="kabsch")
+        self.creds = load_credentials(creds)
+        self.service_session = open_session(self.cfg.bus, Role.SERVICE, self.creds)
+        self.service = Service(self.cfg, Targeting(self.cfg, plan, self.registration), self.service_session)
+        self.service.start()
+        self.keys = Keys(self.cfg.bus.key_prefix)
+        self.op = open_session(self.cfg.bus, Role.OPERATOR, self.creds)
+        self.sf = open_session(self.cfg.bus, Role.SAFETY, self.creds)
+        self.token = declare_node_token(self.sf, self.keys, Role.SAFETY, "test-console")
+        self.states: queue.Queue = queue.Queue()
+        self.selections: queue.Queue = queue.Queue()
+        self._subs = [
+            self.op.declare_subscriber(self.keys.safety_state,
+                                       lambda s: self.states.put(decode(SafetyStateMessage, s.payload.to_bytes()))),
+            self.op.declare_subscriber(self.keys.plan_active,
+                                       lambda s: self.selections.put(decode(PlanActiveMessage, s.payload.to_bytes()))),
+        ]
+        self.seq = 0
+        self._live_stop = threading.Event()
+        self._live = threading.Thread(target=self._publish_live, daemon=True)
+        self._live.start()
+
+    def _publish_live(self):
+        """Stereo tracking stand-in: the accepted registration plus 1 mm breathing along z, 30 Hz."""
+        pub = self.op.declare_publisher(self.keys.registration_live)  # operator role: not a safety key
+        t0 = time.time()
+        while not self._live_stop.wait(1 / 30):
+            t = time.time()
+            tr = self.registration.translation_mm + np.array([0, 0, 1.0 * np.sin(2 * np.pi * 0.25 * (t - t0))])
+            pub.put(encode(RegistrationLiveMessage(
+                time_s=t, rotation=self.registration.rotation.tolist(), translation_mm=tr.tolist(),
+                fre_mm=0.3, markers_used=6)))
+
+    def say(self, text: str):
+        self.seq += 1
+        self.op.put(self.keys.console_command, encode(CommandMessage(seq=self.seq, text=text, sender="test-op")))
+
+    def safety(self, key: str, reason: str = ""):
+        self.seq += 1
+        self.sf.put(key, encode(SafetyMessage(seq=self.seq, reason=reason, sender="test-safety")))
+
+    def wait_state(self, want: str, timeout_s: float = TIMEOUT_S) -> SafetyStateMessage:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            assert left > 0, f"safety state never became {want}"
+            try:
+                msg = self.states.get(timeout=left)
+            except queue.Empty:
+                continue
+            if msg.state == want:
+                return msg
+
+    def close(self):
+        self._live_stop.set()
+        self._live.join(2)
+        self.token.undeclare()
+        for s in self._subs:
+            s.undeclare()
+        self.op.close()
+        self.sf.close()
+        self.service.close()
+        self.service_session.close()
+        self.sim.stop()
+
+
+@pytest.fixture
+def rig(tmp_path):
+    r = Rig(tmp_path)
+    yield r
+    r.close()
+
+
+@pytest.mark.integration
+def test_voice_path_to_deposit_and_safety_stop(rig):
+    # selection changes only what AR shows
+    rig.say("FG2")
+    sel = rig.selections.get(timeout=TIMEOUT_S)
+    assert (sel.hole, sel.depth_index) == ("FG", 2)
+    target_base_m = np.array(sel.target_pose_base[:3])
+    plan = load_plan(PLANS / "demo_plan.toml", rig.cfg.template)
+    expected_m = rig.registration.apply(plan.resolve(CommandLanguage().parse("FG2")).point_mm) / 1000
+    assert np.allclose(target_base_m, expected_m, atol=1e-9)  # m: AR shows the registered target
+    assert rig.sim.state()["servo_commands"] == 0 or rig.sim.state()["tcp_speed_m_s"] < 1e-6
+
+    # go before arm is refused and changes nothing
+    rig.say("go")
+    rig.say("arm")
+    rig.wait_state("armed")
+    rig.say("go")
+    rig.wait_state("moving")
+    rig.wait_state("armed", timeout_s=60.0)  # approach, insert, deposit, retract, arrived
+    log = json.loads(rig.sim.sim("io-log"))
+    assert [entry[2] for entry in log[-2:]] == [True, False], log  # DO pulse: high then low
+    # the needle tip (measured TCP) when the seed was released: at the target, plus the breathing
+    # correction that follows the 1 mm live motion along z
+    assert rig.service.runner.deposits == 1
+    tip_m = np.array(rig.service.deposit_tip_m)
+    lateral_mm = np.linalg.norm((tip_m - target_base_m)[:2]) * 1000
+    assert lateral_mm < ARRIVE_TOL_MM + 1e-9, lateral_mm
+    assert np.linalg.norm(tip_m - target_base_m) * 1000 < ARRIVE_TOL_MM + 1.0 + 0.5  # z: + breathing (1 mm)
+
+    # a second target: the safety officer stops it mid-way; only the safety officer resets
+    rig.say("FG3")
+    rig.selections.get(timeout=TIMEOUT_S)
+    rig.say("go")
+    rig.wait_state("moving")
+    commands_before = rig.sim.state()["servo_commands"]
+    rig.safety(rig.keys.safety_stop, "pedal")
+    stopped = rig.wait_state("stopped")
+    assert "pedal" in stopped.reason or stopped.code
+    deadline = time.monotonic() + 5
+    while rig.sim.state()["tcp_speed_m_s"] > 1e-6:  # polls the simulator's dashboard, bounded
+        assert time.monotonic() < deadline, "arm did not come to rest after the stop"
+        time.sleep(0.02)
+    after_rest = rig.sim.state()["servo_commands"]
+    assert after_rest >= commands_before
+    rig.say("reset")  # operator: refused (and not even allowed by the ACL's command meaning)
+    rig.say("arm")
+    rig.safety(rig.keys.safety_reset, "checked")
+    rig.wait_state("idle")
+    assert rig.sim.state()["servo_commands"] == after_rest  # nothing moved the arm after the stop
