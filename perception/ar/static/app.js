@@ -145,8 +145,11 @@ function loadScene(doc) {
   state.sceneLoaded = true;
 }
 
+let lastRobot = null;
+
 function setRegistration(reg) {
   state.registration = { rotation: reg.rotation, translation_mm: reg.translation_mm };
+  if (lastRobot) showRobot(lastRobot);  // the needle's place in the plan frame moved with the patient
   $('registration').textContent = `Registration: ${reg.source || 'live'}` +
     (reg.fre_mm !== undefined ? `, FRE ${reg.fre_mm.toFixed(2)} mm` : '');
 }
@@ -182,6 +185,7 @@ function rotvecToQuaternion(rv) {
 }
 
 function showRobot(rs) {
+  lastRobot = rs;
   const reg = state.registration;
   const p = rs.tcp_pose;
   const base = new THREE.Vector3(p[0] * 1000, p[1] * 1000, p[2] * 1000);  // m -> mm
