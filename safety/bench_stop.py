@@ -122,7 +122,7 @@ def _console(bus_json: str, creds_path: str, trials: int, out_q) -> None:  # pra
     go_t, stop_t, failures = [], [], 0
     send(console, CommandMessage(seq=seq, text="AA3", sender="bench"))
     # warm-up: arming needs the service to have seen this console's safety token
-    deadline = time.monotonic() + 10.0
+    deadline = time.monotonic() + 30.0
     armed = False
     while not armed and time.monotonic() < deadline:
         seq += 1

@@ -1,0 +1,179 @@
+"""Each stop source reaches the simulated arm through the real loop: servoStop, the arm comes to rest,
+the supervisor is stopped with that reason; reset brings it back (real ur-rtde against the simulator)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from rtctl.bus import Keys
+
+KEYS = Keys()
+RUN_TIMEOUT_S = 10.0
+REST_SPEED_M_S = 1e-4  # the simulated TCP counts as at rest below this
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    """Simulator process, arm adapter, 500 Hz loop and Supervision wired as the service does (no bus)."""
+    from rtctl.arm import ArmAdapter
+    from rtctl.config import load_config
+    from rtctl.loop import ControlLoop
+    from rtctl.sim.process import SimulatorProcess
+    from safety.bench_stop import wire
+    from safety.supervision import Supervision
+
+    tmp = tmp_path_factory.mktemp("stop-sources")
+    override = tmp / "override.toml"
+    # The simulator's 5 s unlock hold-off would only slow the test.  On a loaded 2-core machine (load 12 seen
+    # here) the simulator and the loop get starved for hundreds of ms; the staleness, watchdog and overrun
+    # limits that would then stop the arm are tested elsewhere, so they are widened here to their maxima.
+    override.write_text(
+        "[simulator]\nunlock_delay_s = 0.0\n[arm]\nwatchdog_min_frequency_hz = 1.0\n"
+        "[loop]\nmax_state_age_s = 2.0\nmax_consecutive_overruns = 1000\n"
+        "[safety.staleness]\nrobot_state_max_age_s = 5.0\n"
+    )
+    cfg = load_config(override)
+    with SimulatorProcess(config=str(override)) as sim:
+        cfg.arm.host = sim.host
+        arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz)
+        loop = ControlLoop(cfg, arm)
+        stops = []
+
+        def halt(reason):
+            stops.append(reason)
+            loop.request_stop(reason.code, reason.message)
+
+        sup = Supervision(
+            cfg,
+            None,
+            halt,
+            stop_flag=lambda r: loop.request_stop(r.code, r.message),
+            audit_path=str(tmp / "audit.jsonl"),
+        )
+        home = []
+
+        def goal_of(selection, tcp_pose):
+            if not home:
+                home.append(np.array(tcp_pose, dtype=float))
+            goal = home[0].copy()
+            goal[:3] += (0.04, 0.03, 0.02) if np.linalg.norm(tcp_pose[:3] - home[0][:3]) < 0.02 else 0.0
+            return goal
+
+        wire(loop, sup, goal_of)
+        state = {"registration_fresh": True, "seq": 0}
+
+        def inputs_hook(lp, st, now):
+            sup.inputs.registration_valid = True
+            if state["registration_fresh"]:
+                sup.inputs.input_times_s["registration"] = now
+
+        loop.hooks.insert(0, inputs_hook)
+        sup.tracker.update(KEYS.alive("safety/test-console"), True)
+        arm.connect()
+        try:
+            loop.run_for(0.1)
+            yield sim, arm, loop, sup, state
+        finally:
+            sup.close()
+            arm.disconnect()
+
+
+def _send(sup, state, key, **fields):
+    state["seq"] += 1
+    out = sup.intake.admit(key, json.dumps({"seq": state["seq"], **fields}))
+    assert not hasattr(out, "code") or out.__class__.__name__ == "Request", out
+
+
+def _start_moving(rig, attempts: int = 3):
+    """Reset if needed, arm, select AA3, go; wait until the arm really moves.
+
+    On this shared machine the simulator's RTDE watchdog sometimes stops its control script although the
+    loop keeps its rate (the simulator's RTDE thread starves under load): the arm is then reconnected and
+    the setup repeated, at most ``attempts`` times.  The stop under test is never retried.
+    """
+    from safety.machine import SafetyState
+
+    sim, arm, loop, sup, state = rig
+    for _ in range(attempts):
+        if sup.supervisor.state is SafetyState.STOPPED:
+            if sup.supervisor.last_stop.code == "script_not_running":
+                arm.disconnect()
+                arm.connect()
+            _send(sup, state, KEYS.safety_reset, reason="test")
+            assert loop.run_until(lambda: sup.supervisor.state is SafetyState.IDLE, RUN_TIMEOUT_S)
+        for text in ("arm", "AA3", "go"):
+            _send(sup, state, KEYS.console_command, text=text)
+        moving = loop.run_until(lambda: sup.supervisor.state is SafetyState.MOVING, RUN_TIMEOUT_S)
+        if moving:
+            loop.run_for(0.1)  # really moving
+            if sup.supervisor.state is SafetyState.MOVING and sim.state()["tcp_speed_m_s"] > 0.001:
+                return
+        last = sup.supervisor.last_stop
+        assert last is not None and last.code == "script_not_running", (
+            sup.supervisor.state,
+            sup.supervisor.snapshot.reason,
+            sim.sim("events"),
+        )
+    raise AssertionError(f"the simulator's control script kept stopping: {sim.sim('events')}")
+
+
+def _assert_stopped_at_rest(rig, code):
+    from safety.machine import SafetyState
+
+    sim, arm, loop, sup, state = rig
+    assert loop.run_until(lambda: sup.supervisor.state is SafetyState.STOPPED, RUN_TIMEOUT_S)
+    assert sup.supervisor.last_stop.code == code
+    assert loop.halted
+    # the simulator decelerates (servoStop) and stays at rest: no servo command after the stop
+    assert loop.run_until(lambda: sim.state()["tcp_speed_m_s"] < REST_SPEED_M_S, RUN_TIMEOUT_S)
+    n = sim.state()["servo_commands"]
+    loop.run_for(0.1)
+    assert sim.state()["servo_commands"] == n
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize(
+    "source", ["safety_officer", "console", "voice", "liveliness", "stale_registration", "protective_stop"]
+)
+def test_stop_source_reaches_the_arm(rig, source):
+    sim, arm, loop, sup, state = rig
+    _start_moving(rig)
+    code = "stop_command"
+    if source == "safety_officer":
+        _send(sup, state, KEYS.safety_stop, reason="pedal")
+    elif source == "console":
+        _send(sup, state, KEYS.console_command, text="stop")
+    elif source == "voice":
+        _send(
+            sup,
+            state,
+            KEYS.voice_command,
+            text="stop stop",
+            command="stop",
+            confidence=0.9,
+            audio_end_time_s=1.0,
+        )
+    elif source == "liveliness":
+        sup.tracker.update(KEYS.alive("safety/test-console"), False)
+        code = "safety_console_lost"
+    elif source == "stale_registration":
+        state["registration_fresh"] = False
+        code = "stale_registration"
+    elif source == "protective_stop":
+        assert sim.sim("protective-stop test").startswith("ok")
+        code = "protective_stop"
+    try:
+        _assert_stopped_at_rest(rig, code)
+    finally:
+        sup.tracker.update(KEYS.alive("safety/test-console"), True)
+        state["registration_fresh"] = True
+    if source == "protective_stop":
+        # reset is refused while the arm is protective-stopped, accepted after recovery
+        _send(sup, state, KEYS.safety_reset, reason="too early")
+        loop.run_for(0.05)
+        assert sup.supervisor.state.value == "stopped"
+        arm.recover_protective_stop(timeout_s=RUN_TIMEOUT_S)
+        loop.run_for(0.1)
