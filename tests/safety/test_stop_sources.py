@@ -125,13 +125,15 @@ def _assert_stopped_at_rest(rig, code):
 
     sim, arm, loop, sup, state = rig
     assert loop.run_until(lambda: sup.supervisor.state is SafetyState.STOPPED, RUN_TIMEOUT_S)
-    assert sup.supervisor.last_stop.code == code
+    assert sup.supervisor.last_stop.code in ((code,) if isinstance(code, str) else code)
     assert loop.halted
     # the simulator decelerates (servoStop) and stays at rest: no servo command after the stop
     assert loop.run_until(lambda: sim.state()["tcp_speed_m_s"] < REST_SPEED_M_S, RUN_TIMEOUT_S)
     n = sim.state()["servo_commands"]
     loop.run_for(0.1)
     assert sim.state()["servo_commands"] == n
+    if code == "stop_command":  # a stop of ours reached the controller as servoStop: the arm decelerated
+        assert sim.state()["mode"] in ("idle", "stopping")
 
 
 @pytest.mark.integration
