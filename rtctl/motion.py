@@ -29,6 +29,10 @@ from .rotations import compose_rotvec
 _AXIS_FLOOR = 0.02
 
 
+def _snap(x: float, eps: float) -> float:
+    return 0.0 if abs(x) < eps else float(x)
+
+
 def _quat_of(rot: Rotation) -> tuple[float, float, float, float]:
     x, y, z, w = (float(c) for c in rot.as_quat())  # scipy order is (x, y, z, w)
     return (w, x, y, z)
@@ -87,6 +91,7 @@ class CartesianTrajectory:
         self._inp.synchronization = ruckig.Synchronization.Phase
         self._ref_rot = Rotation.identity()
         self._ref_quat = (1.0, 0.0, 0.0, 0.0)
+        self._zero_length = False
         self._goal: np.ndarray | None = None
         self._pose = np.zeros(6)
         self.active = False
@@ -129,10 +134,17 @@ class CartesianTrajectory:
         self._ref_rot = cur_rot
         self._ref_quat = _quat_of(cur_rot)
         target_rv = (Rotation.from_rotvec(goal[3:]) * cur_rot.inv()).as_rotvec()
-        inp.current_position = list(self._pose[:3]) + [0.0, 0.0, 0.0]
-        inp.current_velocity = list(inp.current_velocity)[:3] + rv_vel
-        inp.current_acceleration = list(inp.current_acceleration)[:3] + rv_acc
-        inp.target_position = list(goal[:3]) + list(target_rv)
+        # numerical dust (1e-16 velocities, sub-nanometre distances) makes Ruckig's phase
+        # synchronisation fail ("error in step 2"): snap it to exact zeros / exact targets
+        cur_v = [_snap(v, 1e-9) for v in list(inp.current_velocity)[:3] + rv_vel]
+        cur_a = [_snap(a, 1e-9) for a in list(inp.current_acceleration)[:3] + rv_acc]
+        cur_p = list(self._pose[:3]) + [0.0, 0.0, 0.0]
+        tgt_p = list(goal[:3]) + list(target_rv)
+        tgt_p = [c if abs(t - c) < 1e-9 else t for c, t in zip(cur_p, tgt_p)]
+        inp.current_position = cur_p
+        inp.current_velocity = cur_v
+        inp.current_acceleration = cur_a
+        inp.target_position = tgt_p
         inp.target_velocity = [0.0] * 6
         inp.target_acceleration = [0.0] * 6
         lim = self.limits
@@ -159,11 +171,15 @@ class CartesianTrajectory:
         inp.max_jerk = list(lim.max_jerk_m_s3 * u) + list(lim.max_rot_jerk_rad_s3 * w)
         self._goal = goal.copy()
         self.active = True
+        self._zero_length = all(v == 0.0 for v in cur_v + cur_a) and tgt_p == cur_p
 
     def step(self) -> TrajectoryStep:
         """Advance one control period; the pose to command this cycle."""
         if not self.active:
             return TrajectoryStep(self._pose.copy(), np.zeros(6), StepStatus.IDLE)
+        if self._zero_length:  # already there (within 1 nm / 1 nrad): nothing to plan
+            self.active = False
+            return TrajectoryStep(self._pose.copy(), np.zeros(6), StepStatus.FINISHED)
         try:
             res = self._otg.update(self._inp, self._out)
         except (RuntimeError, ruckig.RuckigError) as exc:  # RuckigError is not a RuntimeError

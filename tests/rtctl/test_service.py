@@ -86,6 +86,8 @@ class Rig:
         self.keys = Keys(self.cfg.bus.key_prefix)
         self.op = open_session(self.cfg.bus, Role.OPERATOR, self.creds)
         self.sf = open_session(self.cfg.bus, Role.SAFETY, self.creds)
+        # the tracking node publishes as a service-role peer (the ACL lets only services put registration/live)
+        self.tracking = open_session(self.cfg.bus, Role.SERVICE, self.creds, enforce=False)
         self.token = declare_node_token(self.sf, self.keys, Role.SAFETY, "test-console")
         self.states: queue.Queue = queue.Queue()
         self.selections: queue.Queue = queue.Queue()
@@ -102,7 +104,7 @@ class Rig:
 
     def _publish_live(self):
         """Stereo tracking stand-in: the accepted registration plus 1 mm breathing along z, 30 Hz."""
-        pub = self.op.declare_publisher(self.keys.registration_live)  # operator role: not a safety key
+        pub = self.tracking.declare_publisher(self.keys.registration_live)
         t0 = time.time()
         while not self._live_stop.wait(1 / 30):
             t = time.time()
@@ -139,6 +141,7 @@ class Rig:
             s.undeclare()
         self.op.close()
         self.sf.close()
+        self.tracking.close()
         self.service.close()
         self.service_session.close()
         self.sim.stop()
@@ -188,7 +191,7 @@ def test_voice_path_to_deposit_and_safety_stop(rig):
     commands_before = rig.sim.state()["servo_commands"]
     rig.safety(rig.keys.safety_stop, "pedal")
     stopped = rig.wait_state("stopped")
-    assert "pedal" in stopped.reason or stopped.code
+    assert stopped.code == "stop_command", (stopped.code, stopped.reason)
     deadline = time.monotonic() + 5
     while rig.sim.state()["tcp_speed_m_s"] > 1e-6:  # polls the simulator's dashboard, bounded
         assert time.monotonic() < deadline, "arm did not come to rest after the stop"
