@@ -111,7 +111,9 @@ def preprocess(x: np.ndarray, rate_hz: int, settings: AudioSettings, *, source: 
         raise AudioFormatError(f"{source}: sample rate {rate_hz} Hz is outside 4000..384000 Hz")
     target = settings.sample_rate_hz
     if x.size < 0.01 * rate_hz:
-        raise AudioFormatError(f"{source}: only {x.size} samples ({x.size / rate_hz * 1000:.1f} ms); need >= 10 ms")
+        raise AudioFormatError(
+            f"{source}: only {x.size} samples ({x.size / rate_hz * 1000:.1f} ms); need >= 10 ms"
+        )
     # the paper's anti-aliasing low-pass; zero phase on whole files so word timing does not shift
     x = scipy.signal.sosfiltfilt(antialias_sos(settings, rate_hz), x) if x.size > 64 else x
     if rate_hz != target:
@@ -167,8 +169,9 @@ class MicrophoneSource:
         zi = scipy.signal.sosfilt_zi(sos) * 0.0
         frac = Fraction(target, rate).limit_denominator(1000)
         log.info("microphone %r at %d Hz, %d-sample blocks", device or "default", rate, block)
-        with sd.InputStream(device=dev, samplerate=rate, channels=1, dtype="float32", blocksize=block,
-                            callback=self._callback):
+        with sd.InputStream(
+            device=dev, samplerate=rate, channels=1, dtype="float32", blocksize=block, callback=self._callback
+        ):
             k = 0
             while stop_event is None or not stop_event.is_set():
                 try:

@@ -22,18 +22,25 @@ import argparse
 import time
 
 PAPER = {
-    "accuracy_raw_pct": [75.0, 82.5], "accuracy_fusion_pct": [87.5, 95.0],
+    "accuracy_raw_pct": [75.0, 82.5],
+    "accuracy_fusion_pct": [87.5, 95.0],
     "delay_s": {"spectral": 0.814, "bp": 2.368, "fusion": 1.314},
 }
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--commands", type=int, default=24, help="in-grammar clips per SNR (default 24)")
-    parser.add_argument("--oog", type=int, default=12, help="out-of-grammar / noise-only clips per SNR (default 12)")
-    parser.add_argument("--full", action="store_true", help="full run: 200 commands and 80 out-of-grammar per SNR")
+    parser.add_argument(
+        "--oog", type=int, default=12, help="out-of-grammar / noise-only clips per SNR (default 12)"
+    )
+    parser.add_argument(
+        "--full", action="store_true", help="full run: 200 commands and 80 out-of-grammar per SNR"
+    )
     parser.add_argument("--snrs", default="20,10,5,0,-5", help="comma-separated SNRs in dB")
     parser.add_argument("--front-ends", default="raw,spectral,bp,fusion,enhancer", help="comma-separated")
-    parser.add_argument("--tuning", action="store_true", help="use the tuning voices and seeds (for tuning only)")
+    parser.add_argument(
+        "--tuning", action="store_true", help="use the tuning voices and seeds (for tuning only)"
+    )
     parser.add_argument("--seed", type=int, default=2026, help="which held-out clips (default 2026)")
     parser.add_argument("--config", help="TOML override file")
 
@@ -45,6 +52,46 @@ def _snr_db(ref, est) -> float:
     return float(10 * np.log10(np.sum(ref.astype(np.float64) ** 2) / max(err, 1e-20)))
 
 
+def _parsed(language, text: str) -> str | None:
+    """Canonical form of a hypothesis before the confidence decision (None if it does not parse)."""
+    try:
+        return language.parse(text).canonical if text else None
+    except ValueError:
+        return None
+
+
+def _endpointed(clips, n_cmd, pipe, s, rate) -> dict:
+    """The `rtctl listen` path on command clips: endpointer -> pipeline per utterance.
+
+    ``covered``: some utterance spans the speech (from <= 50 ms after its start to >= 100 ms before
+    its end); ``exact`` / ``false``: the commands accepted over the whole clip are exactly [truth] /
+    contain a wrong one.
+    """
+    import numpy as np
+
+    from speech.endpointing import utterances
+
+    covered = exact = false = 0
+    for clip in clips[:n_cmd]:
+        k = rate // 100  # 10 ms frames above -40 dBFS (the synthesised speech, not its -50 dBFS floor)
+        frames = clip.clean[: clip.clean.size // k * k].reshape(-1, k)
+        nz = np.sqrt(np.mean(frames.astype(np.float64) ** 2, axis=1)) > 0.01
+        t0, t1 = nz.argmax() * 0.01, (nz.size - nz[::-1].argmax()) * 0.01
+        blocks = [clip.noisy[i : i + 320] for i in range(0, clip.noisy.size, 320)]
+        us = list(utterances(blocks, s.endpoint, rate))
+        covered += int(any(u.start_s <= t0 + 0.05 and u.speech_end_s >= t1 - 0.1 for u in us))
+        if pipe is not None:
+            got = [c for c in (pipe.process(u.samples).recognition.command for u in us) if c is not None]
+            exact += int(got == [clip.command])
+            false += int(any(c != clip.command for c in got))
+    n = max(1, n_cmd)
+    return {
+        "covered_pct": 100.0 * covered / n,
+        "exact_pct": 100.0 * exact / n if pipe else float("nan"),
+        "false_pct": 100.0 * false / n if pipe else float("nan"),
+    }
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -52,7 +99,6 @@ def run(args: argparse.Namespace) -> int:
     from rtctl.language import CommandKind, CommandLanguage
     from rtctl.report import print_table, summarize, write_json
     from speech import corpus
-    from speech.endpointing import utterances
     from speech.pipeline import VoicePipeline
     from speech.recognizer import GrammarRecognizer
     from speech.synthesis import HELD_OUT_VOICES, TUNING_VOICES, espeak_available, random_voice
@@ -78,32 +124,47 @@ def run(args: argparse.Namespace) -> int:
             print(f"skipping front end {name}: {exc}")
     bank = corpus.babble_bank(s.audio, voices, rng)
     # the utterances: (text, command, voice), fixed across SNRs and front ends
-    items = [(language.spoken(c), c, random_voice(rng, voices)) for c in corpus.sample_commands(language, n_cmd, rng)]
+    items = [
+        (language.spoken(c), c, random_voice(rng, voices))
+        for c in corpus.sample_commands(language, n_cmd, rng)
+    ]
     oog_pool = corpus.OUT_OF_GRAMMAR + corpus.PARTIAL_COMMANDS
     for k in range(n_oog):
         text = "" if k % 4 == 3 else oog_pool[int(rng.integers(len(oog_pool)))]  # every 4th: noise only
         items.append((text, None, random_voice(rng, voices)))
     t_start = time.perf_counter()
-    rows, results = [], {}
+    rows, results, records = [], {}, []
     lat = {n: {"denoise_ms": [], "decode_ms": [], "rtf": [], "e2e_ms": []} for n in pipelines}
     snr_after = {n: {} for n in pipelines}
     endpoint_ok = {}
+    listen_fe = s.denoise.front_end  # what `rtctl listen` runs
     hangover_ms = s.endpoint.hangover_ms
     for snr in snrs:
-        clips = [corpus.make_clip(t, c, v, snr, base * 1000 + int(snr) * 7919 + k, s.audio, bank)
-                 for k, (t, c, v) in enumerate(items)]
-        ok_ep = 0
-        for clip in clips[:n_cmd]:  # endpointer check on the raw audio: one utterance that holds the speech
-            blocks = [clip.noisy[i : i + 320] for i in range(0, clip.noisy.size, 320)]
-            us = list(utterances(blocks, s.endpoint, rate))
-            ok_ep += int(len(us) == 1 and us[0].start_s <= 0.55 and us[0].speech_end_s >= clip.noisy.size / rate - 0.35)
-        endpoint_ok[snr] = ok_ep / max(1, n_cmd)
+        clips = [
+            corpus.make_clip(t, c, v, snr, base * 1000 + int(snr) * 7919 + k, s.audio, bank)
+            for k, (t, c, v) in enumerate(items)
+        ]
+        endpoint_ok[snr] = _endpointed(clips, n_cmd, pipelines.get(listen_fe), s, rate)
         for name, pipe in pipelines.items():
             correct = false = rejected = oog_accepts = stops = stops_ok = 0
             snr_vals = []
             for clip in clips:
                 res = pipe.process(clip.noisy)
                 r = res.recognition
+                records.append(
+                    {
+                        "snr_db": snr,
+                        "front_end": name,
+                        "truth": clip.command.canonical if clip.command else None,
+                        "text": clip.text,
+                        "heard": r.text,
+                        "command": r.canonical,
+                        "parsed": _parsed(language, r.text),
+                        "confidence": r.confidence,
+                        "reason": r.reason,
+                        "voice": clip.voice,
+                    }
+                )
                 lat[name]["denoise_ms"].append(res.denoise_ms)
                 lat[name]["decode_ms"].append(res.decode_ms)
                 lat[name]["rtf"].append(res.denoise_ms / 1000.0 / (clip.noisy.size / rate))
@@ -127,35 +188,105 @@ def run(args: argparse.Namespace) -> int:
                     snr_vals.append(_snr_db(clip.clean, clip.noisy))
             snr_after[name][snr] = float(np.mean(snr_vals)) if snr_vals else float("nan")
             n_in = max(1, n_cmd)
-            entry = {"accuracy_pct": 100.0 * correct / n_in, "false_command_pct": 100.0 * false / n_in,
-                     "rejection_pct": 100.0 * rejected / n_in,
-                     "oog_false_accept_pct": 100.0 * oog_accepts / max(1, n_oog),
-                     "stop_recall_pct": 100.0 * stops_ok / stops if stops else float("nan"), "n_commands": n_cmd,
-                     "n_out_of_grammar": n_oog, "snr_after_db": snr_after[name][snr]}
+            entry = {
+                "accuracy_pct": 100.0 * correct / n_in,
+                "false_command_pct": 100.0 * false / n_in,
+                "rejection_pct": 100.0 * rejected / n_in,
+                "oog_false_accept_pct": 100.0 * oog_accepts / max(1, n_oog),
+                "stop_recall_pct": 100.0 * stops_ok / stops if stops else float("nan"),
+                "n_commands": n_cmd,
+                "n_out_of_grammar": n_oog,
+                "snr_after_db": snr_after[name][snr],
+            }
             results.setdefault(name, {})[f"{snr:g}"] = entry
-            rows.append([f"{snr:g}", name, entry["accuracy_pct"], entry["false_command_pct"], entry["rejection_pct"],
-                         entry["oog_false_accept_pct"], entry["stop_recall_pct"], entry["snr_after_db"]])
+            rows.append(
+                [
+                    f"{snr:g}",
+                    name,
+                    entry["accuracy_pct"],
+                    entry["false_command_pct"],
+                    entry["rejection_pct"],
+                    entry["oog_false_accept_pct"],
+                    entry["stop_recall_pct"],
+                    entry["snr_after_db"],
+                ]
+            )
     wall_s = time.perf_counter() - t_start
-    print_table(f"voice commands, {'tuning' if args.tuning else 'held-out'} voices, {n_cmd} commands + {n_oog} "
-                f"out-of-grammar per SNR (shared 2-core machine)",
-                ["SNR dB", "front end", "exact %", "false %", "rejected %", "OOG accept %", "stop recall %",
-                 "SNR after dB"], rows)
+    print_table(
+        f"voice commands, {'tuning' if args.tuning else 'held-out'} voices, {n_cmd} commands + {n_oog} "
+        f"out-of-grammar per SNR (shared 2-core machine)",
+        [
+            "SNR dB",
+            "front end",
+            "exact %",
+            "false %",
+            "rejected %",
+            "OOG accept %",
+            "stop recall %",
+            "SNR after dB",
+        ],
+        rows,
+    )
     timing_rows, timing = [], {}
     for name in pipelines:
         d = {k: summarize(v, (50, 95, 99)) for k, v in lat[name].items()}
         timing[name] = d
-        timing_rows.append([name, d["e2e_ms"]["p50"], d["e2e_ms"]["p95"], d["decode_ms"]["p50"], d["decode_ms"]["p99"],
-                            d["denoise_ms"]["p50"], d["denoise_ms"]["p99"], d["rtf"]["p50"], d["rtf"]["p99"],
-                            PAPER["delay_s"].get(name, float("nan"))])
-    print_table(f"latency (end of speech -> command = {hangover_ms:g} ms hangover + denoise + decode)",
-                ["front end", "e2e p50 ms", "e2e p95 ms", "decode p50 ms", "decode p99 ms", "denoise p50 ms",
-                 "denoise p99 ms", "RTF p50", "RTF p99", "paper delay s"], timing_rows)
-    print_table("endpointer (raw audio): command clips cut as one utterance holding the speech",
-                ["SNR dB", "one utterance %"], [[f"{k:g}", 100.0 * v] for k, v in endpoint_ok.items()])
-    print(f"paper: recognition {PAPER['accuracy_raw_pct']} % raw, {PAPER['accuracy_fusion_pct']} % after fusion; "
-          f"denoising delay {PAPER['delay_s']} s.  Run took {wall_s:.0f} s.")
-    write_json(args.json, {"benchmark": "voice", "voices": voices, "held_out": not args.tuning, "seed": args.seed,
-                           "hangover_ms": hangover_ms, "results": results, "timing": timing,
-                           "endpointer_one_utterance": {f"{k:g}": v for k, v in endpoint_ok.items()},
-                           "paper": PAPER, "wall_s": wall_s, "machine": "shared 2-core"})
+        timing_rows.append(
+            [
+                name,
+                d["e2e_ms"]["p50"],
+                d["e2e_ms"]["p95"],
+                d["decode_ms"]["p50"],
+                d["decode_ms"]["p99"],
+                d["denoise_ms"]["p50"],
+                d["denoise_ms"]["p99"],
+                d["rtf"]["p50"],
+                d["rtf"]["p99"],
+                PAPER["delay_s"].get(name, float("nan")),
+            ]
+        )
+    print_table(
+        f"latency (end of speech -> command = {hangover_ms:g} ms hangover + denoise + decode)",
+        [
+            "front end",
+            "e2e p50 ms",
+            "e2e p95 ms",
+            "decode p50 ms",
+            "decode p99 ms",
+            "denoise p50 ms",
+            "denoise p99 ms",
+            "RTF p50",
+            "RTF p99",
+            "paper delay s",
+        ],
+        timing_rows,
+    )
+    print_table(
+        f"`rtctl listen` path: endpointer on raw audio -> {listen_fe} -> recognizer, command clips",
+        ["SNR dB", "speech covered %", "exact %", "false %"],
+        [[f"{k:g}", v["covered_pct"], v["exact_pct"], v["false_pct"]] for k, v in endpoint_ok.items()],
+    )
+    print(
+        f"paper: recognition {PAPER['accuracy_raw_pct']} % raw, "
+        f"{PAPER['accuracy_fusion_pct']} % after fusion; "
+        f"denoising delay {PAPER['delay_s']} s.  Run took {wall_s:.0f} s."
+    )
+    write_json(
+        args.json,
+        {
+            "benchmark": "voice",
+            "voices": voices,
+            "held_out": not args.tuning,
+            "seed": args.seed,
+            "hangover_ms": hangover_ms,
+            "results": results,
+            "timing": timing,
+            "listen_path": {f"{k:g}": v for k, v in endpoint_ok.items()},
+            "listen_front_end": listen_fe,
+            "paper": PAPER,
+            "wall_s": wall_s,
+            "machine": "shared 2-core",
+            "clips": records,
+        },
+    )
     return 0

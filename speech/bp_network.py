@@ -48,7 +48,9 @@ class BPNetwork:
 
     def __init__(self, w1: np.ndarray, b1: np.ndarray, w2: np.ndarray, b2: np.ndarray):
         if w1.shape[0] != N_INPUTS or w2.shape != (w1.shape[1], 1):
-            raise ValueError(f"BP weights have shapes {w1.shape}, {w2.shape}; expected ({N_INPUTS}, h), (h, 1)")
+            raise ValueError(
+                f"BP weights have shapes {w1.shape}, {w2.shape}; expected ({N_INPUTS}, h), (h, 1)"
+            )
         self.w1, self.b1, self.w2, self.b2 = (np.asarray(a, dtype=np.float32) for a in (w1, b1, w2, b2))
 
     @classmethod

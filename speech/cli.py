@@ -1,8 +1,8 @@
 """`rtctl listen`: the speech node (microphone, or WAV files) publishing seed/voice/command.
 
-    rtctl listen                      # default microphone
-    rtctl listen --wav cmd.wav        # one file, or --wav DIR for every *.wav in it (sorted)
-    rtctl listen --front-end fusion --connect tcp/127.0.0.1:7447
+rtctl listen                      # default microphone
+rtctl listen --wav cmd.wav        # one file, or --wav DIR for every *.wav in it (sorted)
+rtctl listen --front-end fusion --connect tcp/127.0.0.1:7447
 """
 
 from __future__ import annotations
@@ -15,10 +15,16 @@ from speech.front_end import FRONT_ENDS
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wav", help="WAV file or directory of WAV files instead of the microphone")
     parser.add_argument("--realtime", action="store_true", help="pace WAV input in real time")
-    parser.add_argument("--front-end", choices=FRONT_ENDS, help="denoiser (default [speech.denoise] front_end)")
+    parser.add_argument(
+        "--front-end", choices=FRONT_ENDS, help="denoiser (default [speech.denoise] front_end)"
+    )
     parser.add_argument("--config", help="TOML override file")
-    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)")
+    parser.add_argument(
+        "--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)"
+    )
+    parser.add_argument(
+        "--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,8 +65,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    log.warning("speech node: front end %s, publishing on %s", pipeline.front_end, Keys(config.bus.key_prefix)
-                .voice_command)
+    log.warning(
+        "speech node: front end %s, publishing on %s",
+        pipeline.front_end,
+        Keys(config.bus.key_prefix).voice_command,
+    )
     done = main(conf, pipeline, blocks, Keys(config.bus.key_prefix), s.node.node_name)
     for p in done:
         r = p.result.recognition

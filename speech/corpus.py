@@ -22,17 +22,49 @@ from speech.synthesis import Voice, random_voice, synthesize
 HELD_OUT_SEED_BASE = 1_000_000
 
 OUT_OF_GRAMMAR = [
-    "the patient is ready", "hand me the needle please", "how long until we finish", "check the ultrasound image",
-    "open the door", "that looks good to me", "can you move the lamp", "what time is it", "the weather is nice today",
-    "hello doctor", "let me see the next slice", "is the template aligned", "pass the forceps", "turn the light off",
-    "i think we are done", "please wait a moment", "call the anaesthetist", "where is the probe", "give me a minute",
-    "record the dose", "seed count is fine", "bring the cart closer", "we need more gel", "the image is blurry",
+    "the patient is ready",
+    "hand me the needle please",
+    "how long until we finish",
+    "check the ultrasound image",
+    "open the door",
+    "that looks good to me",
+    "can you move the lamp",
+    "what time is it",
+    "the weather is nice today",
+    "hello doctor",
+    "let me see the next slice",
+    "is the template aligned",
+    "pass the forceps",
+    "turn the light off",
+    "i think we are done",
+    "please wait a moment",
+    "call the anaesthetist",
+    "where is the probe",
+    "give me a minute",
+    "record the dose",
+    "seed count is fine",
+    "bring the cart closer",
+    "we need more gel",
+    "the image is blurry",
 ]
-PARTIAL_COMMANDS = ["india alpha", "alpha bravo", "charlie", "kilo mike", "three", "delta seven", "show", "path",
-                    "echo echo", "lima"]
+PARTIAL_COMMANDS = [
+    "india alpha",
+    "alpha bravo",
+    "charlie",
+    "kilo mike",
+    "three",
+    "delta seven",
+    "show",
+    "path",
+    "echo echo",
+    "lima",
+]
 BABBLE_TEXTS = [
-    "we should probably check the numbers again before lunch", "the meeting was moved to thursday afternoon",
-    "i left my coffee in the other room", "did anyone see where the chart went", "they said the results look fine",
+    "we should probably check the numbers again before lunch",
+    "the meeting was moved to thursday afternoon",
+    "i left my coffee in the other room",
+    "did anyone see where the chart went",
+    "they said the results look fine",
     "traffic was terrible on the way in this morning",
 ]
 
@@ -54,21 +86,32 @@ def babble_bank(settings: AudioSettings, voices: list[str], rng: np.random.Gener
     return [synthesize(t, random_voice(rng, voices), settings) for t in BABBLE_TEXTS]
 
 
-def make_clip(text: str, command: Command | None, voice: Voice, snr_db: float, noise_seed: int,
-              settings: AudioSettings, bank: list[np.ndarray], lead_s: float = 0.5, tail_s: float = 0.3) -> Clip:
+def make_clip(
+    text: str,
+    command: Command | None,
+    voice: Voice,
+    snr_db: float,
+    noise_seed: int,
+    settings: AudioSettings,
+    bank: list[np.ndarray],
+    lead_s: float = 0.5,
+    tail_s: float = 0.3,
+) -> Clip:
     """Synthesize ``text`` (empty: noise only), place it after ``lead_s`` of noise, mix at ``snr_db``."""
     rate = settings.sample_rate_hz
     rng = np.random.default_rng(noise_seed)
     speech = synthesize(text, voice, settings) if text else np.zeros(int(0.8 * rate), np.float32)
-    clean = np.concatenate([np.zeros(int(lead_s * rate), np.float32), speech,
-                            np.zeros(int(tail_s * rate), np.float32)])
+    clean = np.concatenate(
+        [np.zeros(int(lead_s * rate), np.float32), speech, np.zeros(int(tail_s * rate), np.float32)]
+    )
     noise = robot_noise(clean.size, rate, rng, bank)
     if text:
         noisy = mix_at_snr(clean, noise, snr_db, rate)
     else:  # noise only: at the level speech would have had at this SNR (speech RMS ~ 0.1)
         noisy = (clean + noise * 0.1 / 10 ** (snr_db / 20)).astype(np.float32)
-    return Clip(noisy=np.clip(noisy, -1, 1), clean=clean, text=text, command=command, snr_db=snr_db,
-                voice=voice.name)
+    return Clip(
+        noisy=np.clip(noisy, -1, 1), clean=clean, text=text, command=command, snr_db=snr_db, voice=voice.name
+    )
 
 
 def sample_commands(language: CommandLanguage, n: int, rng: np.random.Generator) -> list[Command]:

@@ -52,7 +52,8 @@ class Endpointer:
         self.frame = max(1, int(round(settings.frame_ms * rate_hz / 1000.0)))
         self._pending = np.zeros(0, dtype=np.float32)
         self._pre: collections.deque[np.ndarray] = collections.deque(
-            maxlen=max(1, int(round(settings.pre_roll_ms / settings.frame_ms))))
+            maxlen=max(1, int(round(settings.pre_roll_ms / settings.frame_ms)))
+        )
         self._floor_db: float | None = None
         self._frames_seen = 0
         self._utt: list[np.ndarray] | None = None
@@ -74,8 +75,12 @@ class Endpointer:
         if utt is None or voiced_ms < self.s.min_speech_ms:
             return None
         # keep the hangover audio: it carries the tail of the last word and trailing noise
-        return Utterance(np.concatenate(utt), self._t(self._utt_start), self._t(self._last_voiced + 1),
-                         self._t(self._frames_seen))
+        return Utterance(
+            np.concatenate(utt),
+            self._t(self._utt_start),
+            self._t(self._last_voiced + 1),
+            self._t(self._frames_seen),
+        )
 
     def _frame(self, x: np.ndarray) -> Utterance | None:
         e_db = 10.0 * np.log10(float(np.mean(x.astype(np.float64) ** 2)) + 1e-12)
@@ -97,7 +102,9 @@ class Endpointer:
                 self._last_voiced = self._frames_seen
                 self._voiced_frames += 1
             silent_ms = (self._frames_seen - self._last_voiced) * self.s.frame_ms
-            too_long = (self._frames_seen - self._utt_start) * self.s.frame_ms >= self.s.max_utterance_s * 1000
+            too_long = (
+                self._frames_seen - self._utt_start
+            ) * self.s.frame_ms >= self.s.max_utterance_s * 1000
             if silent_ms >= self.s.hangover_ms or too_long:
                 self._frames_seen += 1
                 out = self._finish()
@@ -132,8 +139,9 @@ class Endpointer:
                 yield u
 
 
-def utterances(blocks: Iterable[np.ndarray], settings: EndpointSettings, rate_hz: int = 16000
-               ) -> Iterator[Utterance]:
+def utterances(
+    blocks: Iterable[np.ndarray], settings: EndpointSettings, rate_hz: int = 16000
+) -> Iterator[Utterance]:
     """All utterances in a stream of blocks (then flushed)."""
     ep = Endpointer(settings, rate_hz)
     for b in blocks:

@@ -37,8 +37,9 @@ class Published:
     end_of_speech_to_publish_ms: float  # hangover + denoise + decode, on this machine
 
 
-def wav_blocks(samples: np.ndarray, block: int, rate_hz: int, realtime: bool = False,
-               stop: threading.Event | None = None) -> Iterable[np.ndarray]:
+def wav_blocks(
+    samples: np.ndarray, block: int, rate_hz: int, realtime: bool = False, stop: threading.Event | None = None
+) -> Iterable[np.ndarray]:
     """Cut a file's samples into microphone-sized blocks (paced in real time when ``realtime``)."""
     stop = stop or threading.Event()
     start = time.monotonic()
@@ -55,8 +56,13 @@ def wav_blocks(samples: np.ndarray, block: int, rate_hz: int, realtime: bool = F
 class SpeechNode:
     """Runs blocks through the endpointer and pipeline; publishes via ``publish(bytes)``."""
 
-    def __init__(self, pipeline: VoicePipeline, publish: Callable[[bytes], None], sender: str = "speech",
-                 first_seq: int | None = None):
+    def __init__(
+        self,
+        pipeline: VoicePipeline,
+        publish: Callable[[bytes], None],
+        sender: str = "speech",
+        first_seq: int | None = None,
+    ):
         s = pipeline.settings
         self.pipeline = pipeline
         self.publish = publish
@@ -73,13 +79,23 @@ class SpeechNode:
         rec = result.recognition
         msg = None
         if rec.command is not None:
-            msg = VoiceCommandMessage(seq=self.seq, text=rec.text, sender=self.sender, command=rec.canonical,
-                                      confidence=round(rec.confidence, 4), audio_end_time_s=audio_end_wall)
+            msg = VoiceCommandMessage(
+                seq=self.seq,
+                text=rec.text,
+                sender=self.sender,
+                command=rec.canonical,
+                confidence=round(rec.confidence, 4),
+                audio_end_time_s=audio_end_wall,
+            )
             self.seq += 1
             self.publish(encode(msg))
-            log.info("published %s (%r, confidence %.2f, seq %d)", msg.command, msg.text, msg.confidence, msg.seq)
+            log.info(
+                "published %s (%r, confidence %.2f, seq %d)", msg.command, msg.text, msg.confidence, msg.seq
+            )
         else:
-            log.info("rejected utterance: %s (heard %r, confidence %.2f)", rec.reason, rec.text, rec.confidence)
+            log.info(
+                "rejected utterance: %s (heard %r, confidence %.2f)", rec.reason, rec.text, rec.confidence
+            )
         latency = (utt.emitted_s - utt.speech_end_s) * 1000.0 + result.latency_ms
         return Published(result, msg, latency)
 
@@ -94,8 +110,14 @@ class SpeechNode:
         return out
 
 
-def main(conf, pipeline: VoicePipeline, blocks: Iterable[np.ndarray], keys: Keys, node_name: str = "speech",
-         ready: threading.Event | None = None) -> list[Published]:
+def main(
+    conf,
+    pipeline: VoicePipeline,
+    blocks: Iterable[np.ndarray],
+    keys: Keys,
+    node_name: str = "speech",
+    ready: threading.Event | None = None,
+) -> list[Published]:
     """Open a Zenoh session from ``conf``, publish commands heard in ``blocks``, return what was done."""
     import zenoh
 

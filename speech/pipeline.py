@@ -32,9 +32,16 @@ class PipelineResult:
 
     def as_json(self) -> dict:
         r = self.recognition
-        return {"command": r.canonical, "text": r.text, "confidence": round(r.confidence, 4),
-                "latency_ms": round(self.latency_ms, 2), "reason": r.reason, "front_end": self.front_end,
-                "denoise_ms": round(self.denoise_ms, 2), "decode_ms": round(self.decode_ms, 2)}
+        return {
+            "command": r.canonical,
+            "text": r.text,
+            "confidence": round(r.confidence, 4),
+            "latency_ms": round(self.latency_ms, 2),
+            "reason": r.reason,
+            "front_end": self.front_end,
+            "denoise_ms": round(self.denoise_ms, 2),
+            "decode_ms": round(self.decode_ms, 2),
+        }
 
 
 class VoicePipeline:
@@ -48,18 +55,24 @@ class VoicePipeline:
         share one decoder between pipelines (the benchmark compares front ends on one decoder).
     """
 
-    def __init__(self, settings: SpeechSettings, language: CommandLanguage, front_end: str | None = None,
-                 recognizer: GrammarRecognizer | None = None):
+    def __init__(
+        self,
+        settings: SpeechSettings,
+        language: CommandLanguage,
+        front_end: str | None = None,
+        recognizer: GrammarRecognizer | None = None,
+    ):
         self.settings = settings
         self.front_end = front_end or settings.denoise.front_end
         self.denoise = build_front_end(self.front_end, settings)
-        self.recognizer = recognizer or GrammarRecognizer(language, settings.recognizer,
-                                                          settings.audio.sample_rate_hz)
+        self.recognizer = recognizer or GrammarRecognizer(
+            language, settings.recognizer, settings.audio.sample_rate_hz
+        )
 
     def process(self, samples: np.ndarray) -> PipelineResult:
         """(n,) float32 at the configured rate -> result (never raises for odd audio content)."""
         t0 = time.perf_counter()
         clean = self.denoise(samples)
         t1 = time.perf_counter()
-        rec = self.recognizer.recognize(clean)
+        rec = self.recognizer.recognize(clean, raw=samples)
         return PipelineResult(rec, self.front_end, (t1 - t0) * 1000.0, rec.decode_ms)

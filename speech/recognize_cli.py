@@ -17,7 +17,9 @@ from speech.front_end import FRONT_ENDS
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("wav", help="WAV file (any rate, mono or stereo, 8/16/32-bit or float)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--front-end", choices=FRONT_ENDS, help="denoiser (default [speech.denoise] front_end)")
+    parser.add_argument(
+        "--front-end", choices=FRONT_ENDS, help="denoiser (default [speech.denoise] front_end)"
+    )
     parser.add_argument("--config", help="TOML override file")
 
 
@@ -40,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         r = result.recognition
         verdict = f"command {r.canonical}" if r.command else f"rejected ({r.reason})"
-        print(f"{verdict}: heard {r.text!r}, confidence {r.confidence:.2f}, {result.latency_ms:.0f} ms "
-              f"({result.front_end})")
+        print(
+            f"{verdict}: heard {r.text!r}, confidence {r.confidence:.2f}, {result.latency_ms:.0f} ms "
+            f"({result.front_end})"
+        )
     return 0 if result.recognition.command else 1

@@ -1,25 +1,23 @@
 """Offline grammar recognition with pocketsphinx 5, and the rejection step.
 
 The grammar is :meth:`rtctl.language.CommandLanguage.jsgf` (the one language
-definition); hypotheses are parsed with :meth:`CommandLanguage.parse`, so a
-partial grammar path ("india alpha") fails to parse and is rejected.
+definition) over a lexicon restricted to its words (:mod:`speech.lexicon`);
+hypotheses are parsed with :meth:`CommandLanguage.parse`, so a partial
+grammar path ("india alpha") fails to parse and is rejected.
 
-Rejection (chosen by measurement, see speech/NOTES.md): each utterance is
-decoded twice, once constrained by the grammar and once by a free phone
-loop (pocketsphinx's allphone search with its phone bigram).  The phone loop
-is the garbage model: for in-grammar speech the grammar path scores almost
-as well as the best phone sequence; for other speech, noise or a partial
-command the grammar path is forced through wrong phones and scores far
-worse.  The per-frame log-likelihood ratio, mapped through a logistic,
-is the confidence.  The acceptance threshold is asymmetric: "stop" needs
-less confidence (a missed stop is worse than a false one), motion commands
-(go, jogs) more.
+Rejection (chosen by measurement, see speech/NOTES.md): pocketsphinx's own
+scores (grammar path vs a free phone loop, acoustic score, posterior)
+separated right from wrong hypotheses poorly in robot noise, so an
+independent torch classifier (:mod:`speech.verifier`) must agree with every
+hypothesised word; the confidence is its smallest word posterior.  The
+acceptance threshold is asymmetric: "stop" needs less confidence (a missed
+stop is worse than a false one), motion commands (go, jogs) more.
 """
 
 from __future__ import annotations
 
 import logging
-import math
+import re
 import tempfile
 import time
 from dataclasses import dataclass
@@ -29,15 +27,13 @@ import numpy as np
 
 from rtctl.language import Command, CommandError, CommandKind, CommandLanguage
 from speech.audio import to_pcm16
-from speech.confidence import FILLERS as CONFIDENCE_FILLERS
-from speech.confidence import ConfidenceModel, decoder_features
 from speech.lexicon import write_dictionary
 from speech.settings import RecognizerSettings
 
 log = logging.getLogger(__name__)
 
-FRAME_S = 0.01  # pocketsphinx feature frame
-FILLERS = CONFIDENCE_FILLERS
+FILLERS = {"<s>", "</s>", "<sil>", "[NOISE]", "[SPEECH]", "NULL"}
+DEFAULT_VERIFIER = Path(__file__).resolve().parent / "weights" / "verifier.pt"
 
 
 @dataclass(frozen=True)
@@ -46,14 +42,14 @@ class Recognition:
 
     ``command`` is None when rejected; ``reason`` says why (``accepted``, ``no_hypothesis``,
     ``too_short``, ``low_confidence`` or a :class:`CommandError` code such as ``incomplete_target``).
-    ``features`` are the decoder measurements the confidence was computed from.
+    ``segments`` are the hypothesised words with their first and last 10 ms frame.
     """
 
     command: Command | None
     text: str
     confidence: float
     reason: str
-    features: dict
+    segments: tuple[tuple[str, int, int], ...]
     n_frames: int
     decode_ms: float
 
@@ -63,10 +59,24 @@ class Recognition:
 
 
 class GrammarRecognizer:
-    """pocketsphinx decoder for one :class:`CommandLanguage` at ``sample_rate_hz``."""
+    """pocketsphinx decoder for one :class:`CommandLanguage` at ``sample_rate_hz``.
 
-    def __init__(self, language: CommandLanguage, settings: RecognizerSettings, sample_rate_hz: int = 16000,
-                 confidence_model: "ConfidenceModel | None" = None):
+    Parameters
+    ----------
+    verify : bool
+        require the word verifier's agreement (False only to collect raw hypotheses for training).
+    verifier_path : path or None
+        verifier weights; default speech/weights/verifier.pt.
+    """
+
+    def __init__(
+        self,
+        language: CommandLanguage,
+        settings: RecognizerSettings,
+        sample_rate_hz: int = 16000,
+        verify: bool = True,
+        verifier_path: str | Path | None = None,
+    ):
         from pocketsphinx import Config, Decoder, get_model_path
 
         self.language = language
@@ -75,25 +85,56 @@ class GrammarRecognizer:
         self._tmp = tempfile.TemporaryDirectory(prefix="rtctl-speech-")
         dict_path = Path(self._tmp.name) / "commands.dict"
         write_dictionary(language.vocabulary(), dict_path)
-        config = Config(hmm=str(model / "en-us"), dict=str(dict_path), samprate=float(sample_rate_hz),
-                        loglevel="ERROR", lm=None)
+        config = Config(
+            hmm=str(model / "en-us"),
+            dict=str(dict_path),
+            samprate=float(sample_rate_hz),
+            loglevel="FATAL",
+            lm=None,
+        )  # partial paths are logged as errors; we handle them
         self._decoder = Decoder(config)
         self._decoder.add_jsgf_string("grammar", language.jsgf())
-        self._decoder.add_allphone_file("phones", str(model / "en-us-phone.lm.bin"))
-        self.confidence_model = confidence_model or ConfidenceModel.default()
+        self._decoder.activate_search("grammar")
+        self.verifier = None
+        if verify:
+            from speech.verifier import Verifier
 
-    def _decode(self, search: str, pcm: bytes) -> tuple[str, float, int, list, float]:
-        """(hypothesis, log path score, frames, word segments, posterior) of one search."""
+            path = Path(verifier_path) if verifier_path else DEFAULT_VERIFIER
+            if not path.exists():
+                raise ValueError(
+                    f"word verifier weights {path} missing; make them with `rtctl train-denoiser`"
+                )
+            self.verifier = Verifier.load(path)
+
+    def _segments(self) -> list[tuple[str, int, int]]:
+        # "juliett(2)" is the second pronunciation of juliett: report the word
+        return [
+            (re.sub(r"\(\d+\)$", "", g.word), g.start_frame, g.end_frame)
+            for g in self._decoder.seg()
+            if g.word not in FILLERS
+        ]
+
+    def decode(self, samples: np.ndarray) -> tuple[str, list[tuple[str, int, int]], int]:
+        """Grammar decode of (n,) float32: (words, word segments, frames)."""
         d = self._decoder
-        d.activate_search(search)
         d.start_utt()
-        d.process_raw(pcm, no_search=False, full_utt=True)
+        d.process_raw(to_pcm16(np.asarray(samples, dtype=np.float32)), no_search=False, full_utt=True)
         d.end_utt()
         hyp = d.hyp()
-        if hyp is None:
-            return "", float("nan"), d.n_frames(), [], 0.0
-        segs = [(g.word, g.start_frame, g.end_frame, g.ascore, g.prob) for g in d.seg()]
-        return hyp.hypstr, math.log(max(hyp.score, 1e-300)), d.n_frames(), segs, float(hyp.prob)
+        segs = self._segments() if hyp is not None else []
+        return " ".join(w for w, _, _ in segs), segs, d.n_frames()
+
+    def align(self, samples: np.ndarray, text: str) -> list[tuple[str, int, int]]:
+        """Forced alignment of ``text`` (vocabulary words) to (n,) audio: word segments."""
+        d = self._decoder
+        d.set_align_text(text)
+        try:
+            d.start_utt()
+            d.process_raw(to_pcm16(np.asarray(samples, dtype=np.float32)), full_utt=True)
+            d.end_utt()
+            return self._segments() if d.hyp() is not None else []
+        finally:
+            d.activate_search("grammar")
 
     def threshold(self, command: Command) -> float:
         """Confidence needed to accept ``command`` (asymmetric policy)."""
@@ -103,29 +144,31 @@ class GrammarRecognizer:
             return self.settings.min_confidence_motion
         return self.settings.min_confidence
 
-    def recognize(self, samples: np.ndarray) -> Recognition:
-        """Decode one utterance, (n,) float32 at the decoder's rate; never raises for odd audio."""
-        t0 = time.perf_counter()
-        pcm = to_pcm16(np.asarray(samples, dtype=np.float32))
-        text, g_score, n_frames, segs, prob = self._decode("grammar", pcm)
-        words = [w for w in text.split() if w not in FILLERS]
-        text = " ".join(words)
+    def recognize(self, samples: np.ndarray, raw: np.ndarray | None = None) -> Recognition:
+        """Decode and decide one utterance, (n,) float32 at the decoder's rate; never raises for odd audio.
 
-        def result(command, conf, reason, feats=None):
-            return Recognition(command, text, conf, reason, feats or {}, n_frames,
-                               (time.perf_counter() - t0) * 1000.0)
+        ``raw`` is the audio before denoising: the verifier was trained on (and judges) undenoised
+        audio, whatever front end feeds the decoder; default ``samples``.
+        """
+        t0 = time.perf_counter()
+        text, segs, n_frames = self.decode(samples)
+
+        def result(command, conf, reason):
+            return Recognition(
+                command, text, conf, reason, tuple(segs), n_frames, (time.perf_counter() - t0) * 1000.0
+            )
 
         if n_frames < self.settings.min_frames:
             return result(None, 0.0, "too_short")
-        if not words:
+        if not segs:
             return result(None, 0.0, "no_hypothesis")
-        _, p_score, _, _, _ = self._decode("phones", pcm)
-        feats = decoder_features(segs, g_score, p_score, n_frames, prob)
-        conf = self.confidence_model.confidence(feats)
         try:
             command = self.language.parse(text)
         except CommandError as err:
-            return result(None, conf, err.code, feats)
+            return result(None, 0.0, err.code)
+        conf = (
+            1.0 if self.verifier is None else self.verifier.agreement(samples if raw is None else raw, segs)
+        )
         if conf < self.threshold(command):
-            return result(None, conf, "low_confidence", feats)
-        return result(command, conf, "accepted", feats)
+            return result(None, conf, "low_confidence")
+        return result(command, conf, "accepted")

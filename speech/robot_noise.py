@@ -12,8 +12,9 @@ import numpy as np
 import scipy.signal
 
 
-def _envelope_on_off(n: int, rate_hz: int, rng: np.random.Generator, mean_on_s: float, mean_off_s: float,
-                     ramp_s: float = 0.08) -> np.ndarray:
+def _envelope_on_off(
+    n: int, rate_hz: int, rng: np.random.Generator, mean_on_s: float, mean_off_s: float, ramp_s: float = 0.08
+) -> np.ndarray:
     """0/1 envelope with exponential on/off durations and smooth ramps (a servo starting and stopping)."""
     env = np.zeros(n)
     t, on = 0, bool(rng.random() < 0.6)
@@ -31,7 +32,9 @@ def servo_whine(n: int, rate_hz: int, rng: np.random.Generator) -> np.ndarray:
     """Harmonics of a motor frequency that ramps with speed; switches on and off."""
     f0 = rng.uniform(180.0, 900.0)
     # speed profile: slow wander of the commutation frequency (+-30 %)
-    wander = scipy.signal.sosfiltfilt(scipy.signal.butter(2, 2.0, fs=rate_hz, output="sos"), rng.standard_normal(n))
+    wander = scipy.signal.sosfiltfilt(
+        scipy.signal.butter(2, 2.0, fs=rate_hz, output="sos"), rng.standard_normal(n)
+    )
     wander = wander / (np.abs(wander).max() + 1e-9)
     phase = 2 * np.pi * np.cumsum(f0 * (1 + 0.3 * wander)) / rate_hz
     x = sum(rng.uniform(0.2, 1.0) / k * np.sin(k * phase + rng.uniform(0, 2 * np.pi)) for k in range(1, 7))
@@ -42,8 +45,11 @@ def gear_tone(n: int, rate_hz: int, rng: np.random.Generator) -> np.ndarray:
     """Gear-mesh tone, amplitude-modulated at the shaft rate, with sidebands."""
     t = np.arange(n) / rate_hz
     fm, fs = rng.uniform(1000.0, 3000.0), rng.uniform(5.0, 30.0)
-    return (1 + 0.6 * np.sin(2 * np.pi * fs * t)) * np.sin(2 * np.pi * fm * t) * _envelope_on_off(
-        n, rate_hz, rng, 1.0, 0.8)
+    return (
+        (1 + 0.6 * np.sin(2 * np.pi * fs * t))
+        * np.sin(2 * np.pi * fm * t)
+        * _envelope_on_off(n, rate_hz, rng, 1.0, 0.8)
+    )
 
 
 def fan(n: int, rate_hz: int, rng: np.random.Generator) -> np.ndarray:
@@ -82,8 +88,12 @@ def babble(n: int, rate_hz: int, rng: np.random.Generator, speech_bank: list[np.
     return x
 
 
-def robot_noise(n: int, rate_hz: int, rng: np.random.Generator, speech_bank: list[np.ndarray] | None = None,
-                ) -> np.ndarray:
+def robot_noise(
+    n: int,
+    rate_hz: int,
+    rng: np.random.Generator,
+    speech_bank: list[np.ndarray] | None = None,
+) -> np.ndarray:
     """A random mixture of the robot-room noise sources, (n,) float32 with unit RMS."""
     sources = [
         (rng.uniform(0.5, 1.5), servo_whine(n, rate_hz, rng)),

@@ -87,7 +87,7 @@ class DenoiseSettings(_Section):
 class RecognizerSettings(_Section):
     """pocketsphinx grammar decoding and the rejection policy (asymmetric: stop is easier to accept)."""
 
-    # confidence: logistic model on decoder features (speech/confidence.py, fitted by train-denoiser)
+    # confidence: the word verifier's smallest posterior of the hypothesised words (speech/verifier.py)
     min_confidence: float = Field(0.5, ge=0.0, le=1.0)  # targets, display and control words
     min_confidence_motion: float = Field(0.6, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
     min_confidence_stop: float = Field(0.2, ge=0.0, le=1.0)  # a missed stop is worse than a false one
@@ -98,15 +98,17 @@ class TrainingSettings(_Section):
     """`rtctl train-denoiser`: data building and the paper's BP training parameters."""
 
     seed: int = Field(5, ge=0, le=2**31 - 1)
-    n_utterances: int = Field(180, ge=4, le=100000)
+    n_utterances: int = Field(240, ge=4, le=100000)
     hidden_neurons: int = Field(10, ge=1, le=1000)  # the paper: H1..H10
     learning_rate: float = Field(0.002, gt=0.0, le=1.0)  # the paper
     momentum: float = Field(0.8, ge=0.0, lt=1.0)  # the paper
     max_epochs: int = Field(600, ge=1, le=10000)  # the paper
     error_goal: float = Field(0.001, gt=0.0, le=1.0)  # the paper (mean squared error)
     batch_size: int = Field(256, ge=1, le=1 << 20)
-    max_samples: int = Field(60000, ge=100, le=10_000_000)  # time-frequency cells per network
+    max_samples: int = Field(40000, ge=100, le=10_000_000)  # time-frequency cells per network
     enhancer_epochs: int = Field(60, ge=1, le=10000)
+    verifier_utterances: int = Field(600, ge=4, le=100000)
+    verifier_epochs: int = Field(25, ge=1, le=1000)
 
 
 class NodeSettings(_Section):

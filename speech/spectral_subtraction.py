@@ -64,14 +64,27 @@ class SpectralSubtraction:
 
     def stft(self, x: np.ndarray) -> np.ndarray:
         """(n,) -> (n_frames, n_bins) complex STFT (Hann window)."""
-        _, _, z = scipy.signal.stft(x, fs=self.rate_hz, window="hann", nperseg=self.n_fft,
-                                    noverlap=self.n_fft - self.hop, boundary="even", padded=True)
+        _, _, z = scipy.signal.stft(
+            x,
+            fs=self.rate_hz,
+            window="hann",
+            nperseg=self.n_fft,
+            noverlap=self.n_fft - self.hop,
+            boundary="even",
+            padded=True,
+        )
         return z.T
 
     def istft(self, z: np.ndarray, n: int) -> np.ndarray:
         """(n_frames, n_bins) complex -> (n,) float32 (overlap-add)."""
-        _, x = scipy.signal.istft(z.T, fs=self.rate_hz, window="hann", nperseg=self.n_fft,
-                                  noverlap=self.n_fft - self.hop, boundary=True)
+        _, x = scipy.signal.istft(
+            z.T,
+            fs=self.rate_hz,
+            window="hann",
+            nperseg=self.n_fft,
+            noverlap=self.n_fft - self.hop,
+            boundary=True,
+        )
         out = np.zeros(n, dtype=np.float32)
         m = min(n, x.size)
         out[:m] = x[:m]

@@ -25,7 +25,15 @@ from speech.settings import AudioSettings
 # en-us male variants, 70-80 % on some female and accented variants, 15-50 % on en-029 (Caribbean) and
 # en-gb-x-gbcwmd (West Midlands), which are therefore left out.  Both sets mix easy and hard voices.
 TUNING_VOICES = ["en-us", "en-us+m3", "en-us+f5", "en-us+klatt", "en-gb-x-rp", "en-us+f1", "en-gb-scotland"]
-HELD_OUT_VOICES = ["en-us+m1", "en-us+f2", "en-us+klatt3", "en-us+m6", "en-us+f4", "en-us-nyc", "en-gb-x-gbclan"]
+HELD_OUT_VOICES = [
+    "en-us+m1",
+    "en-us+f2",
+    "en-us+klatt3",
+    "en-us+m6",
+    "en-us+f4",
+    "en-us-nyc",
+    "en-gb-x-gbclan",
+]
 
 
 class SynthesisError(RuntimeError):
@@ -46,9 +54,16 @@ def espeak_available() -> bool:
 
 
 # letter names written so espeak-ng says the name, not the article ("a" -> "uh")
-LETTER_NAMES = dict(zip("abcdefghijklmnopqrstuvwxyz", (
-    "ay bee see dee ee eff gee aitch eye jay kay ell em en oh pee cue are ess tee you vee "
-    "double-you ex why zed").split()))
+LETTER_NAMES = dict(
+    zip(
+        "abcdefghijklmnopqrstuvwxyz",
+        (
+            "ay bee see dee ee eff gee aitch eye jay kay ell em en oh pee cue are ess tee you vee "
+            "double-you ex why zed"
+        ).split(),
+        strict=True,
+    )
+)
 
 
 def speakable(text: str) -> str:
@@ -70,8 +85,18 @@ def synthesize(text: str, voice: Voice, settings: AudioSettings) -> np.ndarray:
     # a file, not --stdout: the streamed WAV header carries no length
     with tempfile.TemporaryDirectory(prefix="espeak-") as tmp:
         path = os.path.join(tmp, "speech.wav")
-        cmd = [exe, "-v", voice.name, "-s", str(int(voice.speed_wpm)), "-p", str(int(voice.pitch)),
-               "-w", path, speakable(text)]
+        cmd = [
+            exe,
+            "-v",
+            voice.name,
+            "-s",
+            str(int(voice.speed_wpm)),
+            "-p",
+            str(int(voice.pitch)),
+            "-w",
+            path,
+            speakable(text),
+        ]
         try:
             subprocess.run(cmd, capture_output=True, check=True, timeout=30)
         except (subprocess.CalledProcessError, subprocess.TimeoutExpired) as exc:

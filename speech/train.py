@@ -7,8 +7,9 @@ at -5..20 dB with leading noise.  Everything derives from ``--seed``; the
 same seed, code and espeak-ng version give the same weights (torch runs
 single-threaded with deterministic algorithms).
 
-Writes ``bp.npz``, ``fusion.npz``, ``enhancer.npz``, ``confidence.json`` and
-``training.json`` (parameters, losses, epochs, timings) to the weights
+Writes ``bp.npz``, ``fusion.npz``, ``enhancer.npz``, ``verifier.pt`` (the
+word verifier of :mod:`speech.verifier`) and ``training.json`` (parameters,
+losses, epochs, timings) to the weights
 directory (default: speech/weights, committed).
 """
 
@@ -21,6 +22,7 @@ import time
 from pathlib import Path
 
 log = logging.getLogger(__name__)
+STEPS = ("bp", "fusion", "enhancer", "verifier")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="random seed (default [speech.training] seed)")
     parser.add_argument("--utterances", type=int, help="training utterances (default [speech.training])")
     parser.add_argument("--out", help="weights directory (default speech/weights)")
-    parser.add_argument("--skip-confidence", action="store_true", help="do not refit the confidence model")
+    parser.add_argument("--only", action="append", choices=STEPS, help="train only this network (repeatable)")
 
 
 def build_clips(settings, language, n: int, seed: int):
@@ -41,7 +43,7 @@ def build_clips(settings, language, n: int, seed: int):
     rng = np.random.default_rng(seed)
     bank = corpus.babble_bank(settings.audio, TUNING_VOICES, rng)
     commands = corpus.sample_commands(language, n, rng)
-    snrs = [-5.0, 0.0, 5.0, 10.0, 20.0]
+    snrs = [-5.0, 0.0, 5.0, 10.0, 20.0, 30.0]
     clips = []
     for k in range(n):
         if k % 3 == 2:
@@ -51,8 +53,18 @@ def build_clips(settings, language, n: int, seed: int):
             command = commands[k]
             text = language.spoken(command)
         voice = random_voice(rng, TUNING_VOICES)
-        clips.append(corpus.make_clip(text, command, voice, snrs[k % len(snrs)], seed * 100_000 + k,
-                                      settings.audio, bank, lead_s=float(rng.uniform(0.3, 0.7))))
+        clips.append(
+            corpus.make_clip(
+                text,
+                command,
+                voice,
+                snrs[k % len(snrs)],
+                seed * 100_000 + k,
+                settings.audio,
+                bank,
+                lead_s=float(rng.uniform(0.3, 0.7)),
+            )
+        )
     return clips
 
 
@@ -66,8 +78,10 @@ def _bp_dataset(clips, ss, fusion: bool, max_samples: int, rng):
         sp = ss.spectra(c.noisy)
         s_pow = np.abs(ss.stft(c.clean.astype(np.float64))) ** 2
         power = sp.clean_power if fusion else np.abs(sp.noisy) ** 2
-        feats.append(local_snr_features(power, sp.noise_power))
-        targets.append(np.clip(np.sqrt(s_pow / (power + 1e-12)), 0.0, 1.0).reshape(-1))
+        # cells spectral subtraction zeroed carry no information (any gain gives 0): leave them out
+        keep = (power > 1e-10).reshape(-1)
+        feats.append(local_snr_features(power, sp.noise_power)[keep])
+        targets.append(np.clip(np.sqrt(s_pow / (power + 1e-12)), 0.0, 1.0).reshape(-1)[keep])
     x, y = np.concatenate(feats), np.concatenate(targets).astype(np.float32)
     idx = rng.choice(x.shape[0], size=min(max_samples, x.shape[0]), replace=False)
     return x[idx], y[idx]
@@ -81,8 +95,12 @@ def train_bp(x, y, t, seed: int):
     from speech.bp_network import BPNetwork
 
     torch.manual_seed(seed)
-    net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], t.hidden_neurons), torch.nn.Tanh(),
-                              torch.nn.Linear(t.hidden_neurons, 1), torch.nn.Sigmoid())
+    net = torch.nn.Sequential(
+        torch.nn.Linear(x.shape[1], t.hidden_neurons),
+        torch.nn.Tanh(),
+        torch.nn.Linear(t.hidden_neurons, 1),
+        torch.nn.Sigmoid(),
+    )
     opt = torch.optim.SGD(net.parameters(), lr=t.learning_rate, momentum=t.momentum)
     xt, yt = torch.from_numpy(x), torch.from_numpy(y).unsqueeze(1)
     gen = torch.Generator().manual_seed(seed)
@@ -104,9 +122,13 @@ def train_bp(x, y, t, seed: int):
             break
     w1, b1 = net[0].weight.detach().numpy().T, net[0].bias.detach().numpy()
     w2, b2 = net[2].weight.detach().numpy().T, net[2].bias.detach().numpy()
-    return BPNetwork(w1, b1, w2, b2), {"epochs": epoch, "final_mse": mse, "samples": int(x.shape[0]),
-                                       "goal_reached": bool(mse <= t.error_goal), "mse_check": float(
-                                           np.mean((BPNetwork(w1, b1, w2, b2).gain(x) - y) ** 2))}
+    return BPNetwork(w1, b1, w2, b2), {
+        "epochs": epoch,
+        "final_mse": mse,
+        "samples": int(x.shape[0]),
+        "goal_reached": bool(mse <= t.error_goal),
+        "mse_check": float(np.mean((BPNetwork(w1, b1, w2, b2).gain(x) - y) ** 2)),
+    }
 
 
 def train_enhancer(clips, ss, epochs: int, seed: int):
@@ -126,8 +148,13 @@ def train_enhancer(clips, ss, epochs: int, seed: int):
     x, y = torch.from_numpy(np.concatenate(xs)), torch.from_numpy(np.concatenate(ys))
     torch.manual_seed(seed)
     hidden = 128
-    net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], hidden), torch.nn.ReLU(),
-                              torch.nn.Linear(hidden, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, ss.n_bins))
+    net = torch.nn.Sequential(
+        torch.nn.Linear(x.shape[1], hidden),
+        torch.nn.ReLU(),
+        torch.nn.Linear(hidden, hidden),
+        torch.nn.ReLU(),
+        torch.nn.Linear(hidden, ss.n_bins),
+    )
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     gen = torch.Generator().manual_seed(seed)
     floor = enh.GAIN_FLOOR
@@ -146,10 +173,100 @@ def train_enhancer(clips, ss, epochs: int, seed: int):
         mse = total / x.shape[0]
         if epoch % 10 == 0:
             log.info("enhancer epoch %d: MSE %.5f", epoch, mse)
-    layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
-              for m in net if isinstance(m, torch.nn.Linear)]
-    return enh.Enhancer(layers, ss), {"epochs": epochs, "final_mse": mse, "frames": int(x.shape[0]),
-                                      "parameters": int(sum(p.numel() for p in net.parameters()))}
+    layers = [
+        (m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
+        for m in net
+        if isinstance(m, torch.nn.Linear)
+    ]
+    return enh.Enhancer(layers, ss), {
+        "epochs": epochs,
+        "final_mse": mse,
+        "frames": int(x.shape[0]),
+        "parameters": int(sum(p.numel() for p in net.parameters())),
+    }
+
+
+def _verifier_patches(clips, language, settings, rng):
+    """Word patches and labels: aligned true words (jittered), and what the decoder hypothesised."""
+    import numpy as np
+
+    from speech.audio import noise_floor
+    from speech.recognizer import GrammarRecognizer
+    from speech.verifier import GARBAGE, log_mel, patch
+
+    rec = GrammarRecognizer(language, settings.recognizer, settings.audio.sample_rate_hz, verify=False)
+    xs, durs, labels = [], [], []
+
+    def add(mel, w, s, e):
+        xs.append(patch(mel, s, e))
+        durs.append(np.log(max(1, e - s + 1)))
+        labels.append(w)
+
+    for c in clips:
+        mel = log_mel(c.noisy)
+        truth = []
+        if c.command is not None:
+            clean = c.clean + noise_floor(c.clean.size, settings.audio)
+            truth = rec.align(clean, language.spoken(c.command))
+            for w, s, e in truth:
+                add(mel, w, s, e)
+                for _ in range(2):
+                    j = rng.integers(-2, 3, size=2)
+                    add(mel, w, max(0, s + int(j[0])), max(s + 1, e + int(j[1])))
+        _, hyp, _ = rec.decode(c.noisy)
+        for _, s, e in hyp:
+            label = GARBAGE
+            for tw, ts, te in truth:  # the word really spoken under most of this segment
+                if min(e, te) - max(s, ts) > 0.5 * (e - s + 1):
+                    label = tw
+            add(mel, label, s, e)
+    return np.stack(xs), np.asarray(durs, np.float32), labels
+
+
+def train_verifier(clips, language, settings, epochs: int, seed: int):
+    """Cross-entropy training of the word verifier CNN (AdamW, one-cycle schedule); 15 % held out."""
+    import numpy as np
+    import torch
+
+    from speech.verifier import GARBAGE, Verifier, build_network
+
+    rng = np.random.default_rng(seed)
+    x, dur, labels = _verifier_patches(clips, language, settings, rng)
+    classes = sorted(language.vocabulary()) + [GARBAGE]
+    index = {w: i for i, w in enumerate(classes)}
+    y = np.asarray([index[w] for w in labels])
+    order = rng.permutation(len(y))
+    n_val = max(1, int(0.15 * len(y)))
+    val, tr = order[:n_val], order[n_val:]
+    torch.manual_seed(seed)
+    net = build_network(len(classes))
+    opt = torch.optim.AdamW(net.parameters(), lr=3e-3, weight_decay=0.01)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=3e-3, total_steps=epochs * ((len(tr) + 63) // 64))
+    xt, dt, yt = torch.from_numpy(x), torch.from_numpy(dur), torch.from_numpy(y)
+    gen = torch.Generator().manual_seed(seed)
+    tr_t = torch.from_numpy(tr)
+    for epoch in range(1, epochs + 1):
+        net.train()
+        perm = tr_t[torch.randperm(tr_t.numel(), generator=gen)]
+        for i in range(0, perm.numel(), 64):
+            b = perm[i : i + 64]
+            opt.zero_grad()
+            loss = torch.nn.functional.cross_entropy(net(xt[b], dt[b]), yt[b])
+            loss.backward()
+            opt.step()
+            sched.step()
+        log.info("verifier epoch %d: loss %.4f", epoch, loss.item())
+    net.eval()
+    with torch.no_grad():
+        pred = net(xt[val], dt[val]).argmax(dim=1).numpy()
+    return Verifier(net, classes), {
+        "patches": int(len(y)),
+        "garbage_patches": int(np.sum(y == index[GARBAGE])),
+        "val_accuracy": float(np.mean(pred == y[val])),
+        "epochs": epochs,
+        "parameters": int(sum(p.numel() for p in net.parameters())),
+        "utterances": len(clips),
+    }
 
 
 def run(args: argparse.Namespace) -> int:
@@ -176,37 +293,58 @@ def run(args: argparse.Namespace) -> int:
     torch.use_deterministic_algorithms(True)
     language = CommandLanguage.from_config(config)
     ss = SpectralSubtraction(settings.denoise.spectral, settings.audio.sample_rate_hz)
-    report: dict = {"seed": seed, "utterances": n, "training": t.model_dump(),
-                    "spectral_subtraction": settings.denoise.spectral.model_dump()}
+    report: dict = {
+        "seed": seed,
+        "utterances": n,
+        "training": t.model_dump(),
+        "spectral_subtraction": settings.denoise.spectral.model_dump(),
+    }
+    steps = set(args.only or STEPS)
     t0 = time.perf_counter()
-    clips = build_clips(settings, language, n, seed)
-    report["data_s"] = time.perf_counter() - t0
-    print(f"built {len(clips)} clips in {report['data_s']:.1f} s")
+    clips = []
+    if steps & {"bp", "fusion", "enhancer"}:
+        clips = build_clips(settings, language, n, seed)
+        report["data_s"] = time.perf_counter() - t0
+        print(f"built {len(clips)} clips in {report['data_s']:.1f} s")
+    old = out / "training.json"
+    if args.only and old.exists():  # keep the record of the networks not retrained
+        report = {**json.loads(old.read_text()), **report}
     for name, fusion in (("bp", False), ("fusion", True)):
+        if name not in steps:
+            continue
         t1 = time.perf_counter()
-        x, y = _bp_dataset(clips, ss, fusion, t.max_samples, np.random.default_rng(seed + (1 if fusion else 0)))
+        x, y = _bp_dataset(
+            clips, ss, fusion, t.max_samples, np.random.default_rng(seed + (1 if fusion else 0))
+        )
         net, stats = train_bp(x, y, t, seed)
         net.save(out / WEIGHT_FILES[name])
         stats["train_s"] = time.perf_counter() - t1
         report[name] = stats
-        print(f"{name}: {stats['epochs']} epochs, MSE {stats['final_mse']:.5f} "
-              f"(goal {t.error_goal}, reached: {stats['goal_reached']}), {stats['train_s']:.1f} s")
-    t1 = time.perf_counter()
-    enh, stats = train_enhancer(clips, ss, t.enhancer_epochs, seed)
-    enh.save(out / WEIGHT_FILES["enhancer"])
-    stats["train_s"] = time.perf_counter() - t1
-    report["enhancer"] = stats
-    print(f"enhancer: {stats['epochs']} epochs, MSE {stats['final_mse']:.5f}, {stats['parameters']} parameters, "
-          f"{stats['train_s']:.1f} s")
-    if not args.skip_confidence:
-        from speech.confidence import fit_confidence
-
+        print(
+            f"{name}: {stats['epochs']} epochs, MSE {stats['final_mse']:.5f} "
+            f"(goal {t.error_goal}, reached: {stats['goal_reached']}), {stats['train_s']:.1f} s"
+        )
+    if "enhancer" in steps:
         t1 = time.perf_counter()
-        model, stats = fit_confidence(clips, language, settings, seed)
-        model.save(out / "confidence.json")
+        enh, stats = train_enhancer(clips, ss, t.enhancer_epochs, seed)
+        enh.save(out / WEIGHT_FILES["enhancer"])
         stats["train_s"] = time.perf_counter() - t1
-        report["confidence"] = stats
-        print(f"confidence: {stats}")
+        report["enhancer"] = stats
+        print(
+            f"enhancer: {stats['epochs']} epochs, MSE {stats['final_mse']:.5f}, {stats['parameters']} "
+            f"parameters, {stats['train_s']:.1f} s"
+        )
+    if "verifier" in steps:
+        t1 = time.perf_counter()
+        vclips = build_clips(settings, language, t.verifier_utterances, seed + 7)
+        verifier, stats = train_verifier(vclips, language, settings, t.verifier_epochs, seed)
+        verifier.save(out / "verifier.pt")
+        stats["train_s"] = time.perf_counter() - t1
+        report["verifier"] = stats
+        print(
+            f"verifier: {stats['patches']} word patches, validation accuracy {stats['val_accuracy']:.3f}, "
+            f"{stats['parameters']} parameters, {stats['train_s']:.1f} s"
+        )
     report["total_s"] = time.perf_counter() - t0
     (out / "training.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
     print(f"wrote weights to {out} in {report['total_s']:.1f} s")

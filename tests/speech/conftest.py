@@ -9,8 +9,14 @@ from rtctl.config import load_config
 from rtctl.language import CommandLanguage
 from speech.synthesis import Voice, espeak_available, synthesize
 
-needs_espeak = pytest.mark.skipif(not espeak_available(), reason="espeak-ng not installed (.ci/setup installs it)")
 RATE_HZ = 16000
+
+
+@pytest.fixture(scope="session")
+def espeak():
+    """Skip a test that synthesises speech when espeak-ng is missing (.ci/setup installs it)."""
+    if not espeak_available():
+        pytest.skip("espeak-ng not installed (.ci/setup installs it)")
 
 
 @pytest.fixture(scope="session")
@@ -29,7 +35,7 @@ def language(config):
 
 
 @pytest.fixture(scope="session")
-def say(settings):
+def say(settings, espeak):
     """``say(text)`` -> espeak-ng speech with 0.5 s leading and 0.3 s trailing floor noise, (n,) float32."""
     cache: dict[str, np.ndarray] = {}
 

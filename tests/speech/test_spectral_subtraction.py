@@ -33,7 +33,9 @@ def test_stationary_noise_is_reduced():
 
 
 def test_eq15_branches_exactly():
-    s = SpectralSubtractionSettings(over_subtraction_a=2.0, gain_b=0.5, track_noise=False, leading_noise_ms=64)
+    s = SpectralSubtractionSettings(
+        over_subtraction_a=2.0, gain_b=0.5, track_noise=False, leading_noise_ms=64
+    )
     ss = SpectralSubtraction(s)
     _, noisy = _tone_in_noise(0.05, seed=1)
     sp = ss.spectra(noisy)

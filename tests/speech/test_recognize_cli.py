@@ -1,0 +1,50 @@
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from speech import recognize_cli
+
+
+def _args(path, **kw):
+    ns = argparse.Namespace(wav=str(path), json=True, front_end=None, config=None)
+    for k, v in kw.items():
+        setattr(ns, k, v)
+    return ns
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("front_end", ["raw", "fusion"])
+def test_recognize_prints_one_json_object(tmp_path, capsys, say, front_end):
+    from speech.audio import write_wav
+
+    path = tmp_path / "go.wav"
+    write_wav(path, say("charlie mike nine"), 16000)
+    assert recognize_cli.run(_args(path, front_end=front_end)) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["command"] == "CM9" and out["text"] == "charlie mike nine"
+    assert 0.0 < out["confidence"] <= 1.0 and out["latency_ms"] > 0.0
+    assert out["front_end"] == front_end
+
+
+def test_corrupt_wav_is_exit_2_with_reason(tmp_path, capsys):
+    path = tmp_path / "bad.wav"
+    path.write_bytes(b"RIFF....WAVEnot really")
+    assert recognize_cli.run(_args(path)) == 2
+    assert "not a readable WAV" in capsys.readouterr().out
+
+
+def test_front_end_names_and_missing_weights(tmp_path, settings):
+    from speech.front_end import build_front_end
+
+    with pytest.raises(ValueError, match="unknown front end"):
+        build_front_end("magic", settings)
+    empty = settings.model_copy(deep=True)
+    empty.denoise.weights_dir = str(tmp_path)
+    with pytest.raises(ValueError, match="rtctl train-denoiser"):
+        build_front_end("fusion", empty)
+    x = np.random.default_rng(0).standard_normal(16000).astype(np.float32) * 0.1
+    for name in ("raw", "spectral", "bp", "fusion", "enhancer"):
+        y = build_front_end(name, settings)(x)
+        assert y.shape == x.shape and np.all(np.isfinite(y))

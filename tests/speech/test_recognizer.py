@@ -1,0 +1,53 @@
+"""pocketsphinx on espeak-ng speech: commands recognised, everything else rejected."""
+
+import numpy as np
+import pytest
+
+from rtctl.language import Command, CommandKind
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.mark.parametrize(
+    "text, canonical",
+    [
+        ("alpha bravo three", "AB3"),
+        ("charlie mike nine", "CM9"),
+        ("stop", "stop"),
+        ("show path", "show path"),
+    ],
+)
+def test_clean_commands_are_recognised(recognizer, say, text, canonical):
+    r = recognizer.recognize(say(text))
+    assert r.reason == "accepted", (r.text, r.reason, r.confidence)
+    assert r.canonical == canonical
+
+
+@pytest.mark.parametrize("text", ["the weather is nice today", "india alpha", "open the door please"])
+def test_out_of_grammar_and_partial_paths_are_rejected(recognizer, say, text):
+    r = recognizer.recognize(say(text))
+    assert r.command is None, (r.text, r.reason, r.confidence)
+
+
+def test_noise_alone_is_rejected(recognizer):
+    rng = np.random.default_rng(0)
+    assert recognizer.recognize((0.05 * rng.standard_normal(24000)).astype(np.float32)).command is None
+    assert recognizer.recognize(np.zeros(16000, np.float32)).command is None  # digital silence: no crash
+
+
+def test_asymmetric_thresholds(recognizer, settings):
+    r = settings.recognizer
+    assert recognizer.threshold(Command(CommandKind.STOP)) == r.min_confidence_stop
+    assert recognizer.threshold(Command(CommandKind.GO)) == r.min_confidence_motion
+    assert recognizer.threshold(Command(CommandKind.TARGET, "A", "A", 1)) == r.min_confidence
+    assert r.min_confidence_stop < r.min_confidence < r.min_confidence_motion
+
+
+def test_verifier_weights_missing_or_corrupt(tmp_path, language, settings):
+    from speech.recognizer import GrammarRecognizer
+
+    with pytest.raises(ValueError, match="rtctl train-denoiser"):
+        GrammarRecognizer(language, settings.recognizer, verifier_path=tmp_path / "none.pt")
+    (tmp_path / "bad.pt").write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="cannot load word verifier"):
+        GrammarRecognizer(language, settings.recognizer, verifier_path=tmp_path / "bad.pt")

@@ -1,0 +1,52 @@
+"""`rtctl train-denoiser` is reproducible from its seed and writes loadable weights (tiny run)."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from speech import train
+
+pytestmark = pytest.mark.integration
+
+TINY = """
+[speech.training]
+n_utterances = 4
+max_epochs = 3
+max_samples = 400
+batch_size = 64
+enhancer_epochs = 2
+verifier_utterances = 6
+verifier_epochs = 1
+"""
+
+
+def _train(tmp_path, name, seed):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY)
+    out = tmp_path / name
+    args = argparse.Namespace(config=str(cfg), seed=seed, utterances=None, out=str(out), only=None)
+    assert train.run(args) == 0
+    return out
+
+
+def test_same_seed_same_weights_and_they_load(tmp_path, settings, espeak):
+    from speech.bp_network import BPNetwork
+    from speech.enhancer import Enhancer
+    from speech.spectral_subtraction import SpectralSubtraction
+
+    a, b, c = _train(tmp_path, "a", 11), _train(tmp_path, "b", 11), _train(tmp_path, "c", 12)
+    for f in ("bp.npz", "fusion.npz", "enhancer.npz"):
+        with np.load(a / f) as x, np.load(b / f) as y, np.load(c / f) as z:
+            assert all(np.array_equal(x[k], y[k]) for k in x.files), f
+            assert not all(np.array_equal(x[k], z[k]) for k in x.files), f"{f}: another seed, same weights"
+    net = BPNetwork.load(a / "bp.npz")
+    assert net.w1.shape == (10, 10)  # the paper's 10 hidden neurons
+    Enhancer.load(a / "enhancer.npz", SpectralSubtraction(settings.denoise.spectral))
+    from speech.verifier import Verifier
+
+    assert "<garbage>" in Verifier.load(a / "verifier.pt").classes
+    report = json.loads((a / "training.json").read_text())
+    assert report["bp"]["epochs"] <= 3 and report["seed"] == 11
+    assert report["training"]["momentum"] == 0.8 and report["training"]["learning_rate"] == 0.002
