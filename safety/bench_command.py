@@ -17,4 +17,4 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from safety.bench_stop import measure, report
 
-    return report("command", measure(args.trials, args.config), args.json)
+    return report("command", measure(args.trials, args.config, args.flood_s), args.json)

@@ -36,11 +36,18 @@ from typing import Any
 # Cartesian move raises RuckigError out of rtctl.motion (reported to the motion core)
 JOG_M = (0.008, 0.005, 0.003)
 STOP_DELAY_S = 0.03  # the console stops this long after it saw "moving"
+FLOOD_PER_S = 1000  # commands per second of the flood phase (issue 3: 1,000/s for 10 s)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trials", type=int, default=200, help="stop/go trials (default 200)")
     parser.add_argument("--config", metavar="FILE", help="override file merged on config/default.toml")
+    parser.add_argument(
+        "--flood-s",
+        type=float,
+        default=10.0,
+        help="then idle this long (baseline) and flood 1,000 commands/s this long (0: skip)",
+    )
 
 
 def wire(loop, supervision, goal_of) -> None:
@@ -68,7 +75,9 @@ def wire(loop, supervision, goal_of) -> None:
     loop.motion_finished = supervision.arrived
 
 
-def _console(bus_json: str, creds_path: str, trials: int, out_q) -> None:  # pragma: no cover - child process
+def _console(
+    bus_json: str, creds_path: str, trials: int, flood_s: float, out_q
+) -> None:  # pragma: no cover - child process
     """The driving console (other process): returns put times of go and stop per trial."""
     import queue
     import threading
@@ -165,7 +174,25 @@ def _console(bus_json: str, creds_path: str, trials: int, out_q) -> None:  # pra
             continue
         go_t.append(t_go)
         stop_t.append(t_stop)
-    out_q.put({"go_put_s": go_t, "stop_put_s": stop_t, "failures": failures})
+    flood_sent = 0
+    if flood_s > 0:
+        seq += 1
+        send(reset_pub, SafetyMessage(seq=seq, reason="bench flood", sender="bench-safety"))
+        wait_state("idle")
+        out_q.put({"phase": "baseline"})
+        time.sleep(flood_s)  # the loop idles: the baseline of its deadline misses
+        out_q.put({"phase": "flood"})
+        end = time.monotonic() + flood_s
+        texts = ("show path", "hide path", "AB2", "dance")  # display commands and an unknown one
+        while time.monotonic() < end:
+            burst_end = time.monotonic() + 0.01
+            for _ in range(FLOOD_PER_S // 100):
+                seq += 1
+                console.put(encode(CommandMessage(seq=seq, text=texts[flood_sent % 4], sender="bench-flood")))
+                flood_sent += 1
+            time.sleep(max(0.0, burst_end - time.monotonic()))
+        out_q.put({"phase": "end"})
+    out_q.put({"go_put_s": go_t, "stop_put_s": stop_t, "failures": failures, "flood_sent": flood_sent})
     sub.undeclare()
     token.undeclare()
     op.close()
@@ -183,7 +210,7 @@ def _match(puts: list[float], events: list[float], max_gap_s: float = 1.0) -> li
     return out
 
 
-def measure(trials: int, config: str | None) -> dict[str, Any]:
+def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, Any]:
     """Run the trials; returns go and stop latencies (ms) and the loop's figures."""
     import threading
 
@@ -272,15 +299,29 @@ def measure(trials: int, config: str | None) -> dict[str, Any]:
             )
             out_q = multiprocessing.get_context("spawn").Queue()
             child = multiprocessing.get_context("spawn").Process(
-                target=_console, args=(cfg.bus.model_dump_json(), str(creds_path), trials, out_q), daemon=True
+                target=_console,
+                args=(cfg.bus.model_dump_json(), str(creds_path), trials, flood_s, out_q),
+                daemon=True,
             )
             child.start()
             result: dict[str, Any] = {}
             done = threading.Event()
 
+            phases: dict[str, tuple[int, int, int]] = {}
+
             def collect():
-                result.update(out_q.get())
-                done.set()
+                while True:
+                    item = out_q.get()
+                    if "phase" in item:  # snapshot the loop's counters at each phase boundary
+                        phases[item["phase"]] = (
+                            loop.stats.cycles,
+                            loop.pacer.stats.overruns,
+                            len(loop.stats.stops),
+                        )
+                        continue
+                    result.update(item)
+                    done.set()
+                    return
 
             threading.Thread(target=collect, daemon=True).start()
             # connect last: the controller's RTDE watchdog (10 Hz) stops the script if the loop does not
@@ -298,6 +339,7 @@ def measure(trials: int, config: str | None) -> dict[str, Any]:
 
             records = list(read_records(Path(tmp.name) / "audit.jsonl"))
             refusals = Counter(r["code"] for r in records if r["kind"] == "refusal")
+            flood_audited = sum(1 for r in records if (r.get("details") or {}).get("sender") == "bench-flood")
             stop_codes = Counter(r["code"] for r in records if r["kind"] == "stop")
             try:  # what the controller saw (protective stops, program stops), for the report
                 from rtctl.sim.process import dashboard
@@ -313,6 +355,21 @@ def measure(trials: int, config: str | None) -> dict[str, Any]:
             f"{result['error']}; refusals {dict(refusals)}, stops {dict(stop_codes)}, "
             f"controller events {sim_events}"
         )
+    flood = {}
+    if {"baseline", "flood", "end"} <= phases.keys():
+        (c0, o0, _), (c1, o1, s1), (c2, o2, s2) = phases["baseline"], phases["flood"], phases["end"]
+        base_pct = 100.0 * (o1 - o0) / max(c1 - c0, 1)
+        flood_pct = 100.0 * (o2 - o1) / max(c2 - c1, 1)
+        flood = {
+            "seconds": flood_s,
+            "commands_sent": result.get("flood_sent", 0),
+            "baseline_deadline_miss_pct": base_pct,
+            "flood_deadline_miss_pct": flood_pct,
+            "stops_during_flood": s2 - s1,
+            "cycles_baseline": c1 - c0,
+            "cycles_flood": c2 - c1,
+            "flood_commands_audited": flood_audited,
+        }
     stop_ms = _match(result.get("stop_put_s", []), stop_calls)
     stop_issued_ms = _match(result.get("stop_put_s", []), stop_issued)
     go_ms = _match(result.get("go_put_s", []), first_servo)
@@ -330,6 +387,7 @@ def measure(trials: int, config: str | None) -> dict[str, Any]:
         },
         "refusals": dict(refusals),
         "stops": dict(stop_codes),
+        "flood": flood,
         "sim_events": sim_events,
         "arm_reconnects": recoveries[0],
         "final_state": final_state.value if isinstance(final_state, SafetyState) else str(final_state),
@@ -389,6 +447,17 @@ def report(kind: str, data: dict[str, Any], json_path: str | None) -> int:
         "samples_ms": samples,
         "other": {k: v for k, v in data.items() if k not in ("stop_ms", "go_ms")},
     }
+    fl = data.get("flood") or {}
+    if fl:
+        print_table(
+            f"flood: {fl['commands_sent']} commands in {fl['seconds']:.0f} s on seed/console/command",
+            ["phase", "cycles", "deadline miss %", "stops"],
+            [
+                ["baseline (idle)", fl["cycles_baseline"], fl["baseline_deadline_miss_pct"], 0],
+                ["flood", fl["cycles_flood"], fl["flood_deadline_miss_pct"], fl["stops_during_flood"]],
+            ],
+        )
+        out["flood"] = fl
     if kind == "stop":
         issued = stats[1]
         out["issued_latency_ms"] = {"p50": issued["p50"], "p99": issued["p99"], "max": issued["max"]}
@@ -397,5 +466,5 @@ def report(kind: str, data: dict[str, Any], json_path: str | None) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    data = measure(args.trials, args.config)
+    data = measure(args.trials, args.config, args.flood_s)
     return report("stop", data, args.json)

@@ -143,6 +143,11 @@ class CommandIntake:
         senders remembered for replay detection; a new one beyond is refused.
     max_queued : int
         admitted commands waiting for the loop; beyond, new ones are refused (flood).
+    max_rate_per_key_hz, burst : float
+        token bucket per key, checked before any decoding: beyond it a message is
+        dropped (a payload that mentions "stop" never is) and counted; the drops
+        are recorded as one ``rate_limited`` record per key and second, not one
+        each, so that a flood cannot buy the loop's interpreter time.
     clock : callable() -> float
         monotonic seconds.
     """
@@ -156,6 +161,8 @@ class CommandIntake:
         roles_by_key: Mapping[str, frozenset[Role]] | None = None,
         max_senders: int = 256,
         max_queued: int = 1000,
+        max_rate_per_key_hz: float = 50.0,
+        burst: float = 100.0,
         clock: Callable[[], float] = time.monotonic,
     ):
         self.keys = keys
@@ -173,6 +180,9 @@ class CommandIntake:
         self._lock = threading.Lock()
         self.admitted = 0
         self.refused = 0
+        self.rate_hz, self.burst = float(max_rate_per_key_hz), float(burst)
+        self._buckets: dict[str, list[float]] = {}  # key -> [tokens, last refill s, dropped, last report s]
+        self.rate_limited = 0
 
     @property
     def keys_listened(self) -> list[str]:
@@ -205,6 +215,8 @@ class CommandIntake:
         channel = self.channels.get(key)
         if channel is None:
             return self._refuse(key, Refusal("unknown_key", f"{key!r} is not a command key"), {})
+        if not self._take_token(key, payload, now_s):
+            return _RATE_LIMITED
         allowed = self._roles.get(key, frozenset({channel.role}))
         if role is None:
             role = channel.role
@@ -259,6 +271,37 @@ class CommandIntake:
         self._admitted("admitted", f"{text!r} from {msg.sender!r} admitted", base)
         return req
 
+    def _take_token(self, key: str, payload: bytes | str, now_s: float) -> bool:
+        """Token bucket of ``key``; False = drop this message (counted, recorded once per second)."""
+        with self._lock:
+            b = self._buckets.get(key)
+            if b is None:
+                b = self._buckets[key] = [self.burst, now_s, 0, now_s]
+            b[0] = min(self.burst, b[0] + (now_s - b[1]) * self.rate_hz)
+            b[1] = now_s
+            if b[0] >= 1.0:
+                b[0] -= 1.0
+                ok = True
+            else:
+                raw = payload if isinstance(payload, bytes) else str(payload).encode("utf-8", "replace")
+                # a stop is never lost to the limiter (fail-safe); a payload that only pretends is refused later
+                ok = len(raw) <= 4096 and b"stop" in raw.lower()
+                if not ok:
+                    b[2] += 1
+                    self.rate_limited += 1
+            report = b[2] > 0 and now_s - b[3] >= 1.0
+            if report:
+                dropped, since_s = int(b[2]), now_s - b[3]
+                b[2], b[3] = 0, now_s
+        if report:
+            self._record(
+                "refusal",
+                "rate_limited",
+                f"{dropped} messages on {key} dropped in {since_s:.1f} s (limit {self.rate_hz:g}/s)",
+                {"key": key, "dropped": dropped, "window_s": since_s},
+            )
+        return ok
+
     def _interpret(
         self, channel: Channel, msg
     ) -> tuple[Command | None, SafetyEvent | None, str, Refusal | None]:
@@ -293,6 +336,9 @@ class CommandIntake:
         d.update(details)
         self._record("refusal", refusal.code, refusal.message, d)
         return refusal
+
+
+_RATE_LIMITED = Refusal("rate_limited", "dropped: more messages on this key than the rate limit")
 
 
 @dataclass(frozen=True, slots=True)

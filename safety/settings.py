@@ -101,5 +101,8 @@ class SafetySettings(_Section):
     max_jog_offset_mm: float = Field(10.0, ge=0.0, le=50.0)
     # command senders remembered for replay detection; a new sender beyond this is refused
     max_senders: int = Field(256, ge=1, le=100_000)
+    # per command key, checked before decoding; beyond is a flood: dropped (a stop never) and counted
+    max_commands_per_s: float = Field(50.0, ge=1.0, le=100_000.0)
+    command_burst: int = Field(100, ge=1, le=100_000)
     audit_path: str = Field("out/audit/audit.jsonl", min_length=1, max_length=4096)
     staleness: StalenessSettings = Field(default_factory=StalenessSettings)

@@ -118,6 +118,8 @@ class Supervision:
             record,
             roles_by_key=roles_by_key(self.keys, config.bus.access),
             max_senders=config.safety.max_senders,
+            max_rate_per_key_hz=config.safety.max_commands_per_s,
+            burst=config.safety.command_burst,
             clock=clock,
         )
         self.dispatcher = CommandDispatcher(

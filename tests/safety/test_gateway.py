@@ -36,6 +36,7 @@ class Gate:
             self.latch,
             record,
             roles_by_key=roles_by_key(KEYS, AccessSettings()),
+            burst=1e9,  # the rate limit has its own test; these sessions run on a frozen clock
             clock=lambda: NOW_S,
         )
         self.dispatcher = CommandDispatcher(
@@ -432,3 +433,38 @@ def _random_session(make_rig, ready, seed, require_confirmation):
     assert len(transitions) == moving_starts
     return moving_starts
     assert all(t[3]["from"] == "armed" and t[3]["event"] == "go" for t in transitions)
+
+
+def test_rate_limit_drops_a_flood_but_never_a_stop(make_rig, drive_to):
+    now = [0.0]
+    records = []
+    latch = StopLatch()
+    intake = CommandIntake(
+        KEYS,
+        LANG,
+        latch,
+        lambda *r: records.append(r),
+        max_rate_per_key_hz=10.0,
+        burst=5,
+        clock=lambda: now[0],
+    )
+    msg = lambda seq, text: json.dumps({"seq": seq, "text": text})  # noqa: E731
+    outs = [intake.admit(KEYS.console_command, msg(k, "AA3")) for k in range(1, 9)]
+    assert [isinstance(o, Request) for o in outs] == [True] * 5 + [False] * 3
+    assert {o.code for o in outs[5:]} == {"rate_limited"}
+    assert isinstance(intake.admit(KEYS.console_command, msg(9, "stop")), Request) and latch  # never dropped
+    assert intake.rate_limited == 3
+    assert not [r for r in records if r[1] == "rate_limited"]  # aggregated, not one record per drop
+    now[0] = 1.0  # refilled: 10 tokens per second, and the drops of the last second are reported once
+    assert isinstance(intake.admit(KEYS.console_command, msg(10, "AB3")), Request)
+    limited = [r for r in records if r[1] == "rate_limited"]
+    assert len(limited) == 1 and limited[0][3]["dropped"] == 3
+    for k in range(11, 30):  # 19 at the same instant: the 4 tokens left pass, 15 are dropped
+        intake.admit(KEYS.console_command, msg(k, "AC1"))
+    now[0] = 2.5
+    intake.admit(KEYS.console_command, msg(30, "AC2"))
+    limited = [r for r in records if r[1] == "rate_limited"]
+    assert [r[3]["dropped"] for r in limited] == [3, 15]
+    assert sum(r[3]["dropped"] for r in limited) == intake.rate_limited
+    # other keys have their own bucket
+    assert isinstance(intake.admit(KEYS.safety_reset, json.dumps({"seq": 1})), Request)
