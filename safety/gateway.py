@@ -284,7 +284,7 @@ class CommandIntake:
                 ok = True
             else:
                 raw = payload if isinstance(payload, bytes) else str(payload).encode("utf-8", "replace")
-                # a stop is never lost to the limiter (fail-safe); a payload that only pretends is refused later
+                # a stop is never lost to the limiter (fail-safe); a fake "stop" is refused later
                 ok = len(raw) <= 4096 and b"stop" in raw.lower()
                 if not ok:
                     b[2] += 1

@@ -197,7 +197,7 @@ class Supervision:
         )
 
     def start_publisher(self, rate_hz: float | None = None) -> None:
-        """Call ``on_selection`` after each selection change (polled at ``rate_hz``, default robot-state rate).
+        """Call ``on_selection`` after each selection change, polled at ``rate_hz`` (default: state rate).
 
         seed/safety/state needs no thread: it is published from the audit
         thread for every transition and stop, after the record is on disk.
