@@ -33,6 +33,25 @@ def _snap(x: float, eps: float) -> float:
     return 0.0 if abs(x) < eps else float(x)
 
 
+def _avoid_profile_boundaries(inp, period_s: float) -> None:
+    """Lower ``inp.max_jerk`` by a hair when Ruckig cannot plan the exact limits.
+
+    ruckig 0.19 raises "error in step 1" for a profile that falls on a case boundary, e.g. a
+    10 mm single-axis move at 0.5 m/s^2 and 5 m/s^3 (distance = 2 a^3 / j^2: 676 of 802 such
+    moves failed with the shipped limits).  A relative 1e-6 less jerk moves off the boundary;
+    limits only ever go down.
+    """
+    jerk = list(inp.max_jerk)
+    for scale in (1.0, 1.0 - 1e-6, 1.0 - 1e-4, 1.0 - 1e-2):
+        inp.max_jerk = [j * scale for j in jerk]
+        try:
+            ruckig.Ruckig(6, period_s).calculate(inp, ruckig.Trajectory(6))
+            return
+        except ruckig.RuckigError:
+            continue
+    inp.max_jerk = jerk  # not a boundary problem: step() reports the error
+
+
 def _quat_of(rot: Rotation) -> tuple[float, float, float, float]:
     x, y, z, w = (float(c) for c in rot.as_quat())  # scipy order is (x, y, z, w)
     return (w, x, y, z)
@@ -169,6 +188,7 @@ class CartesianTrajectory:
         inp.max_velocity = list(v_max * u) + list(lim.max_rot_speed_rad_s * w)
         inp.max_acceleration = list(lim.max_accel_m_s2 * u) + list(lim.max_rot_accel_rad_s2 * w)
         inp.max_jerk = list(lim.max_jerk_m_s3 * u) + list(lim.max_rot_jerk_rad_s3 * w)
+        _avoid_profile_boundaries(inp, self.period_s)
         self._goal = goal.copy()
         self.active = True
         self._zero_length = all(v == 0.0 for v in cur_v + cur_a) and tgt_p == cur_p
