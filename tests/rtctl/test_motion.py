@@ -210,3 +210,26 @@ def test_ruckig_exception_during_a_step_is_an_error_status_not_a_crash():
     assert st.status is StepStatus.ERROR and "Ruckig" in st.detail
     np.testing.assert_array_equal(st.pose, START)  # holds the last commanded pose
     assert not traj.active
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_10mm_moves_on_ruckig_profile_boundaries_plan_and_arrive(axis):
+    """With the shipped limits (0.5 m/s^2, 5 m/s^3) 10 mm is exactly 2 a^3 / j^2, a Ruckig case
+    boundary on which ruckig 0.19 raised "error in step 1" for most start positions."""
+    limits = load_config().limits
+    assert 2 * limits.max_accel_m_s2**3 / limits.max_jerk_m_s3**2 == pytest.approx(0.010)
+    for start_coord in np.linspace(-0.45, 0.75, 13):
+        start = START.copy()
+        start[axis] = start_coord
+        for d in (0.010, -0.010):
+            goal = start.copy()
+            goal[axis] += d
+            traj = CartesianTrajectory(limits, DT_S)
+            traj.reset(start)
+            traj.set_goal(goal)
+            poses, steps = _run(traj)
+            assert steps[-1].status is StepStatus.FINISHED, (start_coord, d, steps[-1].detail[:80])
+            np.testing.assert_allclose(poses[-1], goal, atol=1e-9)
+            speed, accel = _speeds_accels(poses, start)
+            assert speed.max() <= limits.max_speed_m_s * (1 + LIMIT_RTOL)
+            assert accel.max() <= limits.max_accel_m_s2 * (1 + LIMIT_RTOL)
