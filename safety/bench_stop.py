@@ -3,7 +3,7 @@
 Setup (all real): the controller simulator in its own process, ur-rtde
 through :class:`rtctl.arm.ArmAdapter`, the 500 Hz :class:`rtctl.loop.ControlLoop`
 with :class:`safety.supervision.Supervision` wired as the service wires it
-(see :func:`wire`), the service's Zenoh session enforcing passwords and the
+(:func:`safety.supervision.attach_to_loop`), the service's Zenoh session enforcing passwords and the
 ACL, and a console process (operator and safety sessions) that drives
 trials: reset, arm, select, go, wait until moving, then stop.
 
@@ -48,31 +48,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=10.0,
         help="then idle this long (baseline) and flood 1,000 commands/s this long (0: skip)",
     )
-
-
-def wire(loop, supervision, goal_of) -> None:
-    """Connect a :class:`Supervision` to a :class:`ControlLoop` (what `rtctl run` does).
-
-    ``goal_of(selection, tcp_pose) -> (6,) pose`` turns an accepted go into
-    the loop's goal.  Stops: the supervisor's halt and the gateway's stop
-    flag both raise the loop's stop flag (checked first in each cycle); the
-    loop's own stops bring the supervisor to stopped; an accepted reset
-    clears the loop's halt; a finished motion is ``arrived``.
-    """
-    from safety.machine import SafetyEvent
-
-    def hook(lp, state, now_s: float) -> None:
-        supervision.update_from_arm(state, now_s, lp.pacer.stats.consecutive_overruns, lp.state_age_s)
-        result = supervision.cycle(now_s)
-        for d in result.decisions:
-            if d.start_motion is not None:
-                lp.move_to(goal_of(d.start_motion, state.tcp_pose))
-            elif d.accepted and d.event is SafetyEvent.RESET:
-                lp.clear_halt()
-
-    loop.hooks.append(hook)
-    loop.on_stop.append(lambda rec: supervision.on_loop_stop(rec.code, rec.reason))
-    loop.motion_finished = supervision.arrived
 
 
 def _console(
@@ -222,7 +197,7 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
     from rtctl.sim.process import SimulatorProcess
     from safety.access import generate_credentials, load_credentials, open_session
     from safety.machine import Role, SafetyState
-    from safety.supervision import Supervision
+    from safety.supervision import Supervision, attach_to_loop
 
     cfg = load_config(config)
     tmp = tempfile.TemporaryDirectory(prefix="rtctl-bench-stop-")
@@ -282,7 +257,7 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
                 goal[:3] += np.asarray(JOG_M) * (k[0] % 2)
                 return goal
 
-            wire(loop, sup, goal_of)
+            attach_to_loop(loop, sup, goal_of)
             recoveries = [0]
 
             def recover() -> None:

@@ -35,7 +35,7 @@ from safety.access import roles_by_key
 from safety.audit import AuditLog, AuditWriter, event_of
 from safety.gateway import CommandDispatcher, CommandIntake, Decision, TargetCheck
 from safety.liveliness import PresenceTracker, declare_node_token, watch
-from safety.machine import Role, SafetyState, SafetySupervisor, StopReason, SupervisorInputs
+from safety.machine import Role, SafetyEvent, SafetyState, SafetySupervisor, StopReason, SupervisorInputs
 from safety.reactions import StopLatch, default_reactions
 from safety.selection import ActiveSelection
 
@@ -258,8 +258,6 @@ class Supervision:
 
     def arrived(self) -> Decision:
         """The motion finished (and the deposit is done): moving -> armed."""
-        from safety.machine import SafetyEvent
-
         self.inputs.motion_finished = True
         out = self.supervisor.request(SafetyEvent.ARRIVED, self.inputs)
         self.inputs.motion_finished = False
@@ -281,3 +279,27 @@ class Supervision:
             "info", "service_stop", "safety supervision stopped", {"state": self.supervisor.state.value}
         )
         self.audit.close()
+
+
+def attach_to_loop(loop, supervision: Supervision, goal_of) -> None:
+    """Connect a :class:`Supervision` to a :class:`ControlLoop` (what `rtctl run` does).
+
+    ``goal_of(selection, tcp_pose) -> (6,) pose`` turns an accepted go into
+    the loop's goal.  Stops: the supervisor's halt and the gateway's stop
+    flag both raise the loop's stop flag (checked first in each cycle); the
+    loop's own stops bring the supervisor to stopped; an accepted reset
+    clears the loop's halt; a finished motion is ``arrived``.
+    """
+
+    def hook(lp, state, now_s: float) -> None:
+        supervision.update_from_arm(state, now_s, lp.pacer.stats.consecutive_overruns, lp.state_age_s)
+        result = supervision.cycle(now_s)
+        for d in result.decisions:
+            if d.start_motion is not None:
+                lp.move_to(goal_of(d.start_motion, state.tcp_pose))
+            elif d.accepted and d.event is SafetyEvent.RESET:
+                lp.clear_halt()
+
+    loop.hooks.append(hook)
+    loop.on_stop.append(lambda rec: supervision.on_loop_stop(rec.code, rec.reason))
+    loop.motion_finished = supervision.arrived

@@ -22,8 +22,7 @@ def rig(tmp_path_factory):
     from rtctl.config import load_config
     from rtctl.loop import ControlLoop
     from rtctl.sim.process import SimulatorProcess
-    from safety.bench_stop import wire
-    from safety.supervision import Supervision
+    from safety.supervision import Supervision, attach_to_loop
 
     tmp = tmp_path_factory.mktemp("stop-sources")
     override = tmp / "override.toml"
@@ -62,7 +61,7 @@ def rig(tmp_path_factory):
             goal[:3] += (0.04, 0.03, 0.02) if np.linalg.norm(tcp_pose[:3] - home[0][:3]) < 0.02 else 0.0
             return goal
 
-        wire(loop, sup, goal_of)
+        attach_to_loop(loop, sup, goal_of)
         state = {"registration_fresh": True, "seq": 0}
 
         def inputs_hook(lp, st, now):
