@@ -46,9 +46,17 @@ def poll(fetch: Callable[[], object], predicate: Callable[[object], bool], timeo
     return value
 
 
+REST_SPEED_M_S = 1e-6  # 1 um/s: a servo target held still converges to this within a few time constants
+
+
 def at_rest(state: dict) -> bool:
     """The simulated TCP does not move (`sim state`)."""
-    return state["tcp_speed_m_s"] < 1e-9 and state["mode"] in ("idle", "halted", "teach")
+    return state["tcp_speed_m_s"] < REST_SPEED_M_S
+
+
+def halted_at_rest(state: dict) -> bool:
+    """At rest and no longer servoing: stopped (servoStop done, program stopped or protective stop)."""
+    return at_rest(state) and state["mode"] in ("idle", "halted")
 
 
 def wait_sim_time(sim, seconds: float) -> dict:
