@@ -109,6 +109,9 @@ def _console(
     deadline = time.monotonic() + 30.0
     armed = False
     while not armed and time.monotonic() < deadline:
+        seq += 1  # a reset first: the loop may have stopped already (e.g. a late first arm state)
+        send(reset_pub, SafetyMessage(seq=seq, reason="bench warm-up", sender="bench-safety"))
+        wait_state("idle", timeout_s=0.2)
         seq += 1
         send(console, CommandMessage(seq=seq, text="arm", sender="bench"))
         armed = wait_state("armed", timeout_s=0.5)
