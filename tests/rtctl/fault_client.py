@@ -151,6 +151,7 @@ def run(scenario: str, config: str, host: str, out: dict) -> None:
             out["reply"] = sim.sim(command)
             out["halted_in_time"] = loop.wait_until(lambda lp: lp.halted, HALT_TIMEOUT_S)
             out["stops"] = _stops(loop)
+            _write(out)  # now, in case ur-rtde crashes this process later
             _after_stop(sim, loop, out, clear)
         elif scenario == "stream":  # keep streaming until killed (the watchdog test kills -9)
             out["moving"] = True
@@ -181,12 +182,26 @@ def run(scenario: str, config: str, host: str, out: dict) -> None:
             out["early_unlock"] = sim.command("unlock protective stop")
             out["early_state"] = sim.state()
             out["events_before"] = json.loads(sim.sim("events"))
+            _write(out)
             t = time.monotonic()
-            arm.recover_protective_stop(timeout_s=cfg.simulator.unlock_delay_s + 10.0)
+            timeout_s = cfg.simulator.unlock_delay_s + 10.0
+            if hasattr(loop, "recover_protective_stop"):
+                # the loop suspends its arm I/O while this thread unlocks and reuploads
+                loop.recover_protective_stop(timeout_s)
+                loop.call(loop.clear_halt)
+            else:
+                # ur-rtde's control interface is not thread-safe: the loop thread must not kick the
+                # watchdog while this thread reuploads the script, so pause it (the watchdog is off
+                # while protective-stopped) and continue with a new loop right after (a restarted
+                # ControlLoop thread would not get its real-time priority again)
+                loop.shutdown()
+                arm.recover_protective_stop(timeout_s)
+                loop = ControlLoop(cfg, arm)
+                loop.start()
+                loop.wait_until(lambda lp: lp.state is not None, TIMEOUT_S)
             out["recover_s"] = time.monotonic() - t
             out["recovered"] = sim.state()
             out["events_after"] = json.loads(sim.sim("events"))
-            loop.call(loop.clear_halt)
             out["running_again"] = loop.wait_until(
                 lambda lp: lp.state.program_running and not lp.state.protective_stopped, TIMEOUT_S)
             goal = loop.state.tcp_pose.copy()

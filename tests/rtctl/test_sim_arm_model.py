@@ -165,8 +165,10 @@ def test_teach_mode_follows_the_guiding_hand_and_ignores_motion_commands():
     servo_target[0] -= 0.01
     arm.servo(servo_target, 0.03, 300.0)  # ignored while hand-guided
     assert arm.mode is Mode.TEACH
-    clock.step(arm, 50)  # 0.1 s at the hand's 5 cm/s
-    assert np.linalg.norm(arm.pos - start) == pytest.approx(0.005, abs=1e-9)
+    speed = getattr(arm, "teach_speed_m_s", 0.05)  # the scripted hand's speed (m/s)
+    half = int(0.5 * float(np.linalg.norm(goal - start)) / (speed * DT_S))
+    clock.step(arm, half)  # half way there at the hand's speed
+    assert np.linalg.norm(arm.pos - start) == pytest.approx(half * speed * DT_S, abs=1e-9)
     assert clock.step(arm, 200) is None  # hand guiding never trips the controller limits
     np.testing.assert_allclose(arm.pos, goal, atol=1e-12)
     arm.teach(False)
