@@ -100,6 +100,12 @@ def test_operator_and_safety_consoles_drive_the_supervisor(rig):
         sf = ConsoleProcess(rig, "safety")
         try:
             sf.expect("connected as safety")
+            # the service must have seen the safety console's liveliness token before arming can pass
+            tracker = rig.sup.tracker
+            while not tracker.alive(Role.SAFETY):
+                tracker.changed.clear()
+                if not tracker.alive(Role.SAFETY):
+                    assert tracker.changed.wait(TIMEOUT_S), "the safety console's token never arrived"
             op.send("arm")
             op.expect("[state] ARMED")
             op.send("alpha alpha three")
