@@ -132,7 +132,7 @@ class ArmAdapter:
 
     # ------------------------------------------------------------------ connection
     def connect(self) -> None:
-        """Open the receive, control and IO interfaces and arm the RTDE watchdog.
+        """Open the receive, control and IO interfaces (the control loop arms the watchdog).
 
         Raises
         ------
@@ -189,9 +189,16 @@ class ArmAdapter:
             raise ArmError("connect_failed", f"RTDE IO interface to {host} failed: {exc}") from None
         if self.rt_priority > 0:
             _promote_threads(_thread_ids() - threads_before, self.rt_priority)
-        # the arm halts if this process stops talking: no input for 1/f s stops the program
-        self._control.setWatchdog(self.settings.watchdog_min_frequency_hz)
-        log.info("connected to %s; watchdog %.1f Hz", host, self.settings.watchdog_min_frequency_hz)
+        log.info("connected to %s", host)
+
+    def arm_watchdog(self) -> None:
+        """Arm the RTDE watchdog: from now on, no input for 1/f s stops the control script (and the arm).
+
+        The control loop calls this from its own thread when it starts kicking,
+        not at connect: a gap between connect and the first cycle would trip it.
+        """
+        self._ctl().setWatchdog(self.settings.watchdog_min_frequency_hz)
+        log.info("RTDE watchdog armed at %.1f Hz", self.settings.watchdog_min_frequency_hz)
 
     @property
     def connected(self) -> bool:
@@ -340,4 +347,4 @@ class ArmAdapter:
             time.sleep(0.01)
         if not ok:
             raise ArmError("recovery_failed", "control script did not restart after unlock (5 s)")
-        self._control.setWatchdog(self.settings.watchdog_min_frequency_hz)
+        self.arm_watchdog()

@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
             out.say(f"recovering on request (unlock after {cfg.simulator.unlock_delay_s:g} s, reupload script) ...")
             t = time.monotonic()
             # recovery talks to the dashboard and reuploads the script: never from the streaming thread
-            arm.recover_protective_stop(timeout_s=cfg.simulator.unlock_delay_s + 10)
+            loop.recover_protective_stop(timeout_s=cfg.simulator.unlock_delay_s + 10)
             loop.call(loop.clear_halt)
             loop.wait_until(lambda lp: lp.state.program_running, 2.0)
             out.say(f"recovered in {time.monotonic() - t:.1f} s; script running: {loop.state.program_running}")
@@ -133,5 +133,12 @@ def run(args: argparse.Namespace) -> int:
         finally:
             loop.shutdown()
             arm.disconnect()
-    print("\ndemo finished: simulator stopped", flush=True)
+
+    from rtctl.demo_service import run_service_demo
+
+    out.step("the service on a fresh controller: registration, live tracking, commands, a seed, a safety stop")
+    with SimulatorProcess(config=args.config) as sim:
+        cfg.arm.host = sim.host
+        run_service_demo(cfg, sim, out.say)
+    print("\ndemo finished: simulators stopped", flush=True)
     return 0

@@ -109,6 +109,8 @@ class ControlLoop:
         self._pulse_off: list[tuple[float, int]] = []
         self._running = False
         self._scheduling_applied = False
+        self._arm_io_suspended = False
+        self._watchdog_armed = False  # a recovery in another thread owns the control interface
         self._thread: threading.Thread | None = None
         self._shutdown = threading.Event()
         self._waiters: list[tuple[Callable[["ControlLoop"], bool], threading.Event]] = []
@@ -148,6 +150,21 @@ class ControlLoop:
             self.last_target = self.state.tcp_pose.copy()
             self.active = True
         self.trajectory.set_goal(goal_pose, max_speed_m_s)
+
+    def recover_protective_stop(self, timeout_s: float = 15.0) -> None:
+        """Recover the arm from a protective stop while the loop thread keeps running (caller's thread).
+
+        ur-rtde's control interface is not thread-safe: during the dashboard
+        unlock and the script reupload the loop sends nothing to the arm (it
+        is halted and the control script is not running, so there is nothing
+        to command and no watchdog to kick), then it resumes.  The halt stays
+        latched; the supervisor's reset clears it.
+        """
+        self.call(lambda: setattr(self, "_arm_io_suspended", True))
+        try:
+            self.arm.recover_protective_stop(timeout_s)
+        finally:
+            self.call(lambda: setattr(self, "_arm_io_suspended", False))
 
     def pulse_output(self, output: int, seconds: float) -> None:
         """Raise standard digital output ``output`` now and lower it after ``seconds`` (loop time)."""
@@ -275,7 +292,7 @@ class ControlLoop:
                     tracking_mm = float(np.linalg.norm(target[:3] - state.tcp_pose[:3]) * 1000.0)
                 if step.status is StepStatus.FINISHED and self.motion_finished is not None:
                     self.motion_finished()
-        elif state is not None and state.connected and state.program_running:
+        elif state is not None and state.connected and state.program_running and not self._arm_io_suspended:
             try:
                 self.arm.kick_watchdog()
             except ArmError as exc:
@@ -345,6 +362,13 @@ class ControlLoop:
         """Run cycles until ``should_continue()`` is False (checked every cycle)."""
         self._apply_scheduling()
         self._running = True
+        if not self._watchdog_armed and hasattr(self.arm, "arm_watchdog"):
+            # in the loop thread, right before the first cycle kicks it (see ArmAdapter.arm_watchdog)
+            try:
+                self.arm.arm_watchdog()
+                self._watchdog_armed = True
+            except ArmError as exc:
+                log.error("could not arm the RTDE watchdog: %s", exc)
         self.pacer.start()
         try:
             while should_continue():

@@ -20,7 +20,8 @@ Pure: no sockets, no clock.  The controller calls the command methods and
   turn into acceleration.
 - teach (freedrive) mode: the TCP follows scripted hand-guided touches with
   the configured touch noise.
-- joints: UR5e DH kinematics, one damped-least-squares step per tick.
+- joints: UR5e DH kinematics, two damped-least-squares steps every 4th tick
+  (125 Hz; they are reported, the physics is Cartesian).
 - not modelled: dynamics/torques, joint limits, self-collision, payload, force
   mode, blending.
 """
@@ -100,6 +101,7 @@ class ArmModel:
     bandwidth_per_gain: float = 0.8
     window_s: float = 0.020
     program_stop_decel_m_s2: float = 3.0
+    teach_speed_m_s: float = 0.25  # scripted hand guiding speed
 
     mode: Mode = Mode.IDLE
     q: np.ndarray = field(init=False)
@@ -136,6 +138,7 @@ class ArmModel:
         self._speed_accel = 0.5
         self._stop_decel = 1.0
         self._move: LinearMove | None = None
+        self._ik_phase = 0
         self._teach_goal: np.ndarray | None = None
         self.speed_window_m_s = 0.0
         self.accel_window_m_s2 = 0.0
@@ -226,6 +229,8 @@ class ArmModel:
             self._teach_goal = None
         elif self.mode is Mode.TEACH:
             self.mode = Mode.IDLE
+            # hand-guided motion is not the controller's: its start/stop must not count against the limits
+            self._history.clear()
 
     def guide_to(self, pos_m) -> bool:
         """Hand-guide the TCP toward ``pos_m`` (only in teach mode); False if not in teach mode."""
@@ -291,7 +296,7 @@ class ArmModel:
         elif mode is Mode.TEACH and self._teach_goal is not None:
             d = self._teach_goal - self.pos
             n = float(np.linalg.norm(d))
-            step = 0.05 * dt  # a hand guides at about 5 cm/s
+            step = self.teach_speed_m_s * dt
             self.pos = self._teach_goal.copy() if n <= step else self.pos + d * (step / n)
         if mode is not Mode.STOPPING and mode is not Mode.HALTED:
             self.vel = (self.pos - prev_pos) / dt
@@ -299,9 +304,13 @@ class ArmModel:
         if mode is Mode.HALTED:
             self.vel = np.zeros(3)
             self.angvel = np.zeros(3)
-        q_new = kinematics.ik_step(self.q, self.pos, self.rot, iterations=1)
-        self.qd = (q_new - self.q) / dt
-        self.q = q_new
+        # joints are reported, not used by the physics: one IK step every 4th tick (125 Hz) keeps
+        # the simulator's CPU use down on a 2-core machine shared with the loop under test
+        self._ik_phase = (self._ik_phase + 1) % 4
+        if self._ik_phase == 0:
+            q_new = kinematics.ik_step(self.q, self.pos, self.rot, iterations=2)
+            self.qd = (q_new - self.q) / (4 * dt)
+            self.q = q_new
         return self._check_limits(now_s, mode)
 
     def _check_limits(self, now_s: float, mode: Mode) -> str | None:

@@ -107,6 +107,7 @@ class ControllerSimulator:
             max_tcp_speed_m_s=settings.max_tcp_speed_m_s,
             max_tcp_accel_m_s2=settings.max_tcp_accel_m_s2,
             bandwidth_per_gain=settings.servo_gain_bandwidth_per_gain_1_s,
+            teach_speed_m_s=settings.teach_speed_m_s,
         )
         self.faults = Faults()
         self._lock = threading.RLock()  # guards arm + controller state between servers and physics
@@ -409,7 +410,7 @@ class ControllerSimulator:
                     self._stop_program("emergency stop")
                     return "ok estop"
                 if op == "guide":
-                    xyz = [_finite(a, "guide X Y Z") for a in args[:3]]
+                    xyz = [_coordinate(a, "guide X Y Z") for a in args[:3]]
                     if len(xyz) != 3:
                         return "error: guide needs X Y Z in metres"
                     noise = self.settings.teach_noise_mm / 1000.0
@@ -866,6 +867,13 @@ def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
             return None
         buf += chunk
     return bytes(buf)
+
+
+def _coordinate(text: str, what: str) -> float:
+    v = float(text)
+    if not math.isfinite(v) or abs(v) > 2.0:
+        raise ValueError(f"{what}: {text!r} is not a finite coordinate within 2 m")
+    return v
 
 
 def _finite(text: str, what: str) -> float:

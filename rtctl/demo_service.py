@@ -1,0 +1,174 @@
+"""The service part of `rtctl demo`: teach-mode registration, live tracking, a command to a seed.
+
+Runs in the demo process next to the simulator child: the arm adapter
+(teach mode and guided touches of the simulated patient's skin markers), the
+service (safety supervision, needle runner, breathing correction) on a real
+Zenoh network with passwords and the ACL, the simulated stereo camera
+publishing live registration, and operator / safety sessions that send what
+a surgeon and a safety officer would.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def run_service_demo(cfg, sim, say) -> None:
+    """Drive the whole command path once; ``say(text)`` prints a line of the demo."""
+    from perception.acquisition import MarkerAcquisition
+    from perception.stereo import StereoCalibration, synthetic_rig
+    from perception.tracking import MarkerTracker, SimulatedMarkers, run_live
+    from rtctl.arm import ArmAdapter
+    from rtctl.bus import Keys
+    from rtctl.language import CommandLanguage
+    from rtctl.loop import ControlLoop
+    from rtctl.messages import CommandMessage, SafetyMessage, SafetyStateMessage, decode, encode
+    from rtctl.plan import load_plan
+    from rtctl.service import Service
+    from rtctl.targeting import Targeting
+    from safety.access import generate_credentials, load_credentials, open_session
+    from safety.liveliness import declare_node_token
+    from safety.machine import Role
+
+    tmp = Path(tempfile.mkdtemp(prefix="rtctl-demo-"))
+    tr = cfg.perception.tracking
+    rig = synthetic_rig(cfg.perception.stereo)
+    calib = StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
+    patient = SimulatedMarkers(calib, tr)  # the simulated patient: where its markers really are
+    plan = load_plan(cfg.perception.ar.plan, cfg.template)
+
+    # --- registration in teach mode: guide the needle tip to each marker, "mark"
+    say("teach mode: the operator guides the needle tip to each skin marker and says 'mark'")
+    arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz)
+    arm.connect()
+    loop = ControlLoop(cfg, arm)  # keeps the RTDE watchdog kicked while the hand guides the arm
+    loop.start()
+    try:
+        loop.call(lambda: arm.teach_mode(True))  # every arm command from the loop thread
+        acq = MarkerAcquisition(tr.markers_plan_mm, cfg.perception.registration,
+                                targets_mm=plan.target_points_mm())
+        true_base = patient.true_plan_to_base(0.0)  # breath hold at mid-breath while touching
+        for k, v in enumerate(acq.plan_markers_mm):
+            goal_m = (true_base[:3, :3] @ v + true_base[:3, 3]) / 1000.0
+            reply = sim.sim("guide " + " ".join(f"{c:.6f}" for c in goal_m))
+            if not reply.startswith("ok"):
+                raise RuntimeError(f"simulator refused the guided touch: {reply}; controller events: {sim.sim('events')}")
+            if not loop.wait_until(lambda lp: float(np.linalg.norm(lp.state.tcp_speed[:3])) > 0, 5.0) or \
+                    not loop.wait_until(lambda lp: float(np.linalg.norm(lp.state.tcp_speed[:3])) == 0.0, 15.0):
+                raise RuntimeError(f"marker {k + 1} was not reached in teach mode")
+            acq.touch_next(loop.state.tcp_pose[:3])  # "mark"
+        reg = acq.compute()
+        say(acq.prompt())
+        acq.accept()
+        loop.call(lambda: arm.teach_mode(False))
+    finally:
+        loop.shutdown()
+        arm.disconnect()
+    say(f"registration ({reg.method}): FRE {reg.fre_mm:.2f} mm on {reg.n_used} markers, predicted TRE at the "
+        f"plan's {len(reg.predicted_tre_mm)} targets {reg.predicted_tre_mm.min():.2f}-{reg.predicted_tre_mm.max():.2f} mm"
+        + (f"; warnings: {'; '.join(reg.warnings)}" if reg.warnings else ""))
+    true_err = []
+    for t in plan.targets():
+        true_pt = true_base[:3, :3] @ t.point_mm + true_base[:3, 3]
+        true_err.append(np.linalg.norm(reg.apply(t.point_mm) - true_pt))
+    say(f"true TRE (simulated patient known): median {np.median(true_err):.2f} mm, max {np.max(true_err):.2f} mm "
+        "(paper: about 3 mm)")
+
+    # --- the service on a Zenoh network with passwords and the ACL
+    creds_path = generate_credentials(tmp / "credentials.toml")
+    creds = load_credentials(creds_path)
+    cfg.bus.access.credentials_file = str(creds_path)
+    cfg.safety.audit_path = str(tmp / "audit.jsonl")
+    service_session = open_session(cfg.bus, Role.SERVICE, creds)
+    service = Service(cfg, Targeting(cfg, plan, reg), service_session)
+    service.start()
+    keys = Keys(cfg.bus.key_prefix)
+    op = open_session(cfg.bus, Role.OPERATOR, creds)
+    sf = open_session(cfg.bus, Role.SAFETY, creds)
+    tracking = open_session(cfg.bus, Role.SERVICE, creds, enforce=False)
+    token = declare_node_token(sf, keys, Role.SAFETY, "demo-safety-console")
+    states: queue.Queue = queue.Queue()
+    sub = op.declare_subscriber(keys.safety_state, lambda s: states.put(decode(SafetyStateMessage, s.payload.to_bytes())))
+    stop_tracking = threading.Event()
+    tracker = MarkerTracker(calib, tr.markers_plan_mm, patient.camera_to_base, tr, cfg.perception.registration)
+    cam = threading.Thread(target=run_live, args=(tracking, keys.registration_live, tracker, patient,
+                                                   tr.camera_rate_hz, stop_tracking), daemon=True)
+    cam.start()
+    say(f"service up: Zenoh peer on {cfg.bus.service_endpoints[0]} with passwords and ACL; stereo tracking "
+        f"publishing live registration at {tr.camera_rate_hz:g} Hz (breathing {tr.breathing_amplitude_mm:g} mm, "
+        f"{tr.breathing_period_s:g} s)")
+    seq = [int(time.time() * 1e6)]
+    language = CommandLanguage.from_config(cfg)
+
+    def operator(text: str) -> float:
+        seq[0] += 1
+        t = time.monotonic()
+        op.put(keys.console_command, encode(CommandMessage(seq=seq[0], text=text, sender="demo-operator")))
+        return t
+
+    def wait(want: str, timeout_s: float = 60.0) -> SafetyStateMessage:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                m = states.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            if m.state == want:
+                return m
+        raise RuntimeError(f"the service never reached {want}")
+
+    try:
+        say("operator: 'foxtrot golf two' (typed as FG2: select hole FG, target 2; AR shows it, the arm stays)")
+        operator("FG2")
+        operator("arm")
+        wait("armed")
+        say("operator: 'arm' -> armed")
+        t_go = operator("go")
+        wait("moving")
+        say(f"operator: 'go' -> moving {1000 * (time.monotonic() - t_go):.0f} ms after the command was sent")
+        wait("armed", timeout_s=120.0)
+        tip = service.deposit_tip_m
+        t_dep = next(t for t, bit, level in json.loads(sim.sim("io-log")) if level)
+        target = plan.resolve(language.parse("FG2"))
+        true_base_now = patient.true_plan_to_base(time.monotonic() - 0.0)  # phase unknown here: report both
+        planned_m = reg.apply(target.point_mm) / 1000.0
+        say(f"needle sequence done: approach, insert at {cfg.template.insertion_speed_mm_s:g} mm/s, seed deposited "
+            f"(DO{cfg.arm.deposit_digital_output} pulse at controller t = {t_dep:.2f} s), retract -> armed")
+        say(f"tip at deposit {np.round(tip * 1000, 2).tolist()} mm; registered target "
+            f"{np.round(planned_m * 1000, 2).tolist()} mm; difference {np.linalg.norm(tip - planned_m) * 1000:.2f} mm "
+            f"(includes the breathing correction {np.round(service.loop.last_correction_m * 1000, 2).tolist()} mm)")
+        del true_base_now
+        say("safety officer: stop during the next insertion")
+        operator("FG3")
+        operator("go")
+        wait("moving")
+        time.sleep(1.0)  # demo pacing: let the approach run a moment before pressing the pedal
+        seq[0] += 1
+        t_stop = time.monotonic()
+        sf.put(keys.safety_stop, encode(SafetyMessage(seq=seq[0], reason="pedal", sender="demo-safety")))
+        m = wait("stopped")
+        say(f"-> stopped ({m.code}: {m.reason}) {1000 * (time.monotonic() - t_stop):.0f} ms after the pedal "
+            "message (state published after the audit record is on disk)")
+        operator("arm")
+        seq[0] += 1
+        sf.put(keys.safety_reset, encode(SafetyMessage(seq=seq[0], reason="checked", sender="demo-safety")))
+        wait("idle")
+        say("operator 'arm' while stopped: refused; safety officer 'reset' -> idle")
+        n_records = sum(1 for _ in open(cfg.safety.audit_path))
+        say(f"audit log {cfg.safety.audit_path}: {n_records} records (fsynced JSON lines)")
+    finally:
+        stop_tracking.set()
+        cam.join(2)
+        sub.undeclare()
+        token.undeclare()
+        for s in (op, sf, tracking):
+            s.close()
+        service.close()
+        service_session.close()
