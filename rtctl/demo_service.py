@@ -51,7 +51,7 @@ def run_service_demo(cfg, sim, say) -> None:
     loop = ControlLoop(cfg, arm)  # keeps the RTDE watchdog kicked while the hand guides the arm
     loop.start()
     try:
-        loop.call(lambda: arm.teach_mode(True))  # every arm command from the loop thread
+        loop.call(lambda: arm.teach_mode(True), timeout_s=10.0)  # every arm command from the loop thread
         acq = MarkerAcquisition(tr.markers_plan_mm, cfg.perception.registration,
                                 targets_mm=plan.target_points_mm())
         true_base = patient.true_plan_to_base(0.0)  # breath hold at mid-breath while touching
@@ -67,7 +67,7 @@ def run_service_demo(cfg, sim, say) -> None:
         reg = acq.compute()
         say(acq.prompt())
         acq.accept()
-        loop.call(lambda: arm.teach_mode(False))
+        loop.call(lambda: arm.teach_mode(False), timeout_s=10.0)
     finally:
         loop.shutdown()
         arm.disconnect()
