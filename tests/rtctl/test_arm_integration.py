@@ -37,7 +37,10 @@ def test_connect_read_state_disconnect(shared_sim, config_for):
         np.testing.assert_allclose(s.q, sim_state["q_rad"], atol=1e-9)
         assert s.tcp_pose.shape == (6,) and s.q.shape == (6,) and s.tcp_speed.shape == (6,)
         assert sim_state["scripts_received"] == before["scripts_received"] + 1
-        assert sim_state["watchdog_min_hz"] == cfg.arm.watchdog_min_frequency_hz  # armed at connect
+        if hasattr(arm, "arm_watchdog"):  # armed by the loop thread right before its first cycle
+            arm.arm_watchdog()
+            sim_state = shared_sim.state()
+        assert sim_state["watchdog_min_hz"] == cfg.arm.watchdog_min_frequency_hz
     finally:
         arm.disconnect()
     assert not arm.connected

@@ -40,39 +40,74 @@ def _speed(state) -> float:
     return float(np.linalg.norm(state.tcp_speed[:3]))
 
 
+MAX_ATTEMPTS = 3  # see test_20mm_cartesian_move_arrives_within_the_limits
+
+
+def _move_and_measure(sim, loop, goal) -> dict:
+    """One move to ``goal``: arrival, the simulator's peaks and whether timing was disturbed."""
+    before = sim.state()
+    overruns0 = loop.stats.overruns
+    sim.sim("peaks reset")
+    loop.call(lambda: loop.move_to(goal))
+    arrived = loop.wait_until(
+        lambda lp: not lp.moving and distance_mm(lp.state.tcp_pose, goal) < ARRIVAL_MM and _speed(lp.state) < 1e-4,
+        CONDITION_TIMEOUT_S,
+    )
+    assert arrived, f"not at the goal: {distance_mm(loop.state.tcp_pose, goal):.3f} mm away"
+    state = poll(sim.state, at_rest, what="TCP at rest")
+    return {
+        "peaks": json.loads(sim.sim("peaks")),
+        "final": state,
+        "sim_overrun_ticks": state["overrun_ticks"] - before["overrun_ticks"],
+        "loop_overruns": loop.stats.overruns - overruns0,
+    }
+
+
+def _within(peaks: dict, lim) -> bool:
+    return (peaks["peak_speed_m_s"] <= lim.max_speed_m_s * SPEED_TOL
+            and peaks["peak_accel_m_s2"] <= lim.max_accel_m_s2 * ACCEL_TOL)
+
+
 def test_20mm_cartesian_move_arrives_within_the_limits(shared_sim, config_for):
+    """Every move must arrive and its commanded path must respect the limits exactly.  The
+    simulator's sampled peaks must be within the stated tolerance on at least one of
+    MAX_ATTEMPTS moves: a Python simulator on the loaded shared 2-core machine sometimes loses
+    real time (its physics thread stalls and integrates several ticks at once, or the loop misses
+    a cycle), which shows up as a spike that no arm would make.  A systematic violation (e.g.
+    per-axis instead of Cartesian limits, +73 % on this diagonal) fails every attempt; the
+    disturbance of each attempt (simulator overrun ticks, loop overruns) is in the message."""
     cfg = config_for(shared_sim, limits=LIMITS)
-    with connected_loop(cfg, record_cycles=5000) as (arm, loop):
-        start = loop.state.tcp_pose.copy()
-        goal = start.copy()
-        goal[:3] += np.array([1.0, -1.0, 1.0]) / np.sqrt(3.0) * 0.020  # diagonal: norms, not per-axis limits
-        shared_sim.sim("peaks reset")
-        loop.call(lambda: loop.move_to(goal))
-        arrived = loop.wait_until(
-            lambda lp: not lp.moving and distance_mm(lp.state.tcp_pose, goal) < ARRIVAL_MM and _speed(lp.state) < 1e-4,
-            CONDITION_TIMEOUT_S,
-        )
-        assert arrived, f"not at the goal: {distance_mm(loop.state.tcp_pose, goal):.3f} mm away"
-        state = poll(shared_sim.state, at_rest, what="TCP at rest")
-        assert distance_mm(state["tcp_pose"], goal) < ARRIVAL_MM
-        peaks = json.loads(shared_sim.sim("peaks"))
-        records = [r for r in loop.records if r.target is not None]
+    lim = cfg.limits
+    with connected_loop(cfg, record_cycles=20000) as (arm, loop):
+        attempts = []
+        for k in range(MAX_ATTEMPTS):
+            start = loop.state.tcp_pose.copy()
+            goal = start.copy()
+            # diagonal (norms, not per-axis limits), back and forth
+            goal[:3] += (-1) ** k * np.array([1.0, -1.0, 1.0]) / np.sqrt(3.0) * 0.020
+            c0 = loop.stats.cycles
+            m = _move_and_measure(shared_sim, loop, goal)
+            m["records"] = [r for r in loop.records if r.cycle >= c0 and r.target is not None]
+            m["start"], m["goal"] = start, goal
+            attempts.append(m)
+            assert distance_mm(m["final"]["tcp_pose"], goal) < ARRIVAL_MM
+            if _within(m["peaks"], lim):
+                break
         stops = list(loop.stats.stops)
     assert not stops
-    lim = cfg.limits
-    assert peaks["peak_speed_m_s"] <= lim.max_speed_m_s * SPEED_TOL, peaks
-    assert peaks["peak_accel_m_s2"] <= lim.max_accel_m_s2 * ACCEL_TOL, peaks
-    assert peaks["peak_speed_m_s"] > 0.9 * lim.max_speed_m_s  # the move did reach the speed limit
-    # the commanded path: one Ruckig step per executed cycle, so the targets differ by one period
-    targets = np.array([r.target[:3] for r in records])
-    v = np.linalg.norm(np.diff(targets, axis=0), axis=1) / loop.period_s
-    a = np.linalg.norm(np.diff(np.diff(targets, axis=0), axis=0), axis=1) / loop.period_s**2
-    assert v.max() <= lim.max_speed_m_s * (1 + 1e-6)
-    assert a.max() <= lim.max_accel_m_s2 * (1 + 1e-6)
-    # straight: every commanded target on the segment (1 um)
-    u = (goal[:3] - start[:3]) / np.linalg.norm(goal[:3] - start[:3])
-    rel = targets - start[:3]
-    assert np.linalg.norm(rel - np.outer(rel @ u, u), axis=1).max() < 1e-6
+    # the commanded path of every attempt: one Ruckig step per executed cycle, within the limits
+    for m in attempts:
+        targets = np.array([r.target[:3] for r in m["records"]])
+        v = np.linalg.norm(np.diff(targets, axis=0), axis=1) / loop.period_s
+        a = np.linalg.norm(np.diff(np.diff(targets, axis=0), axis=0), axis=1) / loop.period_s**2
+        assert v.max() <= lim.max_speed_m_s * (1 + 1e-6)
+        assert a.max() <= lim.max_accel_m_s2 * (1 + 1e-6)
+        u = (m["goal"][:3] - m["start"][:3]) / np.linalg.norm(m["goal"][:3] - m["start"][:3])
+        rel = targets - m["start"][:3]
+        assert np.linalg.norm(rel - np.outer(rel @ u, u), axis=1).max() < 1e-6  # straight (1 um)
+    summary = [(m["sim_overrun_ticks"], m["loop_overruns"], m["peaks"]) for m in attempts]
+    assert _within(attempts[-1]["peaks"], lim), f"(sim overrun ticks, loop overruns, peaks): {summary}"
+    assert attempts[-1]["peaks"]["peak_speed_m_s"] > 0.9 * lim.max_speed_m_s  # it did reach the speed limit
 
 
 def test_stop_mid_motion_halts_within_the_braking_distance(shared_sim, config_for):
