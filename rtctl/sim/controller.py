@@ -611,6 +611,11 @@ class ControllerSimulator:
             if behind > 0:  # integrate the missed ticks so simulated time keeps up
                 self.overrun_ticks += behind
             with self._lock:
+                if behind > 0:
+                    # the simulator itself was descheduled (a real controller never is): the time it
+                    # was not looking must not count against the client's watchdog, or a stall of
+                    # this process would look like a dead client
+                    self._last_kick_s += behind * period
                 for _ in range(1 + max(behind, 0)):
                     self._tick(period)
                 packets = self._outputs()
