@@ -165,12 +165,14 @@ def run(scenario: str, config: str, host: str, out: dict) -> None:
             dash.ask("sim drop")  # the open RTDE and script connections go; new ones are refused
             out["halted_in_time"] = loop.wait_until(lambda lp: lp.halted, TIMEOUT_S)
             out["stops"] = _stops(loop)
+            _write(out)
             other = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz)
             try:
                 other.connect()
                 out["reconnect"] = {"code": None, "message": "connected", "connected": other.connected}
             except ArmError as exc:
                 out["reconnect"] = {"code": exc.code, "message": str(exc), "connected": other.connected}
+            _write(out)
             out["refuse_off"] = dash.ask("sim refuse off")
             _after_stop(sim, loop, out, None)
         elif scenario == "recover":
