@@ -77,7 +77,9 @@ def _config_for(sim, override: Path | None = None, **sections):
 
     overrides: dict[str, dict] = {k: dict(v) for k, v in sections.items()}
     overrides.setdefault("arm", {})["host"] = sim.host
-    return load_config(override if override is not None else getattr(sim, "config", None), overrides=overrides)
+    return load_config(
+        override if override is not None else getattr(sim, "config", None), overrides=overrides
+    )
 
 
 @pytest.fixture

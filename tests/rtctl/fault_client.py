@@ -105,7 +105,9 @@ def _after_stop(sim, loop, out: dict, clear: str | None) -> None:
 
 
 def _stops(loop) -> list[dict]:
-    return [{"code": s.code, "reason": s.reason, "cycle": s.cycle, "time_s": s.time_s} for s in loop.stats.stops]
+    return [
+        {"code": s.code, "reason": s.reason, "cycle": s.cycle, "time_s": s.time_s} for s in loop.stats.stops
+    ]
 
 
 def run(scenario: str, config: str, host: str, out: dict) -> None:
@@ -122,7 +124,9 @@ def run(scenario: str, config: str, host: str, out: dict) -> None:
         import rtde_receive
 
         receive = rtde_receive.RTDEReceiveInterface(host, 500.0)
-        control = rtde_control.RTDEControlInterface(host, 500.0, rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT)
+        control = rtde_control.RTDEControlInterface(
+            host, 500.0, rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT
+        )
         pose = receive.getActualTCPPose()
         jump = list(pose)
         jump[0] += 0.05  # 50 mm in one servoL
@@ -205,13 +209,19 @@ def run(scenario: str, config: str, host: str, out: dict) -> None:
             out["recovered"] = sim.state()
             out["events_after"] = json.loads(sim.sim("events"))
             out["running_again"] = loop.wait_until(
-                lambda lp: lp.state.program_running and not lp.state.protective_stopped, TIMEOUT_S)
+                lambda lp: lp.state.program_running and not lp.state.protective_stopped, TIMEOUT_S
+            )
             goal = loop.state.tcp_pose.copy()
             goal[2] -= 0.01
             loop.call(lambda: loop.move_to(goal))
             out["arrived"] = loop.wait_until(
-                lambda lp: not lp.moving and np.linalg.norm(lp.state.tcp_pose[:3] - goal[:3]) < 0.0005
-                and _speed(lp.state) < 1e-4, TIMEOUT_S)
+                lambda lp: (
+                    not lp.moving
+                    and np.linalg.norm(lp.state.tcp_pose[:3] - goal[:3]) < 0.0005
+                    and _speed(lp.state) < 1e-4
+                ),
+                TIMEOUT_S,
+            )
             out["final_error_mm"] = float(np.linalg.norm(loop.state.tcp_pose[:3] - goal[:3]) * 1000)
             out["stops_after"] = _stops(loop)
         else:

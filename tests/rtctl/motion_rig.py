@@ -33,8 +33,12 @@ def connected_loop(cfg, *, record_cycles: int = 0) -> Iterator:
         arm.disconnect()
 
 
-def poll(fetch: Callable[[], object], predicate: Callable[[object], bool], timeout_s: float = CONDITION_TIMEOUT_S,
-         what: str = "condition"):
+def poll(
+    fetch: Callable[[], object],
+    predicate: Callable[[object], bool],
+    timeout_s: float = CONDITION_TIMEOUT_S,
+    what: str = "condition",
+):
     """Call ``fetch()`` until ``predicate(value)`` holds; return the value (AssertionError on timeout)."""
     deadline = time.monotonic() + timeout_s
     value = fetch()

@@ -47,7 +47,9 @@ BAD_VALUES = [
 ]
 
 
-@pytest.mark.parametrize("section,key,value,bound", BAD_VALUES, ids=[f"{s}.{k}={v}" for s, k, v, _ in BAD_VALUES])
+@pytest.mark.parametrize(
+    "section,key,value,bound", BAD_VALUES, ids=[f"{s}.{k}={v}" for s, k, v, _ in BAD_VALUES]
+)
 def test_out_of_range_value_names_key_value_and_range(section, key, value, bound):
     msg = _error({section: {key: value}})
     line = next(ln for ln in msg.splitlines() if f"{section}.{key}" in ln)
@@ -68,11 +70,14 @@ def test_wrong_type_names_key_and_value():
     assert "valid number" in msg
 
 
-@pytest.mark.parametrize("overrides,key", [
-    ({"loop": {"rate_hzz": 500.0}}, "loop.rate_hzz"),
-    ({"limits": {"max_speed": 0.1}}, "limits.max_speed"),
-    ({"nosuchsection": {"a": 1}}, "nosuchsection"),
-])
+@pytest.mark.parametrize(
+    "overrides,key",
+    [
+        ({"loop": {"rate_hzz": 500.0}}, "loop.rate_hzz"),
+        ({"limits": {"max_speed": 0.1}}, "limits.max_speed"),
+        ({"nosuchsection": {"a": 1}}, "nosuchsection"),
+    ],
+)
 def test_unknown_keys_are_refused(overrides, key):
     msg = _error(overrides)
     assert f"{key}: unknown key" in msg
@@ -140,9 +145,20 @@ def test_assignment_is_validated_too():
 def test_every_shipped_number_has_a_unit_in_its_name():
     """Keys of the motion core's sections carry a unit suffix (or are counts / names / flags)."""
     units = re.compile(r"_(hz|s|m|mm|m_s|m_s2|m_s3|rad|rad_s|rad_s2|rad_s3|1_s)$")
-    unitless = {"dashboard_port", "rtde_port", "script_port", "gain", "max_consecutive_overruns",
-                "cpu_affinity", "realtime_priority", "deposit_digital_output", "upper_range_registers",
-                "host", "controller_version", "serial_number"}
+    unitless = {
+        "dashboard_port",
+        "rtde_port",
+        "script_port",
+        "gain",
+        "max_consecutive_overruns",
+        "cpu_affinity",
+        "realtime_priority",
+        "deposit_digital_output",
+        "upper_range_registers",
+        "host",
+        "controller_version",
+        "serial_number",
+    }
     cfg = load_config()
     for section in ("arm", "simulator", "loop", "limits", "servo", "workspace", "stop"):
         for key in getattr(cfg, section).model_dump():

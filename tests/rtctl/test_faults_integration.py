@@ -38,12 +38,22 @@ def _client(sim, sim_override, scenario: str, tmp_path, allow_crash: bool = Fals
     out, log_path = tmp_path / f"{scenario}.json", tmp_path / f"{scenario}.log"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
     with open(log_path, "wb") as log_file:
-        proc = subprocess.run([sys.executable, str(CLIENT), scenario, str(sim_override), sim.host, str(out)],
-                              stdout=log_file, stderr=subprocess.STDOUT, timeout=CLIENT_TIMEOUT_S, env=env, cwd=REPO)
+        proc = subprocess.run(
+            [sys.executable, str(CLIENT), scenario, str(sim_override), sim.host, str(out)],
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+            timeout=CLIENT_TIMEOUT_S,
+            env=env,
+            cwd=REPO,
+        )
     text = log_path.read_text(errors="replace")
     if allow_crash and not out.exists() and proc.returncode < 0:
-        log.warning("fault client %s killed by signal %d before reporting:\n%s", scenario, -proc.returncode,
-                    text[-2000:])
+        log.warning(
+            "fault client %s killed by signal %d before reporting:\n%s",
+            scenario,
+            -proc.returncode,
+            text[-2000:],
+        )
         return None
     assert out.exists(), f"client wrote no report (exit {proc.returncode}):\n{text[-3000:]}"
     report = json.loads(out.read_text())
@@ -60,8 +70,11 @@ def _client(sim, sim_override, scenario: str, tmp_path, allow_crash: bool = Fals
 
 def _controller_stays_halted(sim) -> None:
     """Checked on the simulator itself (whatever became of the client): at rest, no servoL arrives."""
-    rest = poll(sim.state, lambda s: s["tcp_speed_m_s"] < REST_SPEED_M_S and s["mode"] in ("idle", "halted"),
-                what="simulated TCP halted at rest")
+    rest = poll(
+        sim.state,
+        lambda s: s["tcp_speed_m_s"] < REST_SPEED_M_S and s["mode"] in ("idle", "halted"),
+        what="simulated TCP halted at rest",
+    )
     later = wait_sim_time(sim, 0.3)
     assert later["servo_commands"] == rest["servo_commands"], "servoL reached the controller after the stop"
     assert distance_mm(later["tcp_pose"], rest["tcp_pose"]) < 1e-6
@@ -96,8 +109,10 @@ def test_fault_mid_motion_stops_and_nothing_moves_after(sim, sim_override, tmp_p
     report = _client(sim, sim_override, scenario, tmp_path, allow_crash=True)
     if report is None:  # crashed inside ur-rtde before it could report: check the arm at least
         _controller_stays_halted(sim)
-        pytest.xfail(f"known: ur-rtde 1.6.5 crashed the loop process after '{scenario}' before it reported; "
-                     "the arm stayed halted")
+        pytest.xfail(
+            f"known: ur-rtde 1.6.5 crashed the loop process after '{scenario}' before it reported; "
+            "the arm stayed halted"
+        )
     assert report["reply"].startswith("ok"), report["reply"]
     assert report["halted_in_time"], "the loop did not stop"
     stop = report["stops"][0]
@@ -106,8 +121,10 @@ def test_fault_mid_motion_stops_and_nothing_moves_after(sim, sim_override, tmp_p
     if not report["done"]:  # ur-rtde crashed the client after the stop was recorded: check the arm
         assert report["exit_code"] < 0, report["exit_code"]
         _controller_stays_halted(sim)
-        pytest.xfail(f"known: ur-rtde 1.6.5 crashed the loop process after '{scenario}' (signal "
-                     f"{-report['exit_code']}) once the stop was recorded; the arm stayed halted")
+        pytest.xfail(
+            f"known: ur-rtde 1.6.5 crashed the loop process after '{scenario}' (signal "
+            f"{-report['exit_code']}) once the stop was recorded; the arm stayed halted"
+        )
     _assert_stopped_for_good(report)
     assert len(report["stops"]) == 1
 
@@ -139,23 +156,29 @@ def test_refused_connections_halt_the_arm_and_reconnecting_fails_clearly(sim, si
     _controller_stays_halted(sim)
     assert sim.state()["runtime_state"] != 2
     if report is None:
-        pytest.xfail("known: ur-rtde 1.6.5 segfaulted the loop process after its connections were dropped "
-                     "and refused (its automatic reconnect); the arm stayed halted")
+        pytest.xfail(
+            "known: ur-rtde 1.6.5 segfaulted the loop process after its connections were dropped "
+            "and refused (its automatic reconnect); the arm stayed halted"
+        )
     assert report["reply"] == "ok refuse on"
     if "reconnect" in report:  # a new connection attempt fails with a clear error naming the controller
         rc = report["reconnect"]
         assert rc["code"] in {"connect_failed", "unreachable"}, rc
         assert sim.host in rc["message"] and not rc["connected"]
     if not report["done"]:
-        pytest.xfail(f"known: ur-rtde 1.6.5 crashed the loop process (exit {report['exit_code']}) after its "
-                     "connections were dropped and refused; the arm stayed halted")
+        pytest.xfail(
+            f"known: ur-rtde 1.6.5 crashed the loop process (exit {report['exit_code']}) after its "
+            "connections were dropped and refused; the arm stayed halted"
+        )
     rest, later = report["rest"], report["later"]
     assert later["servo_commands"] == rest["servo_commands"]
     assert report["loop_servo_later"] == report["loop_servo_at_rest"]
     # the loop itself must stop with a code as well
     if not report["halted_in_time"]:
-        pytest.xfail("known bug: after 'drop' with connections refused, the loop thread blocks inside ur-rtde "
-                     "(its automatic reconnect) and records no stop; the controller halts the arm by itself")
+        pytest.xfail(
+            "known bug: after 'drop' with connections refused, the loop thread blocks inside ur-rtde "
+            "(its automatic reconnect) and records no stop; the controller halts the arm by itself"
+        )
     assert report["stops"][0]["code"] in {"arm_disconnected", "script_not_running", "arm_state_stale"}
     _assert_stopped_for_good(report)
 

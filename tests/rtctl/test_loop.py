@@ -50,10 +50,17 @@ class FakeArm:
             raise self.read_error
         return ArmState(
             time_s=self.clock() if self.frozen_time_s is None else self.frozen_time_s,
-            tcp_pose=self.pose.copy(), tcp_speed=np.zeros(6), q=np.zeros(6), robot_mode=7,
-            safety_mode=3 if self.protective else 1, runtime_state=2 if self.running else 1,
-            connected=self.connected, program_running=self.running, protective_stopped=self.protective,
-            emergency_stopped=self.estop, digital_out=self.digital,
+            tcp_pose=self.pose.copy(),
+            tcp_speed=np.zeros(6),
+            q=np.zeros(6),
+            robot_mode=7,
+            safety_mode=3 if self.protective else 1,
+            runtime_state=2 if self.running else 1,
+            connected=self.connected,
+            program_running=self.running,
+            protective_stopped=self.protective,
+            emergency_stopped=self.estop,
+            digital_out=self.digital,
         )
 
     def servo_l(self, pose) -> bool:
@@ -82,8 +89,13 @@ class FakeArm:
 
 @pytest.fixture
 def cfg():
-    return load_config(overrides={"limits": {"max_speed_m_s": 0.05}, "stop": {"deceleration_m_s2": 1.5},
-                                  "loop": {"realtime_priority": 0}})
+    return load_config(
+        overrides={
+            "limits": {"max_speed_m_s": 0.05},
+            "stop": {"deceleration_m_s2": 1.5},
+            "loop": {"realtime_priority": 0},
+        }
+    )
 
 
 @pytest.fixture
@@ -155,14 +167,17 @@ def test_after_a_stop_nothing_moves_until_cleared(rig):
     np.testing.assert_allclose(arm.pose, goal, atol=1e-9)
 
 
-@pytest.mark.parametrize("fault,code,words", [
-    ("protective", "protective_stop", "protective stop"),
-    ("estop", "emergency_stop", "emergency stop"),
-    ("not_running", "script_not_running", "control script stopped"),
-    ("disconnected", "arm_disconnected", "connection to the arm is lost"),
-    ("read_error", "arm_disconnected", "reading the arm state failed"),
-    ("frozen", "arm_state_stale", "ms old"),
-])
+@pytest.mark.parametrize(
+    "fault,code,words",
+    [
+        ("protective", "protective_stop", "protective stop"),
+        ("estop", "emergency_stop", "emergency stop"),
+        ("not_running", "script_not_running", "control script stopped"),
+        ("disconnected", "arm_disconnected", "connection to the arm is lost"),
+        ("read_error", "arm_disconnected", "reading the arm state failed"),
+        ("frozen", "arm_state_stale", "ms old"),
+    ],
+)
 def test_arm_faults_stop_with_a_code_and_no_further_servo(rig, fault, code, words):
     loop, arm, _ = rig
     loop.move_to(offset_pose(HOME, [0.05, 0.0, 0.0]))

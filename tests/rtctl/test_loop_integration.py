@@ -50,7 +50,9 @@ def _move_and_measure(sim, loop, goal) -> dict:
     sim.sim("peaks reset")
     loop.call(lambda: loop.move_to(goal))
     arrived = loop.wait_until(
-        lambda lp: not lp.moving and distance_mm(lp.state.tcp_pose, goal) < ARRIVAL_MM and _speed(lp.state) < 1e-4,
+        lambda lp: (
+            not lp.moving and distance_mm(lp.state.tcp_pose, goal) < ARRIVAL_MM and _speed(lp.state) < 1e-4
+        ),
         CONDITION_TIMEOUT_S,
     )
     assert arrived, f"not at the goal: {distance_mm(loop.state.tcp_pose, goal):.3f} mm away"
@@ -64,8 +66,10 @@ def _move_and_measure(sim, loop, goal) -> dict:
 
 
 def _within(peaks: dict, lim) -> bool:
-    return (peaks["peak_speed_m_s"] <= lim.max_speed_m_s * SPEED_TOL
-            and peaks["peak_accel_m_s2"] <= lim.max_accel_m_s2 * ACCEL_TOL)
+    return (
+        peaks["peak_speed_m_s"] <= lim.max_speed_m_s * SPEED_TOL
+        and peaks["peak_accel_m_s2"] <= lim.max_accel_m_s2 * ACCEL_TOL
+    )
 
 
 def test_20mm_cartesian_move_arrives_within_the_limits(shared_sim, config_for):
@@ -156,10 +160,13 @@ def test_deposit_pulse_reaches_the_digital_output(shared_sim, config_for):
     before = json.loads(shared_sim.sim("io-log"))
     with connected_loop(cfg) as (arm, loop):
         loop.call(lambda: loop.pulse_output(out, pulse_s))
-        assert loop.wait_until(lambda lp: lp.state.digital_out & bit, CONDITION_TIMEOUT_S)  # read back over RTDE
-        assert loop.wait_until(lambda lp: not lp.pulses_pending and not lp.state.digital_out & bit,
-                               CONDITION_TIMEOUT_S)
-    log = json.loads(shared_sim.sim("io-log"))[len(before):]
+        assert loop.wait_until(
+            lambda lp: lp.state.digital_out & bit, CONDITION_TIMEOUT_S
+        )  # read back over RTDE
+        assert loop.wait_until(
+            lambda lp: not lp.pulses_pending and not lp.state.digital_out & bit, CONDITION_TIMEOUT_S
+        )
+    log = json.loads(shared_sim.sim("io-log"))[len(before) :]
     assert [(o, level) for _, o, level in log] == [(out, True), (out, False)]
     (t_high, _, _), (t_low, _, _) = log
     assert t_low > t_high

@@ -110,7 +110,7 @@ def test_rotation_respects_rotational_limits_and_arrives(limits):
     assert rotation_angle_rad(poses[-1], goal) < 1e-9
     np.testing.assert_allclose(poses[-1][:3], goal[:3], atol=1e-9)
     prev = np.vstack([START, poses[:-1]])
-    w = np.array([rotation_angle_rad(a, b) for a, b in zip(prev, poses)]) / DT_S
+    w = np.array([rotation_angle_rad(a, b) for a, b in zip(prev, poses, strict=False)]) / DT_S
     assert w.max() <= limits.max_rot_speed_rad_s * (1 + LIMIT_RTOL)
     assert w.max() > 0.5 * limits.max_rot_speed_rad_s  # the rotation actually moved at speed
 
@@ -151,6 +151,7 @@ def test_set_goal_refuses_bad_poses_and_changes_nothing(limits, bad):
 
 # ---------------------------------------------------------------- check_servo_target
 
+
 @pytest.fixture
 def workspace() -> WorkspaceSettings:
     return load_config().workspace
@@ -161,12 +162,15 @@ def test_fine_target_passes(workspace):
     assert check_servo_target(START, None, workspace, 0.002) is None
 
 
-@pytest.mark.parametrize("bad", [
-    [float("nan"), -0.13, 0.49, 0.0, 3.14, 0.0],
-    [-0.49, -0.13, 0.49, float("inf"), 3.14, 0.0],
-    [-0.49, -0.13, 0.49],
-    ["a", 0, 0, 0, 0, 0],
-])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        [float("nan"), -0.13, 0.49, 0.0, 3.14, 0.0],
+        [-0.49, -0.13, 0.49, float("inf"), 3.14, 0.0],
+        [-0.49, -0.13, 0.49],
+        ["a", 0, 0, 0, 0, 0],
+    ],
+)
 def test_non_finite_or_malformed_target_is_refused(workspace, bad):
     why = check_servo_target(bad, START, workspace, 0.002)
     assert why is not None and "servo target is not 6" in why
@@ -188,21 +192,34 @@ def test_jump_larger_than_max_step_is_refused(workspace):
 
 # ---------------------------------------------------------------- validate_limits
 
+
 def test_shipped_limits_validate():
     validate_limits(load_config().limits, DT_S)
 
 
 def test_limits_ruckig_refuses_are_reported():
-    bad = SimpleNamespace(max_speed_m_s=0.0, max_accel_m_s2=0.5, max_jerk_m_s3=5.0,
-                          max_rot_speed_rad_s=0.5, max_rot_accel_rad_s2=2.0, max_rot_jerk_rad_s3=math.nan)
+    bad = SimpleNamespace(
+        max_speed_m_s=0.0,
+        max_accel_m_s2=0.5,
+        max_jerk_m_s3=5.0,
+        max_rot_speed_rad_s=0.5,
+        max_rot_accel_rad_s2=2.0,
+        max_rot_jerk_rad_s3=math.nan,
+    )
     with pytest.raises(ValueError, match="Ruckig refuses"):
         validate_limits(bad, DT_S)
 
 
 def test_ruckig_exception_during_a_step_is_an_error_status_not_a_crash():
     """A Ruckig exception inside the 500 Hz loop must become StepStatus.ERROR (the loop then stops)."""
-    bad = SimpleNamespace(max_speed_m_s=0.05, max_accel_m_s2=0.5, max_jerk_m_s3=math.nan,
-                          max_rot_speed_rad_s=0.5, max_rot_accel_rad_s2=2.0, max_rot_jerk_rad_s3=20.0)
+    bad = SimpleNamespace(
+        max_speed_m_s=0.05,
+        max_accel_m_s2=0.5,
+        max_jerk_m_s3=math.nan,
+        max_rot_speed_rad_s=0.5,
+        max_rot_accel_rad_s2=2.0,
+        max_rot_jerk_rad_s3=20.0,
+    )
     traj = CartesianTrajectory(bad, DT_S)
     traj.reset(START)
     traj.set_goal(offset_pose(START, [0.01, 0.0, 0.0]))

@@ -68,7 +68,7 @@ def test_overrun_is_counted_and_missed_wakeups_are_skipped_not_bunched():
         clock.work(0.0001)
         assert p.wait() is True
         wakes.append(clock())
-    gaps = [b - a for a, b in zip([t0 + 3 * PERIOD_S] + wakes, wakes)]
+    gaps = [b - a for a, b in zip([t0 + 3 * PERIOD_S] + wakes, wakes, strict=False)]
     assert gaps == pytest.approx([PERIOD_S] * 5, abs=1e-12)
 
 

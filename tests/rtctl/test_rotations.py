@@ -44,14 +44,14 @@ def test_rotvec_round_trip(rotvecs):
 
 
 def test_quat_mul_is_scipy_composition(rotvecs):
-    for a, b in zip(rotvecs[:-1], rotvecs[1:]):
+    for a, b in zip(rotvecs[:-1], rotvecs[1:], strict=False):
         q = quat_mul(quat_from_rotvec(*a), quat_from_rotvec(*b))
         ref = Rotation.from_rotvec(a) * Rotation.from_rotvec(b)
         assert _same_rotation(rotvec_from_quat(q), ref.as_rotvec()) < 1e-11
 
 
 def test_compose_rotvec_matches_scipy(rotvecs):
-    for delta, ref in zip(rotvecs[:-1], rotvecs[1:]):
+    for delta, ref in zip(rotvecs[:-1], rotvecs[1:], strict=False):
         got = compose_rotvec(tuple(delta), _wxyz(Rotation.from_rotvec(ref)))
         want = (Rotation.from_rotvec(delta) * Rotation.from_rotvec(ref)).as_rotvec()
         assert _same_rotation(got, want) < 1e-11

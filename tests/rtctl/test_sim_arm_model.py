@@ -56,15 +56,15 @@ def test_servo_lag_matches_the_real_arm_figure():
 
 def test_servo_lag_grows_with_lookahead():
     lags = [_ramp_lag_s(la, 300.0) for la in (0.03, 0.1, 0.2)]
-    assert all(b > a + 0.02 for a, b in zip(lags, lags[1:])), lags
+    assert all(b > a + 0.02 for a, b in zip(lags, lags[1:], strict=False)), lags
     # roughly lookahead + 1/bandwidth (bandwidth = gain * 0.8 1/s), within 3 ms
-    for la, lag in zip((0.03, 0.1, 0.2), lags):
+    for la, lag in zip((0.03, 0.1, 0.2), lags, strict=False):
         assert lag == pytest.approx(la + 1.0 / (300.0 * 0.8), abs=0.003)
 
 
 def test_servo_lag_shrinks_with_gain():
     lags = [_ramp_lag_s(0.03, g) for g in (100.0, 300.0, 1000.0, 2000.0)]
-    assert all(b < a for a, b in zip(lags, lags[1:])), lags
+    assert all(b < a for a, b in zip(lags, lags[1:], strict=False)), lags
     assert lags[0] - lags[-1] > 0.008  # 1/80 - 1/1600 s = 11.9 ms of tracker lag removed
 
 

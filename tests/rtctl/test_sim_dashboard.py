@@ -133,15 +133,18 @@ def test_guide_needs_teach_mode():
     assert sim.sim_command("guide 0.1 0.2 0.3") == "ok guiding"
 
 
-@pytest.mark.parametrize("line,words", [
-    ("freeze abc", "could not convert"),
-    ("freeze -1", "not a finite non-negative number"),
-    ("freeze nan", "not a finite non-negative number"),
-    ("latency", "index out of range"),
-    ("guide 0.1", "guide needs X Y Z"),
-    ("warp 9", "unknown sim command 'warp'"),
-    ("", "empty sim command"),
-])
+@pytest.mark.parametrize(
+    "line,words",
+    [
+        ("freeze abc", "could not convert"),
+        ("freeze -1", "not a finite non-negative number"),
+        ("freeze nan", "not a finite non-negative number"),
+        ("latency", "index out of range"),
+        ("guide 0.1", "guide needs X Y Z"),
+        ("warp 9", "unknown sim command 'warp'"),
+        ("", "empty sim command"),
+    ],
+)
 def test_bad_sim_commands_are_errors_and_change_nothing(line, words):
     sim = _sim()
     before = (sim.faults.freeze_until_s, sim.faults.latency_s, sim.faults.jitter_s)

@@ -76,5 +76,5 @@ def test_ik_step_is_a_contraction():
     for _ in range(4):
         q = k.ik_step(q, t_target[:3, 3], rot, iterations=1)
         errors.append(np.linalg.norm(k.forward(q)[:3, 3] - t_target[:3, 3]))
-    assert all(b < 0.1 * a for a, b in zip(errors, errors[1:]) if a > 1e-10), errors
+    assert all(b < 0.1 * a for a, b in zip(errors, errors[1:], strict=False) if a > 1e-10), errors
     assert errors[-1] < 1e-10  # m

@@ -51,16 +51,19 @@ def test_input_types(name, typ):
     assert rp.variable_type(name, output=False) == typ
 
 
-@pytest.mark.parametrize("name,output", [
-    ("no_such_variable", True),
-    ("actual_TCP_pose", False),  # an output is not an input
-    ("output_int_register_0", False),
-    ("output_int_register_48", True),  # registers 0..47 only
-    ("input_double_register_48", False),
-    ("input_bit_register_63", False),  # bit registers 64..127 only
-    ("input_bit_register_128", False),
-    ("Actual_TCP_pose", True),  # names are case sensitive
-])
+@pytest.mark.parametrize(
+    "name,output",
+    [
+        ("no_such_variable", True),
+        ("actual_TCP_pose", False),  # an output is not an input
+        ("output_int_register_0", False),
+        ("output_int_register_48", True),  # registers 0..47 only
+        ("input_double_register_48", False),
+        ("input_bit_register_63", False),  # bit registers 64..127 only
+        ("input_bit_register_128", False),
+        ("Actual_TCP_pose", True),  # names are case sensitive
+    ],
+)
 def test_unknown_names_are_not_found(name, output):
     assert rp.variable_type(name, output=output) is None
 
@@ -72,8 +75,20 @@ def test_struct_codes_cover_every_type_in_the_tables():
 
 
 def test_recipe_struct_is_big_endian_with_the_guide_sizes():
-    st = rp.recipe_struct(["DOUBLE", "VECTOR6D", "UINT32", "INT32", "UINT64", "UINT8", "BOOL", "VECTOR3D",
-                           "VECTOR6INT32", "VECTOR6UINT32"])
+    st = rp.recipe_struct(
+        [
+            "DOUBLE",
+            "VECTOR6D",
+            "UINT32",
+            "INT32",
+            "UINT64",
+            "UINT8",
+            "BOOL",
+            "VECTOR3D",
+            "VECTOR6INT32",
+            "VECTOR6UINT32",
+        ]
+    )
     assert st.format.startswith(">")
     assert st.size == 8 + 48 + 4 + 4 + 8 + 1 + 1 + 24 + 24 + 24
 
@@ -88,8 +103,16 @@ def test_pack_header_counts_itself():
 
 def test_flatten_pack_unpack_unflatten_round_trip():
     types = ["DOUBLE", "VECTOR6D", "UINT32", "INT32", "VECTOR3D", "UINT8", "VECTOR6INT32", "UINT64"]
-    values = [1.5, [0.1, -0.2, 0.3, 1.0, 2.0, -3.0], 2**32 - 1, -7, [1.0, 2.0, 3.0], 255,
-              [-1, 2, -3, 4, -5, 6], 2**63 + 5]
+    values = [
+        1.5,
+        [0.1, -0.2, 0.3, 1.0, 2.0, -3.0],
+        2**32 - 1,
+        -7,
+        [1.0, 2.0, 3.0],
+        255,
+        [-1, 2, -3, 4, -5, 6],
+        2**63 + 5,
+    ]
     st = rp.recipe_struct(types)
     data = st.pack(*rp.flatten(values, types))
     assert len(data) == st.size
@@ -103,6 +126,13 @@ def test_packing_out_of_range_values_fails():
 
 
 def test_package_type_bytes():
-    assert (rp.REQUEST_PROTOCOL_VERSION, rp.GET_URCONTROL_VERSION, rp.TEXT_MESSAGE, rp.DATA_PACKAGE,
-            rp.CONTROL_PACKAGE_SETUP_OUTPUTS, rp.CONTROL_PACKAGE_SETUP_INPUTS, rp.CONTROL_PACKAGE_START,
-            rp.CONTROL_PACKAGE_PAUSE) == tuple(map(ord, "VvMUOISP"))
+    assert (
+        rp.REQUEST_PROTOCOL_VERSION,
+        rp.GET_URCONTROL_VERSION,
+        rp.TEXT_MESSAGE,
+        rp.DATA_PACKAGE,
+        rp.CONTROL_PACKAGE_SETUP_OUTPUTS,
+        rp.CONTROL_PACKAGE_SETUP_INPUTS,
+        rp.CONTROL_PACKAGE_START,
+        rp.CONTROL_PACKAGE_PAUSE,
+    ) == tuple(map(ord, "VvMUOISP"))

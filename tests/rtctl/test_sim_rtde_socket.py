@@ -53,8 +53,9 @@ class RawRTDE:
         return self.receive(ptype)
 
     def setup_outputs(self, names: list[str], freq_hz: float = 500.0) -> tuple[int, list[str]]:
-        reply = self.request(rp.CONTROL_PACKAGE_SETUP_OUTPUTS,
-                             struct.pack(">d", freq_hz) + (",".join(names) + ",").encode())
+        reply = self.request(
+            rp.CONTROL_PACKAGE_SETUP_OUTPUTS, struct.pack(">d", freq_hz) + (",".join(names) + ",").encode()
+        )
         return reply[0], reply[1:].decode().split(",")
 
     def setup_inputs(self, names: list[str]) -> tuple[int, list[str]]:
@@ -108,7 +109,7 @@ def test_started_outputs_stream_the_arm_state(client, controller):
         stamps.append(ts)
         assert pose == pytest.approx(controller.arm.pose.tolist(), abs=1e-9)  # the arm is at rest
         assert mode == 7  # RUNNING
-    assert all(b > a for a, b in zip(stamps, stamps[1:]))
+    assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
     assert client.request(rp.CONTROL_PACKAGE_PAUSE) == b"\x01"
 
 

@@ -25,12 +25,21 @@ def test_killing_the_loop_process_halts_the_arm_through_the_watchdog(sim, sim_ov
     report = tmp_path / "stream.json"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
     with open(tmp_path / "stream.log", "wb") as log:
-        child = subprocess.Popen([sys.executable, str(CLIENT), "stream", str(sim_override), sim.host, str(report)],
-                                 stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+        child = subprocess.Popen(
+            [sys.executable, str(CLIENT), "stream", str(sim_override), sim.host, str(report)],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=REPO,
+        )
     try:
         # the child reports once the arm moves (imports + connect take a few seconds on a loaded machine)
-        poll(lambda: report.exists() and json.loads(report.read_text()), bool, timeout_s=60.0,
-             what="the loop process streaming")
+        poll(
+            lambda: report.exists() and json.loads(report.read_text()),
+            bool,
+            timeout_s=60.0,
+            what="the loop process streaming",
+        )
         assert json.loads(report.read_text()).get("moving"), (tmp_path / "stream.log").read_text()[-2000:]
         moving = sim.state()
         assert moving["runtime_state"] == 2 and moving["tcp_speed_m_s"] > 0.01, moving
@@ -38,9 +47,12 @@ def test_killing_the_loop_process_halts_the_arm_through_the_watchdog(sim, sim_ov
         os.kill(child.pid, signal.SIGKILL)
         child.wait(timeout=CONDITION_TIMEOUT_S)
         # within 1/f of the last input the controller stops the program and brakes the arm
-        stopped = poll(sim.state, lambda s: s["runtime_state"] != 2,
-                       timeout_s=1.0 / cfg.arm.watchdog_min_frequency_hz + CONDITION_TIMEOUT_S,
-                       what="program stopped by the watchdog")
+        stopped = poll(
+            sim.state,
+            lambda s: s["runtime_state"] != 2,
+            timeout_s=1.0 / cfg.arm.watchdog_min_frequency_hz + CONDITION_TIMEOUT_S,
+            what="program stopped by the watchdog",
+        )
         events = [text for _, text in json.loads(sim.sim("events"))]
         assert any(text.startswith("program stopped: RTDE watchdog") for text in events), events
         rest = poll(sim.state, at_rest, what="TCP at rest")
