@@ -88,9 +88,11 @@ class RecognizerSettings(_Section):
     """pocketsphinx grammar decoding and the rejection policy (asymmetric: stop is easier to accept)."""
 
     # confidence: the word verifier's smallest posterior of the hypothesised words (speech/verifier.py)
-    min_confidence: float = Field(0.5, ge=0.0, le=1.0)  # targets, display and control words
-    min_confidence_motion: float = Field(0.6, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
-    min_confidence_stop: float = Field(0.2, ge=0.0, le=1.0)  # a missed stop is worse than a false one
+    # chosen on the tuning voices (bench voice --tuning, raw front end): 0.15 was the lowest threshold
+    # with no false command at 0..20 dB and no out-of-grammar accept at any SNR (speech/NOTES.md)
+    min_confidence: float = Field(0.15, ge=0.0, le=1.0)  # targets, display and control words
+    min_confidence_motion: float = Field(0.2, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
+    min_confidence_stop: float = Field(0.05, ge=0.0, le=1.0)  # a missed stop is worse than a false one
     min_frames: int = Field(15, ge=1, le=500)  # 10 ms frames; shorter utterances are rejected
 
 

@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only", action="append", choices=STEPS, help="train only this network (repeatable)")
 
 
-def build_clips(settings, language, n: int, seed: int):
+def build_clips(settings, language, n: int, seed: int, snrs=(-5.0, 0.0, 5.0, 10.0, 20.0, 30.0)):
     """``n`` noisy/clean training clips from the tuning voices (2/3 commands, 1/3 out-of-grammar)."""
     import numpy as np
 
@@ -43,7 +43,6 @@ def build_clips(settings, language, n: int, seed: int):
     rng = np.random.default_rng(seed)
     bank = corpus.babble_bank(settings.audio, TUNING_VOICES, rng)
     commands = corpus.sample_commands(language, n, rng)
-    snrs = [-5.0, 0.0, 5.0, 10.0, 20.0, 30.0]
     clips = []
     for k in range(n):
         if k % 3 == 2:
@@ -336,7 +335,10 @@ def run(args: argparse.Namespace) -> int:
         )
     if "verifier" in steps:
         t1 = time.perf_counter()
-        vclips = build_clips(settings, language, t.verifier_utterances, seed + 7)
+        # the verifier also sees nearly clean speech (60 dB): it must not call clean words garbage
+        vclips = build_clips(
+            settings, language, t.verifier_utterances, seed + 7, snrs=(-5.0, 0.0, 5.0, 10.0, 20.0, 30.0, 60.0)
+        )
         verifier, stats = train_verifier(vclips, language, settings, t.verifier_epochs, seed)
         verifier.save(out / "verifier.pt")
         stats["train_s"] = time.perf_counter() - t1

@@ -6,9 +6,8 @@ phone-loop ratio, acoustic score, posterior; see speech/NOTES.md), so a
 command is accepted only when this classifier agrees on every word.
 
 For each word segment of the hypothesis (pocketsphinx frames, 10 ms), the
-log-mel spectrogram (40 bands, 25 ms window, 10 ms hop, utterance mean
-removed) from 3 frames before to 3 after the segment is resampled to 40
-frames; the CNN maps this 40 x 40 patch (and the segment's log duration) to
+log-mel spectrogram (40 bands, 25 ms window, 10 ms hop) from 3 frames
+before to 3 after the segment is resampled to 40 frames and its mean removed; the CNN maps this 40 x 40 patch (and the segment's log duration) to
 a distribution over the vocabulary words plus ``<garbage>``.  The confidence
 of a hypothesis is the smallest posterior of its own words.
 
@@ -49,12 +48,15 @@ def log_mel(x: np.ndarray, rate_hz: int = 16000) -> np.ndarray:
         padded=True,
     )
     power = np.abs(z.T) ** 2
-    mel = np.log(power @ band_matrix(N_FFT // 2 + 1, rate_hz, N_MELS) + 1e-10)
-    return (mel - mel.mean(axis=0, keepdims=True)).astype(np.float32)
+    return np.log(power @ band_matrix(N_FFT // 2 + 1, rate_hz, N_MELS) + 1e-10).astype(np.float32)
 
 
 def patch(mel: np.ndarray, start: int, end: int) -> np.ndarray:
-    """(PATCH_FRAMES, N_MELS) patch of frames start-3 .. end+3, linearly resampled in time."""
+    """(PATCH_FRAMES, N_MELS) patch of frames start-3 .. end+3, resampled in time, its mean removed.
+
+    Removing the patch's own mean (one number) makes it level-invariant: an utterance-wide mean
+    depended on how much noise or silence surrounded the word, and clean words were misjudged.
+    """
     a = max(0, start - MARGIN_FRAMES)
     b = min(mel.shape[0] - 1, end + MARGIN_FRAMES)
     if b <= a:
@@ -63,7 +65,8 @@ def patch(mel: np.ndarray, start: int, end: int) -> np.ndarray:
     lo = np.floor(src).astype(int)
     hi = np.minimum(lo + 1, mel.shape[0] - 1)
     w = (src - lo)[:, None]
-    return ((1 - w) * mel[lo] + w * mel[hi]).astype(np.float32)
+    out = (1 - w) * mel[lo] + w * mel[hi]
+    return (out - out.mean()).astype(np.float32)
 
 
 def build_network(n_classes: int):
@@ -110,7 +113,7 @@ class Verifier:
             classes = list(state.pop("__classes__"))  # type: ignore[arg-type]
             net = build_network(len(classes))
             net.load_state_dict(state)
-        except (OSError, KeyError, RuntimeError, ValueError) as exc:
+        except Exception as exc:  # torch raises assorted types (UnpicklingError, RuntimeError, ...)
             raise ValueError(f"cannot load word verifier {path}: {exc}") from None
         return cls(net, classes)
 
