@@ -7,8 +7,9 @@ command is accepted only when this classifier agrees on every word.
 
 For each word segment of the hypothesis (pocketsphinx frames, 10 ms), the
 log-mel spectrogram (40 bands, 25 ms window, 10 ms hop) from 3 frames
-before to 3 after the segment is resampled to 40 frames and its mean removed; the CNN maps this 40 x 40 patch (and the segment's log duration) to
-a distribution over the vocabulary words plus ``<garbage>``.  The confidence
+before to 3 after the segment is resampled to 40 frames and its mean
+removed; the CNN maps this 40 x 40 patch (and the segment's log duration)
+to a distribution over the vocabulary words plus ``<garbage>``.  The confidence
 of a hypothesis is the smallest posterior of its own words.
 
 Trained by ``rtctl train-denoiser`` on the tuning voices: word segments from
