@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import os
 import queue
+import sys
 import threading
 import time
 from collections import deque
@@ -90,7 +91,9 @@ class ControlLoop:
         self.period_s = 1.0 / config.loop.rate_hz
         validate_limits(config.limits, self.period_s)
         self.clock = clock
-        self.pacer = Pacer(self.period_s, clock=clock)
+        # a stop wakes the pacer at once instead of waiting out the rest of the period
+        self._wake = threading.Event()
+        self.pacer = Pacer(self.period_s, clock=clock, sleep=self._sleep_or_wake)
         self.trajectory = CartesianTrajectory(config.limits, self.period_s)
         self.stats = LoopStats()
         self.records: deque[CycleRecord] = deque(maxlen=record_cycles or 1)
@@ -119,9 +122,14 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ API for other threads
     def request_stop(self, code: str, reason: str) -> None:
-        """Ask for a stop (any thread).  The next cycle sends servoStop before anything else."""
+        """Ask for a stop (any thread).  The loop wakes and its next cycle sends servoStop first."""
         if self._stop_request is None:
             self._stop_request = (code, reason)
+            self._wake.set()
+
+    def _sleep_or_wake(self, seconds: float) -> None:
+        if self._wake.wait(seconds):
+            self._wake.clear()
 
     def post(self, work: Callable[[], None]) -> None:
         """Run ``work`` in the loop thread at the top of the next cycle (thread-safe)."""
@@ -185,7 +193,12 @@ class ControlLoop:
         """Stop the arm first, then record; returns the time spent in the stop call (us)."""
         t0 = self.clock()
         try:
-            if self.state is None or self.state.program_running:
+            st = self.state
+            if code == "arm_disconnected" or (st is not None and not st.connected):
+                # no command on a dead link: ur-rtde would block this thread in its automatic reconnect;
+                # the controller halts the arm by itself when the RTDE watchdog stops being kicked
+                log.error("stop %s: the link to the arm is down; the controller's watchdog halts it", code)
+            elif st is None or st.program_running:
                 self.arm.servo_stop(self.config.stop.deceleration_m_s2)
             # else: the control script is not running, so the controller has already halted the arm
         except ArmError as exc:  # the arm may be gone: the watchdog / controller stop it then
@@ -351,6 +364,8 @@ class ControlLoop:
                 os.sched_setaffinity(0, {lc.cpu_affinity})
             except (OSError, ValueError) as exc:
                 log.warning("could not pin the control loop to CPU %d: %s", lc.cpu_affinity, exc)
+        # Zenoh callback threads must not hold the GIL for the default 5 ms while the loop waits
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
         if lc.realtime_priority > 0:
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(lc.realtime_priority))
