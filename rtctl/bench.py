@@ -17,6 +17,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "stop": ("safety.bench_stop", "stop latency: Zenoh stop message -> servoStop at the arm"),
     "command": ("safety.bench_command", "go latency: Zenoh go message -> first servoL towards the goal"),
     "registration": ("perception.bench_registration", "registration accuracy (FRE/TRE) of the methods"),
+    "targeting": ("perception.bench_registration", "issue 4's name for `bench registration` (same program)"),
     "images": ("perception.bench_images", "MRI phantom -> meshes, Dice, stereo calibration, triangulation"),
     "ar": ("perception.bench_ar", "published selection -> browser AR view latency"),
     "voice": ("speech.bench_voice", "command recognition accuracy and latency across SNRs"),

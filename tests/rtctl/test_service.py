@@ -60,7 +60,8 @@ def test_correction_ramp_limits_rate():
 
 
 class Rig:
-    def __init__(self, tmp_path: Path):
+    def __init__(self, tmp_path: Path, breathing_mm: float = 0.0):
+        self.breathing_mm = breathing_mm
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
@@ -103,12 +104,14 @@ class Rig:
         self._live.start()
 
     def _publish_live(self):
-        """Stereo tracking stand-in: the accepted registration plus 1 mm breathing along z, 30 Hz."""
+        """Stereo tracking stand-in: the accepted registration plus breathing along base z, 30 Hz."""
         pub = self.tracking.declare_publisher(self.keys.registration_live)
         t0 = time.time()
         while not self._live_stop.wait(1 / 30):
             t = time.time()
-            tr = self.registration.translation_mm + np.array([0, 0, 1.0 * np.sin(2 * np.pi * 0.25 * (t - t0))])
+            tr = self.registration.translation_mm + np.array(
+                [0, 0, self.breathing_mm * np.sin(2 * np.pi * 0.25 * (t - t0))]
+            )
             pub.put(encode(RegistrationLiveMessage(
                 time_s=t, rotation=self.registration.rotation.tolist(), translation_mm=tr.tolist(),
                 fre_mm=0.3, markers_used=6)))
@@ -155,6 +158,28 @@ def rig(tmp_path):
 
 
 @pytest.mark.integration
+def test_breathing_correction_follows_live_registration_within_its_bound(tmp_path):
+    """3 mm breathing along base z: the deposit lands displaced along z by the bounded correction."""
+    r = Rig(tmp_path, breathing_mm=3.0)
+    try:
+        r.say("FG2")
+        sel = r.selections.get(timeout=TIMEOUT_S)
+        r.say("arm")
+        r.wait_state("armed")
+        r.say("go")
+        r.wait_state("moving")
+        r.wait_state("armed", timeout_s=60.0)
+        tip_m = np.array(r.service.deposit_tip_m)
+        d_mm = (tip_m - np.array(sel.target_pose_base[:3])) * 1000
+        bound = r.cfg.perception.breathing.max_correction_mm
+        assert np.linalg.norm(d_mm[:2]) < ARRIVE_TOL_MM + 0.3  # mm: x, y untouched by z breathing (+ lag)
+        assert abs(d_mm[2]) <= bound + ARRIVE_TOL_MM  # mm: the correction never exceeds its bound
+        assert r.service.breathing.correction(time.time()).fresh  # live samples were accepted
+    finally:
+        r.close()
+
+
+@pytest.mark.integration
 def test_voice_path_to_deposit_and_safety_stop(rig):
     # selection changes only what AR shows
     rig.say("FG2")
@@ -175,13 +200,10 @@ def test_voice_path_to_deposit_and_safety_stop(rig):
     rig.wait_state("armed", timeout_s=60.0)  # approach, insert, deposit, retract, arrived
     log = json.loads(rig.sim.sim("io-log"))
     assert [entry[2] for entry in log[-2:]] == [True, False], log  # DO pulse: high then low
-    # the needle tip (measured TCP) when the seed was released: at the target, plus the breathing
-    # correction that follows the 1 mm live motion along z
+    # breathing off: the needle tip (measured TCP) when the seed was released is at the target
     assert rig.service.runner.deposits == 1
     tip_m = np.array(rig.service.deposit_tip_m)
-    lateral_mm = np.linalg.norm((tip_m - target_base_m)[:2]) * 1000
-    assert lateral_mm < ARRIVE_TOL_MM + 1e-9, lateral_mm
-    assert np.linalg.norm(tip_m - target_base_m) * 1000 < ARRIVE_TOL_MM + 1.0 + 0.5  # z: + breathing (1 mm)
+    assert np.linalg.norm(tip_m - target_base_m) * 1000 < ARRIVE_TOL_MM
 
     # a second target: the safety officer stops it mid-way; only the safety officer resets
     rig.say("FG3")
