@@ -13,7 +13,7 @@ prints one JSON object: ``rotation`` (3 x 3, plan to robot), ``translation_mm``,
 code) and the figures behind them.  Bad input (corrupt CSV, mismatched
 counts, NaN, degenerate markers) is a message on stderr and exit code 2.
 
-``--teach`` (touching the markers with the arm in freedrive) needs the arm
+``--teach`` touches the markers with the arm in freedrive (rtctl.teach)
 adapter; the acquisition logic is :class:`perception.acquisition.MarkerAcquisition`.
 """
 
@@ -81,8 +81,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="corresponding markers, x,y,z mm per line",
     )
     src.add_argument(
-        "--teach", action="store_true", help="touch the markers with the arm in freedrive (needs the arm)"
+        "--teach",
+        action="store_true",
+        help="touch the markers with the arm ([arm] host) in freedrive; type mark / redo K / accept / quit",
     )
+    parser.add_argument("--markers", metavar="PLAN.csv",
+                        help="planned markers to touch, in order (--teach; default [perception.tracking])")
+    parser.add_argument("--out", metavar="FILE", help="write the accepted registration JSON here (--teach)")
     parser.add_argument("--targets", metavar="TARGETS.csv", help="plan-frame targets (mm) for predicted TRE")
     parser.add_argument("--plan", metavar="PLAN.toml", help="take the targets from a plan file instead")
     parser.add_argument(
@@ -102,6 +107,44 @@ def _fail(message: str) -> int:
     return EXIT_BAD_INPUT
 
 
+def _teach(args: argparse.Namespace, config) -> int:
+    """`rtctl register --teach`: touch the markers on the arm ([arm] host), type mark / accept."""
+    import json
+    import sys
+
+    from perception.acquisition import AcquisitionError
+    from rtctl.arm import ArmError
+    from rtctl.plan import PlanError, load_plan
+    from rtctl.teach import TeachAborted, acquire_registration
+
+    try:
+        markers = read_points_csv(args.markers) if args.markers else config.perception.tracking.markers_plan_mm
+        targets = load_plan(args.plan, config.template).target_points_mm() if args.plan else None
+    except (PointsFileError, PlanError) as exc:
+        return _fail(str(exc))
+
+    def read_line():
+        line = sys.stdin.readline()
+        return line if line else None
+
+    def write(text: str) -> None:
+        sys.stdout.write(text + "\n")
+        sys.stdout.flush()
+
+    try:
+        reg = acquire_registration(config, markers, targets, read_line, write)
+    except (ArmError, TeachAborted, AcquisitionError) as exc:
+        return _fail(str(exc))
+    data = reg.to_dict()
+    if args.out:
+        with open(args.out, "w") as fh:
+            json.dump(data, fh, indent=2)
+        write(f"registration written to {args.out}")
+    if args.json:
+        write(json.dumps(data))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -109,15 +152,12 @@ def run(args: argparse.Namespace) -> int:
     from rtctl.config import ConfigError, load_config
     from rtctl.plan import PlanError, load_plan
 
-    if args.teach:
-        return _fail(
-            "teach-mode acquisition needs the arm: it is not wired to the arm adapter yet. "
-            "Touch the markers, save both point sets as CSV and use --from-files PLAN.csv ROBOT.csv"
-        )
     try:
         config = load_config(args.config)
     except ConfigError as exc:
         return _fail(str(exc))
+    if args.teach:
+        return _teach(args, config)
     settings = config.perception.registration
     if args.fle_mm is not None:
         if not (math.isfinite(args.fle_mm) and 0.0 < args.fle_mm <= 10.0):

@@ -1,0 +1,82 @@
+"""Teach-mode marker acquisition on the arm: the operator touches each skin marker and says "mark".
+
+The arm is put in freedrive (teach mode) through the control loop, which
+keeps the RTDE watchdog kicked and sends every arm command from its own
+thread; the needle tip (TCP) position is recorded on each "mark".  After the
+last marker the FRE and the predicted TRE at the plan's targets are shown and
+the operator accepts or rejects (and re-touches).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+
+class TeachAborted(RuntimeError):
+    """The operator quit, or the input ended, before a registration was accepted."""
+
+
+def acquire_registration(
+    config,
+    plan_markers_mm,
+    targets_mm,
+    read_line: Callable[[], str | None],
+    write: Callable[[str], None],
+):
+    """Run the acquisition dialogue; return the accepted Registration.
+
+    ``read_line`` returns the operator's next word ("mark", "redo K",
+    "accept", "reject", "quit"; None at end of input); ``write`` shows a line.
+    """
+    from perception.acquisition import AcquisitionError, MarkerAcquisition
+    from rtctl.arm import ArmAdapter
+    from rtctl.loop import ControlLoop
+
+    acq = MarkerAcquisition(plan_markers_mm, config.perception.registration, targets_mm=targets_mm)
+    arm = ArmAdapter(config.arm, config.servo, 1.0 / config.loop.rate_hz)
+    arm.connect()
+    loop = ControlLoop(config, arm)
+    loop.start()
+    try:
+        loop.call(lambda: arm.teach_mode(True), timeout_s=10.0)
+        write("teach mode: guide the needle tip by hand")
+        while True:
+            if acq.state.value == "accepted":
+                break
+            write(acq.prompt())
+            line = read_line()
+            if line is None or line.strip().lower() == "quit":
+                raise TeachAborted("teach-mode registration aborted before it was accepted")
+            word, *rest = line.strip().lower().split() or [""]
+            try:
+                if word == "mark":
+                    tip = np.asarray(loop.state.tcp_pose[:3], dtype=float)
+                    k = acq.touch_next(tip)
+                    write(f"marker {k + 1}: tip at {np.round(tip * 1000, 2).tolist()} mm")
+                    if acq.next_index is None:
+                        acq.compute()
+                elif word == "redo" and rest:
+                    k = int(rest[0]) - 1
+                    if acq.state.value == "computed":
+                        acq.reject([k])  # keep the other touches
+                    acq.touch(k, np.asarray(loop.state.tcp_pose[:3], dtype=float))
+                    if acq.next_index is None:
+                        acq.compute()
+                elif word == "accept":
+                    acq.accept()
+                elif word == "reject":
+                    acq.reject()
+                else:
+                    write(f"{line.strip()!r}: say mark, redo K, accept, reject or quit")
+            except (AcquisitionError, ValueError) as exc:
+                write(f"refused: {exc}")
+        write("registration accepted")
+        return acq.result
+    finally:
+        try:
+            loop.call(lambda: arm.teach_mode(False), timeout_s=10.0)
+        finally:
+            loop.shutdown()
+            arm.disconnect()
