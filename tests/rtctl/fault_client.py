@@ -72,7 +72,9 @@ def _poll(fetch, predicate, what: str, timeout_s: float = TIMEOUT_S):
 
 
 def _halted_at_rest(s: dict) -> bool:
-    return s["tcp_speed_m_s"] < REST_SPEED_M_S and s["mode"] in ("idle", "halted")
+    # at rest; the mode may still be "servo" (holding the last target) when the loop leaves the
+    # halt to the controller (a link it considers down), so only the motion is checked
+    return s["tcp_speed_m_s"] < REST_SPEED_M_S
 
 
 def _start_long_move(loop) -> None:

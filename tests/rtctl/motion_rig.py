@@ -51,6 +51,9 @@ def poll(
 
 
 REST_SPEED_M_S = 1e-6  # 1 um/s: a servo target held still converges to this within a few time constants
+# "no further motion" after a stop: drift below 1 um (an arm left holding its last servo target
+# still converges on it by nanometres)
+NO_MOTION_MM = 1e-3
 
 
 def at_rest(state: dict) -> bool:

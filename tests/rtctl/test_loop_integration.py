@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from motion_rig import (
     CONDITION_TIMEOUT_S,
+    NO_MOTION_MM,
     at_rest,
     connected_loop,
     distance_mm,
@@ -149,7 +150,7 @@ def test_stop_mid_motion_halts_within_the_braking_distance(shared_sim, config_fo
     assert distance_mm(state["tcp_pose"], goal) > 20.0  # far from the goal: it really stopped
     # nothing moves afterwards
     assert after["servo_commands"] == n_servo
-    assert distance_mm(after["tcp_pose"], state["tcp_pose"]) < 1e-6
+    assert distance_mm(after["tcp_pose"], state["tcp_pose"]) < NO_MOTION_MM
     assert not moving_after
 
 
