@@ -92,7 +92,8 @@ def test_20mm_cartesian_move_arrives_within_the_limits(shared_sim, config_for):
             goal[:3] += (-1) ** k * np.array([1.0, -1.0, 1.0]) / np.sqrt(3.0) * 0.020
             c0 = loop.stats.cycles
             m = _move_and_measure(shared_sim, loop, goal)
-            m["records"] = [r for r in loop.records if r.cycle >= c0 and r.target is not None]
+            records = loop.call(lambda: list(loop.records))  # copied in the loop thread, which appends
+            m["records"] = [r for r in records if r.cycle >= c0 and r.target is not None]
             m["start"], m["goal"] = start, goal
             attempts.append(m)
             assert distance_mm(m["final"]["tcp_pose"], goal) < ARRIVAL_MM
