@@ -104,6 +104,11 @@ def run_service_demo(cfg, sim, say) -> None:
     say(f"service up: Zenoh peer on {cfg.bus.service_endpoints[0]} with passwords and ACL; stereo tracking "
         f"publishing live registration at {tr.camera_rate_hz:g} Hz (breathing {tr.breathing_amplitude_mm:g} mm, "
         f"{tr.breathing_period_s:g} s)")
+    deadline = time.monotonic() + 20.0
+    while not service.breathing.correction(time.time()).fresh:  # the camera's first frames
+        if time.monotonic() > deadline:
+            raise RuntimeError("no live registration from the stereo tracking within 20 s")
+        time.sleep(0.05)
     seq = [int(time.time() * 1e6)]
     language = CommandLanguage.from_config(cfg)
 

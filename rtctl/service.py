@@ -101,7 +101,14 @@ class Service:
 
         sup = self.supervision
         sup.update_from_arm(state, now_s, loop.pacer.stats.consecutive_overruns, loop.state_age_s)
-        sup.inputs.registration_valid = self.targeting.valid
+        # arming and go need the live registration flowing when the motion depends on it: better
+        # a refusal now than a start followed by a stale-input stop
+        live_ok = True
+        st = self.config.safety.staleness
+        if st.check_registration:
+            t_live = sup.inputs.input_times_s.get("registration")
+            live_ok = t_live is not None and now_s - t_live <= st.registration_max_age_s
+        sup.inputs.registration_valid = self.targeting.valid and live_ok
         result = sup.cycle(now_s)
         for d in result.decisions:
             if d.start_motion is not None:

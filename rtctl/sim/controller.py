@@ -80,6 +80,7 @@ class _Conn:
     alive: bool = True
     sendq: "queue.Queue[tuple[float, bytes]]" = field(default_factory=lambda: queue.Queue(maxsize=2000))
     last_release_s: float = 0.0
+    caught_up: bool = False  # the reader is blocked in recv with nothing unread
 
 
 class ControllerSimulator:
@@ -635,6 +636,9 @@ class ControllerSimulator:
             self.runtime_state == PLAYING
             and self.watchdog_min_hz > 0
             and now - self._last_kick_s > 1.0 / self.watchdog_min_hz
+            # only when every client's input has been read: a reader thread of this process that
+            # was descheduled with packages waiting is not a silent client (a real controller is RT)
+            and all(c.caught_up for c in self._conns if c.inputs)
         ):
             self._stop_program(
                 f"RTDE watchdog: no input for {now - self._last_kick_s:.3f} s (minimum {self.watchdog_min_hz} Hz)"
@@ -649,7 +653,9 @@ class ControllerSimulator:
         self._spawn(self._writer, conn, name="sim-rtde-writer")
         try:
             while conn.alive and not self._stop.is_set():
+                conn.caught_up = not _pending(sock)  # nothing unread: any silence is the client's
                 head = _recv_exact(sock, 3)
+                conn.caught_up = False
                 if head is None:
                     break
                 size, ptype = rp.HEADER.unpack(head)
@@ -859,6 +865,16 @@ class ControllerSimulator:
             conn.sock.close()
         except OSError:
             pass
+
+
+def _pending(sock: socket.socket) -> bool:
+    """True when the socket has unread bytes (non-blocking peek)."""
+    try:
+        return bool(sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT))
+    except (BlockingIOError, InterruptedError):
+        return False
+    except OSError:
+        return False
 
 
 def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
