@@ -92,7 +92,10 @@ class RecognizerSettings(_Section):
     # with no false command at 0..20 dB and no out-of-grammar accept at any SNR (speech/NOTES.md)
     min_confidence: float = Field(0.15, ge=0.0, le=1.0)  # targets, display and control words
     min_confidence_motion: float = Field(0.2, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
-    min_confidence_stop: float = Field(0.05, ge=0.0, le=1.0)  # a missed stop is worse than a false one
+    # a missed stop is worse than a false one: every "stop" pocketsphinx hears is accepted (the verifier
+    # scored real stops 0.0 in 4 of 5 noisy held-out cases; pocketsphinx heard "stop" in 3 of 1080
+    # non-stop clips, all at 0 / -5 dB)
+    min_confidence_stop: float = Field(0.0, ge=0.0, le=1.0)
     min_frames: int = Field(15, ge=1, le=500)  # 10 ms frames; shorter utterances are rejected
 
 

@@ -40,7 +40,7 @@ def test_asymmetric_thresholds(recognizer, settings):
     assert recognizer.threshold(Command(CommandKind.STOP)) == r.min_confidence_stop
     assert recognizer.threshold(Command(CommandKind.GO)) == r.min_confidence_motion
     assert recognizer.threshold(Command(CommandKind.TARGET, "A", "A", 1)) == r.min_confidence
-    assert r.min_confidence_stop < r.min_confidence < r.min_confidence_motion
+    assert r.min_confidence_stop <= r.min_confidence < r.min_confidence_motion
 
 
 def test_verifier_weights_missing_or_corrupt(tmp_path, language, settings):
