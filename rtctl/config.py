@@ -220,6 +220,13 @@ class Config(BaseModel):
     speech: SpeechSettings = Field(default_factory=SpeechSettings)
 
 
+def _check_limits_with_ruckig(cfg: "Config") -> None:
+    """Ruckig's own input validation of [limits] at the configured loop period, at load time."""
+    from rtctl.motion import validate_limits
+
+    validate_limits(cfg.limits, 1.0 / cfg.loop.rate_hz)
+
+
 def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for key, value in override.items():
@@ -290,6 +297,11 @@ def load_config(override: str | Path | None = None, *, overrides: dict[str, Any]
         data = _merge(data, overrides)
         sources.append("command-line overrides")
     try:
-        return Config.model_validate(data)
+        cfg = Config.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_format_errors(err, " + ".join(sources))) from None
+    try:
+        _check_limits_with_ruckig(cfg)
+    except ValueError as exc:
+        raise ConfigError(f"invalid configuration in {' + '.join(sources)}: [limits]: {exc}") from None
+    return cfg

@@ -111,9 +111,9 @@ class ControlLoop:
         self.motion_finished: Callable[[], None] | None = None
         self._pulse_off: list[tuple[float, int]] = []
         self._running = False
-        self._scheduling_applied = False
         self._arm_io_suspended = False
-        self._watchdog_armed = False  # a recovery in another thread owns the control interface
+        self._watchdog_armed = False
+        self._program_was_running = True  # run() arms the watchdog for the script running at start  # a recovery in another thread owns the control interface
         self._thread: threading.Thread | None = None
         self._shutdown = threading.Event()
         self._waiters: list[tuple[Callable[["ControlLoop"], bool], threading.Event]] = []
@@ -307,9 +307,15 @@ class ControlLoop:
                     self.motion_finished()
         elif state is not None and state.connected and state.program_running and not self._arm_io_suspended:
             try:
+                if not self._program_was_running and hasattr(self.arm, "arm_watchdog"):
+                    # the control script (re)started (e.g. ur-rtde reconnected and re-uploaded it): its
+                    # watchdog starts disarmed, so arm it again before relying on it
+                    self.arm.arm_watchdog()
                 self.arm.kick_watchdog()
             except ArmError as exc:
                 log.error("watchdog kick failed: %s", exc)
+        if state is not None and not self._arm_io_suspended:
+            self._program_was_running = state.program_running
         compute_us = (self.clock() - t0) * 1e6 - call_us
         rec = CycleRecord(
             self.stats.cycles, t0, compute_us, call_us, tracking_mm, True, target,
@@ -355,10 +361,7 @@ class ControlLoop:
         normal priority and says so once.  SCHED_FIFO is safe here because the
         loop sleeps for most of every period.
         """
-        if self._scheduling_applied:
-            return
-        self._scheduling_applied = True
-        lc = self.config.loop
+        lc = self.config.loop  # applied to the calling thread on every run(): a restart gets a new thread
         if lc.cpu_affinity >= 0:
             try:
                 os.sched_setaffinity(0, {lc.cpu_affinity})

@@ -102,6 +102,11 @@ class Rig:
         self._live_stop = threading.Event()
         self._live = threading.Thread(target=self._publish_live, daemon=True)
         self._live.start()
+        # arming needs the live registration flowing (the service refuses it otherwise)
+        deadline = time.monotonic() + TIMEOUT_S
+        while self.service.supervision.inputs.input_times_s.get("registration") is None:
+            assert time.monotonic() < deadline, "no live registration reached the service"
+            time.sleep(0.02)
 
     def _publish_live(self):
         """Stereo tracking stand-in: the accepted registration plus breathing along base z, 30 Hz."""
