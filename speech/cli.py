@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     from rtctl.bus import Keys, zenoh_config
     from rtctl.config import ConfigError, load_config
     from rtctl.language import CommandLanguage
-    from speech.audio import AudioFormatError, MicrophoneSource, read_wav
+    from speech.audio import AudioFormatError, MicrophoneSource, noise_floor, read_wav
     from speech.node import main, wav_blocks
     from speech.pipeline import VoicePipeline
 
@@ -54,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
             files = sorted(path.glob("*.wav")) if path.is_dir() else [path]
             if not files:
                 raise AudioFormatError(f"{path}: no .wav files")
-            gap = np.zeros(int(0.5 * s.audio.sample_rate_hz), np.float32)  # files are separate utterances
+            # files are separate utterances: 0.5 s of the noise floor between them (never digital silence)
+            gap = noise_floor(int(0.5 * s.audio.sample_rate_hz), s.audio)
             samples = np.concatenate([np.concatenate([read_wav(f, s.audio), gap]) for f in files])
             blocks = wav_blocks(samples, block, s.audio.sample_rate_hz, args.realtime, stop)
         else:
