@@ -19,6 +19,7 @@ Each cycle:
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import queue
@@ -36,6 +37,8 @@ from .motion import CartesianTrajectory, StepStatus, check_servo_target, validat
 from .pacer import Pacer
 
 log = logging.getLogger(__name__)
+
+_GC_EVERY_CYCLES = 500  # young-generation collection once a second at 500 Hz
 
 
 @dataclass(frozen=True)
@@ -379,6 +382,12 @@ class ControlLoop:
     def run(self, should_continue: Callable[[], bool]) -> LoopStats:
         """Run cycles until ``should_continue()`` is False (checked every cycle)."""
         self._apply_scheduling()
+        # the cyclic garbage collector's full passes over every object took 50-70 ms here (a loop
+        # keeping 30 k cycle records): freeze what exists and collect only young generations, in a
+        # cycle's slack (gen 0 once a second, gen 1 every 30 s); the hot path makes no cycles
+        gc_was_enabled = gc.isenabled()
+        gc.freeze()
+        gc.disable()
         self._running = True
         if not self._watchdog_armed and hasattr(self.arm, "arm_watchdog"):
             # in the loop thread, right before the first cycle kicks it (see ArmAdapter.arm_watchdog)
@@ -391,6 +400,9 @@ class ControlLoop:
         try:
             while should_continue():
                 rec = self.cycle()
+                n = self.stats.cycles
+                if n % _GC_EVERY_CYCLES == 0:  # in this cycle's slack, before the wait
+                    gc.collect(1 if n % (30 * _GC_EVERY_CYCLES) == 0 else 0)
                 on_time = self.pacer.wait()
                 rec.on_time = on_time
                 if self._record:
@@ -405,6 +417,9 @@ class ControlLoop:
                 )
         finally:
             self._running = False
+            gc.unfreeze()
+            if gc_was_enabled:
+                gc.enable()
         return self.stats
 
     # ------------------------------------------------------------------ running in a thread
