@@ -184,17 +184,13 @@ def run(args: argparse.Namespace) -> int:
     from rtctl.bus import Keys
     from rtctl.config import ConfigError, load_config
     from rtctl.language import CommandLanguage
-    from safety.access import AccessError, load_credentials, open_session
+    from safety.access import AccessError, credentials_for, open_session
     from safety.liveliness import declare_node_token
     from safety.machine import Role
 
     try:
         cfg = load_config(args.config)
-        creds = (
-            load_credentials(args.credentials or cfg.bus.access.credentials_file)
-            if cfg.bus.access.enabled
-            else None
-        )
+        creds = credentials_for(cfg, args.credentials)
     except (ConfigError, AccessError) as exc:
         print(exc)
         return 2

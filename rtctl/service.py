@@ -246,15 +246,13 @@ def run(args: argparse.Namespace) -> int:
     from rtctl.arm import ArmError
     from rtctl.config import ConfigError, load_config
     from rtctl.targeting import Targeting
-    from safety.access import AccessError, load_credentials, open_session
+    from safety.access import AccessError, credentials_for, open_session
     from safety.machine import Role
 
     try:
         cfg = load_config(args.config)
         targeting = Targeting.from_files(cfg, args.plan, args.registration)
-        creds = None
-        if cfg.bus.access.enabled:
-            creds = load_credentials(args.credentials or cfg.bus.access.credentials_file)
+        creds = credentials_for(cfg, args.credentials)
     except (ConfigError, ValueError, AccessError, OSError) as exc:
         print(f"rtctl run: {exc}", file=sys.stderr)
         return 2

@@ -127,6 +127,16 @@ def load_credentials(path: str | Path) -> Credentials:
         raise AccessError(f"credentials file {p}: " + "; ".join(parts)) from None
 
 
+def credentials_for(config, path: str | Path | None = None) -> "Credentials | None":
+    """The credentials a node of ``config`` logs in with (None when [bus.access] is off).
+
+    ``path`` overrides ``[bus.access] credentials_file`` (a ``--credentials`` option).
+    """
+    if not config.bus.access.enabled:
+        return None
+    return load_credentials(path or config.bus.access.credentials_file)
+
+
 def generate_credentials(path: str | Path, force: bool = False) -> Path:
     """Write fresh random passwords (mode 0600); refuse to overwrite unless ``force``."""
     p = resolve_path(path)
