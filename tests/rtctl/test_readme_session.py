@@ -1,0 +1,81 @@
+"""README's three-terminal session, as processes: `rtctl sim`, `rtctl run`, `rtctl send` (operator + safety)."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from rtctl.sim.process import SimulatorProcess
+from safety.access import generate_credentials, load_credentials, open_session
+from safety.liveliness import declare_node_token
+from safety.machine import Role
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _cli(*args, timeout=60):
+    return subprocess.run([sys.executable, "-m", "rtctl.cli", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout, env=dict(os.environ, PYTHONPATH=str(REPO)))
+
+
+@pytest.mark.integration
+def test_desk_session_select_arm_go_stop_reset(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    creds = generate_credentials(tmp_path / "credentials.toml")
+    with SimulatorProcess() as sim:
+        override = tmp_path / "desk.toml"
+        override.write_text((REPO / "config/examples/desk.toml").read_text().replace("127.0.0.2", sim.host)
+                            + f'\n[bus]\nservice_endpoints = ["tcp/127.0.0.1:{port}"]\n'
+                            f'[bus.access]\ncredentials_file = "{creds}"\n'
+                            f'[safety]\naudit_path = "{tmp_path / "audit.jsonl"}"\n')
+        reg = _cli("register", "--from-files", "config/plans/markers_plan.csv",
+                   "config/plans/markers_robot_demo.csv", "--json")
+        assert reg.returncode == 0, reg.stderr
+        (tmp_path / "reg.json").write_text(reg.stdout)
+        service = subprocess.Popen(
+            [sys.executable, "-m", "rtctl.cli", "run", "--config", str(override), "--plan",
+             "config/plans/demo_plan.toml", "--registration", str(tmp_path / "reg.json")],
+            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            env=dict(os.environ, PYTHONPATH=str(REPO)))
+        try:
+            assert "service up" in service.stdout.readline()
+            # the safety officer's console is present (arming needs it)
+            from rtctl.bus import Keys
+            from rtctl.config import load_config
+
+            cfg = load_config(override)
+            sf = open_session(cfg.bus, Role.SAFETY, load_credentials(creds))
+            token = declare_node_token(sf, Keys(cfg.bus.key_prefix), Role.SAFETY, "desk")
+            send = lambda *a: _cli("send", *a, "--config", str(override))  # noqa: E731
+            assert send("operator", "FG2").returncode == 0
+            deadline = time.monotonic() + 20
+            while (r := send("operator", "arm")).returncode != 0:  # until the service has seen the token
+                assert time.monotonic() < deadline, r.stdout + r.stderr
+            assert send("operator", "go").returncode == 0
+            deadline = time.monotonic() + 20
+            while sim.state()["tcp_speed_m_s"] == 0:  # the arm starts moving
+                assert time.monotonic() < deadline, "the arm never moved"
+                time.sleep(0.02)
+            assert send("safety", "stop").returncode == 0
+            deadline = time.monotonic() + 5
+            while sim.state()["tcp_speed_m_s"] > 0:
+                assert time.monotonic() < deadline, "the arm did not stop"
+                time.sleep(0.02)
+            assert send("operator", "reset").returncode != 0  # only the safety officer resets
+            assert send("safety", "reset").returncode == 0
+            token.undeclare()
+            sf.close()
+        finally:
+            service.terminate()
+            out, _ = service.communicate(timeout=20)
+        assert service.returncode == 0, out
+        verify = _cli("audit", "verify", str(tmp_path / "audit.jsonl"))
+        assert verify.returncode == 0, verify.stdout + verify.stderr
