@@ -108,8 +108,14 @@ def test_bad_files_exit_2_with_a_clear_message(capsys, tmp_path, plan_text, robo
 def test_missing_file_and_teach_mode(capsys, tmp_path):
     rc, _, err = _run(capsys, "--from-files", str(tmp_path / "nope.csv"), str(tmp_path / "nope.csv"))
     assert rc == 2 and "file not found" in err
-    rc, _, err = _run(capsys, "--teach")
-    assert rc == 2 and "needs the arm" in err
+    # teach mode needs the arm: with nothing listening it says so, naming the controller
+    from rtctl.sim.process import free_loopback_host
+
+    host = free_loopback_host()
+    cfg = tmp_path / "arm.toml"
+    cfg.write_text(f'[arm]\nhost = "{host}"\nconnect_timeout_s = 1.0\n')
+    rc, _, err = _run(capsys, "--teach", "--config", str(cfg))
+    assert rc == 2 and "unreachable" in err and host in err
 
 
 def test_read_points_csv_accepts_header_and_blank_lines(tmp_path):
