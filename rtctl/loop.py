@@ -114,9 +114,9 @@ class ControlLoop:
         self.motion_finished: Callable[[], None] | None = None
         self._pulse_off: list[tuple[float, int]] = []
         self._running = False
-        self._arm_io_suspended = False
+        self._arm_io_suspended = False  # a recovery in another thread owns the control interface
         self._watchdog_armed = False
-        self._program_was_running = True  # run() arms the watchdog for the script running at start  # a recovery in another thread owns the control interface
+        self._program_was_running = True  # run() arms the watchdog for the script running at start
         self._thread: threading.Thread | None = None
         self._shutdown = threading.Event()
         self._waiters: list[tuple[Callable[["ControlLoop"], bool], threading.Event]] = []
