@@ -205,7 +205,7 @@ GUARDS: dict[str, Guard] = dict(
         _g(
             "registration_valid",
             "no_registration",
-            "no valid plan-to-robot registration",
+            "no valid plan-to-robot registration (none accepted, or the live registration is not flowing)",
             lambda s, r, i: i.registration_valid,
         ),
         _g("no_fault", "fault_active", "a fault is active", lambda s, r, i: not i.fault_active),
