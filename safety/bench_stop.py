@@ -197,7 +197,7 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
     from rtctl.arm import ArmAdapter
     from rtctl.config import load_config
     from rtctl.loop import ControlLoop
-    from rtctl.sim.process import SimulatorProcess
+    from rtctl.sim.process import SimulatorProcess, dashboard
     from safety.access import generate_credentials, load_credentials, open_session
     from safety.machine import Role, SafetyState
     from safety.supervision import Supervision, attach_to_loop
@@ -213,6 +213,7 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
         cfg.bus.service_endpoints = [f"tcp/127.0.0.1:{s.getsockname()[1]}"]
     stop_calls: list[float] = []
     stop_issued: list[float] = []
+    stop_seen: list[float] = []
     first_servo: list[float] = []
     with SimulatorProcess(config=config) as sim:
         cfg.arm.host = sim.host
@@ -320,11 +321,11 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
             flood_audited = sum(1 for r in records if (r.get("details") or {}).get("sender") == "bench-flood")
             stop_codes = Counter(r["code"] for r in records if r["kind"] == "stop")
             try:  # what the controller saw (protective stops, program stops), for the report
-                from rtctl.sim.process import dashboard
-
                 sim_events = json.loads(dashboard(sim.host, "sim events").removeprefix("ok "))[-20:]
             except Exception as exc:  # diagnostics only
                 sim_events = [f"could not read sim events: {exc}"]
+            # when the controller applied each stop (system-wide monotonic clock, like the puts)
+            stop_seen.extend(json.loads(dashboard(sim.host, "sim stop-times")))
         finally:
             session.close()
             arm.disconnect()
@@ -350,12 +351,14 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
         }
     stop_ms = _match(result.get("stop_put_s", []), stop_calls)
     stop_issued_ms = _match(result.get("stop_put_s", []), stop_issued)
+    stop_seen_ms = _match(result.get("stop_put_s", []), stop_seen)
     go_ms = _match(result.get("go_put_s", []), first_servo)
     return {
         "trials_requested": trials,
         "trial_failures": result.get("failures", 0),
         "stop_ms": stop_ms,
         "stop_issued_ms": stop_issued_ms,
+        "stop_seen_ms": stop_seen_ms,
         "go_ms": go_ms,
         "loop": {
             "cycles": stats.cycles,
@@ -379,9 +382,10 @@ def report(kind: str, data: dict[str, Any], json_path: str | None) -> int:
 
     target_ms = 4.0 if kind == "stop" else 10.0
     if kind == "stop":
-        rows_in = [
-            ("put -> servoStop acknowledged by the controller", data["stop_ms"]),
+        rows_in = [  # the first row is the measure and goes to latency_ms
+            ("put -> servoStop seen by the simulator", data["stop_seen_ms"]),
             ("put -> servoStop issued by the loop", data["stop_issued_ms"]),
+            ("put -> servoStop acknowledged (ur-rtde handshake returned)", data["stop_ms"]),
         ]
     else:
         rows_in = [("put of go -> first servoL towards the goal returned", data["go_ms"])]
@@ -423,7 +427,7 @@ def report(kind: str, data: dict[str, Any], json_path: str | None) -> int:
         "target_p99_ms": target_ms,
         "measured": rows_in[0][0],
         "samples_ms": samples,
-        "other": {k: v for k, v in data.items() if k not in ("stop_ms", "go_ms")},
+        "other": {k: v for k, v in data.items() if k not in ("stop_seen_ms", "go_ms")},
     }
     fl = data.get("flood") or {}
     if fl:

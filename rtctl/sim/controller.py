@@ -136,6 +136,9 @@ class ControllerSimulator:
         self._busy_cmd = 0  # non-realtime command being executed
         self._async_move = False
         self.scripts_received = 0
+        # system-wide monotonic time each stop command reached the arm model (`sim stop-times`), so a
+        # benchmark in another process can time "seen by the controller"
+        self.stop_seen_monotonic: list[float] = []
         self.servo_commands = 0
         self.ticks = 0
         self.overrun_ticks = 0
@@ -357,7 +360,7 @@ class ControllerSimulator:
     def sim_command(self, text: str) -> str:
         """Test and fault-injection commands (dashboard ``sim ...``); replies ``ok ...`` or ``error: ...``.
 
-        ``state`` (JSON), ``peaks`` / ``peaks reset``, ``io-log``, ``events``,
+        ``state`` (JSON), ``peaks`` / ``peaks reset``, ``io-log``, ``events``, ``stop-times``,
         ``refuse on|off``, ``drop`` (close RTDE and script connections),
         ``freeze SECONDS``, ``latency MS [JITTER_MS]``, ``protective-stop [REASON]``,
         ``estop`` / ``estop release``, ``guide X Y Z`` (hand-guide in teach mode, m).
@@ -377,6 +380,8 @@ class ControllerSimulator:
                     return json.dumps(
                         {"peak_speed_m_s": self.arm.peak_speed_m_s, "peak_accel_m_s2": self.arm.peak_accel_m_s2}
                     )
+                if op == "stop-times":
+                    return json.dumps(self.stop_seen_monotonic[-5000:])
                 if op == "io-log":
                     return json.dumps(self.digital_log)
                 if op == "events":
@@ -547,9 +552,11 @@ class ControllerSimulator:
                 self._done()
         elif cmd in (CMD_SERVO_STOP, CMD_SPEED_STOP):
             a.stop(self._d(0) or 10.0)
+            self.stop_seen_monotonic.append(time.monotonic())
             self._done()
         elif cmd in (CMD_STOPL, CMD_STOPJ):
             a.stop(self._d(0) or 10.0)
+            self.stop_seen_monotonic.append(time.monotonic())
             if self._i(1) == 1:  # async: done at once
                 self._done()
         elif cmd == CMD_TEACH:
