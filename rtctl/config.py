@@ -23,6 +23,7 @@ import annotated_types
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from perception.settings import PerceptionSettings
+from rtctl.config_section import Section
 from safety.settings import BusSettings, SafetySettings
 from speech.settings import SpeechSettings
 
@@ -32,12 +33,6 @@ DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
 
 class ConfigError(ValueError):
     """A configuration file that does not load or does not validate."""
-
-
-class Section(BaseModel):
-    """Base of every config section: strict keys, validated on assignment too."""
-
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
 
 
 class ArmSettings(Section):

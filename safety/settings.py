@@ -7,14 +7,15 @@ in ``rtctl/config.py`` includes :class:`BusSettings` and
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import Field, field_validator
+
+from rtctl.config_section import Section
 
 # key suffixes (under the bus prefix) that name a key of the system; access rules may only use these
 _SUFFIX_PATTERN = r"^[a-z0-9_\-]+(/[a-z0-9_\-\*]+)*$"
 
 
-class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+_Section = Section  # strict keys, validated on assignment (rtctl.config_section)
 
 
 class AccessSettings(_Section):

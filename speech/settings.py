@@ -6,11 +6,12 @@ the ones the voice benchmark (``rtctl bench voice``) led to, see speech/NOTES.md
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from rtctl.config_section import Section
 
 
-class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+_Section = Section  # strict keys, validated on assignment (rtctl.config_section)
 
 
 class AudioSettings(_Section):
