@@ -14,12 +14,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from rtctl.config import ConfigError, load_config
-    from rtctl.motion import validate_limits
 
     try:
-        cfg = load_config(args.config)
-        validate_limits(cfg.limits, 1.0 / cfg.loop.rate_hz)
-    except (ConfigError, ValueError) as exc:
+        cfg = load_config(args.config)  # Ruckig checks [limits] as part of loading
+    except ConfigError as exc:
         print(f"rtctl config: {exc}", file=sys.stderr)
         return 2
     data = cfg.model_dump(mode="json")

@@ -271,7 +271,7 @@ class ControlLoop:
         # 4. write
         target = None
         tracking_mm = float("nan")
-        for item in list(self._pulse_off):
+        for item in list(self._pulse_off) if self._pulse_off else ():
             if now >= item[0]:
                 self._pulse_off.remove(item)
                 try:
@@ -284,17 +284,22 @@ class ControlLoop:
                 call_us += self._halt("trajectory_error", step.detail)
             else:
                 target = step.pose
+                code, refusal = "limit_violation", None
                 if self.correction_provider is not None:
-                    corr = self.correction_provider(now)
+                    try:
+                        corr = self.correction_provider(now)
+                    except Exception as exc:  # must not end the loop thread: stop instead
+                        log.exception("correction provider failed")
+                        corr, code, refusal = None, "correction_failed", f"the breathing correction failed: {exc}"
                     if corr is not None:
                         self.last_correction_m = np.asarray(corr, dtype=float)
                         target = target.copy()
                         target[:3] += self.last_correction_m
-                refusal = check_servo_target(
+                refusal = refusal or check_servo_target(
                     target, self.last_target, self.config.workspace, self.config.limits.max_step_m
                 )
                 if refusal:
-                    call_us += self._halt("limit_violation", refusal)
+                    call_us += self._halt(code, refusal)
                     target = None
                 else:
                     t1 = self.clock()

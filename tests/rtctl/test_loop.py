@@ -296,3 +296,18 @@ def test_pulse_output_rises_now_and_falls_after_the_time(rig):
     loop.run_until(lambda: not loop.pulses_pending, timeout_s=1.0)
     assert arm.digital == 0
     assert clock() - t0 == pytest.approx(0.2, abs=2 * loop.period_s)
+
+
+def test_failing_correction_provider_stops_instead_of_ending_the_loop(rig):
+    """A provider that raises (e.g. wall clock stepped back) halts with a code; the loop keeps running."""
+    loop, arm, _ = rig
+
+    def broken(now_s):
+        raise ValueError("time went backwards")
+
+    loop.correction_provider = broken
+    loop.move_to(offset_pose(HOME, [0.01, 0.0, 0.0]))
+    _cycles(loop, 3)
+    assert loop.halted and loop.stats.stops[-1].code == "correction_failed"
+    assert "time went backwards" in loop.stats.stops[-1].reason
+    assert "servo_l" not in arm.names()  # nothing reached the arm with a broken correction
