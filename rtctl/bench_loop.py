@@ -83,7 +83,19 @@ def run(args: argparse.Namespace) -> int:
     from rtctl.report import print_table, write_json
     from rtctl.sim.process import SimulatorProcess
 
-    cfg = load_config(args.config)
+    import math
+    import sys
+
+    from rtctl.config import ConfigError
+
+    if not (math.isfinite(args.seconds) and 1.0 <= args.seconds <= 3600.0):
+        print(f"rtctl bench loop: --seconds must be 1..3600 s, got {args.seconds}", file=sys.stderr)
+        return 2
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        print(f"rtctl bench loop: {exc}", file=sys.stderr)
+        return 2
     results: dict = {"config": {"rate_hz": cfg.loop.rate_hz, "lookahead_s": cfg.servo.lookahead_s,
                                 "gain": cfg.servo.gain, "realtime_priority": cfg.loop.realtime_priority,
                                 "max_speed_m_s": cfg.limits.max_speed_m_s,
