@@ -38,6 +38,7 @@ class Targeting:
         self.config = config
         self.plan = plan
         self.registration = registration
+        self._last_planned: tuple | None = None  # (selection, registration, sequence)
 
     @classmethod
     def from_files(cls, config, plan_path: str | None, registration_path: str | None) -> "Targeting":
@@ -73,7 +74,19 @@ class Targeting:
         return target
 
     def sequence_for(self, selection, tcp_pose=None) -> NeedleSequence:
-        """The checked needle sequence for ``selection`` (raises PlanError / NeedleError with a code)."""
+        """The checked needle sequence for ``selection`` (raises PlanError / NeedleError with a code).
+
+        Planning takes about 0.5 ms; a go plans once in the supervisor's target check and
+        starts from the same result in the same loop cycle, so the last one is kept.
+        """
+        cached = self._last_planned
+        if cached is not None and cached[0] == selection and cached[1] is self.registration:
+            return cached[2]
+        seq = self._plan(selection)
+        self._last_planned = (selection, self.registration, seq)
+        return seq
+
+    def _plan(self, selection) -> NeedleSequence:
         if self.registration is None:
             raise PlanError("no_registration", "no plan-to-robot registration is accepted")
         target = self._target(selection)
