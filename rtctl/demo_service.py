@@ -88,7 +88,12 @@ def run_service_demo(cfg, sim, say) -> None:
     cfg.safety.audit_path = str(tmp / "audit.jsonl")
     service_session = open_session(cfg.bus, Role.SERVICE, creds)
     service = Service(cfg, Targeting(cfg, plan, reg), service_session)
-    service.start()
+    try:
+        service.start()
+    except Exception as exc:  # close what was opened, so the demo ends instead of hanging on its threads
+        service.supervision.close()
+        service_session.close()
+        raise RuntimeError(f"the service did not start: {exc}; controller events: {sim.sim('events')}") from exc
     keys = Keys(cfg.bus.key_prefix)
     op = open_session(cfg.bus, Role.OPERATOR, creds)
     sf = open_session(cfg.bus, Role.SAFETY, creds)
