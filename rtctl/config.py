@@ -88,6 +88,8 @@ class LoopSettings(Section):
     max_state_age_s: float = Field(0.1, ge=0.004, le=2.0)  # older arm state (frozen/late stream) is a stop
     cpu_affinity: int = Field(-1, ge=-1, le=255)  # -1: leave to the OS
     realtime_priority: int = Field(80, ge=0, le=99)  # SCHED_FIFO priority of the loop thread; 0: normal
+    # PM QoS CPU wake-up latency held while the loop runs (rtctl.cpu_latency); -1: the system's default
+    cpu_wake_latency_us: int = Field(0, ge=-1, le=10_000)
 
 
 class LimitSettings(Section):

@@ -34,6 +34,7 @@ import numpy as np
 
 from .arm import ArmError, ArmState
 from .motion import CartesianTrajectory, StepStatus, check_servo_target, validate_limits
+from .cpu_latency import CpuLatencyRequest
 from .pacer import Pacer
 
 log = logging.getLogger(__name__)
@@ -394,6 +395,8 @@ class ControlLoop:
         gc.freeze()
         gc.disable()
         self._running = True
+        # idle CPUs that halt wake late (see rtctl.cpu_latency): held for exactly as long as cycles run
+        latency_request = CpuLatencyRequest(self.config.loop.cpu_wake_latency_us)
         if not self._watchdog_armed and hasattr(self.arm, "arm_watchdog"):
             # in the loop thread, right before the first cycle kicks it (see ArmAdapter.arm_watchdog)
             try:
@@ -401,8 +404,9 @@ class ControlLoop:
                 self._watchdog_armed = True
             except ArmError as exc:
                 log.error("could not arm the RTDE watchdog: %s", exc)
-        self.pacer.start()
         try:
+            latency_request.open()
+            self.pacer.start()
             while should_continue():
                 rec = self.cycle()
                 n = self.stats.cycles
@@ -422,6 +426,7 @@ class ControlLoop:
                 )
         finally:
             self._running = False
+            latency_request.close()
             gc.unfreeze()
             if gc_was_enabled:
                 gc.enable()

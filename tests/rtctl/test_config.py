@@ -144,7 +144,7 @@ def test_assignment_is_validated_too():
 
 def test_every_shipped_number_has_a_unit_in_its_name():
     """Keys of the motion core's sections carry a unit suffix (or are counts / names / flags)."""
-    units = re.compile(r"_(hz|s|m|mm|m_s|m_s2|m_s3|rad|rad_s|rad_s2|rad_s3|1_s)$")
+    units = re.compile(r"_(hz|s|us|m|mm|m_s|m_s2|m_s3|rad|rad_s|rad_s2|rad_s3|1_s)$")
     unitless = {
         "dashboard_port",
         "rtde_port",

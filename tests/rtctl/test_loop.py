@@ -4,6 +4,8 @@ test_loop_integration.py and test_faults_integration.py.)"""
 
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 import pytest
 
@@ -311,3 +313,26 @@ def test_failing_correction_provider_stops_instead_of_ending_the_loop(rig):
     assert loop.halted and loop.stats.stops[-1].code == "correction_failed"
     assert "time went backwards" in loop.stats.stops[-1].reason
     assert "servo_l" not in arm.names()  # nothing reached the arm with a broken correction
+
+
+def test_the_cpu_wake_latency_request_is_held_exactly_while_cycles_run(rig, tmp_path, monkeypatch):
+    import rtctl.cpu_latency as cpu_latency
+    import rtctl.loop as loop_module
+
+    loop, _, _ = rig
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    made: list[cpu_latency.CpuLatencyRequest] = []
+
+    class Recorded(cpu_latency.CpuLatencyRequest):
+        def __init__(self, latency_us):
+            super().__init__(latency_us, device=str(dev))
+            made.append(self)
+
+    monkeypatch.setattr(loop_module, "CpuLatencyRequest", Recorded)
+    held_during: list[bool] = []
+    loop.hooks.append(lambda lp, st, now: held_during.append(made[-1].held))
+    _cycles(loop, 3)
+    assert held_during == [True, True, True]
+    assert dev.read_bytes() == struct.pack("=i", loop.config.loop.cpu_wake_latency_us)
+    assert len(made) == 1 and not made[0].held  # released when run() returns
