@@ -4,17 +4,28 @@ Why: the loop sleeps ~1.8 ms of every 2 ms period.  An idle CPU then enters
 its idle state, and waking it costs wake-up latency on top of the timer.  On
 this project's machines (Firecracker VMs, cpuidle driver ``haltpoll`` with
 guest polling disabled) a halted vCPU took 80 us at the median and up to
-3.7 ms to wake (measured: a SCHED_FIFO thread sleeping 2 ms periods, 5000
-periods, wake latency p50 79 / p99 574 us, 15 wakes over 1 ms).  With a 0 us
-request the idle governor polls instead of halting: p50 24 / p99 54 us, 5
-wakes over 1 ms (all ~2.1 ms stalls on a 100 ms grid that no guest setting
-changes).  This is the standard real-time setting (cyclictest does the same,
-LinuxCNC and ROS 2 real-time guides ask for it): the kernel's PM QoS
-interface, ``/dev/cpu_dma_latency``, takes a 32-bit microsecond value and
-holds it for as long as the file stays open.
+3.9 ms to wake.  Measured with a SCHED_FIFO thread sleeping 7500 periods of
+2 ms while another process kept one core busy (wake latency after the
+deadline):
 
-The price is power: idle CPUs spin instead of halting.  ``[loop]
-cpu_wake_latency_us = -1`` leaves the system's default.
+| request | p50 | p99 | max | wakes > 1.8 ms |
+|---|---|---|---|---|
+| none (halting idle) | 83 us | 557 us | 3.9 ms | 13 |
+| system-wide 0 us (every idle CPU polls) | 62 us | 107 us | 4.0 ms | 8 |
+| the loop's CPU only, loop pinned to it | 23 us | 54 us | 0.76 ms | 0 |
+
+With every CPU polling, the VM used its whole CPU quota and the host paused
+it for ~2.4 ms on a 100 ms grid; one polling CPU stays under it.  So when
+the loop is pinned (``[loop] cpu_affinity``) the request is made for that
+CPU only (sysfs ``power/pm_qos_resume_latency_us``), otherwise system-wide
+(``/dev/cpu_dma_latency``, held while the file stays open).  This is the
+usual real-time setting (cyclictest makes the system-wide request; LinuxCNC
+and ROS 2 real-time guides ask for idle states to be limited).
+
+The price is power: the polling CPU spins instead of halting.  The per-CPU
+value is sysfs state, restored when the request closes; a service killed
+with SIGKILL leaves that CPU polling until the next run restores it or the
+machine restarts.  ``[loop] cpu_wake_latency_us = -1`` makes no request.
 """
 
 from __future__ import annotations
@@ -26,6 +37,12 @@ import struct
 log = logging.getLogger(__name__)
 
 PM_QOS_DEVICE = "/dev/cpu_dma_latency"
+CPU_SYSFS = "/sys/devices/system/cpu"
+
+
+def _sysfs_value(latency_us: int) -> str:
+    # the sysfs file spells "no constraint" as 0 and "0 us" as "n/a" (Documentation/ABI sysfs-devices-power)
+    return "n/a" if latency_us == 0 else str(latency_us)
 
 
 class CpuLatencyRequest:
@@ -35,26 +52,61 @@ class CpuLatencyRequest:
     ----------
     latency_us : int
         the largest acceptable CPU wake-up latency in microseconds; -1 makes no request.
+    cpu : int or None
+        the CPU the request is for (the loop's pinned CPU); None: every CPU.
     device : str or None
-        the PM QoS device; None: :data:`PM_QOS_DEVICE` (read at construction, so tests can patch it).
+        the system-wide PM QoS device; None: :data:`PM_QOS_DEVICE` (read at construction, so
+        tests can patch it).
+    sysfs : str or None
+        the CPU directory root; None: :data:`CPU_SYSFS`.
     """
 
-    def __init__(self, latency_us: int, device: str | None = None):
+    def __init__(self, latency_us: int, cpu: int | None = None, device: str | None = None,
+                 sysfs: str | None = None):
         if latency_us < -1:
             raise ValueError(f"latency_us must be >= -1, got {latency_us}")
         self.latency_us = int(latency_us)
+        self.cpu = cpu
         self.device = device or PM_QOS_DEVICE
+        self.sysfs = sysfs or CPU_SYSFS
         self._fd: int | None = None
+        self._restore: tuple[str, str] | None = None  # (sysfs path, value before the request)
 
     @property
     def held(self) -> bool:
         """True while the request is in force."""
-        return self._fd is not None
+        return self._fd is not None or self._restore is not None
+
+    @property
+    def scope(self) -> str:
+        """Where the request applies: ``cpuN``, ``all`` or ``none``."""
+        if self._restore is not None:
+            return f"cpu{self.cpu}"
+        return "all" if self._fd is not None else "none"
 
     def open(self) -> bool:
-        """Make the request; False (with a warning) when the device is absent or not writable."""
-        if self.latency_us < 0 or self._fd is not None:
-            return self._fd is not None
+        """Make the request; False (with a warning) when neither interface is usable."""
+        if self.latency_us < 0 or self.held:
+            return self.held
+        if self.cpu is not None and self._open_cpu(self.cpu):
+            return True
+        return self._open_system_wide()
+
+    def _open_cpu(self, cpu: int) -> bool:
+        path = os.path.join(self.sysfs, f"cpu{cpu}", "power", "pm_qos_resume_latency_us")
+        try:
+            with open(path) as fh:
+                before = fh.read().strip()
+            with open(path, "w") as fh:
+                fh.write(_sysfs_value(self.latency_us))
+        except OSError as exc:
+            log.info("no per-CPU wake-up latency request for CPU %d (%s); trying system-wide", cpu, exc)
+            return False
+        self._restore = (path, before)
+        log.info("CPU %d wake-up latency held at %d us while the loop runs", cpu, self.latency_us)
+        return True
+
+    def _open_system_wide(self) -> bool:
         try:
             fd = os.open(self.device, os.O_WRONLY)
         except OSError as exc:
@@ -67,14 +119,22 @@ class CpuLatencyRequest:
             log.warning("CPU wake-up latency request refused (%s: %s)", self.device, exc)
             return False
         self._fd = fd
-        log.info("CPU wake-up latency held at %d us while the loop runs", self.latency_us)
+        log.info("CPU wake-up latency held at %d us on every CPU while the loop runs", self.latency_us)
         return True
 
     def close(self) -> None:
-        """Withdraw the request (the kernel drops it when the file closes)."""
+        """Withdraw the request (restore the CPU's value; the kernel drops the device request on close)."""
         fd, self._fd = self._fd, None
         if fd is not None:
             os.close(fd)
+        restore, self._restore = self._restore, None
+        if restore is not None:
+            path, before = restore
+            try:
+                with open(path, "w") as fh:
+                    fh.write(before)
+            except OSError as exc:
+                log.warning("could not restore %s to %r: %s", path, before, exc)
 
     def __enter__(self) -> "CpuLatencyRequest":
         self.open()

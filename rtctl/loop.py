@@ -117,6 +117,7 @@ class ControlLoop:
         self._running = False
         self._arm_io_suspended = False  # a recovery in another thread owns the control interface
         self._watchdog_armed = False
+        self._saved_scheduling: tuple | None = None  # the calling thread's (policy, param, CPUs) during run()
         self._program_was_running = True  # run() arms the watchdog for the script running at start
         self._thread: threading.Thread | None = None
         self._shutdown = threading.Event()
@@ -363,17 +364,24 @@ class ControlLoop:
         return None
 
     # ------------------------------------------------------------------ running
-    def _apply_scheduling(self) -> None:
+    def _apply_scheduling(self) -> int | None:
         """Real-time priority and CPU pinning of the loop thread, as configured ([loop]).
+
+        Returns the CPU the thread is pinned to, or None.
 
         Needs CAP_SYS_NICE (root on this machine); without it the loop runs at
         normal priority and says so once.  SCHED_FIFO is safe here because the
         loop sleeps for most of every period.
         """
         lc = self.config.loop  # applied to the calling thread on every run(): a restart gets a new thread
+        # undone when run() returns (_restore_scheduling): a process that a caller starts afterwards from
+        # this thread would inherit SCHED_FIFO and the pinning (a CPU "load" at real-time priority)
+        self._saved_scheduling = (os.sched_getscheduler(0), os.sched_getparam(0), os.sched_getaffinity(0))
+        pinned = None
         if lc.cpu_affinity >= 0:
             try:
                 os.sched_setaffinity(0, {lc.cpu_affinity})
+                pinned = lc.cpu_affinity
             except (OSError, ValueError) as exc:
                 log.warning("could not pin the control loop to CPU %d: %s", lc.cpu_affinity, exc)
         # Zenoh callback threads must not hold the GIL for the default 5 ms while the loop waits
@@ -384,10 +392,22 @@ class ControlLoop:
                 log.info("control loop thread at SCHED_FIFO priority %d", lc.realtime_priority)
             except (OSError, AttributeError) as exc:
                 log.warning("no real-time priority for the control loop (%s); running at normal priority", exc)
+        return pinned
+
+    def _restore_scheduling(self) -> None:
+        saved, self._saved_scheduling = self._saved_scheduling, None
+        if saved is None:
+            return
+        policy, param, cpus = saved
+        try:
+            os.sched_setscheduler(0, policy, param)
+            os.sched_setaffinity(0, cpus)
+        except OSError as exc:
+            log.warning("could not restore the calling thread's scheduling after the loop: %s", exc)
 
     def run(self, should_continue: Callable[[], bool]) -> LoopStats:
         """Run cycles until ``should_continue()`` is False (checked every cycle)."""
-        self._apply_scheduling()
+        pinned_cpu = self._apply_scheduling()
         # the cyclic garbage collector's full passes over every object took 50-70 ms here (a loop
         # keeping 30 k cycle records): freeze what exists and collect only young generations, in a
         # cycle's slack (gen 0 once a second, gen 1 every 30 s); the hot path makes no cycles
@@ -395,8 +415,9 @@ class ControlLoop:
         gc.freeze()
         gc.disable()
         self._running = True
-        # idle CPUs that halt wake late (see rtctl.cpu_latency): held for exactly as long as cycles run
-        latency_request = CpuLatencyRequest(self.config.loop.cpu_wake_latency_us)
+        # idle CPUs that halt wake late (see rtctl.cpu_latency): held for exactly as long as cycles run,
+        # for the loop's own CPU when it is pinned
+        latency_request = CpuLatencyRequest(self.config.loop.cpu_wake_latency_us, cpu=pinned_cpu)
         if not self._watchdog_armed and hasattr(self.arm, "arm_watchdog"):
             # in the loop thread, right before the first cycle kicks it (see ArmAdapter.arm_watchdog)
             try:
@@ -427,6 +448,7 @@ class ControlLoop:
         finally:
             self._running = False
             latency_request.close()
+            self._restore_scheduling()
             gc.unfreeze()
             if gc_was_enabled:
                 gc.enable()

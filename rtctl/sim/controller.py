@@ -30,6 +30,7 @@ import queue
 import random
 import re
 import socket
+import sys
 import struct
 import threading
 import time
@@ -162,6 +163,9 @@ class ControllerSimulator:
 
     def start(self) -> None:
         """Bind the three servers and start the physics; raises OSError naming a busy port."""
+        # one interpreter serves every thread here: a reader thread holding a stop command waits for
+        # the interpreter at most this long while the physics or a writer runs (default 5 ms)
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0001))
         for port, handler, name in (
             (self.dashboard_port, self._serve_dashboard, "dashboard"),
             (self.rtde_port, self._serve_rtde, "rtde"),

@@ -42,3 +42,36 @@ def test_config_range_names_the_key():
 
     with pytest.raises(ConfigError, match="cpu_wake_latency_us"):
         load_config(None, overrides={"loop": {"cpu_wake_latency_us": -5}})
+
+
+def _cpu_dir(root, cpu: int, value: str):
+    d = root / f"cpu{cpu}" / "power"
+    d.mkdir(parents=True)
+    f = d / "pm_qos_resume_latency_us"
+    f.write_text(value)
+    return f
+
+
+def test_a_pinned_loop_requests_for_its_cpu_only_and_restores_the_value(tmp_path):
+    f = _cpu_dir(tmp_path, 1, "0")  # "0" is sysfs for "no constraint"
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    with CpuLatencyRequest(0, cpu=1, device=str(dev), sysfs=str(tmp_path)) as req:
+        assert req.held and req.scope == "cpu1"
+        assert f.read_text() == "n/a"  # sysfs for a 0 us limit
+        assert dev.read_bytes() == b""  # no system-wide request
+    assert f.read_text() == "0" and not req.held
+
+
+def test_a_nonzero_limit_is_written_as_microseconds(tmp_path):
+    f = _cpu_dir(tmp_path, 0, "0")
+    with CpuLatencyRequest(20, cpu=0, sysfs=str(tmp_path)):
+        assert f.read_text() == "20"
+
+
+def test_without_the_cpu_file_the_request_falls_back_to_system_wide(tmp_path):
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    with CpuLatencyRequest(0, cpu=3, device=str(dev), sysfs=str(tmp_path / "nowhere")) as req:
+        assert req.scope == "all"
+        assert struct.unpack("=i", dev.read_bytes()) == (0,)

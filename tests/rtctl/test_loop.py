@@ -4,6 +4,7 @@ test_loop_integration.py and test_faults_integration.py.)"""
 
 from __future__ import annotations
 
+import os
 import struct
 
 import numpy as np
@@ -325,8 +326,8 @@ def test_the_cpu_wake_latency_request_is_held_exactly_while_cycles_run(rig, tmp_
     made: list[cpu_latency.CpuLatencyRequest] = []
 
     class Recorded(cpu_latency.CpuLatencyRequest):
-        def __init__(self, latency_us):
-            super().__init__(latency_us, device=str(dev))
+        def __init__(self, latency_us, cpu=None):
+            super().__init__(latency_us, cpu=None, device=str(dev))
             made.append(self)
 
     monkeypatch.setattr(loop_module, "CpuLatencyRequest", Recorded)
@@ -336,3 +337,16 @@ def test_the_cpu_wake_latency_request_is_held_exactly_while_cycles_run(rig, tmp_
     assert held_during == [True, True, True]
     assert dev.read_bytes() == struct.pack("=i", loop.config.loop.cpu_wake_latency_us)
     assert len(made) == 1 and not made[0].held  # released when run() returns
+
+
+def test_run_pins_the_calling_thread_and_restores_its_cpus_afterwards(cfg):
+    clock = FakeClock()
+    cfg.loop.cpu_affinity = 0
+    loop = ControlLoop(cfg, FakeArm(clock), clock=clock)
+    loop.pacer = Pacer(loop.period_s, clock=clock, sleep=clock.sleep)
+    before = os.sched_getaffinity(0)
+    during: list[set[int]] = []
+    loop.hooks.append(lambda lp, st, now: during.append(os.sched_getaffinity(0)))
+    loop.run_for(0.006)
+    assert during and all(cpus == {0} for cpus in during)
+    assert os.sched_getaffinity(0) == before  # a process started from this thread later is not pinned
