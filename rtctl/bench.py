@@ -20,7 +20,8 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "targeting": ("perception.bench_registration", "issue 4's name for `bench registration` (same program)"),
     "images": ("perception.bench_images", "MRI phantom -> meshes, Dice, stereo calibration, triangulation"),
     "ar": ("perception.bench_ar", "published selection -> browser AR view latency"),
-    "voice": ("speech.bench_voice", "command recognition accuracy and latency across SNRs"),
+    "speech": ("speech.bench_voice", "voice command accuracy, rejection and latency per SNR, engine, front end"),
+    "voice": ("speech.bench_voice", "issue 5's `bench speech` under its first name (same program)"),
 }
 
 

@@ -1,4 +1,4 @@
-"""`rtctl bench voice`: command recognition across SNRs and front ends, on held-out voices and noise.
+"""`rtctl bench speech` (alias `voice`): command recognition across SNRs, engines and front ends, held-out.
 
 Clips: espeak-ng commands (half targets, half control words), out-of-grammar
 speech (theatre talk and partial commands such as "india alpha") and noise
@@ -29,15 +29,22 @@ PAPER = {
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--commands", type=int, default=24, help="in-grammar clips per SNR (default 24)")
+    parser.add_argument("--commands", type=int, default=80, help="in-grammar clips per SNR (default 80)")
     parser.add_argument(
-        "--oog", type=int, default=12, help="out-of-grammar / noise-only clips per SNR (default 12)"
+        "--oog", type=int, default=40, help="out-of-grammar / noise-only clips per SNR (default 40)"
     )
     parser.add_argument(
         "--full", action="store_true", help="full run: 200 commands and 80 out-of-grammar per SNR"
     )
     parser.add_argument("--snrs", default="20,10,5,0,-5", help="comma-separated SNRs in dB")
-    parser.add_argument("--front-ends", default="raw,spectral,bp,fusion,enhancer", help="comma-separated")
+    parser.add_argument(
+        "--front-ends",
+        default="raw,spectral,bp,fusion,enhancer",
+        help="comma-separated; every engine runs on the first, the first engine on the others",
+    )
+    parser.add_argument(
+        "--engines", default="neural,pocketsphinx,both", help="comma-separated recognition engines"
+    )
     parser.add_argument(
         "--tuning", action="store_true", help="use the tuning voices and seeds (for tuning only)"
     )
@@ -92,19 +99,78 @@ def _endpointed(clips, n_cmd, pipe, s, rate) -> dict:
     }
 
 
+def systems(engines: list[str], front_ends: list[str]) -> list[tuple[str, str]]:
+    """(engine, front end) pairs: every engine on the first front end, the first engine on the others."""
+    return [(e, front_ends[0]) for e in engines] + [(engines[0], f) for f in front_ends[1:]]
+
+
+def _score(clips, pipe, n_cmd: int, n_oog: int, language) -> tuple[dict, list[dict], dict]:
+    """Run one system over one SNR's clips: (rates, per-clip records, latency samples)."""
+    from rtctl.language import CommandKind
+
+    correct = false = rejected = oog_accepts = stops = stops_ok = 0
+    records = []
+    lat = {"denoise_ms": [], "decode_ms": [], "rtf": [], "e2e_ms": []}
+    rate = pipe.settings.audio.sample_rate_hz
+    hangover_ms = pipe.settings.endpoint.hangover_ms
+    for clip in clips:
+        res = pipe.process(clip.noisy)
+        r = res.recognition
+        records.append(
+            {
+                "truth": clip.command.canonical if clip.command else None,
+                "text": clip.text,
+                "heard": r.text,
+                "command": r.canonical,
+                "parsed": _parsed(language, r.text),
+                "confidence": r.confidence,
+                "reason": r.reason,
+                "voice": clip.voice,
+                "decode_ms": res.decode_ms,
+            }
+        )
+        lat["denoise_ms"].append(res.denoise_ms)
+        lat["decode_ms"].append(res.decode_ms)
+        lat["rtf"].append(res.denoise_ms / 1000.0 / (clip.noisy.size / rate))
+        if clip.command is None:
+            oog_accepts += int(r.command is not None)
+            continue
+        if r.command is not None:
+            lat["e2e_ms"].append(hangover_ms + res.latency_ms)
+        if clip.command.kind is CommandKind.STOP:
+            stops += 1
+            stops_ok += int(r.command == clip.command)
+        if r.command is None:
+            rejected += 1
+        elif r.command == clip.command:
+            correct += 1
+        else:
+            false += 1
+    n_in = max(1, n_cmd)
+    entry = {
+        "accuracy_pct": 100.0 * correct / n_in,
+        "false_command_pct": 100.0 * false / n_in,
+        "rejection_pct": 100.0 * rejected / n_in,
+        "oog_false_accept_pct": 100.0 * oog_accepts / max(1, n_oog),
+        "stop_recall_pct": 100.0 * stops_ok / stops if stops else float("nan"),
+        "n_commands": n_cmd,
+        "n_out_of_grammar": n_oog,
+    }
+    return entry, records, lat
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from rtctl.config import load_config
-    from rtctl.language import CommandKind, CommandLanguage
+    from rtctl.language import CommandLanguage
     from rtctl.report import print_table, summarize, write_json
     from speech import corpus
     from speech.pipeline import VoicePipeline
-    from speech.recognizer import GrammarRecognizer
     from speech.synthesis import HELD_OUT_VOICES, TUNING_VOICES, espeak_available, random_voice
 
     if not espeak_available():
-        print("rtctl bench voice: espeak-ng is not installed (Debian: apt-get install -y espeak-ng)")
+        print("rtctl bench speech: espeak-ng is not installed (Debian: apt-get install -y espeak-ng)")
         return 2
     config = load_config(args.config)
     s = config.speech
@@ -115,15 +181,19 @@ def run(args: argparse.Namespace) -> int:
     voices = TUNING_VOICES if args.tuning else HELD_OUT_VOICES
     base = args.seed if args.tuning else corpus.HELD_OUT_SEED_BASE + args.seed
     rng = np.random.default_rng(base)
-    recognizer = GrammarRecognizer(language, s.recognizer, rate)
+    shared: dict = {}
     pipelines = {}
-    for name in args.front_ends.split(","):
+    for engine, fe in systems(args.engines.split(","), args.front_ends.split(",")):
         try:
-            pipelines[name] = VoicePipeline(s, language, name, recognizer=recognizer)
+            pipelines[f"{engine}/{fe}"] = VoicePipeline(s, language, fe, engine, shared=shared)
         except ValueError as exc:
-            print(f"skipping front end {name}: {exc}")
+            print(f"skipping {engine}/{fe}: {exc}")
+    if not pipelines:
+        print("rtctl bench speech: no system could be built")
+        return 2
+    front_ends = {p.front_end: p.denoise for p in pipelines.values()}
     bank = corpus.babble_bank(s.audio, voices, rng)
-    # the utterances: (text, command, voice), fixed across SNRs and front ends
+    # the utterances: (text, command, voice), fixed across SNRs and systems
     items = [
         (language.spoken(c), c, random_voice(rng, voices))
         for c in corpus.sample_commands(language, n_cmd, rng)
@@ -135,70 +205,28 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     rows, results, records = [], {}, []
     lat = {n: {"denoise_ms": [], "decode_ms": [], "rtf": [], "e2e_ms": []} for n in pipelines}
-    snr_after = {n: {} for n in pipelines}
+    snr_after: dict = {f: {} for f in front_ends}
     endpoint_ok = {}
-    listen_fe = s.denoise.front_end  # what `rtctl listen` runs
+    listen = f"{s.recognizer.engine}/{s.denoise.front_end}"  # what `rtctl listen` runs
     hangover_ms = s.endpoint.hangover_ms
     for snr in snrs:
         clips = [
             corpus.make_clip(t, c, v, snr, base * 1000 + int(snr) * 7919 + k, s.audio, bank)
             for k, (t, c, v) in enumerate(items)
         ]
-        endpoint_ok[snr] = _endpointed(clips, n_cmd, pipelines.get(listen_fe), s, rate)
+        endpoint_ok[snr] = _endpointed(clips, n_cmd, pipelines.get(listen), s, rate)
+        for fe, denoise in front_ends.items():  # the paper's measure, per front end
+            vals = [_snr_db(c.clean, c.noisy if fe == "raw" else denoise(c.noisy)) for c in clips[:n_cmd]]
+            snr_after[fe][snr] = float(np.mean(vals)) if vals else float("nan")
         for name, pipe in pipelines.items():
-            correct = false = rejected = oog_accepts = stops = stops_ok = 0
-            snr_vals = []
-            for clip in clips:
-                res = pipe.process(clip.noisy)
-                r = res.recognition
-                records.append(
-                    {
-                        "snr_db": snr,
-                        "front_end": name,
-                        "truth": clip.command.canonical if clip.command else None,
-                        "text": clip.text,
-                        "heard": r.text,
-                        "command": r.canonical,
-                        "parsed": _parsed(language, r.text),
-                        "confidence": r.confidence,
-                        "reason": r.reason,
-                        "voice": clip.voice,
-                    }
-                )
-                lat[name]["denoise_ms"].append(res.denoise_ms)
-                lat[name]["decode_ms"].append(res.decode_ms)
-                lat[name]["rtf"].append(res.denoise_ms / 1000.0 / (clip.noisy.size / rate))
-                if clip.command is None:
-                    oog_accepts += int(r.command is not None)
-                    continue
-                if r.command is not None:
-                    lat[name]["e2e_ms"].append(hangover_ms + res.latency_ms)
-                if clip.command.kind is CommandKind.STOP:
-                    stops += 1
-                    stops_ok += int(r.command == clip.command)
-                if r.command is None:
-                    rejected += 1
-                elif r.command == clip.command:
-                    correct += 1
-                else:
-                    false += 1
-                if name != "raw":
-                    snr_vals.append(_snr_db(clip.clean, pipe.denoise(clip.noisy)))
-                else:
-                    snr_vals.append(_snr_db(clip.clean, clip.noisy))
-            snr_after[name][snr] = float(np.mean(snr_vals)) if snr_vals else float("nan")
-            n_in = max(1, n_cmd)
-            entry = {
-                "accuracy_pct": 100.0 * correct / n_in,
-                "false_command_pct": 100.0 * false / n_in,
-                "rejection_pct": 100.0 * rejected / n_in,
-                "oog_false_accept_pct": 100.0 * oog_accepts / max(1, n_oog),
-                "stop_recall_pct": 100.0 * stops_ok / stops if stops else float("nan"),
-                "n_commands": n_cmd,
-                "n_out_of_grammar": n_oog,
-                "snr_after_db": snr_after[name][snr],
-            }
+            entry, recs, l = _score(clips, pipe, n_cmd, n_oog, language)
+            entry["snr_after_db"] = snr_after[pipe.front_end][snr]
+            for k, v in l.items():
+                lat[name][k] += v
+            records += [{"snr_db": snr, "system": name, **r} for r in recs]
             results.setdefault(name, {})[f"{snr:g}"] = entry
+            e2e = summarize(l["e2e_ms"], (50, 95))
+            entry["e2e_p50_ms"], entry["e2e_p95_ms"] = e2e["p50"], e2e["p95"]
             rows.append(
                 [
                     f"{snr:g}",
@@ -208,27 +236,31 @@ def run(args: argparse.Namespace) -> int:
                     entry["rejection_pct"],
                     entry["oog_false_accept_pct"],
                     entry["stop_recall_pct"],
+                    entry["e2e_p50_ms"],
+                    entry["e2e_p95_ms"],
                     entry["snr_after_db"],
                 ]
             )
     wall_s = time.perf_counter() - t_start
     print_table(
         f"voice commands, {'tuning' if args.tuning else 'held-out'} voices, {n_cmd} commands + {n_oog} "
-        f"out-of-grammar per SNR (shared 2-core machine)",
+        f"out-of-grammar per SNR (engine/front end; shared 2-core machine)",
         [
             "SNR dB",
-            "front end",
+            "engine/front end",
             "exact %",
             "false %",
             "rejected %",
             "OOG accept %",
             "stop recall %",
+            "e2e p50 ms",
+            "e2e p95 ms",
             "SNR after dB",
         ],
         rows,
     )
     timing_rows, timing = [], {}
-    for name in pipelines:
+    for name, pipe in pipelines.items():
         d = {k: summarize(v, (50, 95, 99)) for k, v in lat[name].items()}
         timing[name] = d
         timing_rows.append(
@@ -237,32 +269,38 @@ def run(args: argparse.Namespace) -> int:
                 d["e2e_ms"]["p50"],
                 d["e2e_ms"]["p95"],
                 d["decode_ms"]["p50"],
-                d["decode_ms"]["p99"],
+                d["decode_ms"]["p95"],
                 d["denoise_ms"]["p50"],
-                d["denoise_ms"]["p99"],
+                d["denoise_ms"]["p95"],
                 d["rtf"]["p50"],
-                d["rtf"]["p99"],
-                PAPER["delay_s"].get(name, float("nan")),
+                d["rtf"]["p95"],
+                PAPER["delay_s"].get(pipe.front_end, float("nan")),
             ]
         )
     print_table(
-        f"latency (end of speech -> command = {hangover_ms:g} ms hangover + denoise + decode)",
+        f"latency over all SNRs (end of speech -> command = {hangover_ms:g} ms hangover + denoise + decode, "
+        "accepted commands)",
         [
-            "front end",
+            "engine/front end",
             "e2e p50 ms",
             "e2e p95 ms",
             "decode p50 ms",
-            "decode p99 ms",
+            "decode p95 ms",
             "denoise p50 ms",
-            "denoise p99 ms",
+            "denoise p95 ms",
             "RTF p50",
-            "RTF p99",
+            "RTF p95",
             "paper delay s",
         ],
         timing_rows,
     )
     print_table(
-        f"`rtctl listen` path: endpointer on raw audio -> {listen_fe} -> recognizer, command clips",
+        "the paper's measure: SNR of the denoised command audio against the clean speech (dB)",
+        ["SNR dB"] + list(front_ends),
+        [[f"{snr:g}"] + [snr_after[f][snr] for f in front_ends] for snr in snrs],
+    )
+    print_table(
+        f"`rtctl listen` path: endpointer on raw audio -> {listen} -> command, command clips",
         ["SNR dB", "speech covered %", "exact %", "false %"],
         [[f"{k:g}", v["covered_pct"], v["exact_pct"], v["false_pct"]] for k, v in endpoint_ok.items()],
     )
@@ -274,15 +312,16 @@ def run(args: argparse.Namespace) -> int:
     write_json(
         args.json,
         {
-            "benchmark": "voice",
+            "benchmark": "speech",
             "voices": voices,
             "held_out": not args.tuning,
             "seed": args.seed,
             "hangover_ms": hangover_ms,
             "results": results,
             "timing": timing,
+            "snr_after_db": {f: {f"{k:g}": v for k, v in d.items()} for f, d in snr_after.items()},
             "listen_path": {f"{k:g}": v for k, v in endpoint_ok.items()},
-            "listen_front_end": listen_fe,
+            "listen_system": listen,
             "paper": PAPER,
             "wall_s": wall_s,
             "machine": "shared 2-core",

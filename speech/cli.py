@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 
+from speech.engines import ENGINES
 from speech.front_end import FRONT_ENDS
 
 
@@ -17,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime", action="store_true", help="pace WAV input in real time")
     parser.add_argument(
         "--front-end", choices=FRONT_ENDS, help="denoiser (default [speech.denoise] front_end)"
+    )
+    parser.add_argument(
+        "--engine", choices=ENGINES, help="recognition engine (default [speech.recognizer] engine)"
     )
     parser.add_argument("--config", help="TOML override file")
     parser.add_argument(
@@ -46,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = load_config(args.config)
         s = config.speech
-        pipeline = VoicePipeline(s, CommandLanguage.from_config(config), args.front_end)
+        pipeline = VoicePipeline(s, CommandLanguage.from_config(config), args.front_end, args.engine)
         stop = threading.Event()
         block = max(1, int(s.audio.sample_rate_hz * s.audio.block_ms / 1000))
         if args.wav:
@@ -67,8 +71,9 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     log.warning(
-        "speech node: front end %s, publishing on %s",
+        "speech node: front end %s, engine %s, publishing on %s",
         pipeline.front_end,
+        pipeline.engine,
         Keys(config.bus.key_prefix).voice_command,
     )
     done = main(conf, pipeline, blocks, Keys(config.bus.key_prefix), s.node.node_name)

@@ -85,8 +85,30 @@ class DenoiseSettings(_Section):
     spectral: SpectralSubtractionSettings = Field(default_factory=SpectralSubtractionSettings)
 
 
+class NeuralRecognizerSettings(_Section):
+    """The neural recognizer (speech/neural.py): weights and its asymmetric acceptance thresholds.
+
+    confidence = posterior of the best command among every command of the grammar, the free word-loop
+    path and the blank (noise) path; thresholds chosen on the tuning voices (speech/NOTES.md).
+    """
+
+    weights: str = ""  # "" = speech/weights/recognizer.pt (written by `rtctl train-denoiser --only recognizer`)
+    min_confidence: float = Field(0.9, ge=0.0, le=1.0)  # targets, display and control words
+    min_confidence_motion: float = Field(0.95, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
+    min_confidence_stop: float = Field(0.5, ge=0.0, le=1.0)  # a missed stop is worse than a false one
+
+
 class RecognizerSettings(_Section):
-    """pocketsphinx grammar decoding and the rejection policy (asymmetric: stop is easier to accept)."""
+    """Recognition engine and the rejection policy (asymmetric: stop is easier to accept).
+
+    ``engine``: ``neural`` (speech/neural.py), ``pocketsphinx`` (grammar decoding + word verifier), or
+    ``both`` (neural first; pocketsphinx must decode the same command, except for stop, which either
+    engine may accept alone).  The min_confidence* keys below are pocketsphinx's verifier thresholds;
+    the neural engine's are in [speech.recognizer.neural].
+    """
+
+    engine: str = Field("neural", pattern=r"^(neural|pocketsphinx|both)$")
+    neural: NeuralRecognizerSettings = Field(default_factory=NeuralRecognizerSettings)
 
     # confidence: the word verifier's smallest posterior of the hypothesised words (speech/verifier.py)
     # chosen on the tuning voices (bench voice --tuning, raw front end): 0.15 was the lowest threshold
@@ -115,6 +137,13 @@ class TrainingSettings(_Section):
     enhancer_epochs: int = Field(60, ge=1, le=10000)
     verifier_utterances: int = Field(600, ge=4, le=100000)
     verifier_epochs: int = Field(25, ge=1, le=1000)
+    # the neural recognizer (speech/neural_train.py): clean utterances synthesised once, mixed on the fly
+    recognizer_utterances: int = Field(3600, ge=4, le=1_000_000)
+    recognizer_steps: int = Field(4000, ge=1, le=10_000_000)  # optimiser steps (one batch each)
+    recognizer_batch: int = Field(32, ge=1, le=4096)
+    recognizer_hidden: int = Field(64, ge=4, le=1024)  # GRU units per direction
+    recognizer_channels: int = Field(128, ge=4, le=1024)  # conv channels
+    recognizer_learning_rate: float = Field(2e-3, gt=0.0, le=1.0)
 
 
 class NodeSettings(_Section):

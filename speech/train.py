@@ -8,7 +8,8 @@ same seed, code and espeak-ng version give the same weights (torch runs
 single-threaded with deterministic algorithms).
 
 Writes ``bp.npz``, ``fusion.npz``, ``enhancer.npz``, ``verifier.pt`` (the
-word verifier of :mod:`speech.verifier`) and ``training.json`` (parameters,
+word verifier of :mod:`speech.verifier`), ``recognizer.pt`` (the neural recognizer of
+:mod:`speech.neural`, trained by :mod:`speech.neural_train`; ``--only recognizer``) and ``training.json`` (parameters,
 losses, epochs, timings) to the weights
 directory (default: speech/weights, committed).
 """
@@ -22,7 +23,7 @@ import time
 from pathlib import Path
 
 log = logging.getLogger(__name__)
-STEPS = ("bp", "fusion", "enhancer", "verifier")
+STEPS = ("bp", "fusion", "enhancer", "verifier", "recognizer")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -346,6 +347,21 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"verifier: {stats['patches']} word patches, validation accuracy {stats['val_accuracy']:.3f}, "
             f"{stats['parameters']} parameters, {stats['train_s']:.1f} s"
+        )
+    if "recognizer" in steps:
+        from speech import corpus, neural
+        from speech.neural_train import train_recognizer
+
+        t1 = time.perf_counter()
+        # the benchmark's out-of-grammar sentences and partial commands are never training data
+        exclude = set(corpus.OUT_OF_GRAMMAR) | set(corpus.PARTIAL_COMMANDS)
+        net, classes, hyper, stats = train_recognizer(settings, language, seed, exclude)
+        neural.save_state(out / "recognizer.pt", net, classes, hyper)
+        stats["train_s"] = time.perf_counter() - t1
+        report["recognizer"] = stats
+        print(
+            f"recognizer: {stats['steps']} steps, CTC loss {stats['final_loss']:.3f}, {stats['parameters']} "
+            f"parameters, {stats['train_s']:.1f} s"
         )
     report["total_s"] = time.perf_counter() - t0
     (out / "training.json").write_text(json.dumps(report, indent=2, default=float) + "\n")

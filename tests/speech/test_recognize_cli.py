@@ -8,7 +8,7 @@ from speech import recognize_cli
 
 
 def _args(path, **kw):
-    ns = argparse.Namespace(wav=str(path), json=True, front_end=None, config=None)
+    ns = argparse.Namespace(wav=str(path), json=True, front_end=None, engine=None, config=None)
     for k, v in kw.items():
         setattr(ns, k, v)
     return ns
@@ -24,7 +24,20 @@ def test_recognize_prints_one_json_object(tmp_path, capsys, say):
     out = json.loads(capsys.readouterr().out)
     assert out["command"] == "CM9" and out["text"] == "charlie mike nine"
     assert 0.0 < out["confidence"] <= 1.0 and out["latency_ms"] > 0.0
-    assert out["front_end"] == "raw"
+    assert out["front_end"] == "raw" and out["engine"] == "neural"
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("engine", ["pocketsphinx", "both"])
+def test_engine_choice_reaches_the_result(tmp_path, capsys, say, engine):
+    from speech.audio import write_wav
+
+    path = tmp_path / "cmd.wav"
+    write_wav(path, say("charlie mike nine"), 16000)
+    status = recognize_cli.run(_args(path, engine=engine))
+    out = json.loads(capsys.readouterr().out)
+    assert out["engine"] == engine and set(out) >= {"command", "text", "confidence", "latency_ms"}
+    assert out["command"] in ("CM9", None) and status == (0 if out["command"] else 1)
 
 
 @pytest.mark.integration

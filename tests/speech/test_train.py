@@ -19,6 +19,11 @@ batch_size = 64
 enhancer_epochs = 2
 verifier_utterances = 6
 verifier_epochs = 1
+recognizer_utterances = 6
+recognizer_steps = 1
+recognizer_batch = 4
+recognizer_hidden = 8
+recognizer_channels = 8
 """
 
 
@@ -47,6 +52,11 @@ def test_same_seed_same_weights_and_they_load(tmp_path, settings, espeak):
     from speech.verifier import Verifier
 
     assert "<garbage>" in Verifier.load(a / "verifier.pt").classes
+    from speech.neural import NeuralDecoder
+
+    from rtctl.language import CommandLanguage
+
+    assert NeuralDecoder.load(a / "recognizer.pt", CommandLanguage()).classes[-1] == "<garbage>"
     report = json.loads((a / "training.json").read_text())
     assert report["bp"]["epochs"] <= 3 and report["seed"] == 11
     assert report["training"]["momentum"] == 0.8 and report["training"]["learning_rate"] == 0.002

@@ -1,0 +1,78 @@
+"""The recognition engine chosen in config ([speech.recognizer] engine): neural, pocketsphinx or both.
+
+Every engine has ``recognize(samples, raw=None) -> Recognition`` and ``language``.
+
+- ``neural``: :class:`speech.neural.NeuralRecognizer` (in-domain CTC network, grammar-constrained
+  decoding, posterior confidence).
+- ``pocketsphinx``: :class:`speech.recognizer.GrammarRecognizer` (JSGF grammar + word verifier).
+- ``both``: :class:`AgreementRecognizer`: the neural engine decides; a command other than stop is
+  accepted only when pocketsphinx decodes the same command; stop is accepted when either engine
+  accepts it (a missed stop is worse than a false one).  pocketsphinx runs only when its opinion
+  can change the outcome.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+from rtctl.language import CommandKind, CommandLanguage
+
+ENGINES = ("neural", "pocketsphinx", "both")
+
+
+class AgreementRecognizer:
+    """Neural primary, pocketsphinx agreement required (stop: either engine alone)."""
+
+    def __init__(self, neural, pocketsphinx):
+        self.neural = neural
+        self.pocketsphinx = pocketsphinx
+        self.language = neural.language
+
+    def recognize(self, samples, raw=None):
+        t0 = time.perf_counter()
+        n = self.neural.recognize(samples, raw)
+        if n.command is not None and n.command.kind is CommandKind.STOP:
+            return n
+        p = self.pocketsphinx.recognize(samples, raw)
+        ms = (time.perf_counter() - t0) * 1000.0
+        if n.command is None:
+            if p.command is not None and p.command.kind is CommandKind.STOP:
+                return dataclasses.replace(p, reason="accepted", decode_ms=ms)
+            return dataclasses.replace(n, decode_ms=ms)
+        if p.command == n.command:
+            return dataclasses.replace(n, decode_ms=ms)
+        return dataclasses.replace(n, command=None, reason="engines_disagree", decode_ms=ms)
+
+
+def build_recognizer(engine: str, language: CommandLanguage, settings, shared: dict | None = None):
+    """The engine called ``engine`` for ``settings`` (SpeechSettings).
+
+    ``shared``: a dict that caches the neural and pocketsphinx recognizers between calls (the
+    benchmark builds several pipelines on one pair).
+
+    Raises
+    ------
+    ValueError
+        unknown engine, or weights missing / not loadable (names the file and the training command).
+    """
+    if engine not in ENGINES:
+        raise ValueError(f"unknown recognition engine {engine!r}; choose one of {', '.join(ENGINES)}")
+    cache = {} if shared is None else shared
+    rate = settings.audio.sample_rate_hz
+
+    def get(name):
+        if name not in cache:
+            if name == "neural":
+                from speech.neural import NeuralRecognizer
+
+                cache[name] = NeuralRecognizer(language, settings.recognizer, rate)
+            else:
+                from speech.recognizer import GrammarRecognizer
+
+                cache[name] = GrammarRecognizer(language, settings.recognizer, rate)
+        return cache[name]
+
+    if engine == "both":
+        return AgreementRecognizer(get("neural"), get("pocketsphinx"))
+    return get(engine)

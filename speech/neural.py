@@ -1,0 +1,308 @@
+"""In-domain neural command recognizer: log-mel -> conv + bidirectional GRU -> CTC over the command words.
+
+Why: pocketsphinx's en-us model decodes espeak-ng voices in robot noise (servo,
+babble) badly (52 % exact at 20 dB on held-out voices, speech/NOTES.md); a
+small network trained on exactly this vocabulary, these voices and this noise
+does far better and decodes in a few milliseconds.
+
+Network (``build_network``): 40 log-mel bands (25 ms window, 10 ms hop),
+per-band mean removed over the utterance -> Conv1d 5 (stride 3, 30 ms
+frames) -> Conv1d 3 -> 2-layer bidirectional GRU -> linear layer to the
+classes ``<blank>``, every vocabulary word of :class:`CommandLanguage`, and
+``<garbage>`` (any other word, trained on out-of-grammar speech).
+
+Decoding is constrained by the grammar: every spoken phrase of the language
+(all targets and every control phrase, enumerated from the language) is
+scored by its CTC log-likelihood in one batched ``ctc_loss`` call.  The
+alternatives that are *not* commands are the free word-loop best path (greedy
+CTC decoding: garbage, partial commands such as "india alpha") and the
+blank-only path (noise).  The confidence of a command is its posterior
+among all those alternatives (phrases with the same meaning, "go" and
+"confirm", add up; so do free-loop paths that parse to it, e.g. "... stop").
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rtctl.language import CONTROL_WORDS, Command, CommandError, CommandKind, CommandLanguage
+from speech.enhancer import band_matrix
+
+BLANK = "<blank>"
+GARBAGE = "<garbage>"
+N_MELS = 40
+WIN, HOP, N_FFT = 400, 160, 512  # 25 ms / 10 ms at 16 kHz
+SUBSAMPLE = 3  # network frames are 30 ms (measured: a 2-layer GRU at 20 ms frames trained 1.5x slower)
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "recognizer.pt"
+
+
+def features(x, rate_hz: int = 16000):
+    """(batch, n) or (n,) float audio (numpy or torch) -> (batch, frames, N_MELS) normalised log-mel (torch)."""
+    import torch
+
+    x = torch.as_tensor(np.asarray(x, np.float32) if not isinstance(x, torch.Tensor) else x)
+    if x.dim() == 1:
+        x = x.unsqueeze(0)
+    spec = torch.stft(
+        x, N_FFT, HOP, WIN, window=_window(), center=True, return_complex=True
+    )  # (batch, bins, frames)
+    power = spec.real**2 + spec.imag**2
+    mel = torch.log(torch.einsum("bft,fm->btm", power, _mel(rate_hz)) + 1e-9)
+    return (mel - mel.mean(dim=1, keepdim=True)) / 4.0
+
+
+_CACHE: dict = {}
+
+
+def _window():
+    import torch
+
+    if "window" not in _CACHE:
+        _CACHE["window"] = torch.hann_window(WIN)
+    return _CACHE["window"]
+
+
+def _mel(rate_hz: int):
+    import torch
+
+    key = ("mel", rate_hz)
+    if key not in _CACHE:
+        _CACHE[key] = torch.from_numpy(band_matrix(N_FFT // 2 + 1, rate_hz, N_MELS))
+    return _CACHE[key]
+
+
+def build_network(n_classes: int, hidden: int = 64, channels: int = 128):
+    """The acoustic model (torch): log-mel frames -> per-30-ms-frame class log-probabilities."""
+    import torch
+
+    class CommandNet(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = torch.nn.Sequential(
+                torch.nn.Conv1d(N_MELS, channels, 5, stride=SUBSAMPLE, padding=2),
+                torch.nn.ReLU(),
+                torch.nn.Conv1d(channels, channels, 3, padding=1),
+                torch.nn.ReLU(),
+            )
+            self.gru = torch.nn.GRU(
+                channels, hidden, num_layers=2, batch_first=True, bidirectional=True, dropout=0.1
+            )
+            self.out = torch.nn.Linear(2 * hidden, n_classes)
+
+        def forward(self, mel):  # (batch, frames, N_MELS) -> (batch, frames / 3, n_classes) log-probs
+            h = self.conv(mel.transpose(1, 2)).transpose(1, 2)
+            h, _ = self.gru(h)
+            return torch.log_softmax(self.out(h), dim=-1)
+
+    return CommandNet()
+
+
+def classes_for(language: CommandLanguage) -> list[str]:
+    """Output classes: blank, the language's vocabulary (sorted), garbage."""
+    return [BLANK] + sorted(language.vocabulary()) + [GARBAGE]
+
+
+def phrases(language: CommandLanguage) -> list[tuple[str, Command]]:
+    """Every spoken phrase of the language with its command (targets, then each control phrase)."""
+    out = [(language.spoken(c), c) for c in language.all_commands() if c.kind is CommandKind.TARGET]
+    out += [(p, language.parse(p)) for p in sorted(CONTROL_WORDS)]
+    return out
+
+
+def load_state(path: str | Path) -> tuple[dict, list[str], dict]:
+    """(state_dict, classes, hyper-parameters) from a saved recognizer; ValueError names the file."""
+    import torch
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        classes = list(state.pop("__classes__"))  # type: ignore[arg-type]
+        hyper = dict(state.pop("__hyper__"))  # type: ignore[arg-type]
+    except FileNotFoundError:
+        raise ValueError(f"neural recognizer weights {path} missing; make them with "
+                         "`rtctl train-denoiser --only recognizer`") from None
+    except Exception as exc:  # torch raises assorted types (UnpicklingError, RuntimeError, KeyError ...)
+        raise ValueError(f"cannot load neural recognizer {path}: {exc}") from None
+    return state, classes, hyper
+
+
+def save_state(path: str | Path, network, classes: list[str], hyper: dict) -> None:
+    import torch
+
+    state = {k: v.clone() for k, v in network.state_dict().items()}
+    state["__classes__"] = list(classes)  # type: ignore[assignment]
+    state["__hyper__"] = dict(hyper)  # type: ignore[assignment]
+    torch.save(state, path)
+
+
+@dataclass(frozen=True)
+class Scores:
+    """Grammar-constrained decoding of one utterance."""
+
+    command: Command | None  # best alternative if it is a command
+    text: str  # words of the best alternative (free-loop text when that wins)
+    confidence: float  # posterior of ``command`` (0 when the best alternative is not a command)
+    free_text: str  # greedy (free word loop) decoding
+    segments: tuple[tuple[str, int, int], ...]  # greedy words with first / last 10 ms frame
+    n_frames: int  # 10 ms frames
+
+
+class NeuralDecoder:
+    """Trained network + the grammar's phrases; ``score(samples)`` -> :class:`Scores`."""
+
+    def __init__(self, network, classes: list[str], language: CommandLanguage, rate_hz: int = 16000):
+        import torch
+
+        self.network = network.eval()
+        self.classes = classes
+        self.language = language
+        self.rate_hz = rate_hz
+        index = {w: i for i, w in enumerate(classes)}
+        missing = sorted(set(language.vocabulary()) - set(index))
+        if missing:
+            raise ValueError(
+                f"neural recognizer was trained without the words {missing}; retrain it for this language "
+                "(`rtctl train-denoiser --only recognizer`)"
+            )
+        self.index = index
+        self.phrases = phrases(language)
+        seqs = [[index[w] for w in p.split()] for p, _ in self.phrases]
+        self._lengths = torch.tensor([len(s) for s in seqs])
+        self._targets = torch.tensor([s + [0] * (self._lengths.max().item() - len(s)) for s in seqs])
+
+    @classmethod
+    def load(cls, path: str | Path, language: CommandLanguage, rate_hz: int = 16000) -> "NeuralDecoder":
+        state, classes, hyper = load_state(path)
+        net = build_network(len(classes), **hyper)
+        try:
+            net.load_state_dict(state)
+        except RuntimeError as exc:
+            raise ValueError(f"cannot load neural recognizer {path}: {exc}") from None
+        return cls(net, classes, language, rate_hz)
+
+    def log_probs(self, samples: np.ndarray):
+        """(frames, n_classes) log-probabilities of one utterance (torch, no grad)."""
+        import torch
+
+        with torch.no_grad():
+            return self.network(features(samples, self.rate_hz))[0]
+
+    def _greedy(self, lp) -> tuple[list[int], list[tuple[str, int, int]]]:
+        best = lp.argmax(dim=1).tolist()
+        labels, segs, prev = [], [], 0
+        for t, k in enumerate(best):
+            if k != 0 and k != prev:
+                labels.append(k)
+                segs.append([self.classes[k], t, t])
+            elif k != 0 and segs:
+                segs[-1][2] = t
+            prev = k
+        f = SUBSAMPLE
+        return labels, [(w, s * f, e * f + f - 1) for w, s, e in segs]
+
+    def score(self, samples: np.ndarray) -> Scores:
+        import torch
+
+        lp = self.log_probs(samples)
+        n_t = lp.shape[0]
+        free, segs = self._greedy(lp)
+        free_text = " ".join(self.classes[k] for k in free)
+        n = len(self.phrases)
+        # alternatives: every phrase, the free-loop path, the blank-only path
+        targets = torch.zeros((n + 2, max(self._targets.shape[1], len(free), 1)), dtype=torch.long)
+        targets[:n, : self._targets.shape[1]] = self._targets
+        lengths = torch.zeros(n + 2, dtype=torch.long)
+        lengths[:n] = self._lengths
+        if free:
+            targets[n, : len(free)] = torch.tensor(free)
+            lengths[n] = len(free)
+        ll = -torch.nn.functional.ctc_loss(
+            lp.unsqueeze(1).expand(n_t, n + 2, lp.shape[1]),
+            targets,
+            torch.full((n + 2,), n_t, dtype=torch.long),
+            lengths,
+            blank=0,
+            reduction="none",
+            zero_infinity=False,
+        )
+        ll = torch.nan_to_num(ll, nan=-1e9, neginf=-1e9)
+        phrase_texts = {p: i for i, (p, _) in enumerate(self.phrases)}
+        if free_text in phrase_texts or not free:  # already counted (a phrase, or the blank path)
+            ll[n] = -1e9
+        post = torch.softmax(ll, dim=0).numpy()
+        by_command: dict[str, float] = {}
+        best_phrase: dict[str, str] = {}
+        for i, (p, c) in enumerate(self.phrases):
+            key = c.canonical
+            by_command[key] = by_command.get(key, 0.0) + float(post[i])
+            if key not in best_phrase or post[i] > post[phrase_texts[best_phrase[key]]]:
+                best_phrase[key] = p
+        free_command = None
+        if free and free_text not in phrase_texts:
+            try:  # a free-loop path that still means a command ("<garbage> stop" is stop)
+                free_command = self.language.parse(free_text)
+                by_command[free_command.canonical] = by_command.get(free_command.canonical, 0.0) + float(post[n])
+            except CommandError:
+                pass
+        key = max(by_command, key=by_command.__getitem__)
+        none_post = (0.0 if free_command else float(post[n])) + float(post[n + 1])
+        n_frames = int(len(samples) // HOP)
+        if by_command[key] < none_post:
+            return Scores(None, free_text, 0.0, free_text, tuple(segs), n_frames)
+        command = self.language.parse(best_phrase[key]) if key in best_phrase else free_command
+        text = best_phrase.get(key, free_text)
+        return Scores(command, text, by_command[key], free_text, tuple(segs), n_frames)
+
+
+class NeuralRecognizer:
+    """The neural engine behind :class:`speech.pipeline.VoicePipeline` (same interface as GrammarRecognizer)."""
+
+    def __init__(self, language: CommandLanguage, settings, sample_rate_hz: int = 16000, weights=None):
+        self.language = language
+        self.settings = settings  # RecognizerSettings
+        path = Path(weights) if weights else (
+            Path(settings.neural.weights) if settings.neural.weights else DEFAULT_WEIGHTS
+        )
+        self.decoder = NeuralDecoder.load(path, language, sample_rate_hz)
+        # the first torch call allocates and initialises kernels (~150 ms): not in the first command
+        self.decoder.score(np.random.default_rng(0).standard_normal(sample_rate_hz).astype(np.float32) * 1e-3)
+
+    def threshold(self, command: Command) -> float:
+        """Confidence needed to accept ``command`` (asymmetric: stop lowest, motion highest)."""
+        n = self.settings.neural
+        if command.kind is CommandKind.STOP:
+            return n.min_confidence_stop
+        if command.moves_arm:
+            return n.min_confidence_motion
+        return n.min_confidence
+
+    def recognize(self, samples: np.ndarray, raw: np.ndarray | None = None):
+        """Decode and decide one utterance (n,) float32; never raises for odd audio content."""
+        from speech.recognizer import Recognition
+
+        t0 = time.perf_counter()
+        n_frames = int(len(samples) // HOP)
+        if n_frames < self.settings.min_frames:
+            return Recognition(None, "", 0.0, "too_short", (), n_frames, (time.perf_counter() - t0) * 1000.0)
+        s = self.decoder.score(np.asarray(samples, np.float32))
+        if s.command is None:
+            reason = "no_hypothesis" if not s.free_text else _reject_reason(self.language, s.free_text)
+            conf, command = 0.0, None
+        elif s.confidence < self.threshold(s.command):
+            reason, conf, command = "low_confidence", s.confidence, None
+        else:
+            reason, conf, command = "accepted", s.confidence, s.command
+        return Recognition(
+            command, s.text, conf, reason, s.segments, s.n_frames, (time.perf_counter() - t0) * 1000.0
+        )
+
+
+def _reject_reason(language: CommandLanguage, text: str) -> str:
+    try:
+        language.parse(text)
+    except CommandError as err:
+        return err.code
+    return "low_confidence"

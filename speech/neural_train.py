@@ -1,0 +1,265 @@
+"""Training of the neural recognizer (speech/neural.py): `rtctl train-denoiser --only recognizer`.
+
+Data (tuning voices and training noise seeds only; the benchmark's held-out
+voices, noise seeds and out-of-grammar sentences are never used):
+
+- clean utterances synthesised once with espeak-ng, random tuning voice,
+  speed 115-225 wpm and pitch 10-90: commands of the language (half targets,
+  half control phrases), out-of-grammar speech (``TRAIN_SENTENCES`` and
+  random strings of ``TRAIN_WORDS``, labelled ``<garbage>`` per word, with
+  vocabulary words labelled as themselves) and partial grammar paths
+  (random column / row / depth fragments, labelled with their words);
+- mixed on the fly for every batch: robot noise (crops of pre-generated
+  :func:`speech.robot_noise.robot_noise` segments with tuning-voice babble)
+  at a random SNR of -8..25 dB or no noise (12 %), random leading noise
+  (0.05-0.8 s) and trailing noise (so utterances start anywhere), random gain
+  (-25..+3 dB), the -50 dBFS floor; 10 % of the examples are noise only
+  (empty label sequence).
+
+CTC loss, AdamW with a one-cycle schedule, gradient clipping.  torch runs
+single-threaded with deterministic algorithms: same seed, same weights.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from rtctl.language import CONTROL_WORDS
+
+log = logging.getLogger(__name__)
+
+# out-of-grammar speech for training only (the benchmark uses speech.corpus.OUT_OF_GRAMMAR)
+TRAIN_SENTENCES = [
+    "could you adjust the table height",
+    "the needle looks straight",
+    "i need another drape",
+    "where did you put the scissors",
+    "the monitor is too dark",
+    "we are running late today",
+    "please note the time",
+    "the catheter is in place",
+    "check the blood pressure",
+    "can somebody hold this",
+    "the light is in my eyes",
+    "move the screen a little",
+    "that was the last one",
+    "how many are left in the cartridge",
+    "the scan looks clear",
+    "lower the legs slowly",
+    "keep still please",
+    "is the sound working",
+    "it is a bit cold in here",
+    "thank you very much",
+    "have you seen my glasses",
+    "start the timer",
+    "write that down please",
+    "the battery is low",
+    "we can begin when you are ready",
+    "that is not what i meant",
+    "he will be here soon",
+    "the phone is ringing",
+    "somebody forgot the gloves",
+    "this one is broken",
+    "any questions so far",
+    "wash your hands first",
+    "the second image is better",
+    "put it on the tray",
+    "can i have some water",
+    "the patient feels fine",
+    "make it quick",
+    "everything is under control",
+    "look at the screen",
+    "i am not sure about that",
+]
+TRAIN_WORDS = (
+    "table chair window paper water coffee doctor nurse patient morning evening tomorrow yesterday "
+    "quick slow happy sorry thanks please maybe never always often later today number letter "
+    "image screen needle cable sensor light sound music phone camera report dose chart sheet "
+    "hand finger elbow shoulder knee body blood heart pulse pressure breath cough fever pain "
+    "about above after again against because before behind between during except inside outside "
+    "under until without where which while whole whose would should could might must shall "
+    "something nothing everything anything someone everyone nobody somewhere little enough "
+    "army alarm farm harm arms disarray gone going goal cancer council cancelled stopwatch shop "
+    "stock top hop drop alphabet brave charles delta's echoes hotels indian killer limes mic "
+    "lift lefty bright write fight upper download knock nest backup bag path's shower hidden "
+    "seven's eighty ninety thirty forty fifty hundred thousand million first second third "
+    "rowing column depth target hole plate guide robot motor engine power switch button"
+).split()
+
+
+def _partial(language, rng, targets: list[str]) -> str:
+    """A fragment of a target: column, column row, row depth, column depth, depth, a lone phrase word."""
+    col, row, depth = str(rng.choice(targets)).split()
+    kind = int(rng.integers(7))
+    if kind == 4:  # one word of a two-word control phrase
+        return str(rng.choice([w for p in CONTROL_WORDS if " " in p for w in p.split()]))
+    if kind == 5:
+        return f"{col} {row} {depth} {depth}"  # too long
+    return [col, f"{col} {row}", f"{row} {depth}", depth, f"{col} {depth}", "", f"{col} {row} {row}"][kind]
+
+
+def _oog(rng) -> str:
+    if rng.random() < 0.5:
+        return str(rng.choice(TRAIN_SENTENCES))
+    return " ".join(rng.choice(TRAIN_WORDS, size=int(rng.integers(1, 6))))
+
+
+def label(text: str, index: dict[str, int], garbage: int) -> list[int]:
+    """Word ids of ``text``: vocabulary words as themselves, every other word ``<garbage>``."""
+    return [index.get(w, garbage) for w in text.split()]
+
+
+def synthesize_items(settings, language, n: int, rng, exclude: set[str]):
+    """``n`` (int16 speech, text, label) clean utterances from the tuning voices."""
+    from speech import neural
+    from speech.synthesis import TUNING_VOICES, Voice, synthesize
+
+    classes = neural.classes_for(language)
+    index = {w: i for i, w in enumerate(classes)}
+    garbage = index[neural.GARBAGE]
+    all_phrases = neural.phrases(language)
+    targets = [p for p, c in all_phrases if c.column]
+    controls = [p for p, c in all_phrases if not c.column]
+    items = []
+    for k in range(n):
+        r = k % 20
+        if r < 13:  # commands: half targets, half control phrases
+            text = str(rng.choice(targets if r % 2 == 0 else controls))
+        elif r < 18:
+            text = _oog(rng)
+        else:
+            text = _partial(language, rng, targets)
+            while text in exclude:
+                text = _partial(language, rng, targets)
+        voice = Voice(str(rng.choice(TUNING_VOICES)), int(rng.integers(115, 226)), int(rng.integers(10, 91)))
+        x = synthesize(text, voice, settings.audio)
+        items.append((np.round(np.clip(x, -1, 1) * 32767).astype(np.int16), text, label(text, index, garbage)))
+    return items
+
+
+def noise_bank(settings, n: int, seconds: float, seed: int):
+    """``n`` robot-noise segments (training seeds: SeedSequence [seed, k], never a benchmark seed)."""
+    from speech import corpus
+    from speech.robot_noise import robot_noise
+    from speech.synthesis import TUNING_VOICES, random_voice, synthesize
+
+    rate = settings.audio.sample_rate_hz
+    rng = np.random.default_rng([seed, 99])
+    talkers = [synthesize(t, random_voice(rng, TUNING_VOICES), settings.audio) for t in TRAIN_SENTENCES[:12]]
+    del corpus  # the benchmark's babble texts are not used here
+    return [
+        robot_noise(int(seconds * rate), rate, np.random.default_rng([seed, k]), talkers).astype(np.float32)
+        for k in range(n)
+    ]
+
+
+def make_batch(items, idx, noises, rng, rate: int, floor_rms: float):
+    """Mix the clean items ``idx`` into one equal-length batch: (audio (B, n), labels, label lengths)."""
+    from speech.robot_noise import mix_at_snr
+
+    b = len(idx)
+    noise_only = rng.random(b) < 0.10
+    leads = rng.uniform(0.05, 0.8, b)
+    tails = rng.uniform(0.05, 0.5, b)
+    speech = []
+    for j, i in enumerate(idx):
+        if noise_only[j]:
+            speech.append(np.zeros(int(rng.uniform(0.3, 2.5) * rate), np.float32))
+        else:
+            speech.append(items[i][0].astype(np.float32) / 32767.0)
+    length = max(int((leads[j] + tails[j]) * rate) + s.size for j, s in enumerate(speech))
+    out = np.zeros((b, length), np.float32)
+    labels, lengths = [], []
+    for j, s in enumerate(speech):
+        lead = int(leads[j] * rate)
+        clean = np.zeros(length, np.float32)
+        clean[lead : lead + s.size] = s
+        snr = float(rng.uniform(-8.0, 25.0))
+        noise = noises[int(rng.integers(len(noises)))]
+        off = int(rng.integers(0, max(1, noise.size - length)))
+        crop = noise[off : off + length]
+        if crop.size < length:
+            crop = np.resize(crop, length)
+        if noise_only[j]:
+            x = crop * 0.1 / 10 ** (snr / 20)
+            labels.append([])
+        else:
+            x = clean if rng.random() < 0.12 else mix_at_snr(clean, crop, snr, rate)
+            labels.append(items[idx[j]][2])
+        x = x * 10 ** (rng.uniform(-25.0, 3.0) / 20)
+        out[j] = np.clip(x + floor_rms * rng.standard_normal(length), -1, 1)
+        lengths.append(len(labels[-1]))
+    flat = [k for lab in labels for k in lab]
+    return out, flat, lengths
+
+
+def train_recognizer(settings, language, seed: int, exclude: set[str] | None = None, progress=print):
+    """Train the recognizer; returns (network, classes, hyper-parameters, report)."""
+    import torch
+
+    from speech import neural
+
+    t = settings.training
+    rate = settings.audio.sample_rate_hz
+    rng = np.random.default_rng([seed, 1])
+    t0 = time.perf_counter()
+    items = synthesize_items(settings, language, t.recognizer_utterances, rng, exclude or set())
+    noises = noise_bank(settings, max(8, min(200, t.recognizer_utterances // 16)), 6.0, seed)
+    data_s = time.perf_counter() - t0
+    progress(f"recognizer: {len(items)} utterances and {len(noises)} noise segments in {data_s:.1f} s")
+    classes = neural.classes_for(language)
+    hyper = {"hidden": t.recognizer_hidden, "channels": t.recognizer_channels}
+    torch.manual_seed(seed)
+    net = neural.build_network(len(classes), **hyper)
+    opt = torch.optim.AdamW(net.parameters(), lr=t.recognizer_learning_rate, weight_decay=0.01)
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=t.recognizer_learning_rate, total_steps=t.recognizer_steps, pct_start=0.15
+    )
+    order = np.argsort([it[0].size for it in items], kind="stable")  # batches of similar length
+    bucket = max(t.recognizer_batch, 4 * t.recognizer_batch)
+    floor_rms = 10 ** (settings.audio.noise_floor_dbfs / 20)
+    net.train()
+    losses = []
+    t1 = time.perf_counter()
+    for step in range(1, t.recognizer_steps + 1):
+        start = int(rng.integers(0, max(1, len(order) - bucket + 1)))
+        idx = rng.choice(order[start : start + bucket], size=min(t.recognizer_batch, len(order)), replace=False)
+        audio, flat, lengths = make_batch(items, idx, noises, rng, rate, floor_rms)
+        lp = net(neural.features(torch.from_numpy(audio), rate))  # (B, T, C)
+        n_t = lp.shape[1]
+        loss = torch.nn.functional.ctc_loss(
+            lp.transpose(0, 1),
+            torch.tensor(flat, dtype=torch.long),
+            torch.full((len(idx),), n_t, dtype=torch.long),
+            torch.tensor(lengths, dtype=torch.long),
+            blank=0,
+            reduction="mean",
+            zero_infinity=True,
+        )
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+        opt.step()
+        sched.step()
+        losses.append(float(loss.item()))
+        if step % 250 == 0 or step == t.recognizer_steps:
+            progress(
+                f"recognizer step {step}/{t.recognizer_steps}: CTC loss {np.mean(losses[-250:]):.3f} "
+                f"({time.perf_counter() - t1:.0f} s)"
+            )
+    net.eval()
+    report = {
+        "utterances": len(items),
+        "noise_segments": len(noises),
+        "steps": t.recognizer_steps,
+        "batch": t.recognizer_batch,
+        "final_loss": float(np.mean(losses[-100:])),
+        "parameters": int(sum(p.numel() for p in net.parameters())),
+        "data_s": data_s,
+        "fit_s": time.perf_counter() - t1,
+        "hyper": hyper,
+    }
+    return net, classes, hyper, report

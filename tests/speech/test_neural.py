@@ -1,0 +1,121 @@
+"""The neural recognizer (speech/neural.py): shipped weights on espeak-ng speech, grammar, config, errors."""
+
+import numpy as np
+import pytest
+
+from rtctl.config import ConfigError, load_config
+from rtctl.language import CONTROL_WORDS, CommandLanguage
+from speech import neural
+from speech.settings import SpeechSettings
+
+
+@pytest.fixture(scope="module")
+def engine(language, settings):
+    from speech.neural import NeuralRecognizer
+
+    return NeuralRecognizer(language, settings.recognizer, settings.audio.sample_rate_hz)
+
+
+def test_phrases_are_enumerated_from_the_language():
+    lang = CommandLanguage(3, 2, 4)
+    ph = neural.phrases(lang)
+    assert len(ph) == 3 * 2 * 4 + len(CONTROL_WORDS)
+    assert ("charlie bravo four", lang.parse("CB4")) in ph
+    assert ("confirm", lang.parse("go")) in ph and ("show path", lang.parse("show path")) in ph
+    assert neural.classes_for(lang)[0] == neural.BLANK and neural.classes_for(lang)[-1] == neural.GARBAGE
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize(
+    "text, command",
+    [
+        ("alpha bravo three", "AB3"),
+        ("mike lima nine", "ML9"),
+        ("echo delta one", "ED1"),
+        ("stop", "stop"),
+        ("confirm", "go"),
+        ("show path", "show path"),
+        ("left", "left"),
+        ("disarm", "disarm"),
+    ],
+)
+def test_clean_commands_are_recognised(engine, say, text, command):
+    r = engine.recognize(say(text))
+    assert r.canonical == command, (r.text, r.reason, r.confidence)
+    assert r.reason == "accepted" and 0.0 < r.confidence <= 1.0
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("text", ["the weather is nice today", "hello doctor", "india alpha", "charlie"])
+def test_out_of_grammar_speech_is_rejected(engine, say, text):
+    r = engine.recognize(say(text))
+    assert r.command is None, (text, r.text, r.confidence)
+
+
+def test_noise_only_is_rejected(engine, settings):
+    from speech.robot_noise import robot_noise
+
+    for seed in range(3):
+        x = 0.05 * robot_noise(32000, 16000, np.random.default_rng(seed))
+        r = engine.recognize(x.astype(np.float32))
+        assert r.command is None, (seed, r.text, r.confidence)
+
+
+def test_too_short_audio_is_rejected_not_an_error(engine):
+    r = engine.recognize(np.zeros(800, np.float32))
+    assert r.command is None and r.reason == "too_short"
+
+
+def test_config_validation_names_the_key(tmp_path):
+    for body, key in (
+        ('[speech.recognizer]\nengine = "kaldi"\n', "engine"),
+        ("[speech.recognizer.neural]\nmin_confidence = 1.5\n", "min_confidence"),
+        ("[speech.recognizer.neural]\nthreshold = 0.5\n", "threshold"),
+        ("[speech.training]\nrecognizer_steps = 0\n", "recognizer_steps"),
+    ):
+        path = tmp_path / "bad.toml"
+        path.write_text(body)
+        with pytest.raises(ConfigError, match=key):
+            load_config(path)
+    assert SpeechSettings().recognizer.engine in ("neural", "pocketsphinx", "both")
+
+
+def test_corrupt_or_missing_weights_are_clear_errors(tmp_path, language):
+    bad = tmp_path / "recognizer.pt"
+    bad.write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="cannot load neural recognizer"):
+        neural.NeuralDecoder.load(bad, language)
+    with pytest.raises(ValueError, match="train-denoiser --only recognizer"):
+        neural.NeuralDecoder.load(tmp_path / "missing.pt", language)
+
+
+def test_engine_choice(settings, language):
+    from speech.engines import AgreementRecognizer, build_recognizer
+
+    with pytest.raises(ValueError, match="unknown recognition engine"):
+        build_recognizer("kaldi", language, settings)
+    shared: dict = {}
+    both = build_recognizer("both", language, settings, shared)
+    assert isinstance(both, AgreementRecognizer)
+    assert build_recognizer("neural", language, settings, shared) is both.neural
+
+
+@pytest.mark.integration
+def test_tiny_training_is_deterministic(settings, language, espeak):
+    import torch
+
+    from speech.neural_train import train_recognizer
+
+    s = settings.model_copy(deep=True)
+    s.training.recognizer_utterances = 6
+    s.training.recognizer_steps = 2
+    s.training.recognizer_batch = 4
+    s.training.recognizer_hidden = 8
+    s.training.recognizer_channels = 8
+    torch.use_deterministic_algorithms(True)
+    nets = [train_recognizer(s, language, seed, progress=lambda _: None)[0] for seed in (3, 3, 4)]
+    a, b, c = (n.state_dict() for n in nets)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)
+    x = neural.features(np.zeros(16000, np.float32) + 1e-3)
+    assert nets[0](x).shape[-1] == len(neural.classes_for(language))
