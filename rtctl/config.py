@@ -72,6 +72,7 @@ class SimulatorSettings(Section):
     teach_noise_mm: float = Field(0.1, ge=0.0, le=5.0)
     teach_speed_m_s: float = Field(0.25, gt=0.0, le=1.0)  # how fast a scripted hand guides the TCP
     realtime_priority: int = Field(70, ge=0, le=99)  # SCHED_FIFO for the physics thread; 0: normal
+    cpu_affinity: int = Field(0, ge=-1, le=255)  # every simulator thread on this CPU; -1: any CPU
 
     @model_validator(mode="after")
     def _finite_home(self) -> "SimulatorSettings":

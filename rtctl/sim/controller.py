@@ -165,7 +165,23 @@ class ControllerSimulator:
         """Bind the three servers and start the physics; raises OSError naming a busy port."""
         # one interpreter serves every thread here: a reader thread holding a stop command waits for
         # the interpreter at most this long while the physics or a writer runs (default 5 ms)
-        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0001))
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
+        # threads inherit the CPU mask of the thread that creates them: pin while spawning, then give the
+        # caller its own mask back (an in-process simulator must not pin a test's main thread)
+        caller_cpus = os.sched_getaffinity(0)
+        cpu = getattr(self.settings, "cpu_affinity", -1)
+        if cpu >= 0:
+            try:
+                os.sched_setaffinity(0, {cpu})
+            except (OSError, ValueError) as exc:
+                log.warning("simulator threads not pinned to CPU %d: %s", cpu, exc)
+        try:
+            self._start_servers()
+        finally:
+            os.sched_setaffinity(0, caller_cpus)
+
+    def _start_servers(self) -> None:
+        """Bind the dashboard, RTDE and script servers and start their threads and the physics."""
         for port, handler, name in (
             (self.dashboard_port, self._serve_dashboard, "dashboard"),
             (self.rtde_port, self._serve_rtde, "rtde"),

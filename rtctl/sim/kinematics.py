@@ -53,13 +53,32 @@ def jacobian(q) -> tuple[np.ndarray, np.ndarray]:
     """Geometric Jacobian (6 x 6; rows vx vy vz wx wy wz) and the flange transform."""
     frames = _frames(np.asarray(q, dtype=float))
     p_end = frames[-1][:3, 3]
+    z = np.array([f[:3, 2] for f in frames[:6]])  # (6, 3) joint axes
+    r = p_end - np.array([f[:3, 3] for f in frames[:6]])  # (6, 3) joint origin -> flange
     j = np.empty((6, 6))
-    for i in range(6):
-        z = frames[i][:3, 2]
-        p = frames[i][:3, 3]
-        j[:3, i] = np.cross(z, p_end - p)
-        j[3:, i] = z
+    # z x r written out: np.cross on 3-vectors costs ~40 us a call, and this runs in the physics tick
+    j[0] = z[:, 1] * r[:, 2] - z[:, 2] * r[:, 1]
+    j[1] = z[:, 2] * r[:, 0] - z[:, 0] * r[:, 2]
+    j[2] = z[:, 0] * r[:, 1] - z[:, 1] * r[:, 0]
+    j[3:] = z.T
     return j, frames[-1]
+
+
+def rotvec_of_matrix(m: np.ndarray) -> np.ndarray:
+    """Rotation vector (rad) of a 3 x 3 rotation matrix.
+
+    The closed form (angle from the trace, axis from the skew part) costs a
+    few microseconds where ``Rotation.from_matrix`` costs ~150 us; near pi,
+    where the skew part vanishes, it hands over to scipy.
+    """
+    cos_angle = min(1.0, max(-1.0, 0.5 * (m[0, 0] + m[1, 1] + m[2, 2] - 1.0)))
+    angle = float(np.arccos(cos_angle))
+    skew = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
+    if angle < 1e-6:
+        return 0.5 * skew  # first order: sin(angle) ~ angle
+    if angle > np.pi - 1e-3:
+        return Rotation.from_matrix(m).as_rotvec()
+    return skew * (angle / (2.0 * np.sin(angle)))
 
 
 def ik_step(q, target_pos_m, target_rot: Rotation, damping: float = 1e-3, iterations: int = 2) -> np.ndarray:
@@ -72,10 +91,11 @@ def ik_step(q, target_pos_m, target_rot: Rotation, damping: float = 1e-3, iterat
     target_rot : scipy Rotation of the flange
     """
     q = np.asarray(q, dtype=float).copy()
+    target_m = target_rot.as_matrix()
     for _ in range(iterations):
         j, t = jacobian(q)
         dp = np.asarray(target_pos_m) - t[:3, 3]
-        dr = (target_rot * Rotation.from_matrix(t[:3, :3]).inv()).as_rotvec()
+        dr = rotvec_of_matrix(target_m @ t[:3, :3].T)
         err = np.concatenate([dp, dr])
         if np.abs(err).max() < 1e-9:
             break
