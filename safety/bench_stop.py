@@ -8,17 +8,16 @@ ACL, and a console process (operator and safety sessions) that drives
 trials: reset, arm, select, go, wait until moving, then stop.
 
 Measured per trial, on ``time.monotonic`` (one system-wide clock on Linux,
-so comparable across the two processes):
+so comparable across the three processes):
 
-- stop: the console's ``put`` on seed/safety/stop -> the loop's
-  ``servoStop`` call to the arm adapter returned (the RTDE register write to
-  the simulator is done);
+- stop: the console's ``put`` on seed/safety/stop -> the simulator applying
+  the servoStop to its arm model (``sim stop-times``: the controller has
+  it); beside it, the loop issuing servoStop to the arm adapter and ur-rtde's
+  handshake returning (the controller's "done");
 - command: the console's ``put`` of ``go`` on seed/console/command -> the
   first ``servoL`` towards the new goal returned.
 
-Not included: the simulator's reading of that register (its 500 Hz physics
-tick, at most one period); the simulator does not timestamp it.  Targets
-(issue 3): stop p99 <= 4 ms (two cycles), go p99 <= 10 ms.
+Targets (issue 3): stop p99 <= 4 ms (two cycles), go p99 <= 10 ms.
 """
 
 from __future__ import annotations

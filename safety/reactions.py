@@ -16,6 +16,7 @@ reaction, drains it at the top of the next cycle.
 from __future__ import annotations
 
 import collections
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
@@ -70,6 +71,10 @@ class StopLatch:
         self._pending.append(reason)
         if self.on_request is not None:
             self.on_request(reason)
+            # hand the interpreter over now: the woken loop thread needs it to send servoStop, and the
+            # requesting (Zenoh callback) thread would otherwise keep it for its audit record, up to the
+            # switch interval (0.5 ms)
+            time.sleep(0)
 
     def __bool__(self) -> bool:
         return bool(self._pending)
