@@ -70,7 +70,9 @@ class Rig:
         sections["bus"] = {"service_endpoints": [f"tcp/127.0.0.1:{port}"]}
         sections["bus.access"] = {"credentials_file": str(creds)}
         sections["template"] = {"insertion_speed_mm_s": 20.0, "retraction_speed_mm_s": 40.0}
-        sections["limits"] = {"max_speed_m_s": 0.25, "max_accel_m_s2": 1.0, "max_rot_speed_rad_s": 1.0}
+        # 0.12 m/s: a loop stalled ~10 ms on a loaded test machine (servo targets late, then one per tick) at
+        # 0.25 m/s showed up as a 10 m/s^2 windowed acceleration and a protective stop of the simulator
+        sections["limits"] = {"max_speed_m_s": 0.12, "max_accel_m_s2": 1.0, "max_rot_speed_rad_s": 1.0}
         sections["safety"] = {"audit_path": str(tmp_path / "audit.jsonl")}
         self.override = write_toml(tmp_path / "override.toml", sections)
         self.sim = SimulatorProcess(config=str(self.override)).start()
