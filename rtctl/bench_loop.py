@@ -24,7 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-load", action="store_true", help="skip the loaded phase")
 
 
-def _burn() -> None:  # pragma: no cover - runs in a child process
+def _burn(start) -> None:  # pragma: no cover - runs in a child process
+    start.wait()
     x = 0
     while True:
         x += 1
@@ -101,25 +102,32 @@ def run(args: argparse.Namespace) -> int:
                                 "max_speed_m_s": cfg.limits.max_speed_m_s,
                                 "max_accel_m_s2": cfg.limits.max_accel_m_s2},
                      "cpu_count": os.cpu_count()}
-    with SimulatorProcess(config=args.config) as sim:
-        cfg.arm.host = sim.host
-        arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
-        arm.connect()
-        try:
-            loop = ControlLoop(cfg, arm, record_cycles=int(cfg.loop.rate_hz * args.seconds * 1.2) + 10)
-            loop.run_for(0.2)
-            idle = _phase(loop, args.seconds, 0.02)
-            results.update(idle)
-            if not args.no_load:
-                burner = multiprocessing.get_context("spawn").Process(target=_burn, daemon=True)
-                burner.start()
-                try:
+    # the CPU-bound process is started before the loop runs and only waits: spawning it between the
+    # phases took longer than the RTDE watchdog's 100 ms on a busy machine (the loop is not kicking then)
+    ctx = multiprocessing.get_context("spawn")
+    burn_now = ctx.Event()
+    burner = None if args.no_load else ctx.Process(target=_burn, args=(burn_now,), daemon=True)
+    if burner is not None:
+        burner.start()
+    try:
+        with SimulatorProcess(config=args.config) as sim:
+            cfg.arm.host = sim.host
+            arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
+            arm.connect()
+            try:
+                loop = ControlLoop(cfg, arm, record_cycles=int(cfg.loop.rate_hz * args.seconds * 1.2) + 10)
+                loop.run_for(0.2)
+                idle = _phase(loop, args.seconds, 0.02)
+                results.update(idle)
+                if burner is not None:
+                    burn_now.set()
                     results["loaded"] = _phase(loop, args.seconds, 0.02)
-                finally:
-                    burner.terminate()
-                    burner.join(5)
-        finally:
-            arm.disconnect()
+            finally:
+                arm.disconnect()
+    finally:
+        if burner is not None:
+            burner.terminate()
+            burner.join(5)
     phases = [("idle", results)] + ([("loaded", results["loaded"])] if "loaded" in results else [])
     rows = []
     for name, r in phases:
