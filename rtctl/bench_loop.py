@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import multiprocessing
 import os
-import time
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,49 +31,65 @@ def _burn(start) -> None:  # pragma: no cover - runs in a child process
 
 
 def _phase(loop, seconds: float, amplitude_m: float) -> dict:
+    """One measured phase on a loop running in its own thread (:meth:`ControlLoop.start`).
+
+    The loop never pauses between phases (a pause longer than the RTDE
+    watchdog's 100 ms stops the control script): set-up and read-out run in
+    the loop thread through :meth:`ControlLoop.call`, the statistics are
+    computed here while the arm holds still at home, outside the window.
+    """
     import numpy as np
 
     from rtctl.report import summarize
 
-    loop.records.clear()
-    home = loop.state.tcp_pose.copy()
-    goals = [home.copy(), home.copy()]
-    goals[0][0] += amplitude_m
     k = [0]
+    goals: list = []
 
     def next_goal() -> None:
         k[0] += 1
         loop.move_to(goals[k[0] % 2])
 
-    loop.motion_finished = lambda: loop.post(next_goal)
-    loop.post(lambda: loop.move_to(goals[0]))
-    c0, o0, s0 = loop.stats.cycles, loop.stats.overruns, loop.stats.skipped
-    t0 = time.monotonic()
-    loop.run_for(seconds)
-    elapsed = time.monotonic() - t0
-    loop.motion_finished = None
-    recs = list(loop.records)
-    cycles = loop.stats.cycles - c0
+    def begin():
+        # a fresh ring buffer (O(1) here; freeing the old one's 30 k records happens in the caller)
+        loop.records = type(loop.records)(maxlen=loop.records.maxlen)
+        home = loop.state.tcp_pose.copy()
+        goals[:] = [home.copy(), home.copy()]
+        goals[0][0] += amplitude_m
+        loop.motion_finished = lambda: loop.post(next_goal)
+        loop.move_to(goals[0])
+        st = loop.stats
+        return home, (st.cycles, st.overruns, st.skipped, loop.clock())
+
+    def end():
+        loop.motion_finished = None
+        st = loop.stats
+        return loop.records, (st.cycles, st.overruns, st.skipped, loop.clock()), [s.code for s in st.stops]
+
+    home, (c0, o0, s0, t0) = loop.call(begin)
+    loop.wait_until(lambda lp: lp.clock() - t0 >= seconds, timeout_s=seconds + 30.0)
+    recs, (c1, o1, s1, t1), stops = loop.call(end)
+    # return home gently for the next phase, then read the records while the arm holds
+    loop.call(lambda: loop.move_to(home) if not loop.halted else None)
+    loop.wait_until(lambda lp: not lp.moving, timeout_s=10.0)
+    elapsed = t1 - t0
+    cycles = c1 - c0
+    recs = list(recs)
     compute = [r.compute_us for r in recs]
     servo = [r.servo_call_us for r in recs if r.target is not None]
     track = [r.tracking_error_mm for r in recs if r.target is not None and np.isfinite(r.tracking_error_mm)]
-    out = {
+    return {
         "seconds": elapsed,
         "cycles": cycles,
         "rate_hz": cycles / elapsed,
-        "deadline_miss_pct": 100.0 * (loop.stats.overruns - o0) / max(cycles, 1),
-        "skipped_cycles": loop.stats.skipped - s0,
+        "deadline_miss_pct": 100.0 * (o1 - o0) / max(cycles, 1),
+        "skipped_cycles": s1 - s0,
         "max_consecutive_overruns": loop.stats.max_consecutive_overruns,
         "cycle_compute_us": summarize(compute),
         "servol_call_us": summarize(servo),
         "tracking_error_mm": summarize(track),
         "moves": k[0] + 1,
-        "stops": [s.code for s in loop.stats.stops],
+        "stops": stops,
     }
-    # return home gently for the next phase
-    loop.post(lambda: loop.move_to(home))
-    loop.run_until(lambda: not loop.moving, timeout_s=5.0)
-    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -112,16 +127,21 @@ def run(args: argparse.Namespace) -> int:
     try:
         with SimulatorProcess(config=args.config) as sim:
             cfg.arm.host = sim.host
-            arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
+            arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz,
+                             rt_priority=cfg.loop.realtime_priority)
             arm.connect()
             try:
                 loop = ControlLoop(cfg, arm, record_cycles=int(cfg.loop.rate_hz * args.seconds * 1.2) + 10)
-                loop.run_for(0.2)
-                idle = _phase(loop, args.seconds, 0.02)
-                results.update(idle)
-                if burner is not None:
-                    burn_now.set()
-                    results["loaded"] = _phase(loop, args.seconds, 0.02)
+                loop.start()
+                try:
+                    loop.wait_until(lambda lp: lp.stats.cycles >= 100, timeout_s=10.0)  # settled
+                    idle = _phase(loop, args.seconds, 0.02)
+                    results.update(idle)
+                    if burner is not None:
+                        burn_now.set()
+                        results["loaded"] = _phase(loop, args.seconds, 0.02)
+                finally:
+                    loop.shutdown()
             finally:
                 arm.disconnect()
     finally:
