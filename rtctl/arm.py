@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import socket
 import time
 from dataclasses import dataclass
 
 import numpy as np
+
+from .rt_threads import promote_threads, thread_ids
 
 log = logging.getLogger(__name__)
 
@@ -80,27 +81,6 @@ def _probe(host: str, port: int, timeout_s: float) -> None:
         ) from None
 
 
-def _thread_ids() -> set[int]:
-    try:
-        return {int(t) for t in os.listdir("/proc/self/task")}
-    except OSError:  # not Linux
-        return set()
-
-
-def _promote_threads(tids: set[int], priority: int) -> None:
-    """SCHED_FIFO for the given threads of this process (best effort, needs CAP_SYS_NICE).
-
-    ur-rtde 1.6.5 accepts an rt_priority argument but leaves its receive threads at SCHED_OTHER
-    (checked with ps on this machine), so a SCHED_FIFO loop thread would wait on state updated by
-    normal-priority threads: on a loaded machine those starve for whole seconds (stale state).
-    """
-    for tid in tids:
-        try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-        except (OSError, AttributeError) as exc:
-            log.debug("ur-rtde thread %d left at normal priority (%s)", tid, exc)
-
-
 def _check_pose(pose) -> list[float]:
     p = [float(v) for v in pose]
     if len(p) != 6 or not all(math.isfinite(v) for v in p):
@@ -146,7 +126,10 @@ class ArmAdapter:
         import rtde_receive
 
         host = self.settings.host
-        threads_before = _thread_ids()  # to find the threads ur-rtde starts (see _promote_threads)
+        # ur-rtde 1.6.5 accepts an rt_priority argument but leaves its receive threads at SCHED_OTHER
+        # (checked with ps here): a SCHED_FIFO loop would wait on state updated by normal-priority
+        # threads, which starve for whole seconds on a loaded machine (stale state)
+        threads_before = thread_ids()
         _probe(host, self.settings.rtde_port, self.settings.connect_timeout_s)
         _probe(host, self.settings.dashboard_port, self.settings.connect_timeout_s)
         freq = self.settings.rtde_frequency_hz
@@ -188,7 +171,7 @@ class ArmAdapter:
             self.disconnect()
             raise ArmError("connect_failed", f"RTDE IO interface to {host} failed: {exc}") from None
         if self.rt_priority > 0:
-            _promote_threads(_thread_ids() - threads_before, self.rt_priority)
+            promote_threads(thread_ids() - threads_before, self.rt_priority, "ur-rtde")
         log.info("connected to %s", host)
 
     def arm_watchdog(self) -> None:

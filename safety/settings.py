@@ -79,6 +79,9 @@ class BusSettings(_Section):
     # Zenoh link lease: a peer that stops answering (cable pulled, process frozen) is gone after this;
     # a killed process is seen at once (its TCP connection closes)
     lease_s: float = Field(2.0, ge=0.5, le=60.0)
+    # SCHED_FIFO for the service's Zenoh threads (rx, tx, ...), below the loop (80) and the simulator (65-70):
+    # a stop waiting in a normal-priority rx thread behind CPU-bound work reaches the loop late; 0: normal
+    realtime_priority: int = Field(60, ge=0, le=99)
     access: AccessSettings = Field(default_factory=AccessSettings)
 
 

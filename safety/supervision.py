@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 
 from rtctl.bus import Keys
 from rtctl.language import CommandLanguage
+from rtctl.rt_threads import ZENOH_THREAD_PREFIXES, NamedThreadPromoter
 from safety.access import roles_by_key
 from safety.audit import AuditLog, AuditWriter, event_of
 from safety.gateway import CommandDispatcher, CommandIntake, Decision, TargetCheck
@@ -203,10 +204,18 @@ class Supervision:
         thread for every transition and stop, after the record is on disk.
         """
         period_s = 1.0 / (rate_hz or self.config.safety.robot_state_rate_hz)
+        # Zenoh starts its rx / tx threads when links come up (a console connecting later): look for new
+        # ones once a second and give them real-time priority ([bus] realtime_priority)
+        zenoh_threads = NamedThreadPromoter(ZENOH_THREAD_PREFIXES, self.config.bus.realtime_priority, "zenoh")
+        zenoh_threads.scan()
 
         def run() -> None:
             selection_version = 0
+            next_scan_s = time.monotonic() + 1.0
             while not self._stop_publisher.wait(period_s):
+                if time.monotonic() >= next_scan_s:
+                    next_scan_s += 1.0
+                    zenoh_threads.scan()
                 sel = self.dispatcher.selection
                 if sel.version != selection_version:
                     selection_version = sel.version

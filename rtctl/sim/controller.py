@@ -673,7 +673,7 @@ class ControllerSimulator:
 
     # ------------------------------------------------------------------ RTDE
     def _serve_rtde(self, sock: socket.socket, addr) -> None:
-        self._realtime(offset=5)  # commands must reach the physics on time, as on a real-time controller
+        self._realtime(offset=-5)  # above the physics: a command (a stop) is applied before the next tick
         conn = _Conn(sock, addr)
         with self._lock:
             self._conns.append(conn)
