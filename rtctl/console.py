@@ -184,6 +184,7 @@ def run(args: argparse.Namespace) -> int:
     from rtctl.bus import Keys
     from rtctl.config import ConfigError, load_config
     from rtctl.language import CommandLanguage
+    from rtctl.rt_threads import ZENOH_THREAD_PREFIXES, NamedThreadPromoter
     from safety.access import AccessError, credentials_for, open_session
     from safety.liveliness import declare_node_token
     from safety.machine import Role
@@ -218,6 +219,8 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(f"no service is listening on {target_key} yet (is `rtctl run` up?); commands will be lost")
         listener.undeclare()
+        if role is Role.SAFETY:  # the stop's sender: its Zenoh threads ahead of CPU-bound work here
+            NamedThreadPromoter(ZENOH_THREAD_PREFIXES, cfg.bus.realtime_priority, "zenoh").scan()
         _show_current_state(session, keys, screen)
         history = _history(args.role) if sys.stdin.isatty() else None
         try:

@@ -58,6 +58,7 @@ def _console(
 
     from rtctl.bus import Keys
     from rtctl.messages import CommandMessage, SafetyMessage, SafetyStateMessage, decode, encode
+    from rtctl.rt_threads import ZENOH_THREAD_PREFIXES, NamedThreadPromoter
     from safety.access import load_credentials, open_session
     from safety.liveliness import declare_node_token
     from safety.machine import Role
@@ -83,6 +84,8 @@ def _console(
             out_q.put({"error": "the service never became visible"})
             return
         listener.undeclare()
+    # as `rtctl console --role safety` does: the safety console's Zenoh threads at real-time priority
+    NamedThreadPromoter(ZENOH_THREAD_PREFIXES, bus.realtime_priority, "zenoh").scan()
     seq = time.time_ns() // 1000
 
     def send(pub, msg) -> float:
