@@ -15,7 +15,8 @@ so comparable across the three processes):
   it); beside it, the loop issuing servoStop to the arm adapter and ur-rtde's
   handshake returning (the controller's "done");
 - command: the console's ``put`` of ``go`` on seed/console/command -> the
-  first ``servoL`` towards the new goal returned.
+  simulator starting a servo stream with the first ``servoL`` (``sim
+  servo-starts``); beside it, that servoL call returning in the loop.
 
 Targets (issue 3): stop p99 <= 4 ms (two cycles), go p99 <= 10 ms.
 """
@@ -216,6 +217,7 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
     stop_calls: list[float] = []
     stop_issued: list[float] = []
     stop_seen: list[float] = []
+    go_seen: list[float] = []
     first_servo: list[float] = []
     with SimulatorProcess(config=config) as sim:
         cfg.arm.host = sim.host
@@ -328,6 +330,7 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
                 sim_events = [f"could not read sim events: {exc}"]
             # when the controller applied each stop (system-wide monotonic clock, like the puts)
             stop_seen.extend(json.loads(dashboard(sim.host, "sim stop-times")))
+            go_seen.extend(json.loads(dashboard(sim.host, "sim servo-starts")))
         finally:
             session.close()
             arm.disconnect()
@@ -355,6 +358,7 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
     stop_issued_ms = _match(result.get("stop_put_s", []), stop_issued)
     stop_seen_ms = _match(result.get("stop_put_s", []), stop_seen)
     go_ms = _match(result.get("go_put_s", []), first_servo)
+    go_seen_ms = _match(result.get("go_put_s", []), go_seen)
     return {
         "trials_requested": trials,
         "trial_failures": result.get("failures", 0),
@@ -362,6 +366,7 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
         "stop_issued_ms": stop_issued_ms,
         "stop_seen_ms": stop_seen_ms,
         "go_ms": go_ms,
+        "go_seen_ms": go_seen_ms,
         "loop": {
             "cycles": stats.cycles,
             "overruns": stats.overruns,
@@ -390,7 +395,10 @@ def report(kind: str, data: dict[str, Any], json_path: str | None) -> int:
             ("put -> servoStop acknowledged (ur-rtde handshake returned)", data["stop_ms"]),
         ]
     else:
-        rows_in = [("put of go -> first servoL towards the goal returned", data["go_ms"])]
+        rows_in = [
+            ("put of go -> first servoL seen by the simulator", data["go_seen_ms"]),
+            ("put of go -> first servoL towards the goal returned", data["go_ms"]),
+        ]
     rows, stats = [], []
     for what, samples in rows_in:
         lat = summarize(samples, (50, 99))
@@ -429,7 +437,7 @@ def report(kind: str, data: dict[str, Any], json_path: str | None) -> int:
         "target_p99_ms": target_ms,
         "measured": rows_in[0][0],
         "samples_ms": samples,
-        "other": {k: v for k, v in data.items() if k not in ("stop_seen_ms", "go_ms")},
+        "other": {k: v for k, v in data.items() if k not in ("stop_seen_ms", "go_seen_ms")},
     }
     fl = data.get("flood") or {}
     if fl:

@@ -140,6 +140,8 @@ class ControllerSimulator:
         # system-wide monotonic time each stop command reached the arm model (`sim stop-times`), so a
         # benchmark in another process can time "seen by the controller"
         self.stop_seen_monotonic: list[float] = []
+        # ... and each servoL that started a servo stream (`sim servo-starts`): "go seen by the controller"
+        self.servo_start_monotonic: list[float] = []
         self.servo_commands = 0
         self.ticks = 0
         self.overrun_ticks = 0
@@ -380,7 +382,7 @@ class ControllerSimulator:
     def sim_command(self, text: str) -> str:
         """Test and fault-injection commands (dashboard ``sim ...``); replies ``ok ...`` or ``error: ...``.
 
-        ``state`` (JSON), ``peaks`` / ``peaks reset``, ``io-log``, ``events``, ``stop-times``,
+        ``state`` (JSON), ``peaks`` / ``peaks reset``, ``io-log``, ``events``, ``stop-times``, ``servo-starts``,
         ``refuse on|off``, ``drop`` (close RTDE and script connections),
         ``freeze SECONDS``, ``latency MS [JITTER_MS]``, ``protective-stop [REASON]``,
         ``estop`` / ``estop release``, ``guide X Y Z`` (hand-guide in teach mode, m).
@@ -402,6 +404,8 @@ class ControllerSimulator:
                     )
                 if op == "stop-times":
                     return json.dumps(self.stop_seen_monotonic[-5000:])
+                if op == "servo-starts":
+                    return json.dumps(self.servo_start_monotonic[-5000:])
                 if op == "io-log":
                     return json.dumps(self.digital_log)
                 if op == "events":
@@ -550,7 +554,10 @@ class ControllerSimulator:
             if not all(math.isfinite(v) for v in pose):
                 self._protective_stop("servoL with a non-finite pose")
                 return
+            starting = self.arm.mode is not Mode.SERVO
             self.arm.servo(pose, lookahead_s=self._d(9), gain=self._d(10))
+            if starting and self.arm.mode is Mode.SERVO:
+                self.servo_start_monotonic.append(time.monotonic())
             self.servo_commands += 1
         elif cmd == CMD_SPEEDL:
             xd = [self._d(k) for k in range(6)]
