@@ -50,7 +50,7 @@ def _phase(loop, seconds: float, amplitude_m: float) -> dict:
         loop.move_to(goals[k[0] % 2])
 
     def begin():
-        # a fresh ring buffer (O(1) here; freeing the old one's 30 k records happens in the caller)
+        # a fresh ring buffer: what it holds now is the settling / homing between phases (a few hundred)
         loop.records = type(loop.records)(maxlen=loop.records.maxlen)
         home = loop.state.tcp_pose.copy()
         goals[:] = [home.copy(), home.copy()]
@@ -63,7 +63,11 @@ def _phase(loop, seconds: float, amplitude_m: float) -> dict:
     def end():
         loop.motion_finished = None
         st = loop.stats
-        return loop.records, (st.cycles, st.overruns, st.skipped, loop.clock()), [s.code for s in st.stops]
+        counters = (st.cycles, st.overruns, st.skipped, loop.clock())
+        # hand the phase's buffer to the caller and keep recording into a fresh one: freeing 30 k
+        # records in the loop thread took 25 ms (the next begin() replaced the buffer here before)
+        recs, loop.records = loop.records, type(loop.records)(maxlen=loop.records.maxlen)
+        return recs, counters, [s.code for s in st.stops]
 
     home, (c0, o0, s0, t0) = loop.call(begin)
     loop.wait_until(lambda lp: lp.clock() - t0 >= seconds, timeout_s=seconds + 30.0)
