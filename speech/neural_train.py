@@ -4,17 +4,21 @@ Data (tuning voices and training noise seeds only; the benchmark's held-out
 voices, noise seeds and out-of-grammar sentences are never used):
 
 - clean utterances synthesised once with espeak-ng, random tuning voice,
-  speed 115-225 wpm and pitch 10-90: commands of the language (half targets,
-  half control phrases), out-of-grammar speech (``TRAIN_SENTENCES`` and
+  speed 110-240 wpm and pitch 0-99, 3 in 4 resampled by 0.91-1.11 (vocal
+  tract / speaker perturbation, :func:`perturb_tract`): commands of the language (60 %: half targets,
+  half control phrases), out-of-grammar speech (20 %: ``TRAIN_SENTENCES`` and
   random strings of ``TRAIN_WORDS``, labelled ``<garbage>`` per word, with
-  vocabulary words labelled as themselves) and partial grammar paths
-  (random column / row / depth fragments, labelled with their words);
+  vocabulary words labelled as themselves), partial grammar paths (10 %:
+  random column / row / depth fragments, labelled with their words) and random
+  strings of 1-3 vocabulary words (10 %: lone words such as "hide" or "next",
+  wrong orders; the benchmark's partial commands are never drawn verbatim);
 - mixed on the fly for every batch: robot noise (crops of pre-generated
   :func:`speech.robot_noise.robot_noise` segments with tuning-voice babble)
   at a random SNR of -8..25 dB or no noise (12 %), random leading noise
   (0.05-0.8 s) and trailing noise (so utterances start anywhere), random gain
   (-25..+3 dB), the -50 dBFS floor; 10 % of the examples are noise only
-  (empty label sequence).
+  (empty label sequence); SpecAugment-style masks on the log-mel features
+  (two bands of up to 6 mels, two spans of up to 50 ms per example).
 
 CTC loss, AdamW with a one-cycle schedule, gradient clipping.  torch runs
 single-threaded with deterministic algorithms: same seed, same weights.
@@ -101,6 +105,12 @@ def _partial(language, rng, targets: list[str]) -> str:
     return [col, f"{col} {row}", f"{row} {depth}", depth, f"{col} {depth}", "", f"{col} {row} {row}"][kind]
 
 
+def _vocabulary_string(language, rng, targets=None) -> str:
+    """1-3 random vocabulary words (lone words, fragments, wrong orders: mostly not a command)."""
+    words = sorted(language.vocabulary())
+    return " ".join(str(w) for w in rng.choice(words, size=int(rng.integers(1, 4))))
+
+
 def _oog(rng) -> str:
     if rng.random() < 0.5:
         return str(rng.choice(TRAIN_SENTENCES))
@@ -110,6 +120,17 @@ def _oog(rng) -> str:
 def label(text: str, index: dict[str, int], garbage: int) -> list[int]:
     """Word ids of ``text``: vocabulary words as themselves, every other word ``<garbage>``."""
     return [index.get(w, garbage) for w in text.split()]
+
+
+def perturb_tract(x: np.ndarray, rng) -> np.ndarray:
+    """Speaker perturbation: 3 utterances in 4 resampled by 20/d, d in 18..22 (0.91-1.11: formants,
+    pitch and tempo together, like a longer or shorter vocal tract), played at the original rate."""
+    from scipy.signal import resample_poly
+
+    if rng.random() < 0.25:
+        return x
+    d = int(rng.integers(18, 23))
+    return x if d == 20 else resample_poly(x, 20, d).astype(np.float32)
 
 
 def synthesize_items(settings, language, n: int, rng, exclude: set[str]):
@@ -126,16 +147,17 @@ def synthesize_items(settings, language, n: int, rng, exclude: set[str]):
     items = []
     for k in range(n):
         r = k % 20
-        if r < 13:  # commands: half targets, half control phrases
+        if r < 12:  # commands: half targets, half control phrases
             text = str(rng.choice(targets if r % 2 == 0 else controls))
-        elif r < 18:
+        elif r < 16:
             text = _oog(rng)
-        else:
-            text = _partial(language, rng, targets)
+        else:  # partial commands and random vocabulary strings (never a benchmark phrase verbatim)
+            draw = _partial if r < 18 else _vocabulary_string
+            text = draw(language, rng, targets)
             while text in exclude:
-                text = _partial(language, rng, targets)
-        voice = Voice(str(rng.choice(TUNING_VOICES)), int(rng.integers(115, 226)), int(rng.integers(10, 91)))
-        x = synthesize(text, voice, settings.audio)
+                text = draw(language, rng, targets)
+        voice = Voice(str(rng.choice(TUNING_VOICES)), int(rng.integers(110, 241)), int(rng.integers(0, 100)))
+        x = perturb_tract(synthesize(text, voice, settings.audio), rng)
         items.append((np.round(np.clip(x, -1, 1) * 32767).astype(np.int16), text, label(text, index, garbage)))
     return items
 
@@ -196,6 +218,22 @@ def make_batch(items, idx, noises, rng, rate: int, floor_rms: float):
     return out, flat, lengths
 
 
+def spec_augment(mel, rng, max_band: int = 6, max_frames: int = 5, masks: int = 2):
+    """SpecAugment-style masking (in place) of (B, frames, bands) normalised log-mel: ``masks`` frequency
+    bands of up to ``max_band`` mels and ``masks`` time spans of up to ``max_frames`` 10-ms frames per
+    example set to 0 (the utterance mean after normalisation)."""
+    b, n_t, n_f = mel.shape
+    for j in range(b):
+        for _ in range(masks):
+            w = int(rng.integers(0, max_band + 1))
+            f0 = int(rng.integers(0, n_f - w + 1))
+            mel[j, :, f0 : f0 + w] = 0.0
+            w = int(rng.integers(0, max_frames + 1))
+            t0 = int(rng.integers(0, max(1, n_t - w + 1)))
+            mel[j, t0 : t0 + w, :] = 0.0
+    return mel
+
+
 def train_recognizer(settings, language, seed: int, exclude: set[str] | None = None, progress=print):
     """Train the recognizer; returns (network, classes, hyper-parameters, report)."""
     import torch
@@ -228,7 +266,7 @@ def train_recognizer(settings, language, seed: int, exclude: set[str] | None = N
         start = int(rng.integers(0, max(1, len(order) - bucket + 1)))
         idx = rng.choice(order[start : start + bucket], size=min(t.recognizer_batch, len(order)), replace=False)
         audio, flat, lengths = make_batch(items, idx, noises, rng, rate, floor_rms)
-        lp = net(neural.features(torch.from_numpy(audio), rate))  # (B, T, C)
+        lp = net(spec_augment(neural.features(torch.from_numpy(audio), rate), rng))  # (B, T, C)
         n_t = lp.shape[1]
         loss = torch.nn.functional.ctc_loss(
             lp.transpose(0, 1),

@@ -95,7 +95,7 @@ class NeuralRecognizerSettings(_Section):
     weights: str = ""  # "" = speech/weights/recognizer.pt (written by `rtctl train-denoiser --only recognizer`)
     # chosen on the tuning voices (100 commands + 50 out-of-grammar per SNR, fresh seeds): the lowest
     # thresholds with <= 1 % false commands at 20..-5 dB; stop lower (0.8 kept 5 of 6 stops at 0 dB)
-    min_confidence: float = Field(0.85, ge=0.0, le=1.0)  # targets, display and control words
+    min_confidence: float = Field(0.87, ge=0.0, le=1.0)  # targets, display and control words
     min_confidence_motion: float = Field(0.9, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
     min_confidence_stop: float = Field(0.8, ge=0.0, le=1.0)  # a missed stop is worse than a false one
 
@@ -140,8 +140,8 @@ class TrainingSettings(_Section):
     verifier_utterances: int = Field(600, ge=4, le=100000)
     verifier_epochs: int = Field(25, ge=1, le=1000)
     # the neural recognizer (speech/neural_train.py): clean utterances synthesised once, mixed on the fly
-    recognizer_utterances: int = Field(5000, ge=4, le=1_000_000)
-    recognizer_steps: int = Field(6000, ge=1, le=10_000_000)  # optimiser steps (one batch each)
+    recognizer_utterances: int = Field(6000, ge=4, le=1_000_000)
+    recognizer_steps: int = Field(8500, ge=1, le=10_000_000)  # optimiser steps (one batch each)
     recognizer_batch: int = Field(32, ge=1, le=4096)
     recognizer_hidden: int = Field(64, ge=4, le=1024)  # GRU units per direction
     recognizer_channels: int = Field(128, ge=4, le=1024)  # conv channels

@@ -119,3 +119,20 @@ def test_tiny_training_is_deterministic(settings, language, espeak):
     assert not all(torch.equal(a[k], c[k]) for k in a)
     x = neural.features(np.zeros(16000, np.float32) + 1e-3)
     assert nets[0](x).shape[-1] == len(neural.classes_for(language))
+
+
+def test_training_negatives_and_masking(language):
+    import torch
+
+    from speech import neural_train
+
+    rng = np.random.default_rng(0)
+    vocab = set(language.vocabulary())
+    strings = [neural_train._vocabulary_string(language, rng) for _ in range(200)]
+    assert all(1 <= len(s.split()) <= 3 and set(s.split()) <= vocab for s in strings)
+    assert any(len(s.split()) == 1 for s in strings)  # lone words are negatives too
+    mel = torch.ones(3, 100, neural.N_MELS)
+    neural_train.spec_augment(mel, np.random.default_rng(1), max_band=6, max_frames=5)
+    masked = (mel == 0).float()
+    assert 0 < masked.mean() < 0.4  # some bands / frames masked, most kept
+    assert masked.sum(dim=(1, 2)).min() > 0  # every example

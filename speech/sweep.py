@@ -1,0 +1,103 @@
+"""Threshold sweep of the neural recognizer over a `rtctl bench speech --json` run (tuning voices only).
+
+    rtctl bench speech --tuning --seed 2027 --engines neural --front-ends raw \
+        --commands 100 --oog 50 --json T.json
+    python -m speech.sweep T.json [--system neural/raw]
+
+Every clip record holds the best command's words (``heard``) and its posterior (``confidence``,
+also for rejected commands), so each (targets & control, motion, stop) threshold triple is decided
+offline: exact / false / out-of-grammar accepts % per SNR, and the stops accepted.  Thresholds
+are chosen on tuning clips, never on a held-out run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+GRID = [
+    (0.3, 0.3, 0.3),
+    (0.5, 0.5, 0.5),
+    (0.7, 0.7, 0.5),
+    (0.8, 0.8, 0.5),
+    (0.8, 0.85, 0.7),
+    (0.85, 0.85, 0.8),
+    (0.85, 0.9, 0.8),
+    (0.9, 0.9, 0.8),
+    (0.9, 0.9, 0.9),
+    (0.95, 0.95, 0.9),
+]
+
+
+def decide(records: list[dict], language, thresholds: tuple[float, float, float]) -> dict[str, dict]:
+    """Per SNR: exact / false / OOG accept % and stops accepted / present, at ``thresholds``."""
+    from rtctl.language import CommandError, CommandKind
+
+    t_any, t_motion, t_stop = thresholds
+    out: dict[str, dict] = {}
+    for r in records:
+        e = out.setdefault(
+            f"{r['snr_db']:g}", dict.fromkeys(("n", "exact", "false", "oog", "n_oog", "stops", "stops_ok"), 0)
+        )
+        command = None
+        if r["confidence"] > 0 and r["heard"]:
+            try:
+                c = language.parse(r["heard"])
+            except CommandError:
+                c = None
+            if c is not None:
+                need = t_stop if c.kind is CommandKind.STOP else t_motion if c.moves_arm else t_any
+                command = c.canonical if r["confidence"] >= need else None
+        if r["truth"] is None:
+            e["n_oog"] += 1
+            e["oog"] += int(command is not None)
+            continue
+        e["n"] += 1
+        stop = language.parse(r["text"]).kind is CommandKind.STOP
+        e["stops"] += int(stop)
+        e["stops_ok"] += int(stop and command == r["truth"])
+        if command is not None:
+            e["exact" if command == r["truth"] else "false"] += 1
+    return {
+        snr: {
+            "exact_pct": 100.0 * e["exact"] / max(1, e["n"]),
+            "false_pct": 100.0 * e["false"] / max(1, e["n"]),
+            "oog_pct": 100.0 * e["oog"] / max(1, e["n_oog"]),
+            "stops": f"{e['stops_ok']}/{e['stops']}",
+        }
+        for snr, e in out.items()
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    from rtctl.config import load_config
+    from rtctl.language import CommandLanguage
+
+    p = argparse.ArgumentParser(prog="python -m speech.sweep", description=__doc__.splitlines()[0])
+    p.add_argument("json", help="a `rtctl bench speech --json` file")
+    p.add_argument("--system", default="neural/raw")
+    p.add_argument("--config", default=None, help="TOML override file (the language)")
+    args = p.parse_args(argv)
+    data = json.loads(open(args.json).read())
+    records = [r for r in data["clips"] if r["system"] == args.system]
+    if not records:
+        print(f"no clips of {args.system} in {args.json}")  # noqa: T201
+        return 2
+    language = CommandLanguage.from_config(load_config(args.config))
+    voices = "held-out" if data.get("held_out") else "tuning"
+    print(f"{args.json} ({voices} voices): thresholds targets & control / motion / stop,")  # noqa: T201
+    print("then per SNR exact / false / OOG accept % (stops accepted)")  # noqa: T201
+    for th in GRID:
+        res = decide(records, language, th)
+        cells = "  ".join(
+            f"{s} dB {v['exact_pct']:.0f}/{v['false_pct']:.0f}/{v['oog_pct']:.0f} ({v['stops']})"
+            for s, v in res.items()
+        )
+        worst = max(v["false_pct"] for v in res.values())
+        print(f"{th[0]:.2f}/{th[1]:.2f}/{th[2]:.2f}  {cells}  max false {worst:.1f}")  # noqa: T201
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

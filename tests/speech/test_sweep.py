@@ -1,0 +1,36 @@
+"""speech.sweep: thresholds decided offline from a benchmark's per-clip records."""
+
+import json
+
+from speech import sweep
+
+
+def _rec(snr, truth, text, heard, confidence):
+    return {"snr_db": snr, "truth": truth, "text": text, "heard": heard, "confidence": confidence,
+            "system": "neural/raw"}
+
+
+RECORDS = [
+    _rec(20.0, "AB3", "alpha bravo three", "alpha bravo three", 0.95),  # right, sure
+    _rec(20.0, "AB3", "alpha bravo three", "alpha delta three", 0.6),  # wrong, unsure
+    _rec(20.0, "stop", "stop", "stop", 0.75),  # a stop at middling confidence
+    _rec(20.0, "go", "go", "go", 0.88),  # motion
+    _rec(20.0, None, "path", "back", 0.7),  # out of grammar heard as a command
+    _rec(20.0, None, "", "", 0.0),  # noise, nothing heard
+]
+
+
+def test_decide_applies_the_asymmetric_thresholds(language):
+    low = sweep.decide(RECORDS, language, (0.5, 0.5, 0.5))["20"]
+    assert (low["exact_pct"], low["false_pct"], low["oog_pct"], low["stops"]) == (75.0, 25.0, 50.0, "1/1")
+    high = sweep.decide(RECORDS, language, (0.85, 0.9, 0.7))["20"]
+    assert (high["exact_pct"], high["false_pct"], high["oog_pct"], high["stops"]) == (50.0, 0.0, 0.0, "1/1")
+
+
+def test_main_prints_one_row_per_grid_point(tmp_path, capsys):
+    f = tmp_path / "t.json"
+    f.write_text(json.dumps({"held_out": False, "clips": RECORDS}))
+    assert sweep.main([str(f)]) == 0
+    out = capsys.readouterr().out
+    assert "tuning voices" in out and out.count("max false") == len(sweep.GRID)
+    assert sweep.main([str(f), "--system", "pocketsphinx/raw"]) == 2
