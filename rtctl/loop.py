@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .arm import ArmError, ArmState
-from .motion import CartesianTrajectory, StepStatus, check_servo_target, validate_limits
 from .cpu_latency import CpuLatencyRequest
+from .motion import CartesianTrajectory, StepStatus, check_servo_target, validate_limits
 from .pacer import Pacer
 
 log = logging.getLogger(__name__)
