@@ -23,9 +23,11 @@ usual real-time setting (cyclictest makes the system-wide request; LinuxCNC
 and ROS 2 real-time guides ask for idle states to be limited).
 
 The price is power: the polling CPU spins instead of halting.  The per-CPU
-value is sysfs state, restored when the request closes; a service killed
-with SIGKILL leaves that CPU polling until the next run restores it or the
-machine restarts.  ``[loop] cpu_wake_latency_us = -1`` makes no request.
+value is sysfs state, restored when the request closes.  A service killed
+with SIGKILL cannot restore it, so the value found before the request is
+also kept in a marker file (``/run/rtctl-pm-qos-cpuN``): the next request
+finds the marker and restores that original value, not the leaked one.
+``[loop] cpu_wake_latency_us = -1`` makes no request.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ log = logging.getLogger(__name__)
 
 PM_QOS_DEVICE = "/dev/cpu_dma_latency"
 CPU_SYSFS = "/sys/devices/system/cpu"
+STATE_DIR = "/run"  # tmpfs: a marker left by a killed run is gone after a reboot, like the sysfs value
 
 
 def _sysfs_value(latency_us: int) -> str:
@@ -59,18 +62,21 @@ class CpuLatencyRequest:
         tests can patch it).
     sysfs : str or None
         the CPU directory root; None: :data:`CPU_SYSFS`.
+    state_dir : str or None
+        where the marker with the CPU's original value lives; None: :data:`STATE_DIR`.
     """
 
     def __init__(self, latency_us: int, cpu: int | None = None, device: str | None = None,
-                 sysfs: str | None = None):
+                 sysfs: str | None = None, state_dir: str | None = None):
         if latency_us < -1:
             raise ValueError(f"latency_us must be >= -1, got {latency_us}")
         self.latency_us = int(latency_us)
         self.cpu = cpu
         self.device = device or PM_QOS_DEVICE
         self.sysfs = sysfs or CPU_SYSFS
+        self.state_dir = state_dir or STATE_DIR
         self._fd: int | None = None
-        self._restore: tuple[str, str] | None = None  # (sysfs path, value before the request)
+        self._restore: tuple[str, str, str] | None = None  # (sysfs path, value before, marker path)
 
     @property
     def held(self) -> bool:
@@ -94,15 +100,24 @@ class CpuLatencyRequest:
 
     def _open_cpu(self, cpu: int) -> bool:
         path = os.path.join(self.sysfs, f"cpu{cpu}", "power", "pm_qos_resume_latency_us")
+        marker = os.path.join(self.state_dir, f"rtctl-pm-qos-cpu{cpu}")
         try:
             with open(path) as fh:
                 before = fh.read().strip()
+            try:  # a run killed while holding the request left its original value here
+                with open(marker) as fh:
+                    before = fh.read().strip() or before
+                log.warning("a marker of another run (killed, or still running) holds CPU %d's original wake-up "
+                            "latency %r: restoring that afterwards", cpu, before)
+            except OSError:
+                with open(marker, "w") as fh:
+                    fh.write(before)
             with open(path, "w") as fh:
                 fh.write(_sysfs_value(self.latency_us))
         except OSError as exc:
             log.info("no per-CPU wake-up latency request for CPU %d (%s); trying system-wide", cpu, exc)
             return False
-        self._restore = (path, before)
+        self._restore = (path, before, marker)
         log.info("CPU %d wake-up latency held at %d us while the loop runs", cpu, self.latency_us)
         return True
 
@@ -129,12 +144,17 @@ class CpuLatencyRequest:
             os.close(fd)
         restore, self._restore = self._restore, None
         if restore is not None:
-            path, before = restore
+            path, before, marker = restore
             try:
                 with open(path, "w") as fh:
                     fh.write(before)
             except OSError as exc:
                 log.warning("could not restore %s to %r: %s", path, before, exc)
+                return  # keep the marker: the next request restores the original value
+            try:
+                os.remove(marker)
+            except FileNotFoundError:
+                pass
 
     def __enter__(self) -> "CpuLatencyRequest":
         self.open()

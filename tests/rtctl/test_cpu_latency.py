@@ -56,7 +56,7 @@ def test_a_pinned_loop_requests_for_its_cpu_only_and_restores_the_value(tmp_path
     f = _cpu_dir(tmp_path, 1, "0")  # "0" is sysfs for "no constraint"
     dev = tmp_path / "cpu_dma_latency"
     dev.write_bytes(b"")
-    with CpuLatencyRequest(0, cpu=1, device=str(dev), sysfs=str(tmp_path)) as req:
+    with CpuLatencyRequest(0, cpu=1, device=str(dev), sysfs=str(tmp_path), state_dir=str(tmp_path)) as req:
         assert req.held and req.scope == "cpu1"
         assert f.read_text() == "n/a"  # sysfs for a 0 us limit
         assert dev.read_bytes() == b""  # no system-wide request
@@ -65,13 +65,25 @@ def test_a_pinned_loop_requests_for_its_cpu_only_and_restores_the_value(tmp_path
 
 def test_a_nonzero_limit_is_written_as_microseconds(tmp_path):
     f = _cpu_dir(tmp_path, 0, "0")
-    with CpuLatencyRequest(20, cpu=0, sysfs=str(tmp_path)):
+    with CpuLatencyRequest(20, cpu=0, sysfs=str(tmp_path), state_dir=str(tmp_path)):
         assert f.read_text() == "20"
 
 
 def test_without_the_cpu_file_the_request_falls_back_to_system_wide(tmp_path):
     dev = tmp_path / "cpu_dma_latency"
     dev.write_bytes(b"")
-    with CpuLatencyRequest(0, cpu=3, device=str(dev), sysfs=str(tmp_path / "nowhere")) as req:
+    with CpuLatencyRequest(0, cpu=3, device=str(dev), sysfs=str(tmp_path / "nowhere"),
+                           state_dir=str(tmp_path)) as req:
         assert req.scope == "all"
         assert struct.unpack("=i", dev.read_bytes()) == (0,)
+
+
+def test_a_run_killed_while_holding_the_request_is_undone_by_the_next(tmp_path):
+    f = _cpu_dir(tmp_path, 1, "0")
+    killed = CpuLatencyRequest(0, cpu=1, sysfs=str(tmp_path), state_dir=str(tmp_path))
+    killed.open()  # ... and never closed (SIGKILL): sysfs says "n/a", the marker keeps "0"
+    assert f.read_text() == "n/a"
+    with CpuLatencyRequest(0, cpu=1, sysfs=str(tmp_path), state_dir=str(tmp_path)):
+        assert f.read_text() == "n/a"
+    assert f.read_text() == "0"  # the original value, not the leaked "n/a"
+    assert not (tmp_path / "rtctl-pm-qos-cpu1").exists()
