@@ -22,6 +22,7 @@ import time
 import traceback
 
 import numpy as np
+from motion_rig import REST_SPEED_M_S, DashboardLine, poll  # the script's directory is on sys.path
 
 TIMEOUT_S = 5.0
 # after a stop under a delayed stream the loop thread can sit for seconds in ur-rtde (servoStop
@@ -29,7 +30,6 @@ TIMEOUT_S = 5.0
 # that shows "halted" may come late even though the stop itself was sent at once
 HALT_TIMEOUT_S = 15.0
 MOVING_M_S = 0.03  # inject once the TCP moves at least this fast
-REST_SPEED_M_S = 1e-6
 
 FAULT_COMMANDS = {
     "drop": ("drop", None),
@@ -41,34 +41,8 @@ FAULT_COMMANDS = {
 }
 
 
-class _Dashboard:
-    """One persistent dashboard connection (line protocol)."""
-
-    def __init__(self, host: str):
-        import socket
-
-        self.sock = socket.create_connection((host, 29999), timeout=TIMEOUT_S)
-        self.f = self.sock.makefile("rwb", buffering=0)
-        self.f.readline()  # greeting
-
-    def ask(self, line: str) -> str:
-        self.f.write((line + "\n").encode())
-        return self.f.readline().decode().strip()
-
-
 def _speed(state) -> float:
     return float(np.linalg.norm(state.tcp_speed[:3]))
-
-
-def _poll(fetch, predicate, what: str, timeout_s: float = TIMEOUT_S):
-    deadline = time.monotonic() + timeout_s
-    value = fetch()
-    while not predicate(value):
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what} not reached within {timeout_s} s; last: {value!r}")
-        time.sleep(0.01)
-        value = fetch()
-    return value
 
 
 def _halted_at_rest(s: dict) -> bool:
@@ -89,7 +63,7 @@ def _start_long_move(loop) -> None:
 
 def _after_stop(sim, loop, out: dict, clear: str | None) -> None:
     """Record the rest state after the stop, then whether anything moves while the loop keeps cycling."""
-    rest = _poll(sim.state, _halted_at_rest, "simulated TCP halted at rest")
+    rest = poll(sim.state, _halted_at_rest, what="simulated TCP halted at rest")
     out["rest"] = rest
     out["loop_servo_at_rest"] = loop.stats.servo_commands
     if clear:
@@ -100,7 +74,7 @@ def _after_stop(sim, loop, out: dict, clear: str | None) -> None:
     else:  # the loop thread is stuck (see the refuse scenario): let controller time pass instead
         out["kept_cycling"] = False
         t0 = sim.state()["time_s"]
-        _poll(sim.state, lambda st: st["time_s"] > t0 + 0.3, "0.3 s of controller time")
+        poll(sim.state, lambda st: st["time_s"] > t0 + 0.3, what="0.3 s of controller time")
     out["later"] = sim.state()
     out["loop_servo_later"] = loop.stats.servo_commands
     out["halted"], out["moving"] = loop.halted, loop.moving
@@ -133,10 +107,10 @@ def run(scenario: str, config: str, host: str, out: dict) -> None:
         jump = list(pose)
         jump[0] += 0.05  # 50 mm in one servoL
         control.servoL(jump, 0.0, 0.0, 0.002, 0.03, 300.0)
-        out["state"] = _poll(sim.state, lambda s: s["safety_mode"] == 3, "protective stop after the jump")
-        out["rtde_protective_stopped"] = _poll(receive.isProtectiveStopped, bool, "protective stop over RTDE")
+        out["state"] = poll(sim.state, lambda s: s["safety_mode"] == 3, what="protective stop after the jump")
+        out["rtde_protective_stopped"] = poll(receive.isProtectiveStopped, bool, what="protective stop over RTDE")
         out["safetystatus"] = sim.command("safetystatus")
-        out["rest"] = _poll(sim.state, _halted_at_rest, "arm halted")
+        out["rest"] = poll(sim.state, _halted_at_rest, what="arm halted")
         out["start_pose"] = list(pose)
         out["done"] = True
         control.disconnect()
@@ -166,7 +140,7 @@ def run(scenario: str, config: str, host: str, out: dict) -> None:
             out["stops"] = _stops(loop)
         elif scenario == "refuse":
             # refusing covers the dashboard too: keep one dashboard connection open to undo it later
-            dash = _Dashboard(host)
+            dash = DashboardLine(host)
             out["reply"] = dash.ask("sim refuse on")
             dash.ask("sim drop")  # the open RTDE and script connections go; new ones are refused
             out["halted_in_time"] = loop.wait_until(lambda lp: lp.halted, TIMEOUT_S)

@@ -50,6 +50,25 @@ def poll(
     return value
 
 
+class DashboardLine:
+    """One persistent dashboard connection (line protocol): it survives ``sim refuse on``, which
+    refuses new connections, so a test can always undo the fault."""
+
+    def __init__(self, host: str, timeout_s: float = CONDITION_TIMEOUT_S):
+        import socket
+
+        self.sock = socket.create_connection((host, 29999), timeout=timeout_s)
+        self.f = self.sock.makefile("rwb", buffering=0)
+        self.f.readline()  # greeting
+
+    def ask(self, line: str) -> str:
+        self.f.write((line + "\n").encode())
+        return self.f.readline().decode().strip()
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 REST_SPEED_M_S = 1e-6  # 1 um/s: a servo target held still converges to this within a few time constants
 # "no further motion" after a stop: drift below 1 um (an arm left holding its last servo target
 # still converges on it by nanometres)

@@ -15,13 +15,12 @@ from __future__ import annotations
 import json
 import logging
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-from motion_rig import NO_MOTION_MM, REST_SPEED_M_S, distance_mm, poll, wait_sim_time
+from motion_rig import NO_MOTION_MM, REST_SPEED_M_S, DashboardLine, distance_mm, poll, wait_sim_time
 
 log = logging.getLogger(__name__)
 
@@ -125,24 +124,8 @@ def test_fault_mid_motion_stops_and_nothing_moves_after(sim, sim_override, tmp_p
     assert len(report["stops"]) == 1
 
 
-class _Dashboard:
-    """A persistent dashboard connection: refusing connections covers the dashboard too."""
-
-    def __init__(self, host: str):
-        self.sock = socket.create_connection((host, 29999), timeout=10.0)
-        self.f = self.sock.makefile("rwb", buffering=0)
-        self.f.readline()  # greeting
-
-    def ask(self, line: str) -> str:
-        self.f.write((line + "\n").encode())
-        return self.f.readline().decode().strip()
-
-    def close(self) -> None:
-        self.sock.close()
-
-
 def test_refused_connections_halt_the_arm_and_reconnecting_fails_clearly(sim, sim_override, tmp_path):
-    dash = _Dashboard(sim.host)  # to undo "refuse on" whatever becomes of the client
+    dash = DashboardLine(sim.host, timeout_s=10.0)  # to undo "refuse on" whatever becomes of the client
     try:
         report = _client(sim, sim_override, "refuse", tmp_path, allow_crash=True)
     finally:
