@@ -46,7 +46,7 @@ def run_service_demo(cfg, sim, say) -> None:
 
     # --- registration in teach mode: guide the needle tip to each marker, "mark"
     say("teach mode: the operator guides the needle tip to each skin marker and says 'mark'")
-    arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz)
+    arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
     arm.connect()
     loop = ControlLoop(cfg, arm)  # keeps the RTDE watchdog kicked while the hand guides the arm
     loop.start()

@@ -35,7 +35,10 @@ def acquire_registration(
     from rtctl.loop import ControlLoop
 
     acq = MarkerAcquisition(plan_markers_mm, config.perception.registration, targets_mm=targets_mm)
-    arm = ArmAdapter(config.arm, config.servo, 1.0 / config.loop.rate_hz)
+    # ur-rtde's receive threads at the loop's priority, as in the service: a SCHED_FIFO loop must not
+    # wait on state kept by normal-priority threads (see ArmAdapter.connect)
+    arm = ArmAdapter(config.arm, config.servo, 1.0 / config.loop.rate_hz,
+                     rt_priority=config.loop.realtime_priority)
     arm.connect()
     loop = ControlLoop(config, arm)
     loop.start()
