@@ -4,7 +4,9 @@ Clips: espeak-ng commands (half targets, half control words), out-of-grammar
 speech (theatre talk and partial commands such as "india alpha") and noise
 only, spoken by the held-out voices (never used for training or tuning) with
 random speed and pitch, mixed with held-out robot-noise seeds at each SNR
-after 0.5 s of leading noise.  The same clean utterances are used at every
+after 0.5 s of leading noise.  ``--tuning`` uses the tuning voices and seeds
+instead, ``--validation`` espeak-ng voices that are in neither set and never
+trained on (with tuning seeds): both are for choosing, never the held-out run.  The same clean utterances are used at every
 SNR and for every front end (paired comparison).  Each clip is one
 utterance, decoded like `rtctl recognize` does.
 
@@ -47,6 +49,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--tuning", action="store_true", help="use the tuning voices and seeds (for tuning only)"
+    )
+    parser.add_argument(
+        "--validation",
+        action="store_true",
+        help="espeak-ng voices never trained on nor held out, tuning seeds (to choose between models)",
     )
     parser.add_argument("--seed", type=int, default=2026, help="which held-out clips (default 2026)")
     parser.add_argument("--config", help="TOML override file")
@@ -167,7 +174,13 @@ def run(args: argparse.Namespace) -> int:
     from rtctl.report import print_table, summarize, write_json
     from speech import corpus
     from speech.pipeline import VoicePipeline
-    from speech.synthesis import HELD_OUT_VOICES, TUNING_VOICES, espeak_available, random_voice
+    from speech.synthesis import (
+        HELD_OUT_VOICES,
+        TUNING_VOICES,
+        VALIDATION_VOICES,
+        espeak_available,
+        random_voice,
+    )
 
     if not espeak_available():
         print("rtctl bench speech: espeak-ng is not installed (Debian: apt-get install -y espeak-ng)")
@@ -178,8 +191,12 @@ def run(args: argparse.Namespace) -> int:
     rate = s.audio.sample_rate_hz
     n_cmd, n_oog = (200, 80) if args.full else (args.commands, args.oog)
     snrs = [float(v) for v in args.snrs.split(",")]
-    voices = TUNING_VOICES if args.tuning else HELD_OUT_VOICES
-    base = args.seed if args.tuning else corpus.HELD_OUT_SEED_BASE + args.seed
+    # validation voices use tuning seeds: only the held-out run draws from the held-out seed range
+    validation = getattr(args, "validation", False)
+    voice_set = "validation" if validation else "tuning" if args.tuning else "held-out"
+    sets = {"validation": VALIDATION_VOICES, "tuning": TUNING_VOICES, "held-out": HELD_OUT_VOICES}
+    voices = sets[voice_set]
+    base = corpus.HELD_OUT_SEED_BASE + args.seed if voice_set == "held-out" else args.seed
     rng = np.random.default_rng(base)
     shared: dict = {}
     pipelines = {}
@@ -243,7 +260,7 @@ def run(args: argparse.Namespace) -> int:
             )
     wall_s = time.perf_counter() - t_start
     print_table(
-        f"voice commands, {'tuning' if args.tuning else 'held-out'} voices, {n_cmd} commands + {n_oog} "
+        f"voice commands, {voice_set} voices, {n_cmd} commands + {n_oog} "
         f"out-of-grammar per SNR (engine/front end; shared 2-core machine)",
         [
             "SNR dB",
@@ -314,7 +331,8 @@ def run(args: argparse.Namespace) -> int:
         {
             "benchmark": "speech",
             "voices": voices,
-            "held_out": not args.tuning,
+            "held_out": voice_set == "held-out",
+            "voice_set": voice_set,
             "seed": args.seed,
             "hangover_ms": hangover_ms,
             "results": results,

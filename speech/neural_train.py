@@ -1,14 +1,18 @@
 """Training of the neural recognizer (speech/neural.py): `rtctl train-denoiser --only recognizer`.
 
-Data (tuning voices and training noise seeds only; the benchmark's held-out
+Data (training voices and training noise seeds only; the benchmark's held-out
 voices, noise seeds and out-of-grammar sentences are never used):
 
-- clean utterances synthesised once with espeak-ng, random tuning voice,
+- clean utterances synthesised once, each by a random voice of the training
+  pool (``[speech.training] recognizer_synthesisers``: the espeak-ng tuning
+  voices, flite's and festival's voices, :func:`speech.synthesis.voices_of`),
   speed 110-240 wpm and pitch 0-99, 3 in 4 resampled by 0.91-1.11 (vocal
   tract / speaker perturbation, :func:`perturb_tract`): commands of the language (60 %: half targets,
-  half control phrases), out-of-grammar speech (20 %: ``TRAIN_SENTENCES`` and
+  half control phrases), out-of-grammar speech (15 %: ``TRAIN_SENTENCES`` and
   random strings of ``TRAIN_WORDS``, labelled ``<garbage>`` per word, with
-  vocabulary words labelled as themselves), partial grammar paths (10 %:
+  vocabulary words labelled as themselves), near misses of the short control
+  words (5 %: ``NEAR_MISSES``, "shop", "top", "step" for stop; alone or next
+  to a vocabulary word), partial grammar paths (10 %:
   random column / row / depth fragments, labelled with their words) and random
   strings of 1-3 vocabulary words (10 %: lone words such as "hide" or "next",
   wrong orders; the benchmark's partial commands are never drawn verbatim);
@@ -94,6 +98,38 @@ TRAIN_WORDS = (
 ).split()
 
 
+# Words that sound like a short control word but are not one (labelled <garbage>): without them a
+# lone look-alike decodes as the command it resembles.  Generic neighbours of each control word,
+# chosen from the words, not from benchmark results; the benchmark's partial commands
+# (speech.corpus.PARTIAL_COMMANDS, e.g. "show", "path") and their words are *not* here, so its
+# out-of-grammar figure stays a test of words never trained on (tested).
+NEAR_MISSES = {
+    "stop": "shop top stock step spot shot stuff so stomp sock swap scope slot",
+    "go": "no low grow goal goat gold ghost toe coat",
+    "arm": "harm farm alarm art arc calm palm warm",
+    "disarm": "dismal charm disown",
+    "up": "cup pup app hub",
+    "down": "town gown dawn dune brown drown round",
+    "left": "lift loft laughed lest theft deft",
+    "right": "write bright ride rice ripe white kite",
+    "next": "text nest necks mix neck",
+    "back": "pack black bag bat track sack buck",
+    "cancel": "candle council channel handle castle",
+    "confirm": "conform concern confine firm",
+    "hide": "side wide height hi",
+}
+NEAR_MISS_WORDS = sorted({w for ws in NEAR_MISSES.values() for w in ws.split()})
+
+
+def _near_miss(language, rng, targets=None) -> str:
+    """A near miss alone (7 in 10) or next to a vocabulary word ("shop next", "alpha top")."""
+    word = str(rng.choice(NEAR_MISS_WORDS))
+    if rng.random() < 0.7:
+        return word
+    other = str(rng.choice(sorted(language.vocabulary())))
+    return f"{word} {other}" if rng.random() < 0.5 else f"{other} {word}"
+
+
 def _partial(language, rng, targets: list[str]) -> str:
     """A fragment of a target: column, column row, row depth, column depth, depth, a lone phrase word."""
     col, row, depth = str(rng.choice(targets)).split()
@@ -114,7 +150,7 @@ def _vocabulary_string(language, rng, targets=None) -> str:
 def _oog(rng) -> str:
     if rng.random() < 0.5:
         return str(rng.choice(TRAIN_SENTENCES))
-    return " ".join(rng.choice(TRAIN_WORDS, size=int(rng.integers(1, 6))))
+    return " ".join(rng.choice(TRAIN_WORDS + NEAR_MISS_WORDS, size=int(rng.integers(1, 6))))
 
 
 def label(text: str, index: dict[str, int], garbage: int) -> list[int]:
@@ -122,43 +158,65 @@ def label(text: str, index: dict[str, int], garbage: int) -> list[int]:
     return [index.get(w, garbage) for w in text.split()]
 
 
-def perturb_tract(x: np.ndarray, rng) -> np.ndarray:
-    """Speaker perturbation: 3 utterances in 4 resampled by 20/d, d in 18..22 (0.91-1.11: formants,
-    pitch and tempo together, like a longer or shorter vocal tract), played at the original rate."""
+def tract_factor(rng) -> int:
+    """Speaker perturbation drawn for one utterance: d of :func:`perturb_tract` (20 = none, 1 in 4)."""
+    return 20 if rng.random() < 0.25 else int(rng.integers(18, 23))
+
+
+def perturb_tract(x: np.ndarray, d: int) -> np.ndarray:
+    """Speaker perturbation: resampled by 20/d, d in 18..22 (0.91-1.11: formants, pitch and tempo
+    together, like a longer or shorter vocal tract), played at the original rate; d = 20: unchanged."""
     from scipy.signal import resample_poly
 
-    if rng.random() < 0.25:
-        return x
-    d = int(rng.integers(18, 23))
     return x if d == 20 else resample_poly(x, 20, d).astype(np.float32)
 
 
 def synthesize_items(settings, language, n: int, rng, exclude: set[str]):
-    """``n`` (int16 speech, text, label) clean utterances from the tuning voices."""
-    from speech import neural
-    from speech.synthesis import TUNING_VOICES, Voice, synthesize
+    """``n`` (int16 speech, text, label) clean utterances from the training voice pool.
 
+    Raises
+    ------
+    speech.synthesis.SynthesisError
+        a synthesiser of ``[speech.training] recognizer_synthesisers`` is not installed (named, with
+        its Debian packages) or fails.
+    """
+    from speech import neural
+    from speech.synthesis import SynthesisError, Voice, missing_synthesisers, synthesize_many, voices_of
+
+    engines = settings.training.recognizer_synthesisers
+    missing = missing_synthesisers(engines)
+    if missing:
+        raise SynthesisError(
+            "the recognizer's training voices need " + "; ".join(missing) + ".  Install it, or leave it out "
+            "of [speech.training] recognizer_synthesisers (the shipped weights were trained with "
+            + ", ".join(engines) + ": another pool gives other weights)"
+        )
+    pool = voices_of(engines)
     classes = neural.classes_for(language)
     index = {w: i for i, w in enumerate(classes)}
     garbage = index[neural.GARBAGE]
     all_phrases = neural.phrases(language)
     targets = [p for p, c in all_phrases if c.column]
     controls = [p for p, c in all_phrases if not c.column]
-    items = []
+    plan = []  # (text, voice, tract factor): drawn first, then synthesised in one batch
     for k in range(n):
         r = k % 20
         if r < 12:  # commands: half targets, half control phrases
             text = str(rng.choice(targets if r % 2 == 0 else controls))
-        elif r < 16:
+        elif r < 15:
             text = _oog(rng)
-        else:  # partial commands and random vocabulary strings (never a benchmark phrase verbatim)
-            draw = _partial if r < 18 else _vocabulary_string
+        else:  # near misses, partial commands, random vocabulary strings (never a benchmark phrase verbatim)
+            draw = _near_miss if r == 15 else _partial if r < 18 else _vocabulary_string
             text = draw(language, rng, targets)
             while text in exclude:
                 text = draw(language, rng, targets)
-        voice = Voice(str(rng.choice(TUNING_VOICES)), int(rng.integers(110, 241)), int(rng.integers(0, 100)))
-        x = perturb_tract(synthesize(text, voice, settings.audio), rng)
-        items.append((np.round(np.clip(x, -1, 1) * 32767).astype(np.int16), text, label(text, index, garbage)))
+        voice = Voice(str(rng.choice(pool)), int(rng.integers(110, 241)), int(rng.integers(0, 100)))
+        plan.append((text, voice, tract_factor(rng)))
+    speech = synthesize_many([(t, v) for t, v, _ in plan], settings.audio)
+    items = []
+    for (text, _, d), x in zip(plan, speech, strict=True):
+        pcm = np.round(np.clip(perturb_tract(x, d), -1, 1) * 32767).astype(np.int16)
+        items.append((pcm, text, label(text, index, garbage)))
     return items
 
 
@@ -247,7 +305,10 @@ def train_recognizer(settings, language, seed: int, exclude: set[str] | None = N
     items = synthesize_items(settings, language, t.recognizer_utterances, rng, exclude or set())
     noises = noise_bank(settings, max(8, min(200, t.recognizer_utterances // 16)), 6.0, seed)
     data_s = time.perf_counter() - t0
-    progress(f"recognizer: {len(items)} utterances and {len(noises)} noise segments in {data_s:.1f} s")
+    progress(
+        f"recognizer: {len(items)} utterances ({', '.join(t.recognizer_synthesisers)}) and {len(noises)} "
+        f"noise segments in {data_s:.1f} s"
+    )
     classes = neural.classes_for(language)
     hyper = {"hidden": t.recognizer_hidden, "channels": t.recognizer_channels}
     torch.manual_seed(seed)
@@ -299,5 +360,6 @@ def train_recognizer(settings, language, seed: int, exclude: set[str] | None = N
         "data_s": data_s,
         "fit_s": time.perf_counter() - t1,
         "hyper": hyper,
+        "synthesisers": list(t.recognizer_synthesisers),
     }
     return net, classes, hyper, report

@@ -6,10 +6,11 @@ the ones the voice benchmark (``rtctl bench voice``) led to, see speech/NOTES.md
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field, model_validator
 
 from rtctl.config_section import Section
-
 
 _Section = Section  # strict keys, validated on assignment (rtctl.config_section)
 
@@ -146,6 +147,11 @@ class TrainingSettings(_Section):
     recognizer_hidden: int = Field(64, ge=4, le=1024)  # GRU units per direction
     recognizer_channels: int = Field(128, ge=4, le=1024)  # conv channels
     recognizer_learning_rate: float = Field(2e-3, gt=0.0, le=1.0)
+    # synthesisers whose voices make the training pool (speech.synthesis.voices_of): espeak-ng's tuning
+    # voices, flite's and festival's voices (Debian packages; training only, never the benchmark)
+    recognizer_synthesisers: list[Literal["espeak-ng", "flite", "festival"]] = Field(
+        default_factory=lambda: ["espeak-ng", "flite", "festival"], min_length=1
+    )
 
 
 class NodeSettings(_Section):

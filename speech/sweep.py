@@ -1,4 +1,4 @@
-"""Threshold sweep of the neural recognizer over a `rtctl bench speech --json` run (tuning voices only).
+"""Threshold sweep of the neural recognizer over a `rtctl bench speech --json` run (tuning or validation voices).
 
     rtctl bench speech --tuning --seed 2027 --engines neural --front-ends raw \
         --commands 100 --oog 50 --json T.json
@@ -7,7 +7,7 @@
 Every clip record holds the best command's words (``heard``) and its posterior (``confidence``,
 also for rejected commands), so each (targets & control, motion, stop) threshold triple is decided
 offline: exact / false / out-of-grammar accepts % per SNR, and the stops accepted.  Thresholds
-are chosen on tuning clips, never on a held-out run.
+are chosen on tuning (or `--validation`: never-trained espeak-ng voices) clips, never on a held-out run.
 """
 
 from __future__ import annotations
@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"no clips of {args.system} in {args.json}")  # noqa: T201
         return 2
     language = CommandLanguage.from_config(load_config(args.config))
-    voices = "held-out" if data.get("held_out") else "tuning"
+    voices = data.get("voice_set") or ("held-out" if data.get("held_out") else "tuning")
     print(f"{args.json} ({voices} voices): thresholds targets & control / motion / stop,")  # noqa: T201
     print("then per SNR exact / false / OOG accept % (stops accepted)")  # noqa: T201
     for th in GRID:

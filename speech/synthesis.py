@@ -1,9 +1,20 @@
-"""Test and training speech from espeak-ng (a Debian package, called as a program).
+"""Test and training speech from Debian synthesisers (called as programs): espeak-ng, flite, festival.
+
+A voice is named by a string: a plain espeak-ng voice ("en-us+m3"), or
+``"flite:<voice>"`` (flite -voice, e.g. "flite:slt") or
+``"festival:<voice>"`` (a festival voice_<name> function, e.g.
+"festival:kal_diphone").  Every synthesiser's output is read back through
+:func:`speech.audio.read_wav`, so it arrives resampled to 16 kHz with the
+same preprocessing as any input file.
 
 espeak-ng reads a lone letter "A" as the article "uh"; single letters are
-therefore written as their names ("ay", "bee") before synthesis (SSML
-say-as would also work, but with ``-m`` espeak-ng 1.51 drops the voice
-variant when speed and pitch are given).
+therefore written as their names ("ay", "bee") before synthesis, for every
+synthesiser (SSML say-as would also work, but with ``-m`` espeak-ng 1.51
+drops the voice variant when speed and pitch are given).
+
+Only espeak-ng voices are used by the benchmark (tuning, validation and
+held-out sets); flite and festival voices are extra *training* variety
+(issue 5 round 3), so CI, which does not train, does not need them.
 """
 
 from __future__ import annotations
@@ -34,23 +45,87 @@ HELD_OUT_VOICES = [
     "en-us-nyc",
     "en-gb-x-gbclan",
 ]
+# espeak-ng variants in neither set and never trained on: an estimate of unseen-voice accuracy for
+# choosing between models (`rtctl bench speech --validation`) that does not touch the held-out voices.
+VALIDATION_VOICES = [
+    "en-us+m2",
+    "en-us+m4",
+    "en-us+f3",
+    "en-us+klatt2",
+    "en-us+m7",
+    "en-gb-x-rp+m5",
+    "en-gb-scotland+klatt4",
+]
+# other synthesisers, training only (flite's awb_time is a limited-domain clock voice: left out)
+FLITE_VOICES = ["flite:kal", "flite:kal16", "flite:awb", "flite:rms", "flite:slt"]
+FESTIVAL_VOICES = ["festival:kal_diphone", "festival:ked_diphone", "festival:cmu_us_slt_arctic_hts"]
+SYNTHESISERS = ("espeak-ng", "flite", "festival")
+# Debian packages per synthesiser (festival: the program and the three voices above)
+DEBIAN_PACKAGES = {
+    "espeak-ng": "espeak-ng",
+    "flite": "flite",
+    "festival": "festival festvox-kallpc16k festvox-kdlpc16k festvox-us-slt-hts",
+}
+# median f0 (Hz) of each flite / festival voice at its default settings, measured on "alpha bravo three"
+# (autocorrelation): the centre that the espeak-style pitch 0..99 scales (50 = the voice's own pitch)
+_BASE_F0_HZ = {
+    "flite:kal": 100.0,
+    "flite:kal16": 96.0,
+    "flite:awb": 131.0,
+    "flite:rms": 96.0,
+    "flite:slt": 180.0,
+    "festival:kal_diphone": 108.0,
+    "festival:ked_diphone": 108.0,
+}
+ESPEAK_DEFAULT_WPM = 175  # espeak-ng's default speed: flite / festival stretch durations by 175 / wpm
 
 
 class SynthesisError(RuntimeError):
-    """espeak-ng is missing or failed."""
+    """A synthesiser is missing or failed."""
 
 
 @dataclass(frozen=True)
 class Voice:
-    """An espeak-ng voice with speed (words per minute) and pitch (0..99)."""
+    """A voice (see the module doc for names) with speed (words per minute) and pitch (0..99, 50 = own)."""
 
     name: str
     speed_wpm: int = 160
     pitch: int = 50
 
 
+def synthesiser_of(name: str) -> str:
+    """ "espeak-ng", "flite" or "festival" for a voice name."""
+    engine = name.split(":", 1)[0] if ":" in name else "espeak-ng"
+    if engine not in SYNTHESISERS:
+        raise SynthesisError(
+            f"voice {name!r}: unknown synthesiser {engine!r} (known: {', '.join(SYNTHESISERS)})"
+        )
+    return engine
+
+
+def _program(engine: str) -> str:
+    return {"espeak-ng": "espeak-ng", "flite": "flite", "festival": "festival"}[engine]
+
+
 def espeak_available() -> bool:
     return shutil.which("espeak-ng") is not None
+
+
+def missing_synthesisers(engines) -> list[str]:
+    """Those of ``engines`` whose program is not installed, each with its Debian install line."""
+    out = []
+    for e in engines:
+        if e not in SYNTHESISERS:
+            raise SynthesisError(f"unknown synthesiser {e!r} (known: {', '.join(SYNTHESISERS)})")
+        if shutil.which(_program(e)) is None:
+            out.append(f"{e} (Debian: apt-get install -y {DEBIAN_PACKAGES[e]})")
+    return out
+
+
+def voices_of(engines) -> list[str]:
+    """The training voice pool of ``engines``: espeak-ng tuning voices, flite and festival voices."""
+    pool = {"espeak-ng": TUNING_VOICES, "flite": FLITE_VOICES, "festival": FESTIVAL_VOICES}
+    return [v for e in engines for v in pool[e]]
 
 
 # letter names written so espeak-ng says the name, not the article ("a" -> "uh")
@@ -71,37 +146,137 @@ def speakable(text: str) -> str:
     return " ".join(LETTER_NAMES.get(w.lower(), w) if len(w) == 1 else w for w in text.split())
 
 
+def _stretch(voice: Voice) -> float:
+    return ESPEAK_DEFAULT_WPM / max(1, int(voice.speed_wpm))
+
+
+def _f0_hz(voice: Voice) -> float | None:
+    """Target mean f0: the voice's own scaled by 2^((pitch - 50) / 100) (0.71x .. 1.41x); None: no control."""
+    base = _BASE_F0_HZ.get(voice.name)
+    return None if base is None else base * 2 ** ((int(voice.pitch) - 50) / 100)
+
+
+def _need(engine: str) -> str:
+    exe = shutil.which(_program(engine))
+    if exe is None:
+        raise SynthesisError(
+            f"{engine} is not installed (Debian: apt-get install -y {DEBIAN_PACKAGES[engine]})"
+        )
+    return exe
+
+
+def _run(cmd: list[str], what: str, stdin: str | None = None, timeout_s: float = 30.0) -> None:
+    try:
+        subprocess.run(cmd, input=stdin, capture_output=True, check=True, timeout=timeout_s, text=True)
+    except subprocess.CalledProcessError as exc:
+        raise SynthesisError(f"{what} failed: {exc}: {(exc.stderr or '').strip()[-300:]}") from None
+    except subprocess.TimeoutExpired as exc:
+        raise SynthesisError(f"{what} timed out: {exc}") from None
+
+
+def _espeak(text: str, voice: Voice, path: str) -> None:
+    exe = _need("espeak-ng")
+    cmd = [
+        exe,
+        "-v",
+        voice.name,
+        "-s",
+        str(int(voice.speed_wpm)),
+        "-p",
+        str(int(voice.pitch)),
+        "-w",
+        path,
+        text,
+    ]
+    _run(cmd, f"espeak-ng for {text!r} with voice {voice.name}")
+
+
+def _flite(text: str, voice: Voice, path: str) -> None:
+    exe = _need("flite")
+    cmd = [exe, "-voice", voice.name.split(":", 1)[1], "--setf", f"duration_stretch={_stretch(voice):.3f}"]
+    f0 = _f0_hz(voice)
+    if f0 is not None:
+        cmd += ["--setf", f"int_f0_target_mean={f0:.1f}"]
+    _run(cmd + ["-t", text, "-o", path], f"flite for {text!r} with voice {voice.name}")
+
+
+def _scheme_string(text: str) -> str:
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _festival_lines(text: str, voice: Voice, path: str) -> list[str]:
+    """Scheme for one utterance: duration stretch, pitch (diphone voices' linear-regression intonation)."""
+    lines = [f"(Parameter.set 'Duration_Stretch {_stretch(voice):.3f})"]  # the HTS voice ignores it
+    f0 = _f0_hz(voice)
+    if f0 is not None:
+        lines.append(
+            f"(set! int_lr_params '((target_f0_mean {f0:.1f}) (target_f0_std {0.15 * f0:.1f}) "
+            "(model_f0_mean 170) (model_f0_std 34)))"
+        )
+    lines.append(f"(set! utt1 (Utterance Text {_scheme_string(text)}))")
+    lines.append(f"(utt.synth utt1) (utt.save.wave utt1 {_scheme_string(path)} 'riff)")
+    return lines
+
+
+def _festival(jobs: list[tuple[str, Voice, str]]) -> None:
+    """Synthesise many utterances of one festival voice in one festival process (its start-up,
+    ~0.2 s, would otherwise dominate: 4 utterances took 0.25 s in one process, 0.25 s each apart)."""
+    exe = _need("festival")
+    name = jobs[0][1].name.split(":", 1)[1]
+    script = [f"(voice_{name})"] + [line for t, v, p in jobs for line in _festival_lines(t, v, p)]
+    with tempfile.NamedTemporaryFile("w", suffix=".scm", delete=False) as fh:
+        fh.write("\n".join(script) + "\n")
+    try:
+        _run(
+            [exe, "-b", fh.name],
+            f"festival voice {name} ({len(jobs)} utterances)",
+            timeout_s=30 + 2 * len(jobs),
+        )
+    finally:
+        os.unlink(fh.name)
+
+
 def synthesize(text: str, voice: Voice, settings: AudioSettings) -> np.ndarray:
-    """Speak ``text`` with espeak-ng; returns (n,) float32 at ``settings.sample_rate_hz``.
+    """Speak ``text``; returns (n,) float32 at ``settings.sample_rate_hz``.
 
     Raises
     ------
     SynthesisError
-        espeak-ng missing (Debian: apt-get install espeak-ng) or failing.
+        the voice's synthesiser missing (with its Debian install line) or failing.
     """
-    exe = shutil.which("espeak-ng")
-    if exe is None:
-        raise SynthesisError("espeak-ng is not installed (Debian: apt-get install -y espeak-ng)")
-    # a file, not --stdout: the streamed WAV header carries no length
-    with tempfile.TemporaryDirectory(prefix="espeak-") as tmp:
-        path = os.path.join(tmp, "speech.wav")
-        cmd = [
-            exe,
-            "-v",
-            voice.name,
-            "-s",
-            str(int(voice.speed_wpm)),
-            "-p",
-            str(int(voice.pitch)),
-            "-w",
-            path,
-            speakable(text),
-        ]
-        try:
-            subprocess.run(cmd, capture_output=True, check=True, timeout=30)
-        except (subprocess.CalledProcessError, subprocess.TimeoutExpired) as exc:
-            raise SynthesisError(f"espeak-ng failed for {text!r} with voice {voice.name}: {exc}") from None
-        return read_wav(path, settings)
+    return synthesize_many([(text, voice)], settings)[0]
+
+
+def synthesize_many(
+    requests: list[tuple[str, Voice]], settings: AudioSettings, chunk: int = 200
+) -> list[np.ndarray]:
+    """Speak every (text, voice) of ``requests`` (in order); festival voices are batched per voice in
+    processes of up to ``chunk`` utterances."""
+    out: list[np.ndarray | None] = [None] * len(requests)
+    with tempfile.TemporaryDirectory(
+        prefix="synth-"
+    ) as tmp:  # files, not stdout: streamed WAVs carry no length
+        batches: dict[str, list[tuple[str, Voice, str, int]]] = {}
+        for i, (text, voice) in enumerate(requests):
+            engine = synthesiser_of(voice.name)
+            path = os.path.join(tmp, f"{i}.wav")
+            words = speakable(text)
+            if engine == "festival":
+                batches.setdefault(voice.name, []).append((words, voice, path, i))
+                continue
+            (_espeak if engine == "espeak-ng" else _flite)(words, voice, path)
+            out[i] = read_wav(path, settings)
+            os.unlink(path)
+        for jobs in batches.values():
+            for k in range(0, len(jobs), chunk):
+                part = jobs[k : k + chunk]
+                _festival([(t, v, p) for t, v, p, _ in part])
+                for t, v, p, i in part:
+                    if not os.path.exists(p):
+                        raise SynthesisError(f"festival wrote no audio for {t!r} with voice {v.name}")
+                    out[i] = read_wav(p, settings)
+                    os.unlink(p)
+    return out  # type: ignore[return-value]
 
 
 def random_voice(rng: np.random.Generator, names: list[str]) -> Voice:

@@ -300,6 +300,17 @@ def run(args: argparse.Namespace) -> int:
         "spectral_subtraction": settings.denoise.spectral.model_dump(),
     }
     steps = set(args.only or STEPS)
+    if "recognizer" in steps:  # say so before hours of other training, not after
+        from speech.synthesis import missing_synthesisers
+
+        missing = missing_synthesisers(t.recognizer_synthesisers)
+        if missing:
+            print(
+                "rtctl train-denoiser: the recognizer's training voices need " + "; ".join(missing) + ".  "
+                "Install it, or leave it out of [speech.training] recognizer_synthesisers in a --config file "
+                "(the shipped weights were trained with " + ", ".join(t.recognizer_synthesisers) + ")"
+            )
+            return 2
     t0 = time.perf_counter()
     clips = []
     if steps & {"bp", "fusion", "enhancer"}:

@@ -31,3 +31,19 @@ def test_tiny_held_out_run_writes_every_measure(tmp_path, espeak, capsys):
     assert data["timing"]["neural/spectral"]["rtf"]["n"] == 4
     assert set(data["snr_after_db"]) == {"raw", "spectral"}
     assert "neural/raw" in capsys.readouterr().out
+
+
+def test_validation_voices_are_neither_tuning_nor_held_out(tmp_path, espeak):
+    from speech import bench_voice
+    from speech.synthesis import HELD_OUT_VOICES, VALIDATION_VOICES
+
+    out = tmp_path / "val.json"
+    args = argparse.Namespace(
+        commands=2, oog=1, full=False, snrs="10", front_ends="raw", engines="neural",
+        tuning=False, validation=True, seed=7, config=None, json=str(out),
+    )
+    assert bench_voice.run(args) == 0
+    data = json.loads(out.read_text())
+    assert data["voice_set"] == "validation" and not data["held_out"]
+    assert data["voices"] == VALIDATION_VOICES
+    assert {c["voice"] for c in data["clips"]} <= set(VALIDATION_VOICES) - set(HELD_OUT_VOICES)

@@ -112,6 +112,7 @@ def test_tiny_training_is_deterministic(settings, language, espeak):
     s.training.recognizer_batch = 4
     s.training.recognizer_hidden = 8
     s.training.recognizer_channels = 8
+    s.training.recognizer_synthesisers = ["espeak-ng"]  # CI has espeak-ng only
     torch.use_deterministic_algorithms(True)
     nets = [train_recognizer(s, language, seed, progress=lambda _: None)[0] for seed in (3, 3, 4)]
     a, b, c = (n.state_dict() for n in nets)
@@ -136,3 +137,35 @@ def test_training_negatives_and_masking(language):
     masked = (mel == 0).float()
     assert 0 < masked.mean() < 0.4  # some bands / frames masked, most kept
     assert masked.sum(dim=(1, 2)).min() > 0  # every example
+
+
+def test_near_misses_are_garbage_and_never_a_benchmark_item(language):
+    from speech import corpus, neural, neural_train
+
+    vocab = set(language.vocabulary())
+    assert not set(neural_train.NEAR_MISS_WORDS) & vocab  # look-alikes, never a command word
+    assert set(neural_train.NEAR_MISSES) <= vocab  # each list is the neighbours of a real word
+    assert {"shop", "top", "step", "spot"} <= set(neural_train.NEAR_MISSES["stop"].split())
+    # the benchmark's out-of-grammar items stay unseen: none of their words is a near miss
+    bench_words = {w for p in corpus.PARTIAL_COMMANDS + corpus.OUT_OF_GRAMMAR for w in p.split()}
+    assert not bench_words & set(neural_train.NEAR_MISS_WORDS)  # "show", "path", "done" ...
+    rng = np.random.default_rng(0)
+    classes = neural.classes_for(language)
+    index = {w: i for i, w in enumerate(classes)}
+    draws = [neural_train._near_miss(language, rng) for _ in range(300)]
+    lone = [d for d in draws if " " not in d]
+    assert 150 < len(lone) < 270  # mostly alone, sometimes beside a vocabulary word
+    for d in draws:
+        lab = neural_train.label(d, index, index[neural.GARBAGE])
+        assert lab.count(index[neural.GARBAGE]) == 1 and len(lab) == len(d.split())
+
+
+def test_tract_perturbation():
+    from speech import neural_train
+
+    rng = np.random.default_rng(0)
+    ds = [neural_train.tract_factor(rng) for _ in range(400)]
+    assert set(ds) <= set(range(18, 23)) and 0.3 < ds.count(20) / 400 < 0.5  # 1/4 + 3/4 x 1/5
+    x = np.random.default_rng(1).standard_normal(2000).astype(np.float32)
+    assert neural_train.perturb_tract(x, 20) is x
+    assert abs(neural_train.perturb_tract(x, 22).size - 2000 * 20 / 22) < 1  # 0.91x: a longer vocal tract

@@ -24,6 +24,7 @@ recognizer_steps = 1
 recognizer_batch = 4
 recognizer_hidden = 8
 recognizer_channels = 8
+recognizer_synthesisers = ["espeak-ng"]  # CI has espeak-ng only (flite / festival are training extras)
 """
 
 
@@ -60,3 +61,20 @@ def test_same_seed_same_weights_and_they_load(tmp_path, settings, espeak):
     report = json.loads((a / "training.json").read_text())
     assert report["bp"]["epochs"] <= 3 and report["seed"] == 11
     assert report["training"]["momentum"] == 0.8 and report["training"]["learning_rate"] == 0.002
+
+
+def test_missing_synthesiser_is_named_before_training(tmp_path, monkeypatch, capsys):
+    import shutil
+
+    real = shutil.which
+    monkeypatch.setattr(shutil, "which", lambda name: None if name == "festival" else real(name))
+    cfg = tmp_path / "pool.toml"
+    cfg.write_text('[speech.training]\nrecognizer_synthesisers = ["espeak-ng", "festival"]\n')
+    out = tmp_path / "w"
+    args = argparse.Namespace(config=str(cfg), seed=1, utterances=None, out=str(out), only=["recognizer"])
+    if shutil.which("espeak-ng") is None:
+        pytest.skip("espeak-ng not installed (.ci/setup installs it)")
+    assert train.run(args) == 2
+    msg = capsys.readouterr().out
+    assert "festival" in msg and "apt-get install -y festival" in msg and "recognizer_synthesisers" in msg
+    assert not (out / "recognizer.pt").exists()
