@@ -147,10 +147,11 @@ def _vocabulary_string(language, rng, targets=None) -> str:
     return " ".join(str(w) for w in rng.choice(words, size=int(rng.integers(1, 4))))
 
 
-def _oog(rng) -> str:
+def _oog(rng, near_misses: bool = True) -> str:
     if rng.random() < 0.5:
         return str(rng.choice(TRAIN_SENTENCES))
-    return " ".join(rng.choice(TRAIN_WORDS + NEAR_MISS_WORDS, size=int(rng.integers(1, 6))))
+    words = TRAIN_WORDS + NEAR_MISS_WORDS if near_misses else TRAIN_WORDS
+    return " ".join(rng.choice(words, size=int(rng.integers(1, 6))))
 
 
 def label(text: str, index: dict[str, int], garbage: int) -> list[int]:
@@ -192,6 +193,8 @@ def synthesize_items(settings, language, n: int, rng, exclude: set[str]):
             + ", ".join(engines) + ": another pool gives other weights)"
         )
     pool = voices_of(engines)
+    # round 2's mix without them: 20 % out-of-grammar speech, no near misses (same draws, same weights)
+    near = settings.training.recognizer_near_misses
     classes = neural.classes_for(language)
     index = {w: i for i, w in enumerate(classes)}
     garbage = index[neural.GARBAGE]
@@ -203,8 +206,8 @@ def synthesize_items(settings, language, n: int, rng, exclude: set[str]):
         r = k % 20
         if r < 12:  # commands: half targets, half control phrases
             text = str(rng.choice(targets if r % 2 == 0 else controls))
-        elif r < 15:
-            text = _oog(rng)
+        elif r < (15 if near else 16):
+            text = _oog(rng, near)
         else:  # near misses, partial commands, random vocabulary strings (never a benchmark phrase verbatim)
             draw = _near_miss if r == 15 else _partial if r < 18 else _vocabulary_string
             text = draw(language, rng, targets)

@@ -152,6 +152,9 @@ class TrainingSettings(_Section):
     recognizer_synthesisers: list[Literal["espeak-ng", "flite", "festival"]] = Field(
         default_factory=lambda: ["espeak-ng", "flite", "festival"], min_length=1
     )
+    # 5 % near misses of the control words ("shop", "top" for stop) as <garbage>; false with only
+    # espeak-ng above gives round 2's data exactly
+    recognizer_near_misses: bool = True
 
 
 class NodeSettings(_Section):

@@ -169,3 +169,20 @@ def test_tract_perturbation():
     x = np.random.default_rng(1).standard_normal(2000).astype(np.float32)
     assert neural_train.perturb_tract(x, 20) is x
     assert abs(neural_train.perturb_tract(x, 22).size - 2000 * 20 / 22) < 1  # 0.91x: a longer vocal tract
+
+
+@pytest.mark.integration
+def test_near_misses_switch_changes_only_the_mix(settings, language, espeak):
+    from speech import neural_train
+
+    s = settings.model_copy(deep=True)
+    s.training.recognizer_synthesisers = ["espeak-ng"]  # CI has espeak-ng only
+    texts = {}
+    for near in (True, False):
+        s.training.recognizer_near_misses = near
+        items = neural_train.synthesize_items(s, language, 40, np.random.default_rng(2), set())
+        texts[near] = [t for _, t, _ in items]
+    near_words = set(neural_train.NEAR_MISS_WORDS)
+    # slot 15 of every 20 is a near miss (alone or beside a vocabulary word) when on; off, round 2's mix
+    assert all(set(texts[True][k].split()) & near_words for k in (15, 35))
+    assert texts[True][:12] == texts[False][:12]  # commands drawn alike before the first difference
