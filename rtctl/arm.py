@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .rt_threads import promote_threads, thread_ids
+from .tcp_nodelay import set_nodelay_to
 
 log = logging.getLogger(__name__)
 
@@ -172,6 +173,9 @@ class ArmAdapter:
             raise ArmError("connect_failed", f"RTDE IO interface to {host} failed: {exc}") from None
         if self.rt_priority > 0:
             promote_threads(thread_ids() - threads_before, self.rt_priority, "ur-rtde")
+        # a stop written mid-cycle must not wait for the controller's next package to ACK the last servoL
+        n = set_nodelay_to(host, self.settings.rtde_port)
+        log.debug("TCP_NODELAY set on %d RTDE socket(s) to %s", n, host)
         log.info("connected to %s", host)
 
     def arm_watchdog(self) -> None:
