@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .rt_threads import promote_threads, thread_ids
+from .rt_threads import all_cpus, promote_threads, spawn_mask, thread_ids
 from .tcp_nodelay import set_nodelay_to
 
 log = logging.getLogger(__name__)
@@ -110,6 +110,7 @@ class ArmAdapter:
         self._control = None
         self._receive = None
         self._io = None
+        self.rtde_thread_ids: set[int] = set()  # ur-rtde's threads of the last connect (kernel ids)
 
     # ------------------------------------------------------------------ connection
     def connect(self) -> None:
@@ -122,17 +123,32 @@ class ArmAdapter:
             ``emergency_stop`` when the arm is stopped (the control script cannot
             start), ``script_not_running`` when it did not start, ``connect_failed``.
         """
+        host = self.settings.host
+        threads_before = thread_ids()
+        _probe(host, self.settings.rtde_port, self.settings.connect_timeout_s)
+        _probe(host, self.settings.dashboard_port, self.settings.connect_timeout_s)
+        # ur-rtde's receive threads poll every 0.1 ms: started from a caller pinned to the loop's CPU (the
+        # service, a reconnect from the loop thread) they would inherit that pinning and compete with the
+        # loop there (checked: stale state and a watchdog stop at start); they get every CPU instead
+        with spawn_mask(all_cpus()):
+            self._open_interfaces(host)
+        self.rtde_thread_ids = thread_ids() - threads_before
+        # ur-rtde 1.6.5 accepts an rt_priority argument but leaves its receive threads at SCHED_OTHER
+        # (checked with ps here): a SCHED_FIFO loop would wait on state updated by normal-priority
+        # threads, which starve for whole seconds on a loaded machine (stale state)
+        if self.rt_priority > 0:
+            promote_threads(self.rtde_thread_ids, self.rt_priority, "ur-rtde")
+        # a stop written mid-cycle must not wait for the controller's next package to ACK the last servoL
+        n = set_nodelay_to(host, self.settings.rtde_port)
+        log.debug("TCP_NODELAY set on %d RTDE socket(s) to %s", n, host)
+        log.info("connected to %s", host)
+
+    def _open_interfaces(self, host: str) -> None:
+        """Receive, control and IO interfaces, in that order; raises ArmError as :meth:`connect` says."""
         import rtde_control
         import rtde_io
         import rtde_receive
 
-        host = self.settings.host
-        # ur-rtde 1.6.5 accepts an rt_priority argument but leaves its receive threads at SCHED_OTHER
-        # (checked with ps here): a SCHED_FIFO loop would wait on state updated by normal-priority
-        # threads, which starve for whole seconds on a loaded machine (stale state)
-        threads_before = thread_ids()
-        _probe(host, self.settings.rtde_port, self.settings.connect_timeout_s)
-        _probe(host, self.settings.dashboard_port, self.settings.connect_timeout_s)
         freq = self.settings.rtde_frequency_hz
         try:
             self._receive = rtde_receive.RTDEReceiveInterface(
@@ -171,12 +187,6 @@ class ArmAdapter:
         except RuntimeError as exc:
             self.disconnect()
             raise ArmError("connect_failed", f"RTDE IO interface to {host} failed: {exc}") from None
-        if self.rt_priority > 0:
-            promote_threads(thread_ids() - threads_before, self.rt_priority, "ur-rtde")
-        # a stop written mid-cycle must not wait for the controller's next package to ACK the last servoL
-        n = set_nodelay_to(host, self.settings.rtde_port)
-        log.debug("TCP_NODELAY set on %d RTDE socket(s) to %s", n, host)
-        log.info("connected to %s", host)
 
     def arm_watchdog(self) -> None:
         """Arm the RTDE watchdog: from now on, no input for 1/f s stops the control script (and the arm).

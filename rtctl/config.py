@@ -91,6 +91,9 @@ class LoopSettings(Section):
     realtime_priority: int = Field(80, ge=0, le=99)  # SCHED_FIFO priority of the loop thread; 0: normal
     # PM QoS CPU wake-up latency held while the loop runs (rtctl.cpu_latency); -1: the system's default
     cpu_wake_latency_us: int = Field(0, ge=-1, le=10_000)
+    # the service's other threads (Zenoh, audit, telemetry) on the loop's CPU too, ur-rtde's excepted
+    # (rtctl.service_cpu); needs cpu_affinity >= 0
+    pin_service_threads: bool = True
 
 
 class LimitSettings(Section):

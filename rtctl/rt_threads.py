@@ -10,8 +10,10 @@ effort: needs CAP_SYS_NICE; without it they stay as they are).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+from collections.abc import Iterator
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +49,57 @@ def promote_threads(tids: set[int], priority: int, what: str = "thread") -> set[
         except (OSError, AttributeError) as exc:
             log.debug("%s %d left at normal priority (%s)", what, tid, exc)
     return done
+
+
+def all_cpus() -> set[int]:
+    """Every CPU of this machine, whatever the calling thread's own mask is."""
+    return set(range(os.cpu_count() or 1))
+
+
+@contextlib.contextmanager
+def spawn_mask(cpus: set[int]) -> Iterator[None]:
+    """Run the block with the calling thread on ``cpus``: threads it creates inherit that mask.
+
+    For libraries that start threads inside a call (ur-rtde's connect): a caller pinned to the loop's
+    CPU would otherwise hand its pinning on to them.  The caller's own mask is restored afterwards.
+    """
+    saved = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, cpus)
+    except (OSError, ValueError) as exc:
+        log.debug("spawn mask %s not applied (%s)", sorted(cpus), exc)
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, saved)
+
+
+def pin_process(cpus: set[int], exclude: set[int] = frozenset(), what: str = "thread") -> dict[int, set[int]]:
+    """Put every thread of this process on ``cpus`` (the calling one too), except ``exclude``.
+
+    Threads started later inherit the mask of the thread that starts them, so the process stays on
+    ``cpus`` unless a starter widens its own mask (:func:`spawn_mask`).  Returns each changed
+    thread's previous mask, for :func:`restore_masks`.  Best effort: a thread that ended or refuses
+    is skipped.
+    """
+    saved: dict[int, set[int]] = {}
+    for tid in thread_ids() - set(exclude):
+        try:
+            before = os.sched_getaffinity(tid)
+            os.sched_setaffinity(tid, cpus)
+            saved[tid] = before
+        except (OSError, ValueError) as exc:
+            log.debug("%s %d not pinned to CPUs %s (%s)", what, tid, sorted(cpus), exc)
+    return saved
+
+
+def restore_masks(saved: dict[int, set[int]]) -> None:
+    """Give threads the masks :func:`pin_process` recorded (threads that ended are skipped)."""
+    for tid, mask in saved.items():
+        try:
+            os.sched_setaffinity(tid, mask)
+        except (OSError, ValueError):
+            pass
 
 
 class NamedThreadPromoter:

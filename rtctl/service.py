@@ -30,6 +30,8 @@ import time
 
 import numpy as np
 
+from rtctl.service_cpu import ServiceCpuPinning
+
 log = logging.getLogger(__name__)
 
 
@@ -89,6 +91,7 @@ class Service:
         self.ramp = CorrectionRamp(config.perception.breathing.max_rate_mm_s / 1000.0)
         self._subs: list = []
         self._telemetry: threading.Thread | None = None
+        self._pinning: ServiceCpuPinning | None = None
         self._closing = threading.Event()
         self.loop.hooks.append(self._hook)
         self.loop.on_stop.append(self._loop_stopped)
@@ -209,6 +212,10 @@ class Service:
     def start(self) -> None:
         """Connect the arm, subscribe, start the loop and the telemetry threads."""
         self.arm.connect()
+        # after connect, so ur-rtde's receive threads keep every CPU; threads started from now on
+        # (Zenoh's for a console that connects later, telemetry) inherit the loop's CPU
+        self._pinning = ServiceCpuPinning(self.config.loop, self.arm.rtde_thread_ids)
+        self._pinning.apply()
         self.loop.start()
         if self.session is not None:
             self._subs.append(
@@ -231,6 +238,8 @@ class Service:
         self.loop.shutdown()
         self.supervision.close()
         self.arm.disconnect()
+        if self._pinning is not None:
+            self._pinning.restore()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

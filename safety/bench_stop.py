@@ -89,9 +89,16 @@ def _console(
     NamedThreadPromoter(ZENOH_THREAD_PREFIXES, bus.realtime_priority, "zenoh").scan()
     seq = time.time_ns() // 1000
 
+    encode_ms: list[float] = []
+
     def send(pub, msg) -> float:
+        # the latency starts at the put (issue 3); the console's own JSON encoding before it is
+        # reported apart (a cold pydantic encode takes ~0.2 ms on this VM)
+        t0 = time.monotonic()
+        payload = encode(msg)
         t = time.monotonic()
-        pub.put(encode(msg))
+        encode_ms.append((t - t0) * 1000.0)
+        pub.put(payload)
         return t
 
     def wait_state(want: str, timeout_s: float = 2.0) -> bool:
@@ -173,7 +180,15 @@ def _console(
                 flood_sent += 1
             time.sleep(max(0.0, burst_end - time.monotonic()))
         out_q.put({"phase": "end"})
-    out_q.put({"go_put_s": go_t, "stop_put_s": stop_t, "failures": failures, "flood_sent": flood_sent})
+    out_q.put(
+        {
+            "go_put_s": go_t,
+            "stop_put_s": stop_t,
+            "failures": failures,
+            "flood_sent": flood_sent,
+            "console_encode_ms": encode_ms,
+        }
+    )
     sub.undeclare()
     token.undeclare()
     op.close()
@@ -200,6 +215,7 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
     from rtctl.arm import ArmAdapter
     from rtctl.config import load_config
     from rtctl.loop import ControlLoop
+    from rtctl.service_cpu import ServiceCpuPinning
     from rtctl.sim.process import SimulatorProcess, dashboard
     from safety.access import generate_credentials, load_credentials, open_session
     from safety.machine import Role, SafetyState
@@ -216,6 +232,7 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
         cfg.bus.service_endpoints = [f"tcp/127.0.0.1:{s.getsockname()[1]}"]
     stop_calls: list[float] = []
     stop_issued: list[float] = []
+    stop_latched: list[float] = []
     stop_seen: list[float] = []
     go_seen: list[float] = []
     first_servo: list[float] = []
@@ -242,11 +259,15 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
                 return r
 
             arm.servo_stop, arm.servo_l = servo_stop, servo_l
+
+            def latch_stop(reason) -> None:  # on the Zenoh callback thread, after decoding and checks
+                stop_latched.append(time.monotonic())
+                loop.request_stop(reason.code, reason.message)
             sup = Supervision(
                 cfg,
                 session,
                 lambda r: loop.request_stop(r.code, r.message),
-                stop_flag=lambda r: loop.request_stop(r.code, r.message),
+                stop_flag=latch_stop,
                 audit_path=str(Path(tmp.name) / "audit.jsonl"),
                 node_name="bench-service",
             )
@@ -310,9 +331,12 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
             # connect last: the controller's RTDE watchdog (10 Hz) stops the script if the loop does not
             # start within 100 ms (spawning the console process takes longer than that on a loaded machine)
             arm.connect()
+            pinning = ServiceCpuPinning(cfg.loop, arm.rtde_thread_ids)  # as Service.start does
+            pinning.apply()
             loop.run(lambda: not done.is_set() and child.is_alive())
             done.wait(10.0)  # the console may exit right after handing over its results
             child.join(10)
+            pinning.restore()
             stats = loop.stats
             final_state = sup.supervisor.state
             sup.close()
@@ -356,6 +380,7 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
         }
     stop_ms = _match(result.get("stop_put_s", []), stop_calls)
     stop_issued_ms = _match(result.get("stop_put_s", []), stop_issued)
+    stop_latched_ms = _match(result.get("stop_put_s", []), stop_latched)
     stop_seen_ms = _match(result.get("stop_put_s", []), stop_seen)
     go_ms = _match(result.get("go_put_s", []), first_servo)
     go_seen_ms = _match(result.get("go_put_s", []), go_seen)
@@ -364,6 +389,8 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
         "trial_failures": result.get("failures", 0),
         "stop_ms": stop_ms,
         "stop_issued_ms": stop_issued_ms,
+        "stop_latched_ms": stop_latched_ms,
+        "console_encode_ms": result.get("console_encode_ms", []),
         "stop_seen_ms": stop_seen_ms,
         "go_ms": go_ms,
         "go_seen_ms": go_seen_ms,
@@ -391,6 +418,7 @@ def report(kind: str, data: dict[str, Any], json_path: str | None) -> int:
     if kind == "stop":
         rows_in = [  # the first row is the issue's measure and goes to latency_ms
             ("put -> servoStop seen by the simulator", data["stop_seen_ms"]),
+            ("put -> stop latched by the service (Zenoh delivery, decode, checks)", data["stop_latched_ms"]),
             ("put -> servoStop issued by the loop", data["stop_issued_ms"]),
             ("put -> servoStop acknowledged (ur-rtde handshake returned)", data["stop_ms"]),
         ]
@@ -437,7 +465,7 @@ def report(kind: str, data: dict[str, Any], json_path: str | None) -> int:
         "target_p99_ms": target_ms,
         "measured": rows_in[0][0],
         "samples_ms": samples,
-        "other": {k: v for k, v in data.items() if k not in ("stop_seen_ms", "go_seen_ms")},
+        "other": {k: v for k, v in data.items() if k not in ("stop_seen_ms", "go_seen_ms", "console_encode_ms")},
     }
     fl = data.get("flood") or {}
     if fl:
@@ -451,8 +479,15 @@ def report(kind: str, data: dict[str, Any], json_path: str | None) -> int:
         )
         out["flood"] = fl
     if kind == "stop":
-        issued = stats[1]
+        latched, issued = stats[1], stats[2]
+        out["latched_latency_ms"] = {"p50": latched["p50"], "p99": latched["p99"], "max": latched["max"]}
         out["issued_latency_ms"] = {"p50": issued["p50"], "p99": issued["p99"], "max": issued["max"]}
+    enc = summarize(data.get("console_encode_ms") or [], (50, 99))
+    out["console_encode_ms"] = {"p50": enc["p50"], "p99": enc["p99"], "max": enc["max"]}
+    print(
+        f"the console's JSON encoding before each put (not in the latencies above): "
+        f"p50 {enc['p50']:.3f} ms, p99 {enc['p99']:.3f} ms"
+    )
     write_json(json_path, out)
     return 0 if samples else 1
 

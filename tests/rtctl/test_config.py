@@ -155,6 +155,7 @@ def test_every_shipped_number_has_a_unit_in_its_name():
         "realtime_priority",
         "deposit_digital_output",
         "upper_range_registers",
+        "pin_service_threads",
         "host",
         "controller_version",
         "serial_number",
