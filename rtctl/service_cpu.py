@@ -8,8 +8,9 @@ stop's callback and then the loop, waits until it runs again.  On the loop's CPU
 above it are the loop's own, which sleep for most of each period, and that CPU does not halt
 while the loop holds its wake-up latency request (``rtctl.cpu_latency``).
 
-Measured with ``rtctl bench stop --flood-s 0`` (3 runs each, idle machine apart from other
-engineers' work): put -> stop latched by the service p99 1.9-2.7 ms pinned vs 2.5-3.7 ms not.
+Measured with ``rtctl bench stop`` (200 trials a run, idle machine apart from other engineers'
+work): put -> stop latched by the service p99 1.2-3.1 ms over 9 runs pinned, 2.5-3.7 ms over 8
+runs not (safety/NOTES.md, session 3).
 
 ur-rtde's receive threads are left out: they poll every 0.1 ms at the loop's priority and would
 compete with the loop (:meth:`rtctl.arm.ArmAdapter.connect` starts them on every CPU).
