@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
+from collections.abc import Iterator
 
 log = logging.getLogger(__name__)
 
@@ -26,19 +27,14 @@ def _peer_ips(host: str, port: int) -> set[str]:
         return set()
 
 
-def set_nodelay_to(host: str, port: int, fd_dir: str = "/proc/self/fd") -> int:
-    """Set TCP_NODELAY on every TCP socket of this process connected to ``host:port``.
-
-    Returns the number of sockets changed.  Best effort: a descriptor that is not a connected TCP
-    socket is skipped, and a platform without ``/proc`` changes nothing.
-    """
+def _sockets_to(host: str, port: int, fd_dir: str = "/proc/self/fd") -> Iterator[socket.socket]:
+    """Duplicates of this process's TCP sockets connected to ``host:port``, each closed after use."""
     ips = _peer_ips(host, port)
-    changed = 0
     try:
         fds = [int(name) for name in os.listdir(fd_dir)]
     except OSError as exc:
-        log.debug("cannot list %s (%s): TCP_NODELAY left as the library set it", fd_dir, exc)
-        return 0
+        log.debug("cannot list %s (%s): no sockets found", fd_dir, exc)
+        return
     for fd in fds:
         try:
             dup = os.dup(fd)
@@ -50,16 +46,37 @@ def set_nodelay_to(host: str, port: int, fd_dir: str = "/proc/self/fd") -> int:
             os.close(dup)  # not a socket
             continue
         try:
-            if sock.type != socket.SOCK_STREAM or sock.family not in (socket.AF_INET, socket.AF_INET6):
-                continue
-            peer = sock.getpeername()
-            if peer[1] != port or peer[0] not in ips:
-                continue
+            peer = sock.getpeername() if sock.type == socket.SOCK_STREAM else None
+        except OSError:
+            peer = None  # not connected
+        if sock.family not in (socket.AF_INET, socket.AF_INET6) or peer is None or (
+            peer[1] != port or peer[0] not in ips
+        ):
+            sock.close()  # closes the duplicate only
+            continue
+        try:
+            yield sock
+        finally:
+            sock.close()
+
+
+def set_nodelay_to(host: str, port: int, fd_dir: str = "/proc/self/fd") -> int:
+    """Set TCP_NODELAY on every TCP socket of this process connected to ``host:port``.
+
+    Returns the number of sockets changed.  Best effort: a descriptor that is not a connected TCP
+    socket is skipped, and a platform without ``/proc`` changes nothing.
+    """
+    changed = 0
+    for sock in _sockets_to(host, port, fd_dir):
+        try:
             if not sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY):
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 changed += 1
         except OSError:
-            continue  # not connected
-        finally:
-            sock.close()  # closes the duplicate only
+            continue
     return changed
+
+
+def nodelay_of(host: str, port: int) -> list[int]:
+    """TCP_NODELAY (0 or 1) of each socket of this process connected to ``host:port``, sorted."""
+    return sorted(sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) for sock in _sockets_to(host, port))

@@ -11,34 +11,9 @@ from motion_rig import poll
 
 from rtctl.arm import ArmAdapter, ArmError
 from rtctl.sim.process import free_loopback_host
+from rtctl.tcp_nodelay import nodelay_of
 
 pytestmark = pytest.mark.integration
-
-
-def rtde_sockets_nodelay(host: str, port: int) -> list[int]:
-    """TCP_NODELAY of every socket of this process connected to host:port (the RTDE links)."""
-    import os
-    import socket
-
-    out = []
-    for fd in os.listdir("/proc/self/fd"):
-        try:
-            dup = os.dup(int(fd))
-        except OSError:
-            continue
-        try:
-            s = socket.socket(fileno=dup)
-        except OSError:
-            os.close(dup)  # not a socket
-            continue
-        try:
-            if s.type == socket.SOCK_STREAM and s.getpeername() == (host, port):
-                out.append(s.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY))
-        except OSError:
-            pass
-        finally:
-            s.close()
-    return sorted(out)
 
 
 def _adapter(cfg) -> ArmAdapter:
@@ -64,7 +39,7 @@ def test_connect_read_state_disconnect(shared_sim, config_for):
         assert s.tcp_pose.shape == (6,) and s.q.shape == (6,) and s.tcp_speed.shape == (6,)
         assert sim_state["scripts_received"] == before["scripts_received"] + 1
         # Nagle is off on ur-rtde's RTDE sockets: a stop written mid-cycle is sent at once
-        assert rtde_sockets_nodelay(cfg.arm.host, cfg.arm.rtde_port) == [1, 1, 1]
+        assert nodelay_of(cfg.arm.host, cfg.arm.rtde_port) == [1, 1, 1]
         if hasattr(arm, "arm_watchdog"):  # armed by the loop thread right before its first cycle
             arm.arm_watchdog()
             sim_state = shared_sim.state()

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import socket
 
-from rtctl.tcp_nodelay import set_nodelay_to
+from rtctl.tcp_nodelay import nodelay_of, set_nodelay_to
 
 
 def _pair(listener: socket.socket) -> tuple[socket.socket, socket.socket]:
@@ -25,7 +26,9 @@ def test_sets_nodelay_on_sockets_to_the_peer_only():
         c3, s3 = _pair(other)
         try:
             assert (_nodelay(c1), _nodelay(c2), _nodelay(c3)) == (0, 0, 0)  # Linux default: Nagle on
+            assert nodelay_of("127.0.0.1", port) == [0, 0]
             assert set_nodelay_to("127.0.0.1", port) == 2
+            assert nodelay_of("127.0.0.1", port) == [1, 1]
             assert (_nodelay(c1), _nodelay(c2)) == (1, 1)
             assert _nodelay(c3) == 0  # another peer's socket is left as it was
             # the accepted ends have the peer's ephemeral port, not ``port``: untouched
@@ -34,6 +37,11 @@ def test_sets_nodelay_on_sockets_to_the_peer_only():
             c1.sendall(b"x")
             assert s1.recv(1) == b"x"
             assert set_nodelay_to("127.0.0.1", port) == 0  # already set: nothing to change
+            fds = len(os.listdir("/proc/self/fd"))
+            for _ in range(20):
+                set_nodelay_to("127.0.0.1", port)
+                nodelay_of("127.0.0.1", port)
+            assert len(os.listdir("/proc/self/fd")) == fds  # every duplicate descriptor was closed
         finally:
             for s in (c1, s1, c2, s2, c3, s3):
                 s.close()
