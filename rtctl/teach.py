@@ -43,7 +43,15 @@ def acquire_registration(
     loop = ControlLoop(config, arm)
     loop.start()
     try:
-        loop.call(lambda: arm.teach_mode(True), timeout_s=10.0)
+        if not loop.call(lambda: arm.teach_mode(True), timeout_s=10.0):
+            # ur-rtde's teachMode() is False when the controller did not finish the command (script not
+            # running, a protective stop): say so here, not later as a guide that does nothing
+            st = loop.state
+            why = "no arm state" if st is None else (
+                f"script running {st.program_running}, protective stop {st.protective_stopped}, "
+                f"e-stop {st.emergency_stopped}")
+            last = f"; last loop stop: {loop.stats.stops[-1].code}" if loop.stats.stops else ""
+            raise TeachAborted(f"the controller did not enter teach mode ({why}{last})")
         write("teach mode: guide the needle tip by hand")
         while True:
             if acq.state.value == "accepted":

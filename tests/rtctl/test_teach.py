@@ -71,3 +71,22 @@ def test_teach_mode_registration_recovers_the_true_transform(sim, sim_override, 
     assert np.linalg.norm(np.array(reg["translation_mm"]) - TRUE_T_MM) < 1.0  # mm
     assert reg["fre_mm"] < 0.5
     assert sim.state()["mode"] != "teach"  # freedrive ended
+
+
+@pytest.mark.integration
+def test_a_controller_that_does_not_enter_teach_mode_aborts_with_the_reason(sim, sim_override, monkeypatch):
+    from rtctl.arm import ArmAdapter
+    from rtctl.config import load_config
+    from rtctl.teach import TeachAborted, acquire_registration
+
+    cfg = load_config(sim_override)
+    cfg.arm.host = sim.host
+    # as ur-rtde answers when the controller never reports the command done
+    monkeypatch.setattr(ArmAdapter, "teach_mode", lambda self, enabled: False)
+    asked: list[str] = []
+    markers = np.array([[-40, -30, 0], [45, -35, 5], [-35, 40, 10.0]])
+    with pytest.raises(TeachAborted, match="did not enter teach mode.*script running True"):
+        acquire_registration(cfg, markers, markers, read_line=lambda: asked.append("read") or None,
+                             write=asked.append)
+    assert "read" not in asked  # no prompt for a touch that could not be guided
+    assert sim.state()["mode"] != "teach"
