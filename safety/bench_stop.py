@@ -8,12 +8,15 @@ ACL, and a console process (operator and safety sessions) that drives
 trials: reset, arm, select, go, wait until moving, then stop.
 
 Measured per trial, on ``time.monotonic`` (one system-wide clock on Linux,
-so comparable across the three processes):
+so comparable across the three processes), from the moment the console calls
+``put`` with the encoded payload (its JSON encoding is timed and reported
+apart):
 
 - stop: the console's ``put`` on seed/safety/stop -> the simulator applying
   the servoStop to its arm model (``sim stop-times``: the controller has
-  it); beside it, the loop issuing servoStop to the arm adapter and ur-rtde's
-  handshake returning (the controller's "done");
+  it); beside it, the service latching the stop on its Zenoh callback thread
+  (after decoding and checks), the loop issuing servoStop to the arm adapter
+  and ur-rtde's handshake returning (the controller's "done");
 - command: the console's ``put`` of ``go`` on seed/console/command -> the
   simulator starting a servo stream with the first ``servoL`` (``sim
   servo-starts``); beside it, that servoL call returning in the loop.
@@ -263,6 +266,7 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
             def latch_stop(reason) -> None:  # on the Zenoh callback thread, after decoding and checks
                 stop_latched.append(time.monotonic())
                 loop.request_stop(reason.code, reason.message)
+
             sup = Supervision(
                 cfg,
                 session,
