@@ -5,14 +5,15 @@ voices, noise seeds and out-of-grammar sentences are never used):
 
 - clean utterances synthesised once, each by a random voice of the training
   pool (``[speech.training] recognizer_synthesisers``: the espeak-ng tuning
-  voices, flite's and festival's voices, :func:`speech.synthesis.voices_of`),
+  voices, and optionally flite's and festival's voices, :func:`speech.synthesis.voices_of`;
+  the shipped weights use espeak-ng only, speech/NOTES.md "Round 3"),
   speed 110-240 wpm and pitch 0-99, 3 in 4 resampled by 0.91-1.11 (vocal
   tract / speaker perturbation, :func:`perturb_tract`): commands of the language (60 %: half targets,
   half control phrases), out-of-grammar speech (15 %: ``TRAIN_SENTENCES`` and
   random strings of ``TRAIN_WORDS``, labelled ``<garbage>`` per word, with
   vocabulary words labelled as themselves), near misses of the short control
-  words (5 %: ``NEAR_MISSES``, "shop", "top", "step" for stop; alone or next
-  to a vocabulary word), partial grammar paths (10 %:
+  words (5 % when ``recognizer_near_misses``, else out-of-grammar speech: ``NEAR_MISSES``,
+  "shop", "top", "step" for stop; alone or next to a vocabulary word), partial grammar paths (10 %:
   random column / row / depth fragments, labelled with their words) and random
   strings of 1-3 vocabulary words (10 %: lone words such as "hide" or "next",
   wrong orders; the benchmark's partial commands are never drawn verbatim);

@@ -149,12 +149,13 @@ class TrainingSettings(_Section):
     recognizer_learning_rate: float = Field(2e-3, gt=0.0, le=1.0)
     # synthesisers whose voices make the training pool (speech.synthesis.voices_of): espeak-ng's tuning
     # voices, flite's and festival's voices (Debian packages; training only, never the benchmark)
+    # (the shipped round 2 weights: espeak-ng only; round 3's pool with flite and festival validated worse)
     recognizer_synthesisers: list[Literal["espeak-ng", "flite", "festival"]] = Field(
-        default_factory=lambda: ["espeak-ng", "flite", "festival"], min_length=1
+        default_factory=lambda: ["espeak-ng"], min_length=1
     )
     # 5 % near misses of the control words ("shop", "top" for stop) as <garbage>; false with only
-    # espeak-ng above gives round 2's data exactly
-    recognizer_near_misses: bool = True
+    # espeak-ng above gives round 2's data exactly (the shipped weights)
+    recognizer_near_misses: bool = False
 
 
 class NodeSettings(_Section):
