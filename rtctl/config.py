@@ -73,6 +73,9 @@ class SimulatorSettings(Section):
     teach_speed_m_s: float = Field(0.25, gt=0.0, le=1.0)  # how fast a scripted hand guides the TCP
     realtime_priority: int = Field(70, ge=0, le=99)  # SCHED_FIFO for the physics thread; 0: normal
     cpu_affinity: int = Field(0, ge=-1, le=255)  # every simulator thread on this CPU; -1: any CPU
+    # PM QoS wake-up latency for that CPU while the simulator runs (a controller's CPU never halts);
+    # -1: none.  Only with cpu_affinity >= 0, never system-wide
+    cpu_wake_latency_us: int = Field(0, ge=-1, le=10_000)
 
     @model_validator(mode="after")
     def _finite_home(self) -> "SimulatorSettings":

@@ -64,10 +64,13 @@ class CpuLatencyRequest:
         the CPU directory root; None: :data:`CPU_SYSFS`.
     state_dir : str or None
         where the marker with the CPU's original value lives; None: :data:`STATE_DIR`.
+    system_wide_fallback : bool
+        when the per-CPU request cannot be made, make one for every CPU instead (the loop); False:
+        no request then (the simulator must not make the loop's CPU poll on its behalf).
     """
 
     def __init__(self, latency_us: int, cpu: int | None = None, device: str | None = None,
-                 sysfs: str | None = None, state_dir: str | None = None):
+                 sysfs: str | None = None, state_dir: str | None = None, system_wide_fallback: bool = True):
         if latency_us < -1:
             raise ValueError(f"latency_us must be >= -1, got {latency_us}")
         self.latency_us = int(latency_us)
@@ -75,6 +78,7 @@ class CpuLatencyRequest:
         self.device = device or PM_QOS_DEVICE
         self.sysfs = sysfs or CPU_SYSFS
         self.state_dir = state_dir or STATE_DIR
+        self.system_wide_fallback = bool(system_wide_fallback)
         self._fd: int | None = None
         self._restore: tuple[str, str, str] | None = None  # (sysfs path, value before, marker path)
 
@@ -96,7 +100,7 @@ class CpuLatencyRequest:
             return self.held
         if self.cpu is not None and self._open_cpu(self.cpu):
             return True
-        return self._open_system_wide()
+        return self.system_wide_fallback and self._open_system_wide()
 
     def _open_cpu(self, cpu: int) -> bool:
         path = os.path.join(self.sysfs, f"cpu{cpu}", "power", "pm_qos_resume_latency_us")
@@ -118,7 +122,7 @@ class CpuLatencyRequest:
             log.info("no per-CPU wake-up latency request for CPU %d (%s); trying system-wide", cpu, exc)
             return False
         self._restore = (path, before, marker)
-        log.info("CPU %d wake-up latency held at %d us while the loop runs", cpu, self.latency_us)
+        log.info("CPU %d wake-up latency held at %d us", cpu, self.latency_us)
         return True
 
     def _open_system_wide(self) -> bool:
@@ -134,7 +138,7 @@ class CpuLatencyRequest:
             log.warning("CPU wake-up latency request refused (%s: %s)", self.device, exc)
             return False
         self._fd = fd
-        log.info("CPU wake-up latency held at %d us on every CPU while the loop runs", self.latency_us)
+        log.info("CPU wake-up latency held at %d us on every CPU", self.latency_us)
         return True
 
     def close(self) -> None:

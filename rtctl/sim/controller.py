@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..cpu_latency import CpuLatencyRequest
 from . import rtde_protocol as rp
 from .arm_model import ArmModel, Mode
 
@@ -114,6 +115,7 @@ class ControllerSimulator:
         self.faults = Faults()
         self._lock = threading.RLock()  # guards arm + controller state between servers and physics
         self._stop = threading.Event()
+        self._latency: CpuLatencyRequest | None = None  # the wake-up latency request for its CPU
         self._threads: list[threading.Thread] = []
         self._servers: list[socket.socket] = []
         self._conns: list[_Conn] = []
@@ -175,6 +177,11 @@ class ControllerSimulator:
         if cpu >= 0:
             try:
                 os.sched_setaffinity(0, {cpu})
+                # the reader of a stop command must not wake from a halted CPU (a controller's never halts)
+                self._latency = CpuLatencyRequest(
+                    getattr(self.settings, "cpu_wake_latency_us", -1), cpu=cpu, system_wide_fallback=False
+                )
+                self._latency.open()
             except (OSError, ValueError) as exc:
                 log.warning("simulator threads not pinned to CPU %d: %s", cpu, exc)
         try:
@@ -210,8 +217,10 @@ class ControllerSimulator:
         )
 
     def stop(self) -> None:
-        """Close every server and connection and join the threads."""
+        """Close every server and connection, join the threads, withdraw the CPU latency request."""
         self._stop.set()
+        if self._latency is not None:
+            self._latency.close()
         for s in self._servers:
             try:
                 s.close()

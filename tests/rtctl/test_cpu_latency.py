@@ -87,3 +87,43 @@ def test_a_run_killed_while_holding_the_request_is_undone_by_the_next(tmp_path):
         assert f.read_text() == "n/a"
     assert f.read_text() == "0"  # the original value, not the leaked "n/a"
     assert not (tmp_path / "rtctl-pm-qos-cpu1").exists()
+
+
+def test_without_fallback_a_missing_cpu_file_makes_no_request(tmp_path):
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    req = CpuLatencyRequest(0, cpu=3, device=str(dev), sysfs=str(tmp_path / "nowhere"),
+                            state_dir=str(tmp_path), system_wide_fallback=False)
+    assert req.open() is False and not req.held and req.scope == "none"
+    assert dev.read_bytes() == b""  # the other CPUs are left alone
+
+
+def test_the_simulator_holds_a_request_for_its_cpu_while_it_runs(tmp_path, monkeypatch):
+    import os
+
+    import rtctl.cpu_latency as cl
+    from rtctl.config import load_config
+    from rtctl.sim.controller import ControllerSimulator
+    from rtctl.sim.process import free_loopback_host
+
+    cpu = min(os.sched_getaffinity(0))
+    f = _cpu_dir(tmp_path, cpu, "0")
+    monkeypatch.setattr(cl, "CPU_SYSFS", str(tmp_path))
+    monkeypatch.setattr(cl, "STATE_DIR", str(tmp_path))
+    monkeypatch.setattr(cl, "PM_QOS_DEVICE", str(tmp_path / "no-device"))
+    settings = load_config().simulator.model_copy(update={"host": free_loopback_host(), "cpu_affinity": cpu})
+    caller = os.sched_getaffinity(0)
+    sim = ControllerSimulator(settings)
+    sim.start()
+    try:
+        assert f.read_text() == "n/a"  # 0 us: that CPU polls while the simulator runs
+        assert os.sched_getaffinity(0) == caller  # the caller's own mask is not pinned
+    finally:
+        sim.stop()
+    assert f.read_text() == "0"  # withdrawn
+    off = ControllerSimulator(settings.model_copy(update={"cpu_wake_latency_us": -1}))
+    off.start()
+    try:
+        assert f.read_text() == "0"  # -1: no request
+    finally:
+        off.stop()
