@@ -99,7 +99,7 @@ def restore_masks(saved: dict[int, set[int]]) -> None:
         try:
             os.sched_setaffinity(tid, mask)
         except (OSError, ValueError):
-            pass
+            continue  # the thread has ended since it was pinned
 
 
 class NamedThreadPromoter:

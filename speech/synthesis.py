@@ -59,7 +59,7 @@ VALIDATION_VOICES = [
 # other synthesisers, training only (flite's awb_time is a limited-domain clock voice: left out)
 FLITE_VOICES = ["flite:kal", "flite:kal16", "flite:awb", "flite:rms", "flite:slt"]
 FESTIVAL_VOICES = ["festival:kal_diphone", "festival:ked_diphone", "festival:cmu_us_slt_arctic_hts"]
-SYNTHESISERS = ("espeak-ng", "flite", "festival")
+SYNTHESISERS = ("espeak-ng", "flite", "festival")  # each is also the name of its program
 # Debian packages per synthesiser (festival: the program and the three voices above)
 DEBIAN_PACKAGES = {
     "espeak-ng": "espeak-ng",
@@ -103,10 +103,6 @@ def synthesiser_of(name: str) -> str:
     return engine
 
 
-def _program(engine: str) -> str:
-    return {"espeak-ng": "espeak-ng", "flite": "flite", "festival": "festival"}[engine]
-
-
 def espeak_available() -> bool:
     return shutil.which("espeak-ng") is not None
 
@@ -117,7 +113,7 @@ def missing_synthesisers(engines) -> list[str]:
     for e in engines:
         if e not in SYNTHESISERS:
             raise SynthesisError(f"unknown synthesiser {e!r} (known: {', '.join(SYNTHESISERS)})")
-        if shutil.which(_program(e)) is None:
+        if shutil.which(e) is None:
             out.append(f"{e} (Debian: apt-get install -y {DEBIAN_PACKAGES[e]})")
     return out
 
@@ -157,7 +153,7 @@ def _f0_hz(voice: Voice) -> float | None:
 
 
 def _need(engine: str) -> str:
-    exe = shutil.which(_program(engine))
+    exe = shutil.which(engine)
     if exe is None:
         raise SynthesisError(
             f"{engine} is not installed (Debian: apt-get install -y {DEBIAN_PACKAGES[engine]})"
@@ -253,9 +249,8 @@ def synthesize_many(
     """Speak every (text, voice) of ``requests`` (in order); festival voices are batched per voice in
     processes of up to ``chunk`` utterances."""
     out: list[np.ndarray | None] = [None] * len(requests)
-    with tempfile.TemporaryDirectory(
-        prefix="synth-"
-    ) as tmp:  # files, not stdout: streamed WAVs carry no length
+    # files, not stdout: streamed WAVs carry no length
+    with tempfile.TemporaryDirectory(prefix="synth-") as tmp:
         batches: dict[str, list[tuple[str, Voice, str, int]]] = {}
         for i, (text, voice) in enumerate(requests):
             engine = synthesiser_of(voice.name)
