@@ -19,6 +19,11 @@ CTC decoding: garbage, partial commands such as "india alpha") and the
 blank-only path (noise).  The confidence of a command is its posterior
 among all those alternatives (phrases with the same meaning, "go" and
 "confirm", add up; so do free-loop paths that parse to it, e.g. "... stop").
+Options (``[speech.recognizer.neural]``, measured in speech/NOTES.md "Round 4"):
+``partial_alternatives`` also scores every target prefix and lone non-command
+word ("show", "alpha bravo") as no command; ``mel_shifts_bands`` and
+``ensemble_weights`` average the frame posteriors over shifted features and
+over several trained networks before the grammar scoring.
 """
 
 from __future__ import annotations
@@ -113,6 +118,53 @@ def phrases(language: CommandLanguage) -> list[tuple[str, Command]]:
     return out
 
 
+def partial_phrases(language: CommandLanguage) -> list[str]:
+    """Word sequences that are *not* commands but sound like a part of one: every proper prefix of a
+    target ("alpha", "alpha bravo") and every vocabulary word that is no command on its own ("show",
+    "three").  Scored as explicit non-command alternatives (``NeuralDecoder(partials=True)``): without
+    them a lone "show" competes only with the commands, the greedy path and noise, and the command
+    that sounds most like it ("stop") can take its probability."""
+    commands = {p for p, _ in phrases(language)}
+    out: dict[str, None] = {}
+    for p, c in phrases(language):
+        if c.kind is CommandKind.TARGET:
+            words = p.split()
+            for k in range(1, len(words)):
+                out.setdefault(" ".join(words[:k]))
+    for w in sorted(language.vocabulary()):
+        out.setdefault(w)
+    return [p for p in out if p not in commands and _is_no_command(language, p)]
+
+
+def _is_no_command(language: CommandLanguage, text: str) -> bool:
+    try:
+        language.parse(text)
+    except CommandError:
+        return True
+    return False
+
+
+def _load_network(path):
+    state, classes, hyper = load_state(path)
+    net = build_network(len(classes), **hyper)
+    try:
+        net.load_state_dict(state)
+    except RuntimeError as exc:
+        raise ValueError(f"cannot load neural recognizer {path}: {exc}") from None
+    return net, classes
+
+
+def _shift_bands(mel, k: int):
+    """Log-mel (batch, frames, bands) moved up by ``k`` bands (down if negative), the edge band repeated."""
+    import torch
+
+    if k == 0:
+        return mel
+    if k > 0:
+        return torch.cat([mel[..., :1].expand(*mel.shape[:-1], k), mel[..., :-k]], dim=-1)
+    return torch.cat([mel[..., -k:], mel[..., -1:].expand(*mel.shape[:-1], -k)], dim=-1)
+
+
 def load_state(path: str | Path) -> tuple[dict, list[str], dict]:
     """(state_dict, classes, hyper-parameters) from a saved recognizer; ValueError names the file."""
     import torch
@@ -153,10 +205,23 @@ class Scores:
 class NeuralDecoder:
     """Trained network + the grammar's phrases; ``score(samples)`` -> :class:`Scores`."""
 
-    def __init__(self, network, classes: list[str], language: CommandLanguage, rate_hz: int = 16000):
+    def __init__(
+        self,
+        network,
+        classes: list[str],
+        language: CommandLanguage,
+        rate_hz: int = 16000,
+        partials: bool = False,
+        mel_shifts: tuple[int, ...] = (0,),
+        extra_networks: tuple = (),
+    ):
         import torch
 
         self.network = network.eval()
+        # frame posteriors are averaged over every network and every mel-band shift of the features
+        # (test-time augmentation: a shift of one band is a ~4 % vocal-tract warp; see log_probs)
+        self.networks = [self.network] + [n.eval() for n in extra_networks]
+        self.mel_shifts = tuple(int(k) for k in mel_shifts) or (0,)
         self.classes = classes
         self.language = language
         self.rate_hz = rate_hz
@@ -169,26 +234,45 @@ class NeuralDecoder:
             )
         self.index = index
         self.phrases = phrases(language)
-        seqs = [[index[w] for w in p.split()] for p, _ in self.phrases]
+        # non-command alternatives scored beside the commands (their posterior counts as "no command")
+        self.partials = partial_phrases(language) if partials else []
+        seqs = [[index[w] for w in p.split()] for p in [p for p, _ in self.phrases] + self.partials]
         self._lengths = torch.tensor([len(s) for s in seqs])
         self._targets = torch.tensor([s + [0] * (self._lengths.max().item() - len(s)) for s in seqs])
 
     @classmethod
-    def load(cls, path: str | Path, language: CommandLanguage, rate_hz: int = 16000) -> "NeuralDecoder":
-        state, classes, hyper = load_state(path)
-        net = build_network(len(classes), **hyper)
-        try:
-            net.load_state_dict(state)
-        except RuntimeError as exc:
-            raise ValueError(f"cannot load neural recognizer {path}: {exc}") from None
-        return cls(net, classes, language, rate_hz)
+    def load(
+        cls,
+        path: str | Path,
+        language: CommandLanguage,
+        rate_hz: int = 16000,
+        partials: bool = False,
+        mel_shifts: tuple[int, ...] = (0,),
+        extra_paths: tuple = (),
+    ) -> "NeuralDecoder":
+        """The recognizer in ``path`` (and the ensemble members in ``extra_paths``, which must have the
+        same classes); ValueError names a missing, corrupt or mismatched file."""
+        net, classes = _load_network(path)
+        extra = []
+        for other in extra_paths:
+            member, member_classes = _load_network(other)
+            if member_classes != classes:
+                raise ValueError(f"ensemble member {other} has other classes than {path}; retrain it")
+            extra.append(member)
+        return cls(net, classes, language, rate_hz, partials, mel_shifts, tuple(extra))
 
     def log_probs(self, samples: np.ndarray):
-        """(frames, n_classes) log-probabilities of one utterance (torch, no grad)."""
+        """(frames, n_classes) log-probabilities of one utterance (torch, no grad): the log of the frame
+        posteriors averaged over the networks and mel shifts (one of each: the network's own output)."""
         import torch
 
         with torch.no_grad():
-            return self.network(features(samples, self.rate_hz))[0]
+            mel = features(samples, self.rate_hz)  # (1, frames, N_MELS)
+            batch = torch.cat([_shift_bands(mel, k) for k in self.mel_shifts])
+            lp = torch.cat([net(batch) for net in self.networks])  # (members, frames', classes)
+            if lp.shape[0] == 1:
+                return lp[0]
+            return torch.logsumexp(lp, dim=0) - float(np.log(lp.shape[0]))
 
     def _greedy(self, lp) -> tuple[list[int], list[tuple[str, int, int]]]:
         best = lp.argmax(dim=1).tolist()
@@ -210,8 +294,8 @@ class NeuralDecoder:
         n_t = lp.shape[0]
         free, segs = self._greedy(lp)
         free_text = " ".join(self.classes[k] for k in free)
-        n = len(self.phrases)
-        # alternatives: every phrase, the free-loop path, the blank-only path
+        n = len(self.phrases) + len(self.partials)
+        # alternatives: every phrase, every partial phrase, the free-loop path, the blank-only path
         targets = torch.zeros((n + 2, max(self._targets.shape[1], len(free), 1)), dtype=torch.long)
         targets[:n, : self._targets.shape[1]] = self._targets
         lengths = torch.zeros(n + 2, dtype=torch.long)
@@ -230,7 +314,8 @@ class NeuralDecoder:
         )
         ll = torch.nan_to_num(ll, nan=-1e9, neginf=-1e9)
         phrase_texts = {p: i for i, (p, _) in enumerate(self.phrases)}
-        if free_text in phrase_texts or not free:  # already counted (a phrase, or the blank path)
+        partial_texts = set(self.partials)
+        if free_text in phrase_texts or free_text in partial_texts or not free:  # already counted
             ll[n] = -1e9
         post = torch.softmax(ll, dim=0).numpy()
         by_command: dict[str, float] = {}
@@ -241,14 +326,15 @@ class NeuralDecoder:
             if key not in best_phrase or post[i] > post[phrase_texts[best_phrase[key]]]:
                 best_phrase[key] = p
         free_command = None
-        if free and free_text not in phrase_texts:
+        if free and free_text not in phrase_texts and free_text not in partial_texts:
             try:  # a free-loop path that still means a command ("<garbage> stop" is stop)
                 free_command = self.language.parse(free_text)
                 by_command[free_command.canonical] = by_command.get(free_command.canonical, 0.0) + float(post[n])
             except CommandError:
                 pass
         key = max(by_command, key=by_command.__getitem__)
-        none_post = (0.0 if free_command else float(post[n])) + float(post[n + 1])
+        partial_post = float(post[len(self.phrases) : n].sum())
+        none_post = (0.0 if free_command else float(post[n])) + float(post[n + 1]) + partial_post
         n_frames = int(len(samples) // HOP)
         if by_command[key] < none_post:
             return Scores(None, free_text, 0.0, free_text, tuple(segs), n_frames)
@@ -266,7 +352,11 @@ class NeuralRecognizer:
         path = Path(weights) if weights else (
             Path(settings.neural.weights) if settings.neural.weights else DEFAULT_WEIGHTS
         )
-        self.decoder = NeuralDecoder.load(path, language, sample_rate_hz)
+        n = settings.neural
+        self.decoder = NeuralDecoder.load(
+            path, language, sample_rate_hz, n.partial_alternatives, tuple(n.mel_shifts_bands),
+            tuple(_weights_path(w) for w in n.ensemble_weights),
+        )
         # the first torch call allocates and initialises kernels (~150 ms): not in the first command
         self.decoder.score(np.random.default_rng(0).standard_normal(sample_rate_hz).astype(np.float32) * 1e-3)
 
@@ -306,3 +396,9 @@ def _reject_reason(language: CommandLanguage, text: str) -> str:
     except CommandError as err:
         return err.code
     return "low_confidence"
+
+
+def _weights_path(name: str) -> Path:
+    """An ensemble member: a path, or a bare file name in speech/weights."""
+    p = Path(name)
+    return p if p.is_absolute() or p.parent != Path(".") else DEFAULT_WEIGHTS.parent / p

@@ -193,7 +193,7 @@ def synthesize_items(settings, language, n: int, rng, exclude: set[str]):
             "of [speech.training] recognizer_synthesisers (the shipped weights were trained with "
             + ", ".join(engines) + ": another pool gives other weights)"
         )
-    pool = voices_of(engines)
+    pool = voices_of(engines, settings.training.recognizer_espeak_variants)
     # round 2's mix without them: 20 % out-of-grammar speech, no near misses (same draws, same weights)
     near = settings.training.recognizer_near_misses
     classes = neural.classes_for(language)
@@ -301,6 +301,7 @@ def train_recognizer(settings, language, seed: int, exclude: set[str] | None = N
     import torch
 
     from speech import neural
+    from speech.synthesis import voices_of
 
     t = settings.training
     rate = settings.audio.sample_rate_hz
@@ -365,5 +366,7 @@ def train_recognizer(settings, language, seed: int, exclude: set[str] | None = N
         "fit_s": time.perf_counter() - t1,
         "hyper": hyper,
         "synthesisers": list(t.recognizer_synthesisers),
+        "espeak_variants": t.recognizer_espeak_variants,
+        "voices": len(voices_of(t.recognizer_synthesisers, t.recognizer_espeak_variants)),
     }
     return net, classes, hyper, report

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from rtctl.config_section import Section
 
@@ -99,6 +99,22 @@ class NeuralRecognizerSettings(_Section):
     min_confidence: float = Field(0.87, ge=0.0, le=1.0)  # targets, display and control words
     min_confidence_motion: float = Field(0.9, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
     min_confidence_stop: float = Field(0.8, ge=0.0, le=1.0)  # a missed stop is worse than a false one
+    # also score every proper prefix of a target and every lone non-command word ("show", "alpha bravo")
+    # as "no command" (speech.neural.partial_phrases; round 4, speech/NOTES.md)
+    partial_alternatives: bool = False
+    # test-time augmentation: frame posteriors averaged over these shifts of the log-mel bands (1 band is
+    # about a 4 % vocal-tract warp) and over the extra ensemble networks (file names in speech/weights
+    # or paths; same classes).  [0] and [] = the one network as trained.
+    mel_shifts_bands: list[int] = Field(default_factory=lambda: [0], min_length=1, max_length=7)
+    ensemble_weights: list[str] = Field(default_factory=list, max_length=4)
+
+    @field_validator("mel_shifts_bands")
+    @classmethod
+    def _shifts_in_range(cls, v: list[int]) -> list[int]:
+        bad = [k for k in v if not -4 <= k <= 4]
+        if bad or len(set(v)) != len(v):
+            raise ValueError(f"mel_shifts_bands {v}: each shift -4..4 bands, no repeats")
+        return v
 
 
 class RecognizerSettings(_Section):
@@ -156,6 +172,9 @@ class TrainingSettings(_Section):
     # 5 % near misses of the control words ("shop", "top" for stop) as <garbage>; false with only
     # espeak-ng above gives round 2's data exactly (the shipped weights)
     recognizer_near_misses: bool = False
+    # espeak-ng's pool also has every training dialect x variant (speech.synthesis.variant_voices, 420
+    # voices; never a held-out or validation variant or dialect): round 4, speech/NOTES.md
+    recognizer_espeak_variants: bool = False
 
 
 class NodeSettings(_Section):

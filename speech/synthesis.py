@@ -56,6 +56,29 @@ VALIDATION_VOICES = [
     "en-gb-x-rp+m5",
     "en-gb-scotland+klatt4",
 ]
+# A wider espeak-ng training pool (``[speech.training] recognizer_espeak_variants``, round 4): the
+# human-like variants of espeak-ng 1.51 that are in neither the held-out nor the validation set, each
+# spoken with any of the training dialects.  Left out: every variant of HELD_OUT_VOICES and
+# VALIDATION_VOICES, whisper / echo / robot / joke variants (whisper, whisperf, Demonic, UniRobot,
+# anikaRobot, robosoft*, RicishayMax*, Tweaky, fast, "Mr serious").  The dialects are the tuning
+# voices' three plus en-gb, en-029 and en-gb-x-gbcwmd; never the held-out dialects en-us-nyc and
+# en-gb-x-gbclan.  espeak-ng silently ignores an unknown variant, so tests check that each exists.
+TRAINING_VARIANTS = (
+    "adam Alex Alicia Andrea Andy Annie antonio aunty belinda benjamin boris caleb croak david Denis "
+    "Diogo ed edward edward2 Gene Gene2 gustave announcer Henrique Hugo iven iven2 iven3 iven4 Jacky "
+    "john kaukovalta Lee linda marcelo Marco Mario max Michael michel miguel Mike Nguyen pablo paul "
+    "pedro quincy rob robert steph steph2 steph3 Storm zac anika AnxiousAndy f1 f5 grandma grandpa "
+    "klatt klatt5 klatt6 m3 m8 norbert sandro shelby travis victor"
+).split()
+TRAINING_DIALECTS = ["en-us", "en-gb-x-rp", "en-gb-scotland", "en-gb", "en-029", "en-gb-x-gbcwmd"]
+
+
+def variant_voices() -> list[str]:
+    """Every training dialect with every training variant ("en-gb+aunty"), 6 x 70 voices (four of them,
+    such as "en-us+m3", are also tuning voices, so a pool with both draws those twice as often)."""
+    return [f"{d}+{v}" for d in TRAINING_DIALECTS for v in TRAINING_VARIANTS]
+
+
 # other synthesisers, training only (flite's awb_time is a limited-domain clock voice: left out)
 FLITE_VOICES = ["flite:kal", "flite:kal16", "flite:awb", "flite:rms", "flite:slt"]
 FESTIVAL_VOICES = ["festival:kal_diphone", "festival:ked_diphone", "festival:cmu_us_slt_arctic_hts"]
@@ -118,9 +141,11 @@ def missing_synthesisers(engines) -> list[str]:
     return out
 
 
-def voices_of(engines) -> list[str]:
-    """The training voice pool of ``engines``: espeak-ng tuning voices, flite and festival voices."""
-    pool = {"espeak-ng": TUNING_VOICES, "flite": FLITE_VOICES, "festival": FESTIVAL_VOICES}
+def voices_of(engines, espeak_variants: bool = False) -> list[str]:
+    """The training voice pool of ``engines``: espeak-ng tuning voices (with ``espeak_variants``
+    also :func:`variant_voices`), flite and festival voices."""
+    espeak = TUNING_VOICES + (variant_voices() if espeak_variants else [])
+    pool = {"espeak-ng": espeak, "flite": FLITE_VOICES, "festival": FESTIVAL_VOICES}
     return [v for e in engines for v in pool[e]]
 
 

@@ -186,3 +186,104 @@ def test_near_misses_switch_changes_only_the_mix(settings, language, espeak):
     # slot 15 of every 20 is a near miss (alone or beside a vocabulary word) when on; off, round 2's mix
     assert all(set(texts[True][k].split()) & near_words for k in (15, 35))
     assert texts[True][:12] == texts[False][:12]  # commands drawn alike before the first difference
+
+
+class _FixedNet:
+    """A stand-in network: the same (frames, classes) log-probabilities for any input of the batch."""
+
+    def __init__(self, lp):
+        import torch
+
+        self.lp = torch.as_tensor(lp, dtype=torch.float32)
+
+    def eval(self):
+        return self
+
+    def __call__(self, mel):
+        return self.lp.unsqueeze(0).expand(mel.shape[0], *self.lp.shape)
+
+
+def _frames(classes, spikes, n_frames=20):
+    """Log-probs with blank everywhere except ``spikes`` {frame: {word: probability}} (rest blank)."""
+    p = np.full((n_frames, len(classes)), 1e-6)
+    p[:, 0] = 1.0
+    for t, words in spikes.items():
+        p[t, 0] = 1.0 - sum(words.values())
+        for w, q in words.items():
+            p[t, classes.index(w)] = q
+    return np.log(p / p.sum(axis=1, keepdims=True))
+
+
+def test_partial_phrases_are_no_commands_and_cover_prefixes_and_lone_words():
+    lang = CommandLanguage()
+    partials = neural.partial_phrases(lang)
+    assert {"show", "hide", "path", "three", "alpha", "alpha bravo", "india alpha"} <= set(partials)
+    commands = {p for p, _ in neural.phrases(lang)}
+    assert not commands & set(partials) and "stop" not in partials and len(set(partials)) == len(partials)
+    for p in partials:
+        with pytest.raises(Exception):
+            lang.parse(p)
+
+
+def test_a_lone_word_that_is_no_command_takes_its_share_from_the_command_it_resembles(language):
+    """'show' heard as 0.45 stop / 0.40 show: without the partial alternatives stop gets ~all of it."""
+    classes = neural.classes_for(language)
+    lp = _frames(classes, {8: {"stop": 0.45, "show": 0.40}})
+    audio = np.zeros(16000, np.float32)
+    plain = neural.NeuralDecoder(_FixedNet(lp), classes, language).score(audio)
+    with_partials = neural.NeuralDecoder(_FixedNet(lp), classes, language, partials=True).score(audio)
+    assert plain.command is not None and plain.command.canonical == "stop"
+    # "show" now competes as a non-command alternative: stop's posterior drops by about show's share
+    assert with_partials.confidence < plain.confidence - 0.3, (plain.confidence, with_partials.confidence)
+
+
+def test_an_ensemble_of_equal_networks_and_a_zero_shift_change_nothing(language):
+    import torch
+
+    classes = neural.classes_for(language)
+    lp = _frames(classes, {5: {"alpha": 0.9}, 10: {"bravo": 0.8}, 15: {"three": 0.7}})
+    one = neural.NeuralDecoder(_FixedNet(lp), classes, language)
+    many = neural.NeuralDecoder(
+        _FixedNet(lp), classes, language, mel_shifts=(-1, 0, 1), extra_networks=(_FixedNet(lp),)
+    )
+    audio = np.zeros(16000, np.float32)
+    assert torch.allclose(one.log_probs(audio), many.log_probs(audio), atol=1e-5)
+    a, b = one.score(audio), many.score(audio)
+    assert a.command == b.command and a.command.canonical == "AB3"
+    assert a.confidence == pytest.approx(b.confidence, abs=1e-5)
+
+
+def test_an_ensemble_averages_frame_posteriors(language):
+    classes = neural.classes_for(language)
+    sure = _frames(classes, {8: {"stop": 0.9}})
+    unsure = _frames(classes, {8: {"stop": 0.3}})
+    d = neural.NeuralDecoder(_FixedNet(sure), classes, language, extra_networks=(_FixedNet(unsure),))
+    p = d.log_probs(np.zeros(16000, np.float32)).exp()
+    assert float(p[8, classes.index("stop")]) == pytest.approx(0.6, abs=1e-4)
+
+
+def test_mel_band_shift_moves_bands_and_repeats_the_edge():
+    import torch
+
+    mel = torch.arange(5.0).reshape(1, 1, 5)
+    assert neural._shift_bands(mel, 1).tolist() == [[[0.0, 0.0, 1.0, 2.0, 3.0]]]
+    assert neural._shift_bands(mel, -2).tolist() == [[[2.0, 3.0, 4.0, 4.0, 4.0]]]
+    assert neural._shift_bands(mel, 0) is mel
+
+
+def test_ensemble_members_must_share_the_classes(tmp_path, language):
+    classes = neural.classes_for(language)
+    for name, member_classes in (("a.pt", classes), ("b.pt", classes + ["extra"])):
+        net = neural.build_network(len(member_classes), hidden=8, channels=8)
+        neural.save_state(tmp_path / name, net, member_classes, {"hidden": 8, "channels": 8})
+    with pytest.raises(ValueError, match="ensemble member .*b.pt has other classes"):
+        neural.NeuralDecoder.load(tmp_path / "a.pt", language, extra_paths=(tmp_path / "b.pt",))
+    assert len(neural.NeuralDecoder.load(tmp_path / "a.pt", language, extra_paths=(tmp_path / "a.pt",)).networks) == 2
+
+
+def test_test_time_augmentation_settings_are_checked(tmp_path):
+    for body in ("mel_shifts_bands = [0, 9]\n", "mel_shifts_bands = [1, 1]\n", "mel_shifts_bands = []\n"):
+        path = tmp_path / "bad.toml"
+        path.write_text("[speech.recognizer.neural]\n" + body)
+        with pytest.raises(ConfigError, match="mel_shifts_bands"):
+            load_config(path)

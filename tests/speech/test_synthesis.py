@@ -29,6 +29,41 @@ def test_voice_sets_are_disjoint_and_the_training_pool_has_no_benchmark_voice():
     assert {synthesis.synthesiser_of(v) for v in held | val} == {"espeak-ng"}
 
 
+def _parts(voice):
+    dialect, _, variant = voice.partition("+")
+    return dialect, variant
+
+
+def test_the_variant_pool_has_no_held_out_or_validation_variant_or_dialect():
+    wide = synthesis.voices_of(["espeak-ng"], espeak_variants=True)
+    assert synthesis.voices_of(["espeak-ng"]) == synthesis.TUNING_VOICES  # off: round 2's pool exactly
+    assert wide[: len(synthesis.TUNING_VOICES)] == synthesis.TUNING_VOICES
+    # four tuning voices are also dialect x variant pairs: in the pool twice (as trained in round 4)
+    twice = {v for v in wide if wide.count(v) > 1}
+    assert twice == {"en-us+m3", "en-us+f5", "en-us+klatt", "en-us+f1"} and len(set(wide)) == len(wide) - 4
+    benchmark = synthesis.HELD_OUT_VOICES + synthesis.VALIDATION_VOICES
+    benchmark_variants = {_parts(v)[1] for v in benchmark} - {""}
+    assert benchmark_variants == {"m1", "f2", "klatt3", "m6", "f4", "m2", "m4", "f3", "klatt2", "m7", "m5", "klatt4"}
+    assert not benchmark_variants & set(synthesis.TRAINING_VARIANTS)
+    # the held-out voices' own dialects (en-us-nyc, en-gb-x-gbclan) are never spoken in training
+    assert not {"en-us-nyc", "en-gb-x-gbclan"} & set(synthesis.TRAINING_DIALECTS)
+    assert not set(wide) & set(benchmark)
+
+
+def test_every_training_variant_and_dialect_exists_in_espeak_ng():
+    """espeak-ng falls back to the plain voice for an unknown variant without an error: check the names."""
+    import subprocess
+
+    if not synthesis.espeak_available():
+        pytest.skip("espeak-ng not installed")
+    variants = subprocess.run(["espeak-ng", "--voices=variant"], capture_output=True, text=True, check=True)
+    known = {line.split()[4].removeprefix("!v/") for line in variants.stdout.splitlines()[1:] if line.split()}
+    assert set(synthesis.TRAINING_VARIANTS) <= known, set(synthesis.TRAINING_VARIANTS) - known
+    english = subprocess.run(["espeak-ng", "--voices=en"], capture_output=True, text=True, check=True)
+    languages = {line.split()[1] for line in english.stdout.splitlines()[1:] if line.split()}
+    assert set(synthesis.TRAINING_DIALECTS) <= languages, set(synthesis.TRAINING_DIALECTS) - languages
+
+
 def test_missing_synthesiser_names_its_debian_packages(monkeypatch, settings):
     real = shutil.which
     monkeypatch.setattr(shutil, "which", lambda name: None if name == "flite" else real(name))
