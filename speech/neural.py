@@ -19,11 +19,11 @@ CTC decoding: garbage, partial commands such as "india alpha") and the
 blank-only path (noise).  The confidence of a command is its posterior
 among all those alternatives (phrases with the same meaning, "go" and
 "confirm", add up; so do free-loop paths that parse to it, e.g. "... stop").
-Options (``[speech.recognizer.neural]``, measured in speech/NOTES.md "Round 4"):
-``partial_alternatives`` also scores every target prefix and lone non-command
-word ("show", "alpha bravo") as no command; ``mel_shifts_bands`` and
-``ensemble_weights`` average the frame posteriors over shifted features and
-over several trained networks before the grammar scoring.
+An ensemble (``[speech.recognizer.neural] ensemble_weights``; shipped: the
+round-2 network plus a larger one trained on 420 more espeak-ng voices, NOTES
+"Round 4") scores every alternative with each network and averages the
+log-likelihoods.  ``partial_alternatives`` (off, measured) also scores every
+target prefix and lone non-command word ("show", "alpha bravo") as no command.
 """
 
 from __future__ import annotations
@@ -154,17 +154,6 @@ def _load_network(path):
     return net, classes
 
 
-def _shift_bands(mel, k: int):
-    """Log-mel (batch, frames, bands) moved up by ``k`` bands (down if negative), the edge band repeated."""
-    import torch
-
-    if k == 0:
-        return mel
-    if k > 0:
-        return torch.cat([mel[..., :1].expand(*mel.shape[:-1], k), mel[..., :-k]], dim=-1)
-    return torch.cat([mel[..., -k:], mel[..., -1:].expand(*mel.shape[:-1], -k)], dim=-1)
-
-
 def load_state(path: str | Path) -> tuple[dict, list[str], dict]:
     """(state_dict, classes, hyper-parameters) from a saved recognizer; ValueError names the file."""
     import torch
@@ -212,16 +201,13 @@ class NeuralDecoder:
         language: CommandLanguage,
         rate_hz: int = 16000,
         partials: bool = False,
-        mel_shifts: tuple[int, ...] = (0,),
         extra_networks: tuple = (),
     ):
         import torch
 
         self.network = network.eval()
-        # frame posteriors are averaged over every network and every mel-band shift of the features
-        # (test-time augmentation: a shift of one band is a ~4 % vocal-tract warp; see log_probs)
+        # an ensemble: every network scores every alternative, the scores are fused (see score)
         self.networks = [self.network] + [n.eval() for n in extra_networks]
-        self.mel_shifts = tuple(int(k) for k in mel_shifts) or (0,)
         self.classes = classes
         self.language = language
         self.rate_hz = rate_hz
@@ -247,7 +233,6 @@ class NeuralDecoder:
         language: CommandLanguage,
         rate_hz: int = 16000,
         partials: bool = False,
-        mel_shifts: tuple[int, ...] = (0,),
         extra_paths: tuple = (),
     ) -> "NeuralDecoder":
         """The recognizer in ``path`` (and the ensemble members in ``extra_paths``, which must have the
@@ -259,20 +244,20 @@ class NeuralDecoder:
             if member_classes != classes:
                 raise ValueError(f"ensemble member {other} has other classes than {path}; retrain it")
             extra.append(member)
-        return cls(net, classes, language, rate_hz, partials, mel_shifts, tuple(extra))
+        return cls(net, classes, language, rate_hz, partials, tuple(extra))
 
-    def log_probs(self, samples: np.ndarray):
-        """(frames, n_classes) log-probabilities of one utterance (torch, no grad): the log of the frame
-        posteriors averaged over the networks and mel shifts (one of each: the network's own output)."""
+    def member_log_probs(self, samples: np.ndarray) -> list:
+        """(frames, n_classes) log-probabilities of one utterance (torch, no grad) from every network
+        of the ensemble, the primary one first."""
         import torch
 
         with torch.no_grad():
             mel = features(samples, self.rate_hz)  # (1, frames, N_MELS)
-            batch = torch.cat([_shift_bands(mel, k) for k in self.mel_shifts])
-            lp = torch.cat([net(batch) for net in self.networks])  # (members, frames', classes)
-            if lp.shape[0] == 1:
-                return lp[0]
-            return torch.logsumexp(lp, dim=0) - float(np.log(lp.shape[0]))
+            return [net(mel)[0] for net in self.networks]
+
+    def log_probs(self, samples: np.ndarray):
+        """(frames, n_classes) log-probabilities of the primary member (see :meth:`member_log_probs`)."""
+        return self.member_log_probs(samples)[0]
 
     def _greedy(self, lp) -> tuple[list[int], list[tuple[str, int, int]]]:
         best = lp.argmax(dim=1).tolist()
@@ -288,35 +273,36 @@ class NeuralDecoder:
         return labels, [(w, s * f, e * f + f - 1) for w, s, e in segs]
 
     def score(self, samples: np.ndarray) -> Scores:
+        """Grammar-constrained decoding.  With several networks the scores are fused per alternative:
+        the mean over networks of its CTC log-likelihood (a product of experts on whole phrases;
+        averaging frame posteriors instead blurs spikes that are a frame apart, and measured worse:
+        speech/NOTES.md "Round 4").  Every network's greedy path is an alternative; the primary
+        network's gives the free text and segments."""
         import torch
 
-        lp = self.log_probs(samples)
-        n_t = lp.shape[0]
-        free, segs = self._greedy(lp)
+        lps = self.member_log_probs(samples)
+        greedy = [self._greedy(lp) for lp in lps]
+        free, segs = greedy[0]
         free_text = " ".join(self.classes[k] for k in free)
-        n = len(self.phrases) + len(self.partials)
-        # alternatives: every phrase, every partial phrase, the free-loop path, the blank-only path
-        targets = torch.zeros((n + 2, max(self._targets.shape[1], len(free), 1)), dtype=torch.long)
-        targets[:n, : self._targets.shape[1]] = self._targets
-        lengths = torch.zeros(n + 2, dtype=torch.long)
-        lengths[:n] = self._lengths
-        if free:
-            targets[n, : len(free)] = torch.tensor(free)
-            lengths[n] = len(free)
-        ll = -torch.nn.functional.ctc_loss(
-            lp.unsqueeze(1).expand(n_t, n + 2, lp.shape[1]),
-            targets,
-            torch.full((n + 2,), n_t, dtype=torch.long),
-            lengths,
-            blank=0,
-            reduction="none",
-            zero_infinity=False,
-        )
-        ll = torch.nan_to_num(ll, nan=-1e9, neginf=-1e9)
         phrase_texts = {p: i for i, (p, _) in enumerate(self.phrases)}
         partial_texts = set(self.partials)
-        if free_text in phrase_texts or free_text in partial_texts or not free:  # already counted
-            ll[n] = -1e9
+        frees: dict[str, list[int]] = {}  # free-loop paths that are neither a phrase nor a partial
+        for labels, _ in greedy:
+            text = " ".join(self.classes[k] for k in labels)
+            if labels and text not in phrase_texts and text not in partial_texts:
+                frees.setdefault(text, labels)
+        n = len(self.phrases) + len(self.partials)
+        m = len(frees)
+        # alternatives: every phrase, every partial phrase, the free-loop paths, the blank-only path
+        width = max([self._targets.shape[1], 1] + [len(v) for v in frees.values()])
+        targets = torch.zeros((n + m + 1, width), dtype=torch.long)
+        targets[:n, : self._targets.shape[1]] = self._targets
+        lengths = torch.zeros(n + m + 1, dtype=torch.long)
+        lengths[:n] = self._lengths
+        for j, labels in enumerate(frees.values()):
+            targets[n + j, : len(labels)] = torch.tensor(labels)
+            lengths[n + j] = len(labels)
+        ll = torch.stack([self._ctc_scores(lp, targets, lengths) for lp in lps]).mean(dim=0)
         post = torch.softmax(ll, dim=0).numpy()
         by_command: dict[str, float] = {}
         best_phrase: dict[str, str] = {}
@@ -325,22 +311,40 @@ class NeuralDecoder:
             by_command[key] = by_command.get(key, 0.0) + float(post[i])
             if key not in best_phrase or post[i] > post[phrase_texts[best_phrase[key]]]:
                 best_phrase[key] = p
-        free_command = None
-        if free and free_text not in phrase_texts and free_text not in partial_texts:
+        free_commands: dict[str, Command] = {}
+        none_post = float(post[len(self.phrases) : n].sum()) + float(post[n + m])  # partials, blank path
+        for j, text in enumerate(frees):
             try:  # a free-loop path that still means a command ("<garbage> stop" is stop)
-                free_command = self.language.parse(free_text)
-                by_command[free_command.canonical] = by_command.get(free_command.canonical, 0.0) + float(post[n])
+                c = self.language.parse(text)
             except CommandError:
-                pass
+                none_post += float(post[n + j])
+                continue
+            by_command[c.canonical] = by_command.get(c.canonical, 0.0) + float(post[n + j])
+            free_commands.setdefault(c.canonical, c)
         key = max(by_command, key=by_command.__getitem__)
-        partial_post = float(post[len(self.phrases) : n].sum())
-        none_post = (0.0 if free_command else float(post[n])) + float(post[n + 1]) + partial_post
         n_frames = int(len(samples) // HOP)
         if by_command[key] < none_post:
             return Scores(None, free_text, 0.0, free_text, tuple(segs), n_frames)
-        command = self.language.parse(best_phrase[key]) if key in best_phrase else free_command
+        command = self.language.parse(best_phrase[key]) if key in best_phrase else free_commands[key]
         text = best_phrase.get(key, free_text)
         return Scores(command, text, by_command[key], free_text, tuple(segs), n_frames)
+
+    @staticmethod
+    def _ctc_scores(lp, targets, lengths):
+        """Log-likelihood of every target sequence under one member's (frames, classes) log-probs."""
+        import torch
+
+        n_t, k = lp.shape[0], targets.shape[0]
+        ll = -torch.nn.functional.ctc_loss(
+            lp.unsqueeze(1).expand(n_t, k, lp.shape[1]),
+            targets,
+            torch.full((k,), n_t, dtype=torch.long),
+            lengths,
+            blank=0,
+            reduction="none",
+            zero_infinity=False,
+        )
+        return torch.nan_to_num(ll, nan=-1e9, neginf=-1e9)
 
 
 class NeuralRecognizer:
@@ -354,8 +358,7 @@ class NeuralRecognizer:
         )
         n = settings.neural
         self.decoder = NeuralDecoder.load(
-            path, language, sample_rate_hz, n.partial_alternatives, tuple(n.mel_shifts_bands),
-            tuple(_weights_path(w) for w in n.ensemble_weights),
+            path, language, sample_rate_hz, n.partial_alternatives, tuple(_weights_path(w) for w in n.ensemble_weights)
         )
         # the first torch call allocates and initialises kernels (~150 ms): not in the first command
         self.decoder.score(np.random.default_rng(0).standard_normal(sample_rate_hz).astype(np.float32) * 1e-3)

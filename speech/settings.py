@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, model_validator
 
 from rtctl.config_section import Section
 
@@ -94,27 +94,19 @@ class NeuralRecognizerSettings(_Section):
     """
 
     weights: str = ""  # "" = speech/weights/recognizer.pt (written by `rtctl train-denoiser --only recognizer`)
-    # chosen on the tuning voices (100 commands + 50 out-of-grammar per SNR, fresh seeds): the lowest
-    # thresholds with <= 1 % false commands at 20..-5 dB; stop lower (0.8 kept 5 of 6 stops at 0 dB)
-    min_confidence: float = Field(0.87, ge=0.0, le=1.0)  # targets, display and control words
-    min_confidence_motion: float = Field(0.9, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
-    min_confidence_stop: float = Field(0.8, ge=0.0, le=1.0)  # a missed stop is worse than a false one
+    # round 4, chosen on the validation voices (never trained on; 200 commands + 100 out-of-grammar per
+    # SNR): the most exact commands with <= 1 % false at every SNR and <= 2 % out-of-grammar accepts
+    # (`python -m speech.sweep --search`); stop lowest; motion also waits for the read-back confirm
+    min_confidence: float = Field(0.7, ge=0.0, le=1.0)  # targets, display and control words
+    min_confidence_motion: float = Field(0.7, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
+    min_confidence_stop: float = Field(0.6, ge=0.0, le=1.0)  # a missed stop is worse than a false one
     # also score every proper prefix of a target and every lone non-command word ("show", "alpha bravo")
     # as "no command" (speech.neural.partial_phrases; round 4, speech/NOTES.md)
     partial_alternatives: bool = False
-    # test-time augmentation: frame posteriors averaged over these shifts of the log-mel bands (1 band is
-    # about a 4 % vocal-tract warp) and over the extra ensemble networks (file names in speech/weights
-    # or paths; same classes).  [0] and [] = the one network as trained.
-    mel_shifts_bands: list[int] = Field(default_factory=lambda: [0], min_length=1, max_length=7)
-    ensemble_weights: list[str] = Field(default_factory=list, max_length=4)
-
-    @field_validator("mel_shifts_bands")
-    @classmethod
-    def _shifts_in_range(cls, v: list[int]) -> list[int]:
-        bad = [k for k in v if not -4 <= k <= 4]
-        if bad or len(set(v)) != len(v):
-            raise ValueError(f"mel_shifts_bands {v}: each shift -4..4 bands, no repeats")
-        return v
+    # an ensemble: these networks (file names in speech/weights, or paths; the classes of `weights`) also
+    # score every alternative and the log-likelihoods are averaged (round 4: recognizer_wide.pt,
+    # `rtctl train-denoiser --only recognizer_wide`); [] = the one network
+    ensemble_weights: list[str] = Field(default_factory=lambda: ["recognizer_wide.pt"], max_length=4)
 
 
 class RecognizerSettings(_Section):
@@ -139,6 +131,18 @@ class RecognizerSettings(_Section):
     # non-stop clips, all at 0 / -5 dB)
     min_confidence_stop: float = Field(0.0, ge=0.0, le=1.0)
     min_frames: int = Field(15, ge=1, le=500)  # 10 ms frames; shorter utterances are rejected
+
+
+class WideRecognizerTraining(_Section):
+    """The second ensemble member (`rtctl train-denoiser --only recognizer_wide`, writes
+    recognizer_wide.pt): the recognizer's training with these values in place of the ``recognizer_*``
+    ones of [speech.training] (round 4, speech/NOTES.md); everything else as for recognizer.pt."""
+
+    utterances: int = Field(10000, ge=1, le=1_000_000)
+    steps: int = Field(10000, ge=1, le=10_000_000)
+    hidden: int = Field(128, ge=4, le=1024)  # GRU units per direction: 580 k parameters (round 2: 229 k)
+    channels: int = Field(128, ge=4, le=1024)
+    espeak_variants: bool = True  # the 420 dialect x variant voices of speech.synthesis.variant_voices
 
 
 class TrainingSettings(_Section):
@@ -175,6 +179,7 @@ class TrainingSettings(_Section):
     # espeak-ng's pool also has every training dialect x variant (speech.synthesis.variant_voices, 420
     # voices; never a held-out or validation variant or dialect): round 4, speech/NOTES.md
     recognizer_espeak_variants: bool = False
+    wide_recognizer: WideRecognizerTraining = Field(default_factory=WideRecognizerTraining)
 
 
 class NodeSettings(_Section):

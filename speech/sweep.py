@@ -71,6 +71,28 @@ def decide(records: list[dict], language, thresholds: tuple[float, float, float]
     }
 
 
+def fine_grid() -> list[tuple[float, float, float]]:
+    """Triples on a 0.05 grid with stop <= targets & control <= motion (the asymmetric policy)."""
+    steps = [round(0.3 + 0.05 * k, 2) for k in range(14)]  # 0.30 .. 0.95
+    return [(a, m, st) for a in steps for m in steps if m >= a for st in steps if st <= a]
+
+
+def search(records, language, max_false: float, max_oog: float, top: int = 8):
+    """The ``top`` triples of :func:`fine_grid` with the most exact commands over all SNRs, among those
+    with at most ``max_false`` % false commands at every SNR and ``max_oog`` % out-of-grammar accepts
+    pooled over the SNRs; ties go to the higher thresholds (fewer surprises on unseen voices)."""
+    scored = []
+    for th in fine_grid():
+        res = decide(records, language, th)
+        if max(v["false_pct"] for v in res.values()) > max_false:
+            continue
+        if sum(v["oog_pct"] for v in res.values()) / len(res) > max_oog:
+            continue
+        scored.append((sum(v["exact_pct"] for v in res.values()), th))
+    scored.sort(key=lambda x: (-x[0], tuple(-t for t in x[1])))
+    return [th for _, th in scored[:top]]
+
+
 def main(argv: list[str] | None = None) -> int:
     from rtctl.config import load_config
     from rtctl.language import CommandLanguage
@@ -79,6 +101,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("json", help="a `rtctl bench speech --json` file")
     p.add_argument("--system", default="neural/raw")
     p.add_argument("--config", default=None, help="TOML override file (the language)")
+    p.add_argument(
+        "--search",
+        action="store_true",
+        help="search a finer grid: the triples with the most exact commands under --max-false and --max-oog",
+    )
+    p.add_argument("--max-false", type=float, default=1.0, help="false commands %% allowed at every SNR")
+    p.add_argument("--max-oog", type=float, default=2.0, help="out-of-grammar accepts %% allowed, pooled")
     args = p.parse_args(argv)
     data = json.loads(open(args.json).read())
     records = [r for r in data["clips"] if r["system"] == args.system]
@@ -89,7 +118,11 @@ def main(argv: list[str] | None = None) -> int:
     voices = data.get("voice_set") or ("held-out" if data.get("held_out") else "tuning")
     print(f"{args.json} ({voices} voices): thresholds targets & control / motion / stop,")  # noqa: T201
     print("then per SNR exact / false / OOG accept % (stops accepted)")  # noqa: T201
-    for th in GRID:
+    grid = search(records, language, args.max_false, args.max_oog) if args.search else GRID
+    if args.search:
+        print(f"best of the fine grid with <= {args.max_false:g} % false at every SNR and <= "  # noqa: T201
+              f"{args.max_oog:g} % out-of-grammar accepts pooled (most exact first):")
+    for th in grid:
         res = decide(records, language, th)
         cells = "  ".join(
             f"{s} dB {v['exact_pct']:.0f}/{v['false_pct']:.0f}/{v['oog_pct']:.0f} ({v['stops']})"

@@ -8,8 +8,9 @@ same seed, code and espeak-ng version give the same weights (torch runs
 single-threaded with deterministic algorithms).
 
 Writes ``bp.npz``, ``fusion.npz``, ``enhancer.npz``, ``verifier.pt`` (the
-word verifier of :mod:`speech.verifier`), ``recognizer.pt`` (the neural recognizer of
-:mod:`speech.neural`, trained by :mod:`speech.neural_train`; ``--only recognizer``) and ``training.json`` (parameters,
+word verifier of :mod:`speech.verifier`), ``recognizer.pt`` and ``recognizer_wide.pt`` (the neural recognizer of
+:mod:`speech.neural` and its second ensemble member, trained by :mod:`speech.neural_train`;
+``--only recognizer``, ``--only recognizer_wide``) and ``training.json`` (parameters,
 losses, epochs, timings) to the weights
 directory (default: speech/weights, committed).
 """
@@ -23,7 +24,25 @@ import time
 from pathlib import Path
 
 log = logging.getLogger(__name__)
-STEPS = ("bp", "fusion", "enhancer", "verifier", "recognizer")
+STEPS = ("bp", "fusion", "enhancer", "verifier", "recognizer", "recognizer_wide")
+
+
+def wide_settings(settings):
+    """Speech settings for the second ensemble member: [speech.training.wide_recognizer] in place of
+    the recognizer_* values (``--config B.toml`` with those values trains the same network)."""
+    t = settings.training
+    w = t.wide_recognizer
+    wide = settings.model_copy(deep=True)
+    wide.training = t.model_copy(
+        update={
+            "recognizer_utterances": w.utterances,
+            "recognizer_steps": w.steps,
+            "recognizer_hidden": w.hidden,
+            "recognizer_channels": w.channels,
+            "recognizer_espeak_variants": w.espeak_variants,
+        }
+    )
+    return wide
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -300,7 +319,7 @@ def run(args: argparse.Namespace) -> int:
         "spectral_subtraction": settings.denoise.spectral.model_dump(),
     }
     steps = set(args.only or STEPS)
-    if "recognizer" in steps:  # say so before hours of other training, not after
+    if steps & {"recognizer", "recognizer_wide"}:  # say so before hours of other training, not after
         from speech.synthesis import missing_synthesisers
 
         missing = missing_synthesisers(t.recognizer_synthesisers)
@@ -359,19 +378,21 @@ def run(args: argparse.Namespace) -> int:
             f"verifier: {stats['patches']} word patches, validation accuracy {stats['val_accuracy']:.3f}, "
             f"{stats['parameters']} parameters, {stats['train_s']:.1f} s"
         )
-    if "recognizer" in steps:
+    for name, member in (("recognizer", settings), ("recognizer_wide", wide_settings(settings))):
+        if name not in steps:
+            continue
         from speech import corpus, neural
         from speech.neural_train import train_recognizer
 
         t1 = time.perf_counter()
         # the benchmark's out-of-grammar sentences and partial commands are never training data
         exclude = set(corpus.OUT_OF_GRAMMAR) | set(corpus.PARTIAL_COMMANDS)
-        net, classes, hyper, stats = train_recognizer(settings, language, seed, exclude)
-        neural.save_state(out / "recognizer.pt", net, classes, hyper)
+        net, classes, hyper, stats = train_recognizer(member, language, seed, exclude)
+        neural.save_state(out / f"{name}.pt", net, classes, hyper)
         stats["train_s"] = time.perf_counter() - t1
-        report["recognizer"] = stats
+        report[name] = stats
         print(
-            f"recognizer: {stats['steps']} steps, CTC loss {stats['final_loss']:.3f}, {stats['parameters']} "
+            f"{name}: {stats['steps']} steps, CTC loss {stats['final_loss']:.3f}, {stats['parameters']} "
             f"parameters, {stats['train_s']:.1f} s"
         )
     report["total_s"] = time.perf_counter() - t0

@@ -237,38 +237,35 @@ def test_a_lone_word_that_is_no_command_takes_its_share_from_the_command_it_rese
     assert with_partials.confidence < plain.confidence - 0.3, (plain.confidence, with_partials.confidence)
 
 
-def test_an_ensemble_of_equal_networks_and_a_zero_shift_change_nothing(language):
-    import torch
-
+def test_an_ensemble_of_equal_networks_changes_nothing(language):
     classes = neural.classes_for(language)
     lp = _frames(classes, {5: {"alpha": 0.9}, 10: {"bravo": 0.8}, 15: {"three": 0.7}})
     one = neural.NeuralDecoder(_FixedNet(lp), classes, language)
-    many = neural.NeuralDecoder(
-        _FixedNet(lp), classes, language, mel_shifts=(-1, 0, 1), extra_networks=(_FixedNet(lp),)
-    )
+    two = neural.NeuralDecoder(_FixedNet(lp), classes, language, extra_networks=(_FixedNet(lp),))
     audio = np.zeros(16000, np.float32)
-    assert torch.allclose(one.log_probs(audio), many.log_probs(audio), atol=1e-5)
-    a, b = one.score(audio), many.score(audio)
+    a, b = one.score(audio), two.score(audio)
     assert a.command == b.command and a.command.canonical == "AB3"
     assert a.confidence == pytest.approx(b.confidence, abs=1e-5)
 
 
-def test_an_ensemble_averages_frame_posteriors(language):
+def test_an_ensemble_fuses_phrase_scores_between_its_members(language):
+    """Members' CTC log-likelihoods are averaged per phrase: the fused confidence lies between theirs."""
     classes = neural.classes_for(language)
-    sure = _frames(classes, {8: {"stop": 0.9}})
-    unsure = _frames(classes, {8: {"stop": 0.3}})
-    d = neural.NeuralDecoder(_FixedNet(sure), classes, language, extra_networks=(_FixedNet(unsure),))
-    p = d.log_probs(np.zeros(16000, np.float32)).exp()
-    assert float(p[8, classes.index("stop")]) == pytest.approx(0.6, abs=1e-4)
+    audio = np.zeros(16000, np.float32)
+    sure, unsure = _FixedNet(_frames(classes, {8: {"stop": 0.9}})), _FixedNet(_frames(classes, {8: {"stop": 0.3}}))
+    alone = [neural.NeuralDecoder(net, classes, language).score(audio).confidence for net in (sure, unsure)]
+    fused = neural.NeuralDecoder(sure, classes, language, extra_networks=(unsure,)).score(audio)
+    assert fused.command.canonical == "stop" and alone[1] < fused.confidence < alone[0], (alone, fused.confidence)
 
 
-def test_mel_band_shift_moves_bands_and_repeats_the_edge():
-    import torch
-
-    mel = torch.arange(5.0).reshape(1, 1, 5)
-    assert neural._shift_bands(mel, 1).tolist() == [[[0.0, 0.0, 1.0, 2.0, 3.0]]]
-    assert neural._shift_bands(mel, -2).tolist() == [[[2.0, 3.0, 4.0, 4.0, 4.0]]]
-    assert neural._shift_bands(mel, 0) is mel
+def test_every_members_greedy_path_is_an_alternative(language):
+    """A member that hears "show" (not a command) adds that path, which takes probability from stop."""
+    classes = neural.classes_for(language)
+    audio = np.zeros(16000, np.float32)
+    stop, show = _FixedNet(_frames(classes, {8: {"stop": 0.6}})), _FixedNet(_frames(classes, {8: {"show": 0.6}}))
+    alone = neural.NeuralDecoder(stop, classes, language).score(audio)
+    both = neural.NeuralDecoder(stop, classes, language, extra_networks=(show,)).score(audio)
+    assert alone.command.canonical == "stop" and both.command is None and both.free_text == "stop"
 
 
 def test_ensemble_members_must_share_the_classes(tmp_path, language):
@@ -281,9 +278,7 @@ def test_ensemble_members_must_share_the_classes(tmp_path, language):
     assert len(neural.NeuralDecoder.load(tmp_path / "a.pt", language, extra_paths=(tmp_path / "a.pt",)).networks) == 2
 
 
-def test_test_time_augmentation_settings_are_checked(tmp_path):
-    for body in ("mel_shifts_bands = [0, 9]\n", "mel_shifts_bands = [1, 1]\n", "mel_shifts_bands = []\n"):
-        path = tmp_path / "bad.toml"
-        path.write_text("[speech.recognizer.neural]\n" + body)
-        with pytest.raises(ConfigError, match="mel_shifts_bands"):
-            load_config(path)
+def test_the_shipped_engine_is_the_two_network_ensemble(engine):
+    assert len(engine.decoder.networks) == 2  # recognizer.pt + recognizer_wide.pt ([speech.recognizer.neural])
+    with pytest.raises(ValueError, match="missing"):
+        neural.NeuralDecoder.load(neural.DEFAULT_WEIGHTS, CommandLanguage(), extra_paths=("/nonexistent/w.pt",))

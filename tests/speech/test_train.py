@@ -26,11 +26,12 @@ recognizer_hidden = 8
 recognizer_channels = 8
 recognizer_synthesisers = ["espeak-ng"]  # CI has espeak-ng only (flite / festival are training extras)
 """
+TINY_WIDE = "[speech.training.wide_recognizer]\nutterances = 5\nsteps = 1\nhidden = 6\nchannels = 6\n"
 
 
 def _train(tmp_path, name, seed):
     cfg = tmp_path / "tiny.toml"
-    cfg.write_text(TINY)
+    cfg.write_text(TINY + TINY_WIDE)
     out = tmp_path / name
     args = argparse.Namespace(config=str(cfg), seed=seed, utterances=None, out=str(out), only=None)
     assert train.run(args) == 0
@@ -58,6 +59,7 @@ def test_same_seed_same_weights_and_they_load(tmp_path, settings, espeak):
     from rtctl.language import CommandLanguage
 
     assert NeuralDecoder.load(a / "recognizer.pt", CommandLanguage()).classes[-1] == "<garbage>"
+    assert NeuralDecoder.load(a / "recognizer_wide.pt", CommandLanguage()).classes[-1] == "<garbage>"
     report = json.loads((a / "training.json").read_text())
     assert report["bp"]["epochs"] <= 3 and report["seed"] == 11
     assert report["training"]["momentum"] == 0.8 and report["training"]["learning_rate"] == 0.002
@@ -78,3 +80,27 @@ def test_missing_synthesiser_is_named_before_training(tmp_path, monkeypatch, cap
     msg = capsys.readouterr().out
     assert "festival" in msg and "apt-get install -y festival" in msg and "recognizer_synthesisers" in msg
     assert not (out / "recognizer.pt").exists()
+
+
+def test_the_wide_member_is_the_recognizer_trained_with_its_settings(tmp_path, espeak):
+    """`--only recognizer_wide` = `--only recognizer` with [speech.training.wide_recognizer]'s values in
+    the recognizer_* keys (how the shipped recognizer_wide.pt was trained: speech/NOTES.md round 4)."""
+    import torch
+
+    wide = TINY + TINY_WIDE
+    plain = TINY.replace("recognizer_utterances = 6", "recognizer_utterances = 5").replace(
+        "recognizer_hidden = 8", "recognizer_hidden = 6").replace(
+        "recognizer_channels = 8", "recognizer_channels = 6") + "recognizer_espeak_variants = true\n"
+    outs = []
+    for name, body, only in (("wide", wide, "recognizer_wide"), ("plain", plain, "recognizer")):
+        cfg = tmp_path / f"{name}.toml"
+        cfg.write_text(body)
+        out = tmp_path / name
+        args = argparse.Namespace(config=str(cfg), seed=3, utterances=None, out=str(out), only=[only])
+        assert train.run(args) == 0
+        outs.append(out / f"{only}.pt")
+    a, b = (torch.load(p, weights_only=True) for p in outs)
+    assert a["__hyper__"] == b["__hyper__"] == {"hidden": 6, "channels": 6}
+    assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("__"))
+    report = json.loads((tmp_path / "wide" / "training.json").read_text())
+    assert report["recognizer_wide"]["espeak_variants"] is True and report["recognizer_wide"]["utterances"] == 5
