@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import queue
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -29,7 +31,7 @@ def run_service_demo(cfg, sim, say) -> None:
     from rtctl.bus import Keys
     from rtctl.language import CommandLanguage
     from rtctl.loop import ControlLoop
-    from rtctl.messages import CommandMessage, SafetyMessage, SafetyStateMessage, decode, encode
+    from rtctl.messages import CommandMessage, EventMessage, SafetyMessage, SafetyStateMessage, decode, encode
     from rtctl.plan import load_plan
     from rtctl.service import Service
     from rtctl.targeting import Targeting
@@ -134,9 +136,58 @@ def run_service_demo(cfg, sim, say) -> None:
                 return m
         raise RuntimeError(f"the service never reached {want}")
 
+    events: queue.Queue = queue.Queue()
+    ev_sub = op.declare_subscriber(keys.events, lambda s: events.put(decode(EventMessage, s.payload.to_bytes())))
+
+    def spoken(text: str, canonical: str) -> None:
+        """The operator says ``text`` next to the robot: synthesised speech in robot noise -> the speech
+        node (`rtctl listen --wav`, its own process, the operator's login) -> seed/voice/command -> the
+        service's selection.  Typed instead when there is no espeak-ng or the node did not publish it."""
+        from speech.audio import write_wav
+        from speech.corpus import make_clip
+        from speech.synthesis import Voice, espeak_available
+
+        if not espeak_available():
+            say(f"operator: '{text}' (typed as {canonical}: espeak-ng is not installed, so no speech to hear)")
+            operator(canonical)
+            return
+        a = cfg.speech.audio
+        # a benchmark held-out voice (never trained on) in robot noise at 10 dB, 0.5 s of noise first
+        clip = make_clip(text, None, Voice("en-us+m1", 160, 50), 10.0, 4242, a, bank=[])
+        wav = tmp / "spoken.wav"
+        write_wav(wav, clip.noisy, a.sample_rate_hz)
+        node_cfg = tmp / "speech_node.toml"
+        node_cfg.write_text(
+            f"[bus]\nkey_prefix = {json.dumps(cfg.bus.key_prefix)}\n"
+            f"service_endpoints = {json.dumps(list(cfg.bus.service_endpoints))}\n"
+            f"[bus.access]\ncredentials_file = {json.dumps(str(creds_path))}\n"
+        )
+        cmd = [sys.executable, "-c", "import sys; from rtctl.cli import main; sys.exit(main())",
+               "listen", "--wav", str(wav), "--config", str(node_cfg)]
+        t0 = time.monotonic()
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        line = next((ln for ln in done.stdout.splitlines() if ln.startswith("seq ")), "")
+        if done.returncode != 0 or f": {canonical} (" not in line:
+            say(f"operator: '{text}' (spoken in robot noise at 10 dB; the speech node did not publish {canonical}: "
+                f"{(line or done.stdout.strip() or done.stderr.strip())[-200:]!r}; typed instead)")
+            operator(canonical)
+            return
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            try:
+                e = events.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            if e.code == "selection" and e.message.startswith(canonical):
+                say(f"operator (spoken: held-out voice en-us+m1, robot noise at 10 dB): '{text}' -> `rtctl listen "
+                    f"--wav` (own process, operator login) published {line.split(': ', 1)[1]} -> service: "
+                    f"{e.message} ({time.monotonic() - t0:.1f} s with the node's start-up; AR shows it, the arm "
+                    "stays)")
+                return
+        raise RuntimeError(f"the service did not take the spoken {canonical} within 10 s")
+
     try:
-        say("operator: 'foxtrot golf two' (typed as FG2: select hole FG, target 2; AR shows it, the arm stays)")
-        operator("FG2")
+        spoken("foxtrot golf two", "FG2")
         operator("arm")
         wait("armed")
         say("operator: 'arm' -> armed")
@@ -177,6 +228,7 @@ def run_service_demo(cfg, sim, say) -> None:
         stop_tracking.set()
         cam.join(2)
         sub.undeclare()
+        ev_sub.undeclare()
         token.undeclare()
         for s in (op, sf, tracking):
             s.close()

@@ -29,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)"
     )
+    parser.add_argument(
+        "--credentials", help="credentials file (default: [bus.access] credentials_file); logs in as operator"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,8 +42,10 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from rtctl.bus import Keys, zenoh_config
+    from rtctl.bus import Keys
     from rtctl.config import ConfigError, load_config
+    from safety.access import AccessError, credentials_for, node_token_key, open_session
+    from safety.machine import Role
     from rtctl.language import CommandLanguage
     from speech.audio import AudioFormatError, MicrophoneSource, noise_floor, read_wav
     from speech.node import main, wav_blocks
@@ -64,8 +69,9 @@ def run(args: argparse.Namespace) -> int:
             blocks = wav_blocks(samples, block, s.audio.sample_rate_hz, args.realtime, stop)
         else:
             blocks = MicrophoneSource(s.audio).blocks(stop)
-        conf = zenoh_config(config.bus, listen=args.listen, connect=args.connect)
-    except (ConfigError, AudioFormatError, ValueError) as exc:
+        # the operator's login: the service's ACL lets the operator role put on voice/command only
+        creds = credentials_for(config, args.credentials)
+    except (ConfigError, AudioFormatError, AccessError, ValueError) as exc:
         print(f"rtctl listen: {exc}")
         return 2
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -76,7 +82,15 @@ def run(args: argparse.Namespace) -> int:
         pipeline.engine,
         Keys(config.bus.key_prefix).voice_command,
     )
-    done = main(conf, pipeline, blocks, Keys(config.bus.key_prefix), s.node.node_name)
+    keys = Keys(config.bus.key_prefix)
+    try:
+        token = node_token_key(keys, Role.OPERATOR, s.node.node_name)
+        session = open_session(config.bus, Role.OPERATOR, creds, listen=args.listen, connect=args.connect)
+    except Exception as exc:  # zenoh raises its own ZError for a bad endpoint or a refused login
+        print(f"rtctl listen: cannot join the bus: {exc}")
+        return 2
+    done = main(None, pipeline, blocks, keys, s.node.node_name, session=session, token_key=token,
+                wait_for_service_s=s.node.wait_for_service_s)
     for p in done:
         r = p.result.recognition
         if p.message:

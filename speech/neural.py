@@ -255,10 +255,6 @@ class NeuralDecoder:
             mel = features(samples, self.rate_hz)  # (1, frames, N_MELS)
             return [net(mel)[0] for net in self.networks]
 
-    def log_probs(self, samples: np.ndarray):
-        """(frames, n_classes) log-probabilities of the primary member (see :meth:`member_log_probs`)."""
-        return self.member_log_probs(samples)[0]
-
     def _greedy(self, lp) -> tuple[list[int], list[tuple[str, int, int]]]:
         best = lp.argmax(dim=1).tolist()
         labels, segs, prev = [], [], 0

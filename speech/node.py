@@ -1,7 +1,8 @@
 """The speech node: audio -> endpointing -> denoise -> recognise -> seed/voice/command on Zenoh.
 
 ``main(conf, ...)`` follows the zenoh-python node shape: it opens the
-session, declares the node's liveliness token (``seed/alive/speech``) and a
+session (`rtctl listen`: the operator's login), declares the node's liveliness token
+(``seed/alive/operator/speech`` under the ACL) and a
 publisher, and publishes one :class:`rtctl.messages.VoiceCommandMessage`
 per accepted utterance.  Rejected utterances publish nothing (logged).
 
@@ -117,13 +118,26 @@ def main(
     keys: Keys,
     node_name: str = "speech",
     ready: threading.Event | None = None,
+    session=None,
+    token_key: str | None = None,
+    wait_for_service_s: float = 0.0,
 ) -> list[Published]:
-    """Open a Zenoh session from ``conf``, publish commands heard in ``blocks``, return what was done."""
+    """Publish commands heard in ``blocks`` on ``session`` (an open Zenoh session, closed here; e.g.
+    :func:`safety.access.open_session` with the operator's login) or on a session opened from ``conf``;
+    return what was done.
+
+    ``token_key``: the node's liveliness token (default ``<prefix>/alive/<node_name>``; under the ACL an
+    operator may only declare ``<prefix>/alive/operator/**``).  ``wait_for_service_s`` > 0: wait that
+    long for the service's liveliness token before the first block (a WAV file's commands would
+    otherwise be published before the peers have met, and be lost); without it, go on with a warning.
+    """
     import zenoh
 
-    with zenoh.open(conf) as session:
-        token = session.liveliness().declare_token(keys.alive(node_name))
+    with session if session is not None else zenoh.open(conf) as session:
+        token = session.liveliness().declare_token(token_key or keys.alive(node_name))
         publisher = session.declare_publisher(keys.voice_command)
+        if wait_for_service_s > 0 and not _service_seen(session, keys, wait_for_service_s):
+            log.warning("no service seen on the bus within %.0f s; publishing anyway", wait_for_service_s)
         if ready is not None:
             ready.set()
         try:
@@ -132,3 +146,20 @@ def main(
         finally:
             publisher.undeclare()
             token.undeclare()
+
+
+def _service_seen(session, keys: Keys, timeout_s: float) -> bool:
+    """True once a service's liveliness token (``<prefix>/alive/service/**``) is seen, within ``timeout_s``."""
+    import zenoh
+
+    seen = threading.Event()
+
+    def on_token(sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            seen.set()
+
+    sub = session.liveliness().declare_subscriber(keys.alive("service/**"), on_token, history=True)
+    try:
+        return seen.wait(timeout_s)
+    finally:
+        sub.undeclare()

@@ -186,6 +186,8 @@ class NodeSettings(_Section):
     """The speech node on Zenoh."""
 
     node_name: str = Field("speech", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+    # `rtctl listen` waits this long for the service's liveliness token before its first audio block
+    wait_for_service_s: float = Field(10.0, ge=0.0, le=600.0)
 
 
 class SpeechSettings(_Section):

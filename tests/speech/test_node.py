@@ -81,3 +81,47 @@ def test_seq_counts_up_per_published_command(config, language, say):
     assert [m.command for m in published] == ["stop", "CM9"]
     assert [m.seq for m in published] == [41, 42]
     assert len(sent) == 2
+
+
+def test_rtctl_listen_logs_in_as_operator_and_reaches_an_acl_enforcing_service(tmp_path, config, say):
+    """`rtctl listen --wav` against the service's session with passwords and the ACL (as `rtctl run`)."""
+    import argparse
+
+    from rtctl.bus import Keys
+    from rtctl.config import load_config
+    from rtctl.messages import VoiceCommandMessage, decode
+    from safety.access import generate_credentials, load_credentials, open_session
+    from safety.liveliness import declare_node_token
+    from safety.machine import Role
+    from speech import cli
+    from speech.audio import write_wav
+
+    creds_path = generate_credentials(tmp_path / "credentials.toml")
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    override = tmp_path / "bus.toml"
+    override.write_text(f'[bus]\nservice_endpoints = ["{ep}"]\n[bus.access]\ncredentials_file = "{creds_path}"\n')
+    cfg = load_config(override)
+    keys = Keys(cfg.bus.key_prefix)
+    wav = tmp_path / "cmd.wav"
+    write_wav(wav, np.concatenate([say("stop"), np.zeros(8000, np.float32) + np.float32(1e-3)]), 16000)
+    got, arrived = [], threading.Event()
+
+    def on_command(sample):
+        got.append(decode(VoiceCommandMessage, bytes(sample.payload.to_bytes())))
+        arrived.set()
+
+    service = open_session(cfg.bus, Role.SERVICE, load_credentials(creds_path))  # enforces passwords + ACL
+    try:
+        sub = service.declare_subscriber(keys.voice_command, on_command)
+        token = declare_node_token(service, keys, Role.SERVICE, "test-service")
+        args = argparse.Namespace(
+            wav=str(wav), realtime=False, front_end=None, engine=None, config=str(override),
+            listen=None, connect=None, credentials=None,
+        )
+        assert cli.run(args) == 0
+        assert arrived.wait(10.0), "the operator-role speech node's command never reached the service"
+        assert got[0].command == "stop" and got[0].sender == cfg.speech.node.node_name
+        token.undeclare()
+        sub.undeclare()
+    finally:
+        service.close()
