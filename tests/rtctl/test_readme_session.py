@@ -25,6 +25,15 @@ def _cli(*args, timeout=60):
 
 
 @pytest.mark.integration
+def _stops(audit_path) -> str:
+    """The stop, fault and transition records of the service's audit log (for a failure message)."""
+    if not audit_path.exists():
+        return f"\n(no audit log at {audit_path})"
+    kinds = ('"kind":"stop"', '"kind":"fault"', '"kind":"transition"')  # the log's compact JSON
+    lines = [ln for ln in audit_path.read_text().splitlines() if any(k in ln for k in kinds)]
+    return "\naudit stops / faults / transitions:\n" + "\n".join(lines[-10:])
+
+
 def test_desk_session_select_arm_go_stop_reset(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -59,7 +68,9 @@ def test_desk_session_select_arm_go_stop_reset(tmp_path):
             deadline = time.monotonic() + 20
             while (r := send("operator", "arm")).returncode != 0:  # until the service has seen the token
                 assert time.monotonic() < deadline, r.stdout + r.stderr
-            assert send("operator", "go").returncode == 0
+            go = send("operator", "go")
+            # a refusal here once came under load, from stopped: name the stop (the audit log has it)
+            assert go.returncode == 0, go.stdout + go.stderr + _stops(tmp_path / "audit.jsonl")
             deadline = time.monotonic() + 20
             while sim.state()["tcp_speed_m_s"] == 0:  # the arm starts moving
                 assert time.monotonic() < deadline, "the arm never moved"
