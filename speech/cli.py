@@ -44,9 +44,9 @@ def run(args: argparse.Namespace) -> int:
 
     from rtctl.bus import Keys
     from rtctl.config import ConfigError, load_config
+    from rtctl.language import CommandLanguage
     from safety.access import AccessError, credentials_for, node_token_key, open_session
     from safety.machine import Role
-    from rtctl.language import CommandLanguage
     from speech.audio import AudioFormatError, MicrophoneSource, noise_floor, read_wav
     from speech.node import main, wav_blocks
     from speech.pipeline import VoicePipeline
@@ -76,15 +76,15 @@ def run(args: argparse.Namespace) -> int:
         return 2
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    keys = Keys(config.bus.key_prefix)
     log.warning(
         "speech node: front end %s, engine %s, publishing on %s",
         pipeline.front_end,
         pipeline.engine,
-        Keys(config.bus.key_prefix).voice_command,
+        keys.voice_command,
     )
-    keys = Keys(config.bus.key_prefix)
+    token = node_token_key(keys, Role.OPERATOR, s.node.node_name)  # node_name is checked by the config
     try:
-        token = node_token_key(keys, Role.OPERATOR, s.node.node_name)
         session = open_session(config.bus, Role.OPERATOR, creds, listen=args.listen, connect=args.connect)
     except Exception as exc:  # zenoh raises its own ZError for a bad endpoint or a refused login
         print(f"rtctl listen: cannot join the bus: {exc}")
