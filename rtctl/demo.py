@@ -134,11 +134,20 @@ def run(args: argparse.Namespace) -> int:
             loop.shutdown()
             arm.disconnect()
 
-    from rtctl.demo_service import run_service_demo
+    from rtctl.demo_service import SimulatorStalled, run_service_demo
 
     out.step("the service on a fresh controller: registration, live tracking, commands, a seed, a safety stop")
-    with SimulatorProcess(config=args.config) as sim:
-        cfg.arm.host = sim.host
-        run_service_demo(cfg, sim, out.say)
+    for attempt in (1, 2):
+        with SimulatorProcess(config=args.config) as sim:
+            cfg.arm.host = sim.host
+            try:
+                run_service_demo(cfg, sim, out.say)
+                break
+            except SimulatorStalled as exc:
+                if attempt == 2:
+                    raise
+                # the loop stopped as it must; the machine, not the service, was at fault: say so, run again
+                out.say(f"the simulated controller stalled ({exc}); the loop stopped on the stale stream as it "
+                        "must. Once more on a fresh controller:")
     print("\ndemo finished: simulators stopped", flush=True)
     return 0

@@ -22,6 +22,23 @@ from pathlib import Path
 import numpy as np
 
 
+class SimulatorStalled(RuntimeError):
+    """The simulated controller was descheduled long enough for the loop to stop on a stale stream.
+
+    The loop's stop is right (a real controller that goes silent for 100 ms is a fault); the
+    cause is the machine, not the service: on a kernel without full preemption (PREEMPT_NONE) a
+    long kernel section of another process on the simulator's CPU (page faults of a process that
+    loads torch, for one) holds off even its SCHED_FIFO threads.  `rtctl demo` runs the service
+    part once more on a fresh controller when this happens, and says so.
+    """
+
+
+def _stall_of(sim) -> str | None:
+    """The simulator's own report of a physics stall, if its event log has one."""
+    stalls = [text for _, text in json.loads(sim.sim("events")) if "physics ran" in text]
+    return "; ".join(stalls) or None
+
+
 def run_service_demo(cfg, sim, say) -> None:
     """Drive the whole command path once; ``say(text)`` prints a line of the demo."""
     from perception.acquisition import MarkerAcquisition
@@ -95,6 +112,8 @@ def run_service_demo(cfg, sim, say) -> None:
     except Exception as exc:  # close what was opened, so the demo ends instead of hanging on its threads
         service.supervision.close()
         service_session.close()
+        if (stall := _stall_of(sim)) is not None:
+            raise SimulatorStalled(f"the service did not start: {exc}; simulator: {stall}") from exc
         raise RuntimeError(f"the service did not start: {exc}; controller events: {sim.sim('events')}") from exc
     keys = Keys(cfg.bus.key_prefix)
     op = open_session(cfg.bus, Role.OPERATOR, creds)
@@ -125,7 +144,13 @@ def run_service_demo(cfg, sim, say) -> None:
         op.put(keys.console_command, encode(CommandMessage(seq=seq[0], text=text, sender="demo-operator")))
         return t
 
+    def controller_report() -> str:
+        state = sim.state()
+        return (f"controller events: {sim.sim('events')}; simulator ticks integrated late: "
+                f"{state.get('overrun_ticks', '?')}")
+
     def wait(want: str, timeout_s: float = 60.0) -> SafetyStateMessage:
+        """The next safety state ``want``; an unexpected stop ends the demo at once with its reason."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             try:
@@ -134,7 +159,12 @@ def run_service_demo(cfg, sim, say) -> None:
                 continue
             if m.state == want:
                 return m
-        raise RuntimeError(f"the service never reached {want}")
+            if m.state == "stopped":
+                if m.code == "arm_state_stale" and (stall := _stall_of(sim)) is not None:
+                    raise SimulatorStalled(f"{m.code}: {m.reason} while waiting for {want}; simulator: {stall}")
+                raise RuntimeError(f"the service stopped ({m.code}: {m.reason}) while waiting for {want}; "
+                                   + controller_report())
+        raise RuntimeError(f"the service never reached {want} within {timeout_s:g} s; " + controller_report())
 
     events: queue.Queue = queue.Queue()
     ev_sub = op.declare_subscriber(keys.events, lambda s: events.put(decode(EventMessage, s.payload.to_bytes())))
@@ -184,7 +214,10 @@ def run_service_demo(cfg, sim, say) -> None:
                     f"{e.message} ({time.monotonic() - t0:.1f} s with the node's start-up; AR shows it, the arm "
                     "stays)")
                 return
-        raise RuntimeError(f"the service did not take the spoken {canonical} within 10 s")
+        stop = service.loop.stats.stops[-1] if service.loop.stats.stops else None
+        if stop is not None and stop.code == "arm_state_stale" and (stall := _stall_of(sim)) is not None:
+            raise SimulatorStalled(f"{stop.code}: {stop.reason} while the speech node ran; simulator: {stall}")
+        raise RuntimeError(f"the service did not take the spoken {canonical} within 10 s; " + controller_report())
 
     try:
         spoken("foxtrot golf two", "FG2")

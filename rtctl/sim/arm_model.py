@@ -341,7 +341,8 @@ class ArmModel:
         if mode is not Mode.STOPPING and self.accel_window_m_s2 > self.max_tcp_accel_m_s2:
             reason = (
                 f"TCP acceleration {self.accel_window_m_s2:.2f} m/s^2 above the controller limit "
-                f"{self.max_tcp_accel_m_s2} m/s^2"
+                f"{self.max_tcp_accel_m_s2} m/s^2 (arm {mode.name}, windows {[round(t, 4) for t in (t2, t1, t0)]} s, "
+                f"speeds {np.round(v_b, 4).tolist()} -> {np.round(v_a, 4).tolist()} m/s)"
             )
             self.protective_stop(reason)
             return reason

@@ -147,6 +147,7 @@ class ControllerSimulator:
         self.servo_commands = 0
         self.ticks = 0
         self.overrun_ticks = 0
+        self.late_event_s = 0.02  # a physics stall this long is written to the event log
         # simulated time: the sum of integrated tick lengths (s).  The arm model's speed/accel
         # windows must use this, not wall time: positions advance by exactly dt per tick, so
         # wall-clock tick jitter would otherwise show up as spurious speed/acceleration.
@@ -597,9 +598,11 @@ class ControllerSimulator:
                 self._done()
         elif cmd == CMD_TEACH:
             a.teach(True)
+            self._event(f"teach mode on (arm {a.mode.name})")
             self._done()
         elif cmd == CMD_END_TEACH:
             a.teach(False)
+            self._event(f"teach mode off (arm {a.mode.name})")
             self._done()
         elif cmd == CMD_PROTECTIVE_STOP:
             self._protective_stop("triggerProtectiveStop")
@@ -654,6 +657,8 @@ class ControllerSimulator:
             behind = int((time.monotonic() - next_t) // period)
             if behind > 0:  # integrate the missed ticks so simulated time keeps up
                 self.overrun_ticks += behind
+                if behind * period >= self.late_event_s:  # worth a line: a real controller never stalls
+                    self._event(f"simulator physics ran {behind * period * 1000:.0f} ms late (descheduled)")
             with self._lock:
                 if behind > 0:
                     # the simulator itself was descheduled (a real controller never is): the time it

@@ -131,6 +131,7 @@ def test_acceleration_above_the_controller_limit_is_a_protective_stop():
     arm.speed([0.1, 0, 0, 0, 0, 0], accel_m_s2=3.0)  # 3 m/s^2 against a 1 m/s^2 controller limit
     reason = clock.step(arm, 100)
     assert reason is not None and "TCP acceleration" in reason
+    assert "arm SPEED" in reason and "speeds" in reason  # the mode and the windows that tripped it
     assert arm.halted
 
 

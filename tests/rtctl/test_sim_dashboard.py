@@ -167,3 +167,35 @@ def test_dashboard_socket_greets_and_answers_line_by_line():
             f.write(b"quit\n")
             assert f.readline() == b"Disconnected\n"
             assert f.readline() == b""  # the server closes after quit
+
+
+def test_teach_mode_changes_are_written_to_the_event_log():
+    from rtctl.sim.controller import CMD_END_TEACH, CMD_TEACH
+
+    sim = _sim()
+    _play(sim)
+    sim._start_command(CMD_TEACH)
+    sim._start_command(CMD_END_TEACH)
+    texts = [text for _, text in sim.events]
+    assert "teach mode on (arm TEACH)" in texts and "teach mode off (arm IDLE)" in texts
+    assert texts.index("teach mode on (arm TEACH)") < texts.index("teach mode off (arm IDLE)")
+
+
+def test_a_stalled_physics_thread_is_written_to_the_event_log():
+    """A real controller never stalls; the simulator says when it was held off (here: its lock, 0.15 s)."""
+    import threading
+    import time
+
+    host = free_loopback_host()
+    settings = load_config(overrides={"simulator": {"host": host, "realtime_priority": 0}}).simulator
+    with ControllerSimulator(settings) as sim:
+        assert not any("physics ran" in text for _, text in sim.events)
+        with sim._lock:  # the physics thread waits for this lock: a stall of 0.15 s, far above 20 ms
+            threading.Event().wait(0.15)
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and not any("physics ran" in t for _, t in sim.events):
+            threading.Event().wait(0.01)
+        stalls = [text for _, text in sim.events if "physics ran" in text]
+    assert stalls, "no stall event after holding the physics off for 0.15 s"
+    late_ms = float(re.search(r"ran (\d+) ms late", stalls[0]).group(1))
+    assert late_ms >= 100.0  # >= 0.15 s less the period in flight, with margin
