@@ -75,17 +75,21 @@ def _parsed(language, text: str) -> str | None:
 
 
 def _endpointed(clips, n_cmd, pipe, s, rate) -> dict:
-    """The `rtctl listen` path on command clips: endpointer -> pipeline per utterance.
+    """The `rtctl listen` path: the speech node itself (endpointer -> pipeline per
+    piece, pieces joined after a rejection) in 20 ms blocks, publishing into a list.
 
     ``covered``: some utterance spans the speech (from <= 50 ms after its start to >= 100 ms before
-    its end); ``exact`` / ``false``: the commands accepted over the whole clip are exactly [truth] /
-    contain a wrong one.
+    its end); ``exact`` / ``false``: the commands published over the whole clip are exactly [truth] /
+    contain a wrong one; ``joined``: clips whose right command came from a joined decode; ``oog``:
+    out-of-grammar and noise clips with any command published.
     """
     import numpy as np
 
     from speech.endpointing import utterances
+    from speech.node import SpeechNode
 
-    covered = exact = false = 0
+    covered = exact = false = joined = 0
+    e2e_ms: list[float] = []
     for clip in clips[:n_cmd]:
         k = rate // 100  # 10 ms frames above -40 dBFS (the synthesised speech, not its -50 dBFS floor)
         frames = clip.clean[: clip.clean.size // k * k].reshape(-1, k)
@@ -95,14 +99,25 @@ def _endpointed(clips, n_cmd, pipe, s, rate) -> dict:
         us = list(utterances(blocks, s.endpoint, rate))
         covered += int(any(u.start_s <= t0 + 0.05 and u.speech_end_s >= t1 - 0.1 for u in us))
         if pipe is not None:
-            got = [c for c in (pipe.process(u.samples).recognition.command for u in us) if c is not None]
+            done = [p for p in SpeechNode(pipe, lambda _msg: None, first_seq=0).feed(blocks) if p.message]
+            got = [p.result.recognition.command for p in done]
+            e2e_ms += [p.end_of_speech_to_publish_ms for p in done]
             exact += int(got == [clip.command])
             false += int(any(c != clip.command for c in got))
+            joined += int(got == [clip.command] and done[0].joined)
+    oog = 0
+    for clip in clips[n_cmd:] if pipe is not None else []:
+        blocks = [clip.noisy[i : i + 320] for i in range(0, clip.noisy.size, 320)]
+        oog += int(any(p.message for p in SpeechNode(pipe, lambda _msg: None, first_seq=0).feed(blocks)))
     n = max(1, n_cmd)
     return {
         "covered_pct": 100.0 * covered / n,
         "exact_pct": 100.0 * exact / n if pipe else float("nan"),
         "false_pct": 100.0 * false / n if pipe else float("nan"),
+        "joined_pct": 100.0 * joined / n if pipe else float("nan"),
+        "oog_pct": 100.0 * oog / max(1, len(clips) - n_cmd) if pipe else float("nan"),
+        "e2e_p50_ms": float(np.percentile(e2e_ms, 50)) if e2e_ms else float("nan"),
+        "e2e_p95_ms": float(np.percentile(e2e_ms, 95)) if e2e_ms else float("nan"),
     }
 
 
@@ -318,8 +333,10 @@ def run(args: argparse.Namespace) -> int:
     )
     print_table(
         f"`rtctl listen` path: endpointer on raw audio -> {listen} -> command, command clips",
-        ["SNR dB", "speech covered %", "exact %", "false %"],
-        [[f"{k:g}", v["covered_pct"], v["exact_pct"], v["false_pct"]] for k, v in endpoint_ok.items()],
+        ["SNR dB", "speech covered %", "exact %", "false %", "exact from a joined decode %", "OOG accepts %",
+         "e2e p50 ms", "e2e p95 ms"],
+        [[f"{k:g}", v["covered_pct"], v["exact_pct"], v["false_pct"], v["joined_pct"], v["oog_pct"],
+          v["e2e_p50_ms"], v["e2e_p95_ms"]] for k, v in endpoint_ok.items()],
     )
     print(
         f"paper: recognition {PAPER['accuracy_raw_pct']} % raw, "

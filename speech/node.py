@@ -17,7 +17,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -35,7 +35,9 @@ class Published:
 
     result: PipelineResult
     message: VoiceCommandMessage | None
-    end_of_speech_to_publish_ms: float  # hangover + denoise + decode, on this machine
+    end_of_speech_to_publish_ms: float  # hangover + denoise + decode(s), on this machine
+    pieces: int = 1  # endpointed pieces the decided audio spans (> 1: joined to rejected ones before it)
+    joined: bool = False  # decided on the piece with stream audio before it (rejected pieces, context)
 
 
 def wav_blocks(
@@ -55,7 +57,15 @@ def wav_blocks(
 
 
 class SpeechNode:
-    """Runs blocks through the endpointer and pipeline; publishes via ``publish(bytes)``."""
+    """Runs blocks through the endpointer and pipeline; publishes via ``publish(bytes)``.
+
+    Noise splits commands: a servo burst or a weak stop closure ends an utterance in the middle of
+    "echo | foxtrot three".  Each piece is decoded as it comes (a partial command is rejected), and
+    a piece that starts within ``[speech.endpoint] merge_gap_ms`` of a rejected one is also decoded
+    together with it, the stream audio between them included, up to ``max_utterance_s``; the
+    pieces joined that way are used up once a command is published from them, so no audio yields
+    two commands.
+    """
 
     def __init__(
         self,
@@ -72,11 +82,67 @@ class SpeechNode:
         self.hangover_s = s.endpoint.hangover_ms / 1000.0
         self.endpointer = Endpointer(s.endpoint, self.rate_hz)
         self.seq = int(time.time() * 1000) if first_seq is None else first_seq
+        self.merge_gap_s = s.endpoint.merge_gap_ms / 1000.0
+        self.max_window_s = s.endpoint.max_utterance_s
+        # the stream's last max_window_s of audio, ending at sample _recent_end of the stream
+        self._recent = np.zeros(0, dtype=np.float32)
+        self._recent_end = 0
+        self._rejected: list = []  # rejected pieces (Utterance) that a following piece may join
+        self.context_s = s.endpoint.join_context_ms / 1000.0
+        self._used_s = 0.0  # stream time up to which audio has made a published command
+
+    def _remember(self, block: np.ndarray) -> None:
+        keep = int(self.max_window_s * self.rate_hz) + block.size
+        self._recent = np.concatenate([self._recent, np.asarray(block, dtype=np.float32)])[-keep:]
+        self._recent_end += block.size
+
+    def _stream_audio(self, start_s: float, end_s: float) -> np.ndarray:
+        """The stream's samples between two stream times (s), as far as they are still kept."""
+        first = self._recent_end - self._recent.size
+        i0 = max(int(round(start_s * self.rate_hz)), first) - first
+        i1 = min(int(round(end_s * self.rate_hz)), self._recent_end) - first
+        return self._recent[i0:max(i0, i1)]
+
+    def _joinable(self, utt) -> list:
+        """The rejected pieces ``utt`` joins: each within merge_gap_s of the next, all in the window."""
+        chain = []
+        nxt = utt
+        for prev in reversed(self._rejected):
+            if nxt.start_s - prev.emitted_s > self.merge_gap_s or utt.emitted_s - prev.start_s > self.max_window_s:
+                break
+            chain.insert(0, prev)
+            nxt = prev
+        return chain
+
+    def _decide(self, utt) -> tuple[PipelineResult, int, bool]:
+        """(result, pieces, joined): first the piece with the stream audio before it (the rejected pieces
+        it joins, ``join_context_ms``), then the piece alone."""
+        chain = self._joinable(utt) if self.merge_gap_s > 0 else []
+        start_s = chain[0].start_s if chain else utt.start_s
+        if self.context_s > 0:
+            start_s = max(min(start_s, utt.start_s - self.context_s), self._used_s, utt.emitted_s - self.max_window_s)
+        joined = None
+        if start_s < utt.start_s - 0.05:
+            joined = self.pipeline.process(self._stream_audio(start_s, utt.emitted_s))
+            if joined.recognition.command is not None:
+                self._rejected = []
+                self._used_s = utt.emitted_s
+                return joined, len(chain) + 1, True
+        alone = self.pipeline.process(utt.samples)
+        if alone.recognition.command is not None:
+            self._rejected = []
+            self._used_s = utt.emitted_s
+        else:
+            self._rejected = chain + [utt]
+        if joined is not None:  # both decodes before this command or rejection count
+            alone = replace(alone, denoise_ms=alone.denoise_ms + joined.denoise_ms,
+                            decode_ms=alone.decode_ms + joined.decode_ms)
+        return alone, 1, False
 
     def _handle(self, utt, emitted_wall_s: float) -> Published:
         # the endpointer decided `hangover` after the end of speech; that is when speech ended
         audio_end_wall = emitted_wall_s - (utt.emitted_s - utt.speech_end_s)
-        result = self.pipeline.process(utt.samples)
+        result, pieces, joined = self._decide(utt)
         rec = result.recognition
         msg = None
         if rec.command is not None:
@@ -98,12 +164,13 @@ class SpeechNode:
                 "rejected utterance: %s (heard %r, confidence %.2f)", rec.reason, rec.text, rec.confidence
             )
         latency = (utt.emitted_s - utt.speech_end_s) * 1000.0 + result.latency_ms
-        return Published(result, msg, latency)
+        return Published(result, msg, latency, pieces, joined)
 
     def feed(self, blocks: Iterable[np.ndarray]) -> list[Published]:
         """Process a stream of (n,) float32 blocks to its end (flushing the last utterance)."""
         out = []
         for b in blocks:
+            self._remember(b)
             for utt in self.endpointer.push(b):
                 out.append(self._handle(utt, time.time()))
         for utt in self.endpointer.flush():

@@ -51,6 +51,10 @@ class EndpointSettings(_Section):
     pre_roll_ms: float = Field(300.0, ge=0.0, le=2000.0)  # audio kept before onset (leading noise for Eq 13)
     max_utterance_s: float = Field(4.0, ge=0.5, le=30.0)
     noise_adapt_s: float = Field(0.5, ge=0.05, le=10.0)  # time constant of the noise-floor tracker
+    # the speech node: an utterance that starts within this long of a rejected one is also decoded
+    # together with it (audio between them included), since noise splits commands; 0 = off
+    merge_gap_ms: float = Field(600.0, ge=0.0, le=3000.0)
+    join_context_ms: float = Field(0.0, ge=0.0, le=3000.0)  # and with this much stream audio before it
 
 
 class SpectralSubtractionSettings(_Section):

@@ -1,0 +1,146 @@
+"""The speech node joins a piece to the rejected pieces just before it (noise splits commands), and
+never makes two commands of the same audio.
+
+A stand-in pipeline "hears" a command only in audio that holds two tone bursts, so which audio the
+node decoded is visible in what it published; one test runs the real recognizer on a split command.
+(``join_context_ms`` is 0 here, its default: only rejected pieces are joined.)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from speech.node import SpeechNode, wav_blocks
+from speech.pipeline import PipelineResult
+from speech.recognizer import Recognition
+
+RATE_HZ = 16000
+
+
+def _bursts(samples: np.ndarray) -> int:
+    """Tone bursts in ``samples``: runs of 10 ms frames above -30 dBFS."""
+    n = samples.size // 160 * 160
+    loud = np.sqrt(np.mean(samples[:n].reshape(-1, 160) ** 2, axis=1)) > 0.03
+    return int(np.sum(loud[1:] & ~loud[:-1]) + loud[0]) if loud.size else 0
+
+
+class TwoBurstPipeline:
+    """Hears "alpha alpha three" in audio with exactly two bursts; anything else is rejected."""
+
+    def __init__(self, settings, language):
+        self.settings = settings
+        self.command = language.parse("AA3")
+        self.decoded: list[int] = []  # bursts in each decoded audio, in order
+
+    def process(self, samples: np.ndarray) -> PipelineResult:
+        k = _bursts(samples)
+        self.decoded.append(k)
+        hit = k == 2
+        rec = Recognition(self.command if hit else None, "alpha alpha three" if hit else "alpha",
+                          0.99 if hit else 0.2, "accepted" if hit else "incomplete_target", (), 0, 1.0)
+        return PipelineResult(rec, "raw", 0.5, 1.0)
+
+
+def _stream(*parts) -> np.ndarray:
+    """("b", seconds) a 440 Hz burst at -10 dBFS, ("g", seconds) floor noise at -60 dBFS."""
+    rng = np.random.default_rng(7)
+    out = []
+    for kind, sec in parts:
+        n = int(sec * RATE_HZ)
+        x = 1e-3 * rng.standard_normal(n)
+        if kind == "b":
+            x = x + 0.3 * np.sin(2 * np.pi * 440.0 * np.arange(n) / RATE_HZ)
+        out.append(x.astype(np.float32))
+    return np.concatenate(out)
+
+
+def _settings(settings, merge_gap_ms: float, join_context_ms: float = 0.0):
+    endpoint = settings.endpoint.model_copy(update={"merge_gap_ms": merge_gap_ms, "join_context_ms": join_context_ms})
+    return settings.model_copy(update={"endpoint": endpoint})
+
+
+def _run(settings, language, audio, merge_gap_ms=600.0, join_context_ms=0.0):
+    pipe = TwoBurstPipeline(_settings(settings, merge_gap_ms, join_context_ms), language)
+    done = SpeechNode(pipe, lambda _b: None, first_seq=0).feed(wav_blocks(audio, 320, RATE_HZ))
+    return pipe, done
+
+
+def test_a_split_command_is_decoded_joined_after_its_first_piece_is_rejected(settings, language):
+    # two bursts 0.4 s apart: the endpointer (200 ms hangover) cuts two pieces
+    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
+    pipe, done = _run(settings, language, audio)
+    assert len(done) == 2  # two pieces
+    assert [d.message is not None for d in done] == [False, True]
+    assert done[1].pieces == 2 and done[1].message.command == "AA3"
+    assert pipe.decoded == [1, 2]  # the first piece alone, then both joined (with the gap's audio)
+
+
+def test_without_joining_the_split_command_is_lost(settings, language):
+    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
+    pipe, done = _run(settings, language, audio, merge_gap_ms=0.0)
+    assert [d.message for d in done] == [None, None] and pipe.decoded == [1, 1]
+
+
+def test_pieces_are_used_up_by_a_published_command(settings, language):
+    # b1 + b2 make the command; b3 follows 0.4 s later: joined to b2 it would make a second command
+    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
+    pipe, done = _run(settings, language, audio)
+    assert [d.message.command for d in done if d.message] == ["AA3"]
+    assert pipe.decoded == [1, 2, 1]  # b3 decoded alone: b1 and b2 were used up
+
+
+def test_pieces_further_apart_than_the_gap_are_not_joined(settings, language):
+    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 1.2), ("b", 0.3), ("g", 1.0))
+    pipe, done = _run(settings, language, audio)
+    assert [d.message for d in done] == [None, None] and pipe.decoded == [1, 1]
+
+
+def test_a_joined_window_is_bounded_by_max_utterance(settings, language):
+    # bursts 0.4 s apart for 6 s: every piece after the first could join, but never beyond 4 s of audio
+    parts = [("g", 0.5)] + [("b", 0.3), ("g", 0.4)] * 9 + [("g", 1.0)]
+    s = settings.model_copy(update={"endpoint": settings.endpoint.model_copy(update={"max_utterance_s": 1.5})})
+    pipe, done = _run(s, language, _stream(*parts))
+    # 1.5 s of window holds at most two of the 0.7 s burst periods: the first joined decode publishes
+    assert [d.message.command for d in done if d.message][:1] == ["AA3"]
+    assert max(pipe.decoded) <= 2
+
+
+def test_context_brings_in_audio_that_never_made_a_piece(settings, language):
+    # a 0.1 s burst is below min_speech_ms (150): no piece of its own; 0.45 s later (beyond the 0.3 s
+    # pre-roll of the next piece) the second burst
+    audio = _stream(("g", 0.8), ("b", 0.1), ("g", 0.45), ("b", 0.3), ("g", 1.0))
+    pipe, done = _run(settings, language, audio, join_context_ms=0.0)
+    assert [d.message for d in done] == [None] and pipe.decoded == [1]
+    pipe, done = _run(settings, language, audio, join_context_ms=800.0)
+    assert [(d.message.command, d.joined) for d in done if d.message] == [("AA3", True)]
+    assert pipe.decoded == [2]  # the context window first, and it was accepted
+
+
+def test_context_never_reaches_back_into_audio_a_command_used(settings, language):
+    # b1 + b2 make the command; b3 0.5 s later: 0.8 s of context would take b2 in again
+    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 0.5), ("b", 0.3), ("g", 1.0))
+    pipe, done = _run(settings, language, audio, merge_gap_ms=0.0, join_context_ms=800.0)
+    assert [d.message.command for d in done if d.message] == ["AA3"]
+    assert pipe.decoded[-1] == 1  # b3 with its context holds b3 only
+
+
+@pytest.mark.integration
+def test_the_recognizer_hears_a_command_the_endpointer_split(config, language, say):
+    """Continuous "echo foxtrot three" that an endpointer set to 20 dB above the floor cuts in two
+    (as noise does to a weak word): EF3 only when the node joins the pieces."""
+    from speech.endpointing import utterances
+    from speech.pipeline import VoicePipeline
+
+    audio = np.concatenate([say("echo foxtrot three"), np.zeros(8000, np.float32) + np.float32(1e-3)])
+    strict = config.speech.model_copy(
+        update={"endpoint": config.speech.endpoint.model_copy(update={"threshold_db": 20.0})}
+    )
+    assert len(list(utterances(wav_blocks(audio, 320, RATE_HZ), strict.endpoint, RATE_HZ))) == 2
+    results = {}
+    for gap in (0.0, 600.0):
+        pipe = VoicePipeline(_settings(strict, gap), language, "raw")
+        done = SpeechNode(pipe, lambda _b: None, first_seq=0).feed(wav_blocks(audio, 320, RATE_HZ))
+        results[gap] = [(d.message.command, d.pieces) for d in done if d.message]
+    assert results[0.0] == []  # each piece alone is a partial command: rejected
+    assert results[600.0] == [("EF3", 2)]
