@@ -1,7 +1,10 @@
 """Endpointing: cut utterances out of continuous audio by frame energy against a tracked noise floor.
 
 A frame (``frame_ms``) is voiced when its energy is ``threshold_db`` above
-the noise floor.  The floor follows the quietest level: it drops at once
+the noise floor (8 dB: with 10 dB only 57 % of commands at 10 dB SNR came out in
+one piece; the lower threshold cuts more noise bursts, which the recognizer
+rejects, and the speech node joins the pieces noise still splits, see
+``speech.node``).  The floor follows the quietest level: it drops at once
 to a quieter frame and rises with time constant ``noise_adapt_s`` during
 unvoiced frames, so a servo that keeps running becomes the floor instead of
 an endless utterance.  An utterance starts at the first voiced frame and

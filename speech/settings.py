@@ -43,7 +43,7 @@ class EndpointSettings(_Section):
     """Energy endpointer that cuts utterances out of continuous audio."""
 
     frame_ms: float = Field(10.0, ge=5.0, le=50.0)
-    threshold_db: float = Field(10.0, ge=3.0, le=30.0)  # speech = frame energy this far above the noise floor
+    threshold_db: float = Field(8.0, ge=3.0, le=30.0)  # speech = frame energy this far above the noise floor
     min_speech_ms: float = Field(150.0, ge=20.0, le=2000.0)  # shorter bursts (clicks) are not utterances
     # silence that ends an utterance: longer than the gaps inside "alpha alpha three" (<= ~150 ms for
     # espeak-ng and careful speakers) and short enough to keep end-of-speech -> command under 300 ms
@@ -54,7 +54,7 @@ class EndpointSettings(_Section):
     # the speech node: an utterance that starts within this long of a rejected one is also decoded
     # together with it (audio between them included), since noise splits commands; 0 = off
     merge_gap_ms: float = Field(600.0, ge=0.0, le=3000.0)
-    join_context_ms: float = Field(0.0, ge=0.0, le=3000.0)  # and with this much stream audio before it
+    join_context_ms: float = Field(800.0, ge=0.0, le=3000.0)  # and with this much stream audio before it
 
 
 class SpectralSubtractionSettings(_Section):
