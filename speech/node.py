@@ -60,11 +60,13 @@ class SpeechNode:
     """Runs blocks through the endpointer and pipeline; publishes via ``publish(bytes)``.
 
     Noise splits commands: a servo burst or a weak stop closure ends an utterance in the middle of
-    "echo | foxtrot three".  Each piece is decoded as it comes (a partial command is rejected), and
-    a piece that starts within ``[speech.endpoint] merge_gap_ms`` of a rejected one is also decoded
-    together with it, the stream audio between them included, up to ``max_utterance_s``; the
-    pieces joined that way are used up once a command is published from them, so no audio yields
-    two commands.
+    "echo | foxtrot three", and a weak first word may never make a piece at all.  So each piece is
+    first decoded with the stream audio before it: back to the start of the rejected pieces it
+    follows within ``[speech.endpoint] merge_gap_ms`` of each other, and at least
+    ``join_context_ms`` back, never more than ``max_utterance_s`` in all; if that yields no command,
+    the piece alone is decoded, as a plain endpointer node would.  Audio up to the end of a piece
+    that made a command is used up: no later decode reaches back into it, so no audio yields two
+    commands.
     """
 
     def __init__(
@@ -108,7 +110,8 @@ class SpeechNode:
         chain = []
         nxt = utt
         for prev in reversed(self._rejected):
-            if nxt.start_s - prev.emitted_s > self.merge_gap_s or utt.emitted_s - prev.start_s > self.max_window_s:
+            too_far = nxt.start_s - prev.emitted_s > self.merge_gap_s
+            if too_far or utt.emitted_s - prev.start_s > self.max_window_s:
                 break
             chain.insert(0, prev)
             nxt = prev
@@ -120,9 +123,10 @@ class SpeechNode:
         chain = self._joinable(utt) if self.merge_gap_s > 0 else []
         start_s = chain[0].start_s if chain else utt.start_s
         if self.context_s > 0:
-            start_s = max(min(start_s, utt.start_s - self.context_s), self._used_s, utt.emitted_s - self.max_window_s)
+            start_s = min(start_s, utt.start_s - self.context_s)
+        start_s = max(start_s, self._used_s, utt.emitted_s - self.max_window_s)
         joined = None
-        if start_s < utt.start_s - 0.05:
+        if start_s < utt.start_s - 0.05:  # at least 50 ms more than the piece: worth a decode
             joined = self.pipeline.process(self._stream_audio(start_s, utt.emitted_s))
             if joined.recognition.command is not None:
                 self._rejected = []
@@ -157,7 +161,9 @@ class SpeechNode:
             self.seq += 1
             self.publish(encode(msg))
             log.info(
-                "published %s (%r, confidence %.2f, seq %d)", msg.command, msg.text, msg.confidence, msg.seq
+                "published %s (%r, confidence %.2f, seq %d%s)",
+                msg.command, msg.text, msg.confidence, msg.seq,
+                f", decoded with {pieces - 1} rejected piece(s) and context before it" if joined else "",
             )
         else:
             log.info(

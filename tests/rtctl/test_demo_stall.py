@@ -1,4 +1,4 @@
-"""`rtctl demo` tells a stall of the simulated controller (the machine's fault) from a fault of the service."""
+"""`rtctl demo` tells a stall of the simulated controller (the machine's fault) from a service fault."""
 
 from __future__ import annotations
 
@@ -17,7 +17,8 @@ class _Sim:
 
 
 def test_a_physics_stall_in_the_event_log_is_reported():
-    sim = _Sim([[0.1, "program rtde_control started"], [25.9, "simulator physics ran 110 ms late (descheduled)"],
+    sim = _Sim([[0.1, "program rtde_control started"],
+                [25.9, "simulator physics ran 110 ms late (descheduled)"],
                 [26.0, "simulator physics ran 24 ms late (descheduled)"]])
     assert _stall_of(sim) == ("simulator physics ran 110 ms late (descheduled); "
                               "simulator physics ran 24 ms late (descheduled)")

@@ -56,7 +56,9 @@ def _stream(*parts) -> np.ndarray:
 
 
 def _settings(settings, merge_gap_ms: float, join_context_ms: float = 0.0):
-    endpoint = settings.endpoint.model_copy(update={"merge_gap_ms": merge_gap_ms, "join_context_ms": join_context_ms})
+    endpoint = settings.endpoint.model_copy(
+        update={"merge_gap_ms": merge_gap_ms, "join_context_ms": join_context_ms}
+    )
     return settings.model_copy(update={"endpoint": endpoint})
 
 
@@ -99,7 +101,8 @@ def test_pieces_further_apart_than_the_gap_are_not_joined(settings, language):
 def test_a_joined_window_is_bounded_by_max_utterance(settings, language):
     # bursts 0.4 s apart for 6 s: every piece after the first could join, but never beyond 4 s of audio
     parts = [("g", 0.5)] + [("b", 0.3), ("g", 0.4)] * 9 + [("g", 1.0)]
-    s = settings.model_copy(update={"endpoint": settings.endpoint.model_copy(update={"max_utterance_s": 1.5})})
+    endpoint = settings.endpoint.model_copy(update={"max_utterance_s": 1.5})
+    s = settings.model_copy(update={"endpoint": endpoint})
     pipe, done = _run(s, language, _stream(*parts))
     # 1.5 s of window holds at most two of the 0.7 s burst periods: the first joined decode publishes
     assert [d.message.command for d in done if d.message][:1] == ["AA3"]
