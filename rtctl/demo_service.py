@@ -145,9 +145,11 @@ def run_service_demo(cfg, sim, say) -> None:
         return t
 
     def controller_report() -> str:
-        state = sim.state()
-        return (f"controller events: {sim.sim('events')}; simulator ticks integrated late: "
-                f"{state.get('overrun_ticks', '?')}")
+        try:  # a report, never a second failure that hides the first
+            return (f"controller events: {sim.sim('events')}; simulator ticks integrated late: "
+                    f"{sim.state().get('overrun_ticks', '?')}")
+        except Exception as exc:
+            return f"no report from the simulator ({exc})"
 
     def wait(want: str, timeout_s: float = 60.0) -> SafetyStateMessage:
         """The next safety state ``want``; an unexpected stop ends the demo at once with its reason."""
