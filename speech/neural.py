@@ -20,9 +20,9 @@ blank-only path (noise).  The confidence of a command is its posterior
 among all those alternatives (phrases with the same meaning, "go" and
 "confirm", add up; so do free-loop paths that parse to it, e.g. "... stop").
 An ensemble (``[speech.recognizer.neural] ensemble_weights``; shipped: the
-round-2 network plus a larger one trained on 420 more espeak-ng voices, NOTES
-"Round 4") scores every alternative with each network and averages the
-log-likelihoods.  ``partial_alternatives`` (off, measured) also scores every
+round-2 network plus two larger ones trained on 420 more espeak-ng voices with
+seeds 5 and 6, NOTES "Round 4" and "Round 5") scores every alternative with
+each network and averages the log-likelihoods.  ``partial_alternatives`` (off, measured) also scores every
 target prefix and lone non-command word ("show", "alpha bravo") as no command.
 """
 

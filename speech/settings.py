@@ -108,9 +108,11 @@ class NeuralRecognizerSettings(_Section):
     # as "no command" (speech.neural.partial_phrases; round 4, speech/NOTES.md)
     partial_alternatives: bool = False
     # an ensemble: these networks (file names in speech/weights, or paths; the classes of `weights`) also
-    # score every alternative and the log-likelihoods are averaged (round 4: recognizer_wide.pt,
-    # `rtctl train-denoiser --only recognizer_wide`); [] = the one network
-    ensemble_weights: list[str] = Field(default_factory=lambda: ["recognizer_wide.pt"], max_length=4)
+    # score every alternative and the log-likelihoods are averaged (round 5: recognizer_wide.pt and
+    # recognizer_wide_s6.pt, `rtctl train-denoiser --only recognizer_wide [--seed 6]`); [] = the one network
+    ensemble_weights: list[str] = Field(
+        default_factory=lambda: ["recognizer_wide.pt", "recognizer_wide_s6.pt"], max_length=4
+    )
 
 
 class RecognizerSettings(_Section):

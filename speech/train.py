@@ -12,7 +12,9 @@ word verifier of :mod:`speech.verifier`), ``recognizer.pt`` and ``recognizer_wid
 :mod:`speech.neural` and its second ensemble member, trained by :mod:`speech.neural_train`;
 ``--only recognizer``, ``--only recognizer_wide``) and ``training.json`` (parameters,
 losses, epochs, timings) to the weights
-directory (default: speech/weights, committed).
+directory (default: speech/weights, committed).  The third ensemble member,
+``recognizer_wide_s6.pt``, is ``--only recognizer_wide --seed 6 --out DIR``'s
+``recognizer_wide.pt`` under that name (its ``training.json`` entry says so).
 """
 
 from __future__ import annotations

@@ -279,6 +279,7 @@ def test_ensemble_members_must_share_the_classes(tmp_path, language):
 
 
 def test_the_shipped_engine_is_the_two_network_ensemble(engine):
-    assert len(engine.decoder.networks) == 2  # recognizer.pt + recognizer_wide.pt ([speech.recognizer.neural])
+    # recognizer.pt + recognizer_wide.pt + recognizer_wide_s6.pt ([speech.recognizer.neural])
+    assert len(engine.decoder.networks) == 3
     with pytest.raises(ValueError, match="missing"):
         neural.NeuralDecoder.load(neural.DEFAULT_WEIGHTS, CommandLanguage(), extra_paths=("/nonexistent/w.pt",))
