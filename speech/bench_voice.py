@@ -332,7 +332,8 @@ def run(args: argparse.Namespace) -> int:
         [[f"{snr:g}"] + [snr_after[f][snr] for f in front_ends] for snr in snrs],
     )
     print_table(
-        f"`rtctl listen` path: endpointer on raw audio -> {listen} -> command, command clips",
+        f"`rtctl listen` path: the speech node on the raw stream -> {listen} -> command "
+        "(command clips; out-of-grammar clips for the OOG accepts)",
         ["SNR dB", "speech covered %", "exact %", "false %", "exact from a joined decode %", "OOG accepts %",
          "e2e p50 ms", "e2e p95 ms"],
         [[f"{k:g}", v["covered_pct"], v["exact_pct"], v["false_pct"], v["joined_pct"], v["oog_pct"],
