@@ -22,6 +22,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from rtctl.bus import Keys
+from rtctl.language import CommandKind
 from rtctl.messages import VoiceCommandMessage, encode
 from speech.endpointing import Endpointer
 from speech.pipeline import PipelineResult, VoicePipeline
@@ -91,6 +92,7 @@ class SpeechNode:
         self._recent_end = 0
         self._rejected: list = []  # rejected pieces (Utterance) that a following piece may join
         self.context_s = s.endpoint.join_context_ms / 1000.0
+        self.join_min_confidence = s.endpoint.join_min_confidence
         self._used_s = 0.0  # stream time up to which audio has made a published command
 
     def _remember(self, block: np.ndarray) -> None:
@@ -117,6 +119,12 @@ class SpeechNode:
             nxt = prev
         return chain
 
+    def _joined_accepted(self, rec) -> bool:
+        """A joined decode is a second chance at the audio: its command may need more confidence."""
+        if rec.command is None:
+            return False
+        return rec.command.kind is CommandKind.STOP or rec.confidence >= self.join_min_confidence
+
     def _decide(self, utt) -> tuple[PipelineResult, int, bool]:
         """(result, pieces, joined): first the piece with the stream audio before it (the rejected pieces
         it joins, ``join_context_ms``), then the piece alone."""
@@ -128,7 +136,7 @@ class SpeechNode:
         joined = None
         if start_s < utt.start_s - 0.05:  # at least 50 ms more than the piece: worth a decode
             joined = self.pipeline.process(self._stream_audio(start_s, utt.emitted_s))
-            if joined.recognition.command is not None:
+            if self._joined_accepted(joined.recognition):
                 self._rejected = []
                 self._used_s = utt.emitted_s
                 return joined, len(chain) + 1, True

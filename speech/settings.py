@@ -55,6 +55,9 @@ class EndpointSettings(_Section):
     # together with it (audio between them included), since noise splits commands; 0 = off
     merge_gap_ms: float = Field(600.0, ge=0.0, le=3000.0)
     join_context_ms: float = Field(800.0, ge=0.0, le=3000.0)  # and with this much stream audio before it
+    # a command from such a joined decode needs at least this confidence (stop excepted: a missed stop
+    # is worse than a false one); 0 = the recognizer's own thresholds
+    join_min_confidence: float = Field(0.0, ge=0.0, le=1.0)
 
 
 class SpectralSubtractionSettings(_Section):

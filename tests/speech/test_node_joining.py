@@ -147,3 +147,12 @@ def test_the_recognizer_hears_a_command_the_endpointer_split(config, language, s
         results[gap] = [(d.message.command, d.pieces) for d in done if d.message]
     assert results[0.0] == []  # each piece alone is a partial command: rejected
     assert results[600.0] == [("EF3", 2)]
+
+
+def test_a_joined_decode_can_be_held_to_a_higher_confidence(settings, language):
+    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
+    strict = settings.model_copy(
+        update={"endpoint": settings.endpoint.model_copy(update={"join_min_confidence": 1.0})}
+    )
+    pipe, done = _run(strict, language, audio)  # the stand-in's 0.99 is below 1.0: the joined command is refused
+    assert [d.message for d in done] == [None, None] and pipe.decoded == [1, 2, 1]
