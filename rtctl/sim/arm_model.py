@@ -325,7 +325,13 @@ class ArmModel:
         v_a = (p0 - p1) / (t0 - t1)
         self.speed_window_m_s = float(np.linalg.norm(v_a))
         i2 = next((i for i in range(i1, -1, -1) if t1 - h[i][0] >= self.window_s), None)
-        if i2 is not None:
+        if i2 is None:
+            # no second window yet (the history was just cleared): no estimate, never the last one.
+            # Keeping the last value once made a hand-guided stop in teach mode (12 m/s^2 windowed)
+            # trip a protective stop 20 ms after leaving teach mode.
+            self.accel_window_m_s2 = 0.0
+            t2, v_b = t1, v_a
+        else:
             t2, p2 = h[i2]
             v_b = (p1 - p2) / (t1 - t2)
             self.accel_window_m_s2 = float(np.linalg.norm(v_a - v_b) / (0.5 * (t0 - t2)))

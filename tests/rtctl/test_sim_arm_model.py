@@ -187,3 +187,18 @@ def test_joints_follow_the_tcp_through_ur5e_kinematics():
     t = kinematics.forward(arm.q)
     np.testing.assert_allclose(t[:3, 3], arm.pos, atol=1e-9)
     np.testing.assert_allclose(kinematics.pose_from_matrix(t)[3:], arm.pose[3:], atol=1e-9)
+
+
+def test_leaving_teach_mode_right_after_a_hand_guided_stop_is_no_protective_stop():
+    """The hand stops the TCP at 0.25 m/s within a tick (a 12 m/s^2 windowed estimate, ignored in teach
+    mode); leaving teach mode at once must not trip the 10 m/s^2 limit on that old estimate once the
+    cleared history has its first window (this once stopped `rtctl demo` 17 ms after stopScript)."""
+    arm, clock = _arm(max_tcp_accel_m_s2=10.0), Clock()
+    arm.teach_speed_m_s = 0.25
+    arm.teach(True)
+    assert arm.guide_to(arm.pos + np.array([0.02, 0.0, 0.0]))
+    clock.step(arm, 50)  # 0.1 s: 80 ms at 0.25 m/s, then 20 ms at rest on the goal
+    assert arm.at_rest and arm.accel_window_m_s2 > 10.0  # the estimate of the guided stop is high
+    arm.teach(False)
+    assert clock.step(arm, 50) is None  # 100 ms at rest: both windows fill, no stop
+    assert not arm.halted and arm.accel_window_m_s2 == 0.0
