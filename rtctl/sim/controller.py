@@ -148,6 +148,7 @@ class ControllerSimulator:
         self.ticks = 0
         self.overrun_ticks = 0
         self.late_event_s = 0.02  # a physics stall this long is written to the event log
+        self._physics_failed = False
         # simulated time: the sum of integrated tick lengths (s).  The arm model's speed/accel
         # windows must use this, not wall time: positions advance by exactly dt per tick, so
         # wall-clock tick jitter would otherwise show up as spurious speed/acceleration.
@@ -665,12 +666,24 @@ class ControllerSimulator:
                     # was not looking must not count against the client's watchdog, or a stall of
                     # this process would look like a dead client
                     self._last_kick_s += behind * period
-                for _ in range(1 + max(behind, 0)):
-                    self._tick(period)
+                try:
+                    for _ in range(1 + max(behind, 0)):
+                        self._tick(period)
+                except Exception as exc:  # a simulator bug must look like a controller fault, never silence
+                    self._physics_fault(exc)
                 packets = self._outputs()
             if behind > 0:
                 next_t += behind * period
             self._queue_outputs(packets)
+
+    def _physics_fault(self, exc: Exception) -> None:
+        """A physics tick raised: protective-stop the arm and say why once (the stream goes on)."""
+        if not self._physics_failed:
+            self._physics_failed = True
+            log.exception("simulator physics failed")
+            self._event(f"simulator fault: {exc!r}")
+        if self.safety_mode == SAFETY_NORMAL:
+            self._protective_stop(f"simulator fault: {exc!r}")
 
     def _tick(self, dt: float) -> None:
         now = self.now_s()

@@ -199,3 +199,31 @@ def test_a_stalled_physics_thread_is_written_to_the_event_log():
     assert stalls, "no stall event after holding the physics off for 0.15 s"
     late_ms = float(re.search(r"ran (\d+) ms late", stalls[0]).group(1))
     assert late_ms >= 100.0  # >= 0.15 s less the period in flight, with margin
+
+
+def test_a_failing_physics_tick_is_a_protective_stop_and_the_stream_goes_on(monkeypatch):
+    """A simulator bug once killed the physics thread and left clients reconnecting forever."""
+    import threading
+    import time
+
+    host = free_loopback_host()
+    settings = load_config(overrides={"simulator": {"host": host, "realtime_priority": 0}}).simulator
+    with ControllerSimulator(settings) as sim:
+        calls = {"n": 0}
+        real_step = sim.arm.step
+
+        def step_once_broken(dt, now_s):
+            calls["n"] += 1
+            if calls["n"] == 1:
+                raise ValueError("broken tick")
+            return real_step(dt, now_s)
+
+        monkeypatch.setattr(sim.arm, "step", step_once_broken)
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and calls["n"] < 50:
+            threading.Event().wait(0.01)
+        texts = [text for _, text in sim.events]
+        state = (sim.safety_mode, calls["n"])
+    assert "simulator fault: ValueError('broken tick')" in texts
+    assert state[0] == SAFETY_PROTECTIVE
+    assert state[1] >= 50  # the physics kept ticking after the fault
