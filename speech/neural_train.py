@@ -19,7 +19,7 @@ voices, noise seeds and out-of-grammar sentences are never used):
   wrong orders; the benchmark's partial commands are never drawn verbatim);
 - mixed on the fly for every batch: robot noise (crops of pre-generated
   :func:`speech.robot_noise.robot_noise` segments with tuning-voice babble)
-  at a random SNR of -8..25 dB or no noise (12 %), random leading noise
+  at a random SNR of -8..25 dB (``recognizer_snr_min_db`` / ``_max_db``) or no noise (12 %), random leading noise
   (0.05-0.8 s) and trailing noise (so utterances start anywhere), random gain
   (-25..+3 dB), the -50 dBFS floor; 10 % of the examples are noise only
   (empty label sequence); SpecAugment-style masks on the log-mel features
@@ -240,8 +240,12 @@ def noise_bank(settings, n: int, seconds: float, seed: int):
     ]
 
 
-def make_batch(items, idx, noises, rng, rate: int, floor_rms: float):
-    """Mix the clean items ``idx`` into one equal-length batch: (audio (B, n), labels, label lengths)."""
+def make_batch(
+    items, idx, noises, rng, rate: int, floor_rms: float, snr_db: tuple[float, float] = (-8.0, 25.0)
+):
+    """Mix the clean items ``idx`` into one equal-length batch: (audio (B, n), labels, label lengths);
+    each example's SNR is uniform in ``snr_db`` (dB; the same number of draws for any range, so the
+    default range gives the shipped networks' batches exactly)."""
     from speech.robot_noise import mix_at_snr
 
     b = len(idx)
@@ -261,7 +265,7 @@ def make_batch(items, idx, noises, rng, rate: int, floor_rms: float):
         lead = int(leads[j] * rate)
         clean = np.zeros(length, np.float32)
         clean[lead : lead + s.size] = s
-        snr = float(rng.uniform(-8.0, 25.0))
+        snr = float(rng.uniform(*snr_db))
         noise = noises[int(rng.integers(len(noises)))]
         off = int(rng.integers(0, max(1, noise.size - length)))
         crop = noise[off : off + length]
@@ -331,7 +335,9 @@ def train_recognizer(settings, language, seed: int, exclude: set[str] | None = N
     for step in range(1, t.recognizer_steps + 1):
         start = int(rng.integers(0, max(1, len(order) - bucket + 1)))
         idx = rng.choice(order[start : start + bucket], size=min(t.recognizer_batch, len(order)), replace=False)
-        audio, flat, lengths = make_batch(items, idx, noises, rng, rate, floor_rms)
+        audio, flat, lengths = make_batch(
+            items, idx, noises, rng, rate, floor_rms, (t.recognizer_snr_min_db, t.recognizer_snr_max_db)
+        )
         lp = net(spec_augment(neural.features(torch.from_numpy(audio), rate), rng))  # (B, T, C)
         n_t = lp.shape[1]
         loss = torch.nn.functional.ctc_loss(
@@ -367,6 +373,7 @@ def train_recognizer(settings, language, seed: int, exclude: set[str] | None = N
         "hyper": hyper,
         "synthesisers": list(t.recognizer_synthesisers),
         "espeak_variants": t.recognizer_espeak_variants,
+        "snr_db": [t.recognizer_snr_min_db, t.recognizer_snr_max_db],
         "voices": len(voices_of(t.recognizer_synthesisers, t.recognizer_espeak_variants)),
     }
     return net, classes, hyper, report

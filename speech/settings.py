@@ -152,6 +152,15 @@ class WideRecognizerTraining(_Section):
     hidden: int = Field(128, ge=4, le=1024)  # GRU units per direction: 580 k parameters (round 2: 229 k)
     channels: int = Field(128, ge=4, le=1024)
     espeak_variants: bool = True  # the 420 dialect x variant voices of speech.synthesis.variant_voices
+    # the range of the training mix's SNR (uniform, dB); round 6's low-SNR member: -10..15
+    snr_min_db: float = Field(-8.0, ge=-30.0, le=60.0)
+    snr_max_db: float = Field(25.0, ge=-30.0, le=60.0)
+
+    @model_validator(mode="after")
+    def _snr_range(self):
+        if self.snr_min_db >= self.snr_max_db:
+            raise ValueError(f"snr_min_db ({self.snr_min_db:g}) must be below snr_max_db ({self.snr_max_db:g})")
+        return self
 
 
 class TrainingSettings(_Section):
@@ -176,6 +185,9 @@ class TrainingSettings(_Section):
     recognizer_hidden: int = Field(64, ge=4, le=1024)  # GRU units per direction
     recognizer_channels: int = Field(128, ge=4, le=1024)  # conv channels
     recognizer_learning_rate: float = Field(2e-3, gt=0.0, le=1.0)
+    # each training mix's SNR is drawn uniformly from this range (dB; the shipped rounds 2-5: -8..25)
+    recognizer_snr_min_db: float = Field(-8.0, ge=-30.0, le=60.0)
+    recognizer_snr_max_db: float = Field(25.0, ge=-30.0, le=60.0)
     # synthesisers whose voices make the training pool (speech.synthesis.voices_of): espeak-ng's tuning
     # voices, flite's and festival's voices (Debian packages; training only, never the benchmark)
     # (the shipped round 2 weights: espeak-ng only; round 3's pool with flite and festival validated worse)
@@ -189,6 +201,15 @@ class TrainingSettings(_Section):
     # voices; never a held-out or validation variant or dialect): round 4, speech/NOTES.md
     recognizer_espeak_variants: bool = False
     wide_recognizer: WideRecognizerTraining = Field(default_factory=WideRecognizerTraining)
+
+    @model_validator(mode="after")
+    def _recognizer_snr_range(self):
+        if self.recognizer_snr_min_db >= self.recognizer_snr_max_db:
+            raise ValueError(
+                f"recognizer_snr_min_db ({self.recognizer_snr_min_db:g}) must be below "
+                f"recognizer_snr_max_db ({self.recognizer_snr_max_db:g})"
+            )
+        return self
 
 
 class NodeSettings(_Section):

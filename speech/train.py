@@ -42,6 +42,8 @@ def wide_settings(settings):
             "recognizer_hidden": w.hidden,
             "recognizer_channels": w.channels,
             "recognizer_espeak_variants": w.espeak_variants,
+            "recognizer_snr_min_db": w.snr_min_db,
+            "recognizer_snr_max_db": w.snr_max_db,
         }
     )
     return wide

@@ -72,6 +72,8 @@ def test_config_validation_names_the_key(tmp_path):
         ("[speech.recognizer.neural]\nmin_confidence = 1.5\n", "min_confidence"),
         ("[speech.recognizer.neural]\nthreshold = 0.5\n", "threshold"),
         ("[speech.training]\nrecognizer_steps = 0\n", "recognizer_steps"),
+        ("[speech.training]\nrecognizer_snr_min_db = 30.0\n", "recognizer_snr_min_db"),  # above the max
+        ("[speech.training.wide_recognizer]\nsnr_max_db = -20.0\n", "snr_max_db"),
     ):
         path = tmp_path / "bad.toml"
         path.write_text(body)
@@ -120,6 +122,32 @@ def test_tiny_training_is_deterministic(settings, language, espeak):
     assert not all(torch.equal(a[k], c[k]) for k in a)
     x = neural.features(np.zeros(16000, np.float32) + 1e-3)
     assert nets[0](x).shape[-1] == len(neural.classes_for(language))
+
+
+def test_training_mix_snr_follows_the_configured_range(monkeypatch):
+    from speech import neural_train, robot_noise
+    from speech.train import wide_settings
+
+    drawn = []
+
+    def spy(clean, noise, snr_db, rate):
+        drawn.append(snr_db)
+        return clean + noise
+
+    monkeypatch.setattr(robot_noise, "mix_at_snr", spy)
+    items = [(np.full(1600, 1000, np.int16), "stop", [1])] * 64
+    noises = [np.zeros(32000, np.float32)]
+    for snr_range in ((-8.0, 25.0), (-10.0, 15.0)):
+        drawn.clear()
+        neural_train.make_batch(items, list(range(64)), noises, np.random.default_rng(3), 16000, 1e-4, snr_range)
+        assert drawn and min(drawn) >= snr_range[0] and max(drawn) <= snr_range[1]
+        assert max(drawn) - min(drawn) > 0.6 * (snr_range[1] - snr_range[0])  # spread over the range
+    # the default range takes the same draws as before the setting existed: the shipped batches
+    a = neural_train.make_batch(items, list(range(8)), noises, np.random.default_rng(4), 16000, 1e-4)
+    b = neural_train.make_batch(items, list(range(8)), noises, np.random.default_rng(4), 16000, 1e-4, (-8.0, 25.0))
+    assert np.array_equal(a[0], b[0])
+    wide = wide_settings(SpeechSettings.model_validate({"training": {"wide_recognizer": {"snr_min_db": -10}}}))
+    assert (wide.training.recognizer_snr_min_db, wide.training.recognizer_snr_max_db) == (-10.0, 25.0)
 
 
 def test_training_negatives_and_masking(language):
