@@ -13,7 +13,8 @@ classes ``<blank>``, every vocabulary word of :class:`CommandLanguage`, and
 
 Decoding is constrained by the grammar: every spoken phrase of the language
 (all targets and every control phrase, enumerated from the language) is
-scored by its CTC log-likelihood in one batched ``ctc_loss`` call.  The
+scored by its CTC log-likelihood in one pass over a trie of the phrases (speech/ctc_trie.py; until
+round 5 one batched ``ctc_loss`` call, equal to 1e-12 and 5x slower).  The
 alternatives that are *not* commands are the free word-loop best path (greedy
 CTC decoding: garbage, partial commands such as "india alpha") and the
 blank-only path (noise).  The confidence of a command is its posterior
@@ -35,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from rtctl.language import CONTROL_WORDS, Command, CommandError, CommandKind, CommandLanguage
+from speech.ctc_trie import FLOOR_NATS, PhraseTrie
 from speech.enhancer import band_matrix
 
 BLANK = "<blank>"
@@ -203,8 +205,6 @@ class NeuralDecoder:
         partials: bool = False,
         extra_networks: tuple = (),
     ):
-        import torch
-
         self.network = network.eval()
         # an ensemble: every network scores every alternative, the scores are fused (see score)
         self.networks = [self.network] + [n.eval() for n in extra_networks]
@@ -223,8 +223,7 @@ class NeuralDecoder:
         # non-command alternatives scored beside the commands (their posterior counts as "no command")
         self.partials = partial_phrases(language) if partials else []
         seqs = [[index[w] for w in p.split()] for p in [p for p, _ in self.phrases] + self.partials]
-        self._lengths = torch.tensor([len(s) for s in seqs])
-        self._targets = torch.tensor([s + [0] * (self._lengths.max().item() - len(s)) for s in seqs])
+        self._trie = PhraseTrie(seqs, blank=0)  # every phrase and partial, scored in one pass per network
 
     @classmethod
     def load(
@@ -289,17 +288,17 @@ class NeuralDecoder:
                 frees.setdefault(text, labels)
         n = len(self.phrases) + len(self.partials)
         m = len(frees)
-        # alternatives: every phrase, every partial phrase, the free-loop paths, the blank-only path
-        width = max([self._targets.shape[1], 1] + [len(v) for v in frees.values()])
-        targets = torch.zeros((n + m + 1, width), dtype=torch.long)
-        targets[:n, : self._targets.shape[1]] = self._targets
-        lengths = torch.zeros(n + m + 1, dtype=torch.long)
-        lengths[:n] = self._lengths
+        # alternatives: every phrase, every partial phrase (the trie), then the free-loop paths and the
+        # blank-only path (a handful: ctc_loss)
+        width = max([1] + [len(v) for v in frees.values()])
+        targets = torch.zeros((m + 1, width), dtype=torch.long)
+        lengths = torch.zeros(m + 1, dtype=torch.long)
         for j, labels in enumerate(frees.values()):
-            targets[n + j, : len(labels)] = torch.tensor(labels)
-            lengths[n + j] = len(labels)
-        ll = torch.stack([self._ctc_scores(lp, targets, lengths) for lp in lps]).mean(dim=0)
-        post = torch.softmax(ll, dim=0).numpy()
+            targets[j, : len(labels)] = torch.tensor(labels)
+            lengths[j] = len(labels)
+        ll = np.mean([self._member_scores(lp, targets, lengths) for lp in lps], axis=0)
+        post = np.exp(ll - ll.max())
+        post /= post.sum()
         by_command: dict[str, float] = {}
         best_phrase: dict[str, str] = {}
         for i, (p, c) in enumerate(self.phrases):
@@ -324,6 +323,13 @@ class NeuralDecoder:
         command = self.language.parse(best_phrase[key]) if key in best_phrase else free_commands[key]
         text = best_phrase.get(key, free_text)
         return Scores(command, text, by_command[key], free_text, tuple(segs), n_frames)
+
+    def _member_scores(self, lp, targets, lengths) -> np.ndarray:
+        """One network's log-likelihood of every alternative (float64), floored at FLOOR_NATS below its
+        best, so that a phrase one network finds impossible is not -inf for the whole ensemble."""
+        rest = self._ctc_scores(lp, targets, lengths).double().numpy()
+        ll = np.concatenate([self._trie.log_likelihoods(lp), rest])
+        return np.maximum(ll, ll.max() - FLOOR_NATS)
 
     @staticmethod
     def _ctc_scores(lp, targets, lengths):
