@@ -21,6 +21,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "images": ("perception.bench_images", "MRI phantom -> meshes, Dice, stereo calibration, triangulation"),
     "ar": ("perception.bench_ar", "published selection -> browser AR view latency"),
     "speech": ("speech.bench_voice", "voice command accuracy, rejection and latency per SNR, engine, front end"),
+    "decode": ("speech.bench_decode", "neural decode time; phrase scoring by the CTC trie against ctc_loss"),
     "voice": ("speech.bench_voice", "issue 5's `bench speech` under its first name (same program)"),
 }
 

@@ -47,3 +47,18 @@ def test_validation_voices_are_neither_tuning_nor_held_out(tmp_path, espeak):
     assert data["voice_set"] == "validation" and not data["held_out"]
     assert data["voices"] == VALIDATION_VOICES
     assert {c["voice"] for c in data["clips"]} <= set(VALIDATION_VOICES) - set(HELD_OUT_VOICES)
+
+
+def test_decode_benchmark_compares_the_trie_with_ctc_loss(tmp_path, capsys):
+    from speech import bench_decode
+
+    out = tmp_path / "decode.json"
+    assert bench_decode.run(argparse.Namespace(repeats=1, config=None, json=str(out))) == 0
+    data = json.loads(out.read_text())
+    assert {r["seconds"] for r in data["phrase_scoring"]} == {1.0, 2.0, 3.0, 4.0}
+    assert len(data["phrase_scoring"]) == 4 * data["networks"]
+    for r in data["phrase_scoring"]:
+        assert r["max_abs_diff_nats"] < 1e-3  # the same scores as ctc_loss (float32) to 0.001 nat
+        assert r["ctc_loss_ms"]["n"] == r["trie_ms"]["n"] == 1 and r["ratio_p50"] > 0
+    assert "ratio p50" in capsys.readouterr().out
+    assert bench_decode.run(argparse.Namespace(repeats=0, config=None, json=None)) == 2
