@@ -116,6 +116,10 @@ class NeuralRecognizerSettings(_Section):
     ensemble_weights: list[str] = Field(
         default_factory=lambda: ["recognizer_wide.pt", "recognizer_wide_s6.pt"], max_length=4
     )
+    # test-time frame phases: every network also scores the log-mel frames shifted by 1 .. phases-1
+    # 10-ms frames (its first convolution has stride 3, so a shift is another 30-ms framing of the
+    # same audio) and the log-likelihoods of all of them are averaged; 1 = off (round 6, NOTES)
+    frame_phases: int = Field(1, ge=1, le=3)
 
 
 class RecognizerSettings(_Section):

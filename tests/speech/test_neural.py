@@ -74,6 +74,7 @@ def test_config_validation_names_the_key(tmp_path):
         ("[speech.training]\nrecognizer_steps = 0\n", "recognizer_steps"),
         ("[speech.training]\nrecognizer_snr_min_db = 30.0\n", "recognizer_snr_min_db"),  # above the max
         ("[speech.training.wide_recognizer]\nsnr_max_db = -20.0\n", "snr_max_db"),
+        ("[speech.recognizer.neural]\nframe_phases = 0\n", "frame_phases"),
     ):
         path = tmp_path / "bad.toml"
         path.write_text(body)
@@ -294,6 +295,40 @@ def test_every_members_greedy_path_is_an_alternative(language):
     alone = neural.NeuralDecoder(stop, classes, language).score(audio)
     both = neural.NeuralDecoder(stop, classes, language, extra_networks=(show,)).score(audio)
     assert alone.command.canonical == "stop" and both.command is None and both.free_text == "stop"
+
+
+class _ShiftSeeingNet(_FixedNet):
+    """Hears "stop" clearly only in the framing that starts one 10-ms frame late (row 1 of a batch of
+    framings), else unsure of it; records the (batch, frames) shapes it was given."""
+
+    def __init__(self, lp_unsure, lp_sure):
+        super().__init__(lp_unsure)
+        self.sure, self.seen = _FixedNet(lp_sure), []
+
+    def __call__(self, mel):
+        import torch
+
+        self.seen.append(tuple(mel.shape[:2]))
+        rows = [(self.sure.lp if k == 1 else self.lp) for k in range(mel.shape[0])]
+        return torch.stack(rows)
+
+
+def test_frame_phases_score_every_shifted_framing_and_average_them(language):
+    classes = neural.classes_for(language)
+    audio = np.zeros(16000, np.float32)
+    frames = neural.features(audio).shape[1]
+    sure, unsure = _frames(classes, {8: {"stop": 0.9}}), _frames(classes, {8: {"stop": 0.3}})
+    net = _ShiftSeeingNet(unsure, sure)
+    one = neural.NeuralDecoder(net, classes, language).score(audio)
+    three = neural.NeuralDecoder(net, classes, language, frame_phases=3)
+    net.seen.clear()
+    fused = three.score(audio)
+    assert net.seen == [(3, frames - 2)]  # shifts 0, 1, 2 of the same features, in one batch
+    alone = neural.NeuralDecoder(_FixedNet(sure), classes, language).score(audio)
+    # one framing in three hears stop clearly: the fused confidence lies between the framings'
+    assert fused.command.canonical == "stop" and one.confidence < fused.confidence < alone.confidence
+    with pytest.raises(ValueError, match="frame_phases must be 1..3"):
+        neural.NeuralDecoder(net, classes, language, frame_phases=4)
 
 
 def test_ensemble_members_must_share_the_classes(tmp_path, language):
