@@ -104,21 +104,26 @@ class NeuralRecognizerSettings(_Section):
     # round 4, chosen on the validation voices (never trained on; 200 commands + 100 out-of-grammar per
     # SNR): the most exact commands with <= 1 % false at every SNR and <= 2 % out-of-grammar accepts
     # (`python -m speech.sweep --search`); stop lowest; motion also waits for the read-back confirm
-    min_confidence: float = Field(0.7, ge=0.0, le=1.0)  # targets, display and control words
+    # (round 6, four networks: the same search with no false command at any SNR and <= 0.5 % out-of-grammar
+    # accepts, after <= 1 % / 2 % gave 0.6 / 0.6 / 0.55 and 2 % false at 5 dB on held-out voices: NOTES)
+    min_confidence: float = Field(0.65, ge=0.0, le=1.0)  # targets, display and control words
     min_confidence_motion: float = Field(0.7, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
-    min_confidence_stop: float = Field(0.6, ge=0.0, le=1.0)  # a missed stop is worse than a false one
+    min_confidence_stop: float = Field(0.55, ge=0.0, le=1.0)  # a missed stop is worse than a false one
     # also score every proper prefix of a target and every lone non-command word ("show", "alpha bravo")
     # as "no command" (speech.neural.partial_phrases; round 4, speech/NOTES.md)
     partial_alternatives: bool = False
     # an ensemble: these networks (file names in speech/weights, or paths; the classes of `weights`) also
-    # score every alternative and the log-likelihoods are averaged (round 5: recognizer_wide.pt and
-    # recognizer_wide_s6.pt, `rtctl train-denoiser --only recognizer_wide [--seed 6]`); [] = the one network
+    # score every alternative and the log-likelihoods are averaged (round 6: recognizer_wide.pt,
+    # recognizer_wide_s6.pt, `rtctl train-denoiser --only recognizer_wide [--seed 6]`, and the low-SNR
+    # recognizer_wide_s7.pt, `--seed 7 --config config/examples/train-wide-low-snr.toml`); [] = one network
     ensemble_weights: list[str] = Field(
-        default_factory=lambda: ["recognizer_wide.pt", "recognizer_wide_s6.pt"], max_length=4
+        default_factory=lambda: ["recognizer_wide.pt", "recognizer_wide_s6.pt", "recognizer_wide_s7.pt"],
+        max_length=4,
     )
     # test-time frame phases: every network also scores the log-mel frames shifted by 1 .. phases-1
     # 10-ms frames (its first convolution has stride 3, so a shift is another 30-ms framing of the
-    # same audio) and the log-likelihoods of all of them are averaged; 1 = off (round 6, NOTES)
+    # same audio) and the log-likelihoods of all of them are averaged; 1 = off (round 6, NOTES: 3 phases
+    # gave 3 more exact clips of 1000 on validation for 1.6x the decode time)
     frame_phases: int = Field(1, ge=1, le=3)
 
 

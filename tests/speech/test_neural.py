@@ -341,8 +341,8 @@ def test_ensemble_members_must_share_the_classes(tmp_path, language):
     assert len(neural.NeuralDecoder.load(tmp_path / "a.pt", language, extra_paths=(tmp_path / "a.pt",)).networks) == 2
 
 
-def test_the_shipped_engine_is_the_two_network_ensemble(engine):
-    # recognizer.pt + recognizer_wide.pt + recognizer_wide_s6.pt ([speech.recognizer.neural])
-    assert len(engine.decoder.networks) == 3
+def test_the_shipped_engine_is_the_four_network_ensemble(engine):
+    # recognizer.pt + recognizer_wide.pt + recognizer_wide_s6.pt + recognizer_wide_s7.pt
+    assert len(engine.decoder.networks) == 4
     with pytest.raises(ValueError, match="missing"):
         neural.NeuralDecoder.load(neural.DEFAULT_WEIGHTS, CommandLanguage(), extra_paths=("/nonexistent/w.pt",))
