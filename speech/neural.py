@@ -14,16 +14,17 @@ classes ``<blank>``, every vocabulary word of :class:`CommandLanguage`, and
 Decoding is constrained by the grammar: every spoken phrase of the language
 (all targets and every control phrase, enumerated from the language) is
 scored by its CTC log-likelihood in one pass over a trie of the phrases (speech/ctc_trie.py; until
-round 5 one batched ``ctc_loss`` call, equal to 1e-12 and 5x slower).  The
+round 5 one batched ``ctc_loss`` call: the same scores to 1e-9 nats, 8x slower).  The
 alternatives that are *not* commands are the free word-loop best path (greedy
 CTC decoding: garbage, partial commands such as "india alpha") and the
 blank-only path (noise).  The confidence of a command is its posterior
 among all those alternatives (phrases with the same meaning, "go" and
 "confirm", add up; so do free-loop paths that parse to it, e.g. "... stop").
 An ensemble (``[speech.recognizer.neural] ensemble_weights``; shipped: the
-round-2 network plus two larger ones trained on 420 more espeak-ng voices with
-seeds 5 and 6, NOTES "Round 4" and "Round 5") scores every alternative with
-each network and averages the log-likelihoods.  ``partial_alternatives`` (off, measured) also scores every
+round-2 network plus three larger ones trained on 420 more espeak-ng voices with
+seeds 5 and 6 and, on a low-SNR mix, seed 7, NOTES "Round 4" to "Round 6") scores
+every alternative with each network and averages the log-likelihoods
+(``frame_phases`` also scores shifted framings, measured and off).  ``partial_alternatives`` (off, measured) also scores every
 target prefix and lone non-command word ("show", "alpha bravo") as no command.
 """
 
@@ -257,7 +258,7 @@ class NeuralDecoder:
 
         with torch.no_grad():
             mel = features(samples, self.rate_hz)  # (1, frames, N_MELS)
-            if self.frame_phases == 1:
+            if self.frame_phases == 1 or mel.shape[1] < 2 * self.frame_phases:  # too short to shift
                 return [net(mel)[0] for net in self.networks]
             # the shifted framings as one batch, cut to a common length (the last <= 20 ms of the
             # unshifted one go): 3 phases cost 1.3 single passes instead of 3 (measured, one thread)

@@ -20,8 +20,8 @@ voices, noise seeds and out-of-grammar sentences are never used):
 - mixed on the fly for every batch: robot noise (crops of pre-generated
   :func:`speech.robot_noise.robot_noise` segments with tuning-voice babble)
   at a random SNR of -8..25 dB (``recognizer_snr_min_db`` / ``_max_db``) or
-  no noise (12 %), random leading noise (0.05-0.8 s) and trailing noise (so utterances start anywhere), random gain
-  (-25..+3 dB), the -50 dBFS floor; 10 % of the examples are noise only
+  no noise (12 %), random leading noise (0.05-0.8 s) and trailing noise (so
+  utterances start anywhere), random gain (-25..+3 dB), the -50 dBFS floor; 10 % of the examples are noise only
   (empty label sequence); SpecAugment-style masks on the log-mel features
   (two bands of up to 6 mels, two spans of up to 50 ms per example).
 

@@ -346,3 +346,11 @@ def test_the_shipped_engine_is_the_four_network_ensemble(engine):
     assert len(engine.decoder.networks) == 4
     with pytest.raises(ValueError, match="missing"):
         neural.NeuralDecoder.load(neural.DEFAULT_WEIGHTS, CommandLanguage(), extra_paths=("/nonexistent/w.pt",))
+
+
+def test_frame_phases_on_audio_too_short_to_shift(language):
+    classes = neural.classes_for(language)
+    net = _FixedNet(_frames(classes, {}))
+    decoder = neural.NeuralDecoder(net, classes, language, frame_phases=3)
+    assert len(decoder.member_log_probs(np.zeros(400, np.float32))) == 1  # 3 log-mel frames: one framing
+    assert len(decoder.member_log_probs(np.zeros(16000, np.float32))) == 3
