@@ -146,6 +146,7 @@ def _score(clips, pipe, n_cmd: int, n_oog: int, language) -> tuple[dict, list[di
                 "command": r.canonical,
                 "parsed": _parsed(language, r.text),
                 "confidence": r.confidence,
+                "member_agreement": r.member_agreement,
                 "reason": r.reason,
                 "voice": clip.voice,
                 "decode_ms": res.decode_ms,

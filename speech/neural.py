@@ -192,6 +192,9 @@ class Scores:
     free_text: str  # greedy (free word loop) decoding
     segments: tuple[tuple[str, int, int], ...]  # greedy words with first / last 10 ms frame
     n_frames: int  # 10 ms frames
+    # the smallest, over the ensemble's networks (and frame phases), of that network's own posterior
+    # of ``command`` (1.0 for one network or no command): low when the networks disagree
+    member_agreement: float = 1.0
 
 
 class NeuralDecoder:
@@ -308,9 +311,9 @@ class NeuralDecoder:
         for j, labels in enumerate(frees.values()):
             targets[j, : len(labels)] = torch.tensor(labels)
             lengths[j] = len(labels)
-        ll = np.mean([self._member_scores(lp, targets, lengths) for lp in lps], axis=0)
-        post = np.exp(ll - ll.max())
-        post /= post.sum()
+        member_ll = np.stack([self._member_scores(lp, targets, lengths) for lp in lps])
+        ll = member_ll.mean(axis=0)
+        post = _softmax(ll)
         by_command: dict[str, float] = {}
         best_phrase: dict[str, str] = {}
         for i, (p, c) in enumerate(self.phrases):
@@ -334,7 +337,14 @@ class NeuralDecoder:
             return Scores(None, free_text, 0.0, free_text, tuple(segs), n_frames)
         command = self.language.parse(best_phrase[key]) if key in best_phrase else free_commands[key]
         text = best_phrase.get(key, free_text)
-        return Scores(command, text, by_command[key], free_text, tuple(segs), n_frames)
+        agreement = 1.0
+        if len(lps) > 1:  # each network's own posterior of the fused command: its phrases and free paths
+            means_key = np.zeros(ll.size, dtype=bool)
+            means_key[: len(self.phrases)] = [c.canonical == key for _, c in self.phrases]
+            for j, text_j in enumerate(frees):
+                means_key[n + j] = _parses_to(self.language, text_j, key)
+            agreement = float(min(_softmax(m_ll)[means_key].sum() for m_ll in member_ll))
+        return Scores(command, text, by_command[key], free_text, tuple(segs), n_frames, agreement)
 
     def _member_scores(self, lp, targets, lengths) -> np.ndarray:
         """One network's log-likelihood of every alternative (float64), floored at FLOOR_NATS below its
@@ -400,16 +410,38 @@ class NeuralRecognizer:
         if n_frames < self.settings.min_frames:
             return Recognition(None, "", 0.0, "too_short", (), n_frames, (time.perf_counter() - t0) * 1000.0)
         s = self.decoder.score(np.asarray(samples, np.float32))
+        n = self.settings.neural
         if s.command is None:
             reason = "no_hypothesis" if not s.free_text else _reject_reason(self.language, s.free_text)
             conf, command = 0.0, None
         elif s.confidence < self.threshold(s.command):
             reason, conf, command = "low_confidence", s.confidence, None
+        elif s.command.kind is not CommandKind.STOP and s.member_agreement < n.min_member_agreement:
+            reason, conf, command = "networks_disagree", s.confidence, None  # stop is never held back here
         else:
             reason, conf, command = "accepted", s.confidence, s.command
         return Recognition(
-            command, s.text, conf, reason, s.segments, s.n_frames, (time.perf_counter() - t0) * 1000.0
+            command,
+            s.text,
+            conf,
+            reason,
+            s.segments,
+            s.n_frames,
+            (time.perf_counter() - t0) * 1000.0,
+            s.member_agreement,
         )
+
+
+def _softmax(ll: np.ndarray) -> np.ndarray:
+    p = np.exp(ll - ll.max())
+    return p / p.sum()
+
+
+def _parses_to(language: CommandLanguage, text: str, canonical: str) -> bool:
+    try:
+        return language.parse(text).canonical == canonical
+    except CommandError:
+        return False
 
 
 def _reject_reason(language: CommandLanguage, text: str) -> str:

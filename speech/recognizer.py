@@ -52,6 +52,8 @@ class Recognition:
     segments: tuple[tuple[str, int, int], ...]
     n_frames: int
     decode_ms: float
+    # neural ensemble: the smallest network's own posterior of the command (1.0 otherwise)
+    member_agreement: float = 1.0
 
     @property
     def canonical(self) -> str | None:

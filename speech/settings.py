@@ -125,6 +125,9 @@ class NeuralRecognizerSettings(_Section):
     # same audio) and the log-likelihoods of all of them are averaged; 1 = off (round 6, NOTES: 3 phases
     # gave 3 more exact clips of 1000 on validation for 1.6x the decode time)
     frame_phases: int = Field(1, ge=1, le=3)
+    # a command other than stop is also rejected when one network of the ensemble, on its own, gives it
+    # less posterior than this (reason "networks_disagree"); 0 = off (round 6, NOTES)
+    min_member_agreement: float = Field(0.0, ge=0.0, le=1.0)
 
 
 class RecognizerSettings(_Section):

@@ -31,8 +31,11 @@ GRID = [
 ]
 
 
-def decide(records: list[dict], language, thresholds: tuple[float, float, float]) -> dict[str, dict]:
-    """Per SNR: exact / false / OOG accept % and stops accepted / present, at ``thresholds``."""
+def decide(
+    records: list[dict], language, thresholds: tuple[float, float, float], min_agreement: float = 0.0
+) -> dict[str, dict]:
+    """Per SNR: exact / false / OOG accept % and stops accepted / present, at ``thresholds`` (and, for
+    every command but stop, ``min_agreement``: the records' ``member_agreement``, 1.0 when absent)."""
     from rtctl.language import CommandError, CommandKind
 
     t_any, t_motion, t_stop = thresholds
@@ -49,7 +52,8 @@ def decide(records: list[dict], language, thresholds: tuple[float, float, float]
                 c = None
             if c is not None:
                 need = t_stop if c.kind is CommandKind.STOP else t_motion if c.moves_arm else t_any
-                command = c.canonical if r["confidence"] >= need else None
+                agrees = c.kind is CommandKind.STOP or r.get("member_agreement", 1.0) >= min_agreement
+                command = c.canonical if r["confidence"] >= need and agrees else None
         if r["truth"] is None:
             e["n_oog"] += 1
             e["oog"] += int(command is not None)
@@ -77,13 +81,13 @@ def fine_grid() -> list[tuple[float, float, float]]:
     return [(a, m, st) for a in steps for m in steps if m >= a for st in steps if st <= a]
 
 
-def search(records, language, max_false: float, max_oog: float, top: int = 8):
+def search(records, language, max_false: float, max_oog: float, top: int = 8, min_agreement: float = 0.0):
     """The ``top`` triples of :func:`fine_grid` with the most exact commands over all SNRs, among those
     with at most ``max_false`` % false commands at every SNR and ``max_oog`` % out-of-grammar accepts
     pooled over the SNRs; ties go to the higher thresholds (fewer surprises on unseen voices)."""
     scored = []
     for th in fine_grid():
-        res = decide(records, language, th)
+        res = decide(records, language, th, min_agreement)
         if max(v["false_pct"] for v in res.values()) > max_false:
             continue
         if sum(v["oog_pct"] for v in res.values()) / len(res) > max_oog:
@@ -108,6 +112,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--max-false", type=float, default=1.0, help="false commands %% allowed at every SNR")
     p.add_argument("--max-oog", type=float, default=2.0, help="out-of-grammar accepts %% allowed, pooled")
+    p.add_argument(
+        "--min-agreement",
+        type=float,
+        default=0.0,
+        help="also reject a command (not stop) that one network alone gives less posterior than this",
+    )
     args = p.parse_args(argv)
     data = json.loads(open(args.json).read())
     records = [r for r in data["clips"] if r["system"] == args.system]
@@ -118,12 +128,12 @@ def main(argv: list[str] | None = None) -> int:
     voices = data.get("voice_set") or ("held-out" if data.get("held_out") else "tuning")
     print(f"{args.json} ({voices} voices): thresholds targets & control / motion / stop,")  # noqa: T201
     print("then per SNR exact / false / OOG accept % (stops accepted)")  # noqa: T201
-    grid = search(records, language, args.max_false, args.max_oog) if args.search else GRID
+    grid = search(records, language, args.max_false, args.max_oog, min_agreement=args.min_agreement) if args.search else GRID
     if args.search:
         print(f"best of the fine grid with <= {args.max_false:g} % false at every SNR and <= "  # noqa: T201
               f"{args.max_oog:g} % out-of-grammar accepts pooled (most exact first):")
     for th in grid:
-        res = decide(records, language, th)
+        res = decide(records, language, th, args.min_agreement)
         cells = "  ".join(
             f"{s} dB {v['exact_pct']:.0f}/{v['false_pct']:.0f}/{v['oog_pct']:.0f} ({v['stops']})"
             for s, v in res.items()

@@ -354,3 +354,34 @@ def test_frame_phases_on_audio_too_short_to_shift(language):
     decoder = neural.NeuralDecoder(net, classes, language, frame_phases=3)
     assert len(decoder.member_log_probs(np.zeros(400, np.float32))) == 1  # 3 log-mel frames: one framing
     assert len(decoder.member_log_probs(np.zeros(16000, np.float32))) == 3
+
+
+def test_member_agreement_is_the_least_sure_networks_own_posterior(language, settings):
+    classes = neural.classes_for(language)
+    audio = np.zeros(16000, np.float32)
+    target = {5: {"alpha": 0.9}, 10: {"bravo": 0.9}, 15: {"three": 0.9}}
+    sure = _FixedNet(_frames(classes, target))
+    doubtful = _FixedNet(_frames(classes, {5: {"alpha": 0.9}, 10: {"bravo": 0.9}, 15: {"three": 0.45, "four": 0.45}}))
+    one = neural.NeuralDecoder(sure, classes, language).score(audio)
+    alone = neural.NeuralDecoder(doubtful, classes, language).score(audio)
+    fused = neural.NeuralDecoder(sure, classes, language, extra_networks=(doubtful,)).score(audio)
+    assert one.member_agreement == 1.0  # one network: nothing to disagree with
+    assert fused.command.canonical == "AB3" and fused.member_agreement == pytest.approx(alone.confidence, abs=0.02)
+    assert fused.member_agreement < 0.6 < fused.confidence
+    # the recognizer's rule: a command the doubtful network alone gives < min_member_agreement is rejected
+    recognizer = neural.NeuralRecognizer.__new__(neural.NeuralRecognizer)
+    recognizer.language, recognizer.decoder = language, neural.NeuralDecoder(
+        sure, classes, language, extra_networks=(doubtful,)
+    )
+    recognizer.settings = settings.recognizer.model_copy(deep=True)
+    recognizer.settings.neural.min_confidence = 0.5
+    assert recognizer.recognize(audio).reason == "accepted"  # off by default
+    recognizer.settings.neural.min_member_agreement = 0.6
+    r = recognizer.recognize(audio)
+    assert r.command is None and r.reason == "networks_disagree" and r.member_agreement < 0.6
+    # stop is never held back by disagreement
+    stop_sure, stop_doubtful = _FixedNet(_frames(classes, {8: {"stop": 0.9}})), _FixedNet(_frames(classes, {8: {"stop": 0.3}}))
+    recognizer.decoder = neural.NeuralDecoder(stop_sure, classes, language, extra_networks=(stop_doubtful,))
+    recognizer.settings.neural.min_confidence_stop = 0.1
+    r = recognizer.recognize(audio)
+    assert r.command is not None and r.command.canonical == "stop" and r.member_agreement < 0.6

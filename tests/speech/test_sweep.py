@@ -34,3 +34,12 @@ def test_main_prints_one_row_per_grid_point(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "tuning voices" in out and out.count("max false") == len(sweep.GRID)
     assert sweep.main([str(f), "--system", "pocketsphinx/raw"]) == 2
+
+
+def test_min_agreement_rejects_disputed_commands_but_never_stop(language):
+    records = [dict(r, member_agreement=0.3) for r in RECORDS]
+    off = sweep.decide(records, language, (0.5, 0.5, 0.5))["20"]
+    assert off == sweep.decide(RECORDS, language, (0.5, 0.5, 0.5))["20"]  # 0 = off; absent = 1.0
+    on = sweep.decide(records, language, (0.5, 0.5, 0.5), min_agreement=0.5)["20"]
+    # every command but the stop is disputed: only the stop is still accepted
+    assert (on["exact_pct"], on["false_pct"], on["oog_pct"], on["stops"]) == (25.0, 0.0, 0.0, "1/1")
