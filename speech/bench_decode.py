@@ -68,8 +68,9 @@ def run(args: argparse.Namespace) -> int:
             samples.append((time.perf_counter() - t0) * 1000.0)
         return summarize(samples)
 
+    utterances = _utterances(config.speech, np.random.default_rng(11))
     rows, records = [], []
-    for seconds, audio in _utterances(config.speech, np.random.default_rng(11)):
+    for seconds, audio in utterances:
         lps = decoder.member_log_probs(audio)
         for k, lp in enumerate(lps):
             ref = decoder._ctc_scores(lp, targets, lengths).double().numpy()
@@ -93,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
         rows,
     )
     whole = []
-    for seconds, audio in _utterances(config.speech, np.random.default_rng(11)):
+    for seconds, audio in utterances:
         s = timed(lambda audio=audio: decoder.score(audio), args.repeats)
         whole.append({"seconds": seconds, "score_ms": s})
     print_table(

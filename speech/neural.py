@@ -228,6 +228,7 @@ class NeuralDecoder:
             )
         self.index = index
         self.phrases = phrases(language)
+        self._phrase_keys = np.array([c.canonical for _, c in self.phrases])  # each phrase's command
         # non-command alternatives scored beside the commands (their posterior counts as "no command")
         self.partials = partial_phrases(language) if partials else []
         seqs = [[index[w] for w in p.split()] for p in [p for p, _ in self.phrases] + self.partials]
@@ -322,15 +323,18 @@ class NeuralDecoder:
             if key not in best_phrase or post[i] > post[phrase_texts[best_phrase[key]]]:
                 best_phrase[key] = p
         free_commands: dict[str, Command] = {}
+        free_keys: list[str | None] = []  # the command each free-loop path means, if any
         none_post = float(post[len(self.phrases) : n].sum()) + float(post[n + m])  # partials, blank path
         for j, text in enumerate(frees):
             try:  # a free-loop path that still means a command ("<garbage> stop" is stop)
                 c = self.language.parse(text)
             except CommandError:
                 none_post += float(post[n + j])
+                free_keys.append(None)
                 continue
             by_command[c.canonical] = by_command.get(c.canonical, 0.0) + float(post[n + j])
             free_commands.setdefault(c.canonical, c)
+            free_keys.append(c.canonical)
         key = max(by_command, key=by_command.__getitem__)
         n_frames = int(len(samples) // HOP)
         if by_command[key] < none_post:
@@ -340,9 +344,8 @@ class NeuralDecoder:
         agreement = 1.0
         if len(lps) > 1:  # each network's own posterior of the fused command: its phrases and free paths
             means_key = np.zeros(ll.size, dtype=bool)
-            means_key[: len(self.phrases)] = [c.canonical == key for _, c in self.phrases]
-            for j, text_j in enumerate(frees):
-                means_key[n + j] = _parses_to(self.language, text_j, key)
+            means_key[: len(self.phrases)] = self._phrase_keys == key
+            means_key[n : n + m] = [k == key for k in free_keys]
             agreement = float(min(_softmax(m_ll)[means_key].sum() for m_ll in member_ll))
         return Scores(command, text, by_command[key], free_text, tuple(segs), n_frames, agreement)
 
@@ -435,13 +438,6 @@ class NeuralRecognizer:
 def _softmax(ll: np.ndarray) -> np.ndarray:
     p = np.exp(ll - ll.max())
     return p / p.sum()
-
-
-def _parses_to(language: CommandLanguage, text: str, canonical: str) -> bool:
-    try:
-        return language.parse(text).canonical == canonical
-    except CommandError:
-        return False
 
 
 def _reject_reason(language: CommandLanguage, text: str) -> str:
