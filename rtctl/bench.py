@@ -45,4 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    return int(importlib.import_module(args._bench_module).run(args) or 0)
+    from rtctl.config import ConfigError
+
+    try:
+        return int(importlib.import_module(args._bench_module).run(args) or 0)
+    except ConfigError as exc:  # a bad --config is the user's input: a sentence, not a traceback
+        print(f"rtctl bench {args.bench}: {exc}")  # noqa: T201
+        return 2

@@ -53,7 +53,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     torch.set_num_threads(1)
     config = load_config(args.config)
-    decoder = NeuralRecognizer(CommandLanguage.from_config(config), config.speech.recognizer).decoder
+    try:
+        decoder = NeuralRecognizer(CommandLanguage.from_config(config), config.speech.recognizer).decoder
+    except ValueError as exc:  # missing, corrupt or mismatched weights
+        print(f"rtctl bench decode: {exc}")  # noqa: T201
+        return 2
     seqs = [[decoder.index[w] for w in p.split()] for p, _ in decoder.phrases] + [
         [decoder.index[w] for w in p.split()] for p in decoder.partials
     ]

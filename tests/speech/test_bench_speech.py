@@ -62,3 +62,18 @@ def test_decode_benchmark_compares_the_trie_with_ctc_loss(tmp_path, capsys):
         assert r["ctc_loss_ms"]["n"] == r["trie_ms"]["n"] == 1 and r["ratio_p50"] > 0
     assert "ratio p50" in capsys.readouterr().out
     assert bench_decode.run(argparse.Namespace(repeats=0, config=None, json=None)) == 2
+
+
+def test_bench_refuses_a_bad_config_or_missing_weights_with_a_sentence(tmp_path, capsys):
+    from rtctl.cli import main
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[speech.recognizer.neural]\nmin_member_agreement = 1.5\n")
+    assert main(["bench", "decode", "--config", str(bad)]) == 2
+    assert "min_member_agreement = 1.5" in capsys.readouterr().out
+    assert main(["bench", "decode", "--config", str(tmp_path / "none.toml")]) == 2
+    assert "config file not found" in capsys.readouterr().out
+    missing = tmp_path / "missing.toml"
+    missing.write_text('[speech.recognizer.neural]\nensemble_weights = ["nope.pt"]\n')
+    assert main(["bench", "decode", "--config", str(missing)]) == 2
+    assert "nope.pt missing" in capsys.readouterr().out
