@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
 from rtctl.sim.process import SimulatorProcess
 from safety.access import generate_credentials, load_credentials, open_session
 from safety.liveliness import declare_node_token
@@ -41,7 +42,15 @@ def test_desk_session_select_arm_go_stop_reset(tmp_path):
     creds = generate_credentials(tmp_path / "credentials.toml")
     with SimulatorProcess() as sim:
         override = tmp_path / "desk.toml"
-        override.write_text((REPO / "config/examples/desk.toml").read_text().replace("127.0.0.2", sim.host)
+        # README's desk.toml, with the simulator tests' tolerance for a stalled stream (conftest's
+        # SIM_TEST_OVERRIDE: the loop's and the supervisor's arm-state age); a fresh-clone run once
+        # stopped here on a 102 ms old arm state against the default 100 ms
+        state_age_s = SIM_TEST_OVERRIDE["loop"]["max_state_age_s"]
+        robot_state_age_s = SIM_TEST_OVERRIDE["safety.staleness"]["robot_state_max_age_s"]
+        desk = (REPO / "config/examples/desk.toml").read_text().replace("127.0.0.2", sim.host)
+        assert "[safety.staleness]\n" in desk and "[loop]" not in desk
+        desk = desk.replace("[safety.staleness]\n", f"[safety.staleness]\nrobot_state_max_age_s = {robot_state_age_s}\n")
+        override.write_text(desk + f"\n[loop]\nmax_state_age_s = {state_age_s}\n"
                             + f'\n[bus]\nservice_endpoints = ["tcp/127.0.0.1:{port}"]\n'
                             f'[bus.access]\ncredentials_file = "{creds}"\n'
                             f'[safety]\naudit_path = "{tmp_path / "audit.jsonl"}"\n')
@@ -67,7 +76,7 @@ def test_desk_session_select_arm_go_stop_reset(tmp_path):
             assert send("operator", "FG2").returncode == 0
             deadline = time.monotonic() + 20
             while (r := send("operator", "arm")).returncode != 0:  # until the service has seen the token
-                assert time.monotonic() < deadline, r.stdout + r.stderr
+                assert time.monotonic() < deadline, r.stdout + r.stderr + _stops(tmp_path / "audit.jsonl")
             go = send("operator", "go")
             # a refusal here once came under load, from stopped: name the stop (the audit log has it)
             assert go.returncode == 0, go.stdout + go.stderr + _stops(tmp_path / "audit.jsonl")
