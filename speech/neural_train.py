@@ -155,6 +155,26 @@ def _oog(rng, near_misses: bool = True) -> str:
     return " ".join(rng.choice(words, size=int(rng.integers(1, 6))))
 
 
+def emphasis_pools(
+    language, words, phrases, key: str = "[speech.training] recognizer_emphasis_words"
+) -> tuple[list[str], list[str]]:
+    """The target and control phrases that contain one of ``words`` (``recognizer_emphasis_words``).
+
+    Raises
+    ------
+    ValueError
+        a word is not in the command vocabulary (named; every vocabulary word is in some phrase).
+    """
+    unknown = sorted(set(words) - set(language.vocabulary()))
+    if unknown:
+        raise ValueError(
+            f"{key}: {', '.join(map(repr, unknown))} not in the command vocabulary"
+        )
+    chosen = set(words)
+    hits = [(p, c) for p, c in phrases if chosen & set(p.split())]
+    return [p for p, c in hits if c.column], [p for p, c in hits if not c.column]
+
+
 def label(text: str, index: dict[str, int], garbage: int) -> list[int]:
     """Word ids of ``text``: vocabulary words as themselves, every other word ``<garbage>``."""
     return [index.get(w, garbage) for w in text.split()]
@@ -202,11 +222,17 @@ def synthesize_items(settings, language, n: int, rng, exclude: set[str]):
     all_phrases = neural.phrases(language)
     targets = [p for p, c in all_phrases if c.column]
     controls = [p for p, c in all_phrases if not c.column]
+    emphasis = settings.training.recognizer_emphasis_fraction if settings.training.recognizer_emphasis_words else 0.0
+    stressed = emphasis_pools(language, settings.training.recognizer_emphasis_words, all_phrases)
     plan = []  # (text, voice, tract factor): drawn first, then synthesised in one batch
     for k in range(n):
         r = k % 20
         if r < 12:  # commands: half targets, half control phrases
-            text = str(rng.choice(targets if r % 2 == 0 else controls))
+            drawn_from = targets if r % 2 == 0 else controls
+            # an extra draw only with emphasis on: without it the shipped networks' draws are unchanged
+            if emphasis > 0 and rng.random() < emphasis and stressed[r % 2]:
+                drawn_from = stressed[r % 2]
+            text = str(rng.choice(drawn_from))
         elif r < (15 if near else 16):
             text = _oog(rng, near)
         else:  # near misses, partial commands, random vocabulary strings (never a benchmark phrase verbatim)
@@ -374,6 +400,8 @@ def train_recognizer(settings, language, seed: int, exclude: set[str] | None = N
         "synthesisers": list(t.recognizer_synthesisers),
         "espeak_variants": t.recognizer_espeak_variants,
         "snr_db": [t.recognizer_snr_min_db, t.recognizer_snr_max_db],
+        "emphasis_words": list(t.recognizer_emphasis_words),
+        "emphasis_fraction": t.recognizer_emphasis_fraction,
         "voices": len(voices_of(t.recognizer_synthesisers, t.recognizer_espeak_variants)),
     }
     return net, classes, hyper, report

@@ -167,6 +167,9 @@ class WideRecognizerTraining(_Section):
     # the range of the training mix's SNR (uniform, dB); round 6's low-SNR member: -10..15
     snr_min_db: float = Field(-8.0, ge=-30.0, le=60.0)
     snr_max_db: float = Field(25.0, ge=-30.0, le=60.0)
+    # confusable-word emphasis (round 7's fifth member): see [speech.training] recognizer_emphasis_*
+    emphasis_words: list[str] = Field(default_factory=list, max_length=64)
+    emphasis_fraction: float = Field(0.0, ge=0.0, le=1.0)
 
     @model_validator(mode="after")
     def _snr_range(self):
@@ -200,6 +203,12 @@ class TrainingSettings(_Section):
     # each training mix's SNR is drawn uniformly from this range (dB; the shipped rounds 2-5: -8..25)
     recognizer_snr_min_db: float = Field(-8.0, ge=-30.0, le=60.0)
     recognizer_snr_max_db: float = Field(25.0, ge=-30.0, le=60.0)
+    # confusable-word emphasis: this fraction of the command draws is drawn instead from the commands
+    # that contain one of these vocabulary words (targets for a depth or letter word, control phrases
+    # for a control word), so the network hears more of the pairs it confuses in noise ("five" /
+    # "nine", "up" / "arm"); none (the default) gives the shipped networks' draws exactly
+    recognizer_emphasis_words: list[str] = Field(default_factory=list, max_length=64)
+    recognizer_emphasis_fraction: float = Field(0.0, ge=0.0, le=1.0)
     # synthesisers whose voices make the training pool (speech.synthesis.voices_of): espeak-ng's tuning
     # voices, flite's and festival's voices (Debian packages; training only, never the benchmark)
     # (the shipped round 2 weights: espeak-ng only; round 3's pool with flite and festival validated worse)

@@ -44,6 +44,8 @@ def wide_settings(settings):
             "recognizer_espeak_variants": w.espeak_variants,
             "recognizer_snr_min_db": w.snr_min_db,
             "recognizer_snr_max_db": w.snr_max_db,
+            "recognizer_emphasis_words": list(w.emphasis_words),
+            "recognizer_emphasis_fraction": w.emphasis_fraction,
         }
     )
     return wide
@@ -334,6 +336,18 @@ def run(args: argparse.Namespace) -> int:
                 "(the shipped weights were trained with " + ", ".join(t.recognizer_synthesisers) + ")"
             )
             return 2
+        from speech import neural
+        from speech.neural_train import emphasis_pools
+
+        for words, key in (
+            (t.recognizer_emphasis_words, "[speech.training] recognizer_emphasis_words"),
+            (t.wide_recognizer.emphasis_words, "[speech.training.wide_recognizer] emphasis_words"),
+        ):
+            try:
+                emphasis_pools(language, words, neural.phrases(language), key)
+            except ValueError as exc:
+                print(f"rtctl train-denoiser: {exc}")
+                return 2
     t0 = time.perf_counter()
     clips = []
     if steps & {"bp", "fusion", "enhancer"}:

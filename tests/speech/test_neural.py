@@ -75,6 +75,8 @@ def test_config_validation_names_the_key(tmp_path):
         ("[speech.training]\nrecognizer_snr_min_db = 30.0\n", "recognizer_snr_min_db"),  # above the max
         ("[speech.training.wide_recognizer]\nsnr_max_db = -20.0\n", "snr_max_db"),
         ("[speech.recognizer.neural]\nframe_phases = 0\n", "frame_phases"),
+        ("[speech.training]\nrecognizer_emphasis_fraction = 1.5\n", "recognizer_emphasis_fraction"),
+        ("[speech.training.wide_recognizer]\nemphasis_fraction = -0.1\n", "emphasis_fraction"),
     ):
         path = tmp_path / "bad.toml"
         path.write_text(body)
@@ -149,6 +151,52 @@ def test_training_mix_snr_follows_the_configured_range(monkeypatch):
     assert np.array_equal(a[0], b[0])
     wide = wide_settings(SpeechSettings.model_validate({"training": {"wide_recognizer": {"snr_min_db": -10}}}))
     assert (wide.training.recognizer_snr_min_db, wide.training.recognizer_snr_max_db) == (-10.0, 25.0)
+
+
+def _planned_texts(monkeypatch, language, training: dict, n: int = 2000) -> list[str]:
+    """The texts synthesize_items draws (synthesis replaced by silence: only the draws matter)."""
+    from speech import neural_train, synthesis
+
+    monkeypatch.setattr(synthesis, "missing_synthesisers", lambda engines: [])
+    s = SpeechSettings.model_validate({"training": training})
+    pool = set(synthesis.voices_of(s.training.recognizer_synthesisers, s.training.recognizer_espeak_variants))
+
+    def silent(plan, audio):
+        assert all(v.name in pool for _, v in plan)  # a training voice for every text
+        return [np.zeros(160) for _ in plan]
+
+    monkeypatch.setattr(synthesis, "synthesize_many", silent)
+    items = neural_train.synthesize_items(s, language, n, np.random.default_rng(11), set())
+    return [text for _, text, _ in items]
+
+
+def test_confusable_word_emphasis_draws_more_of_those_commands(monkeypatch, language):
+    from speech import neural_train
+    from speech.train import wide_settings
+
+    plain = _planned_texts(monkeypatch, language, {})
+    # words without a fraction take exactly the default draws (the shipped networks' data)
+    assert _planned_texts(monkeypatch, language, {"recognizer_emphasis_words": ["five"]}) == plain
+    stressed = _planned_texts(
+        monkeypatch,
+        language,
+        {"recognizer_emphasis_words": ["five", "nine", "up"], "recognizer_emphasis_fraction": 0.3},
+    )
+
+    def share(texts, targets: bool) -> float:
+        cmds = [t for t in texts if t in set(p for p, c in neural.phrases(language) if bool(c.column) == targets)]
+        hit = [t for t in cmds if {"five", "nine", "up"} & set(t.split())]
+        return len(hit) / len(cmds)
+
+    # depth five or nine: 2 in 9 targets by default, 0.3 + 0.7 * 2 / 9 = 0.46 with emphasis
+    assert share(plain, True) < 0.3 and share(stressed, True) > 0.38
+    assert share(plain, False) < 0.13 and share(stressed, False) > 0.25  # "up": 1 in 14 control phrases
+    with pytest.raises(ValueError, match="'fivee'"):
+        neural_train.emphasis_pools(language, ["fivee", "nine"], neural.phrases(language))
+    wide = wide_settings(
+        SpeechSettings.model_validate({"training": {"wide_recognizer": {"emphasis_words": ["up"], "emphasis_fraction": 0.3}}})
+    )
+    assert wide.training.recognizer_emphasis_words == ["up"] and wide.training.recognizer_emphasis_fraction == 0.3
 
 
 def test_training_negatives_and_masking(language):

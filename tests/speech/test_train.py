@@ -82,6 +82,17 @@ def test_missing_synthesiser_is_named_before_training(tmp_path, monkeypatch, cap
     assert not (out / "recognizer.pt").exists()
 
 
+def test_unknown_emphasis_word_is_named_before_training(tmp_path, capsys):
+    cfg = tmp_path / "emph.toml"
+    cfg.write_text('[speech.training.wide_recognizer]\nemphasis_words = ["five", "niner"]\nemphasis_fraction = 0.3\n')
+    out = tmp_path / "w"
+    args = argparse.Namespace(config=str(cfg), seed=1, utterances=None, out=str(out), only=["recognizer_wide"])
+    assert train.run(args) == 2
+    msg = capsys.readouterr().out
+    assert "'niner'" in msg and "[speech.training.wide_recognizer] emphasis_words" in msg
+    assert not (out / "recognizer_wide.pt").exists()
+
+
 def test_the_wide_member_is_the_recognizer_trained_with_its_settings(tmp_path, espeak):
     """`--only recognizer_wide` = `--only recognizer` with [speech.training.wide_recognizer]'s values in
     the recognizer_* keys (how the shipped recognizer_wide.pt was trained: speech/NOTES.md round 4)."""
