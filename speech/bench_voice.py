@@ -147,6 +147,7 @@ def _score(clips, pipe, n_cmd: int, n_oog: int, language) -> tuple[dict, list[di
                 "parsed": _parsed(language, r.text),
                 "confidence": r.confidence,
                 "member_agreement": r.member_agreement,
+                "twin_ratio": r.twin_ratio,
                 "reason": r.reason,
                 "voice": clip.voice,
                 "decode_ms": res.decode_ms,

@@ -31,7 +31,8 @@ target prefix and lone non-command word ("show", "alpha bravo") as no command.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -195,6 +196,9 @@ class Scores:
     # the smallest, over the ensemble's networks (and frame phases), of that network's own posterior
     # of ``command`` (1.0 for one network or no command): low when the networks disagree
     member_agreement: float = 1.0
+    # the fused posterior of every command with any (canonical form -> posterior; empty when no
+    # command wins): what the recognizer's confusable-twin rule compares
+    posteriors: Mapping[str, float] = field(default_factory=dict)
 
 
 class NeuralDecoder:
@@ -347,7 +351,7 @@ class NeuralDecoder:
             means_key[: len(self.phrases)] = self._phrase_keys == key
             means_key[n : n + m] = [k == key for k in free_keys]
             agreement = float(min(_softmax(m_ll)[means_key].sum() for m_ll in member_ll))
-        return Scores(command, text, by_command[key], free_text, tuple(segs), n_frames, agreement)
+        return Scores(command, text, by_command[key], free_text, tuple(segs), n_frames, agreement, by_command)
 
     def _member_scores(self, lp, targets, lengths) -> np.ndarray:
         """One network's log-likelihood of every alternative (float64), floored at FLOOR_NATS below its
@@ -377,13 +381,20 @@ class NeuralDecoder:
 class NeuralRecognizer:
     """The neural engine behind :class:`speech.pipeline.VoicePipeline` (same interface as GrammarRecognizer)."""
 
-    def __init__(self, language: CommandLanguage, settings, sample_rate_hz: int = 16000, weights=None):
+    def __init__(
+        self, language: CommandLanguage, settings, sample_rate_hz: int = 16000, weights=None, decoder=None
+    ):
+        """``settings``: RecognizerSettings.  ``decoder``: an already built :class:`NeuralDecoder` (tests);
+        otherwise the weights of ``weights`` or the settings are loaded.  ValueError names a missing
+        or corrupt weights file, or a confusable-twin word that is not in the vocabulary."""
         self.language = language
         self.settings = settings  # RecognizerSettings
-        path = Path(weights) if weights else (
-            Path(settings.neural.weights) if settings.neural.weights else DEFAULT_WEIGHTS
-        )
         n = settings.neural
+        self.twins = confusable_twins(language, n.confusable_twins)
+        if decoder is not None:
+            self.decoder = decoder
+            return
+        path = Path(weights) if weights else (Path(n.weights) if n.weights else DEFAULT_WEIGHTS)
         self.decoder = NeuralDecoder.load(
             path,
             language,
@@ -402,7 +413,16 @@ class NeuralRecognizer:
             return n.min_confidence_stop
         if command.moves_arm:
             return n.min_confidence_motion
-        return n.min_confidence
+        if command.kind is CommandKind.TARGET or n.min_confidence_control is None:
+            return n.min_confidence
+        return n.min_confidence_control
+
+    def twin_ratio(self, s: Scores) -> float:
+        """The largest posterior of a confusable twin of ``s.command`` over the command's own (0 without)."""
+        if s.command is None or not s.posteriors:
+            return 0.0
+        own = s.posteriors[s.command.canonical]
+        return max((s.posteriors.get(t, 0.0) / own for t in self.twins.get(s.command.canonical, ())), default=0.0)
 
     def recognize(self, samples: np.ndarray, raw: np.ndarray | None = None):
         """Decode and decide one utterance (n,) float32; never raises for odd audio content."""
@@ -414,11 +434,14 @@ class NeuralRecognizer:
             return Recognition(None, "", 0.0, "too_short", (), n_frames, (time.perf_counter() - t0) * 1000.0)
         s = self.decoder.score(np.asarray(samples, np.float32))
         n = self.settings.neural
+        twin = self.twin_ratio(s)
         if s.command is None:
             reason = "no_hypothesis" if not s.free_text else _reject_reason(self.language, s.free_text)
             conf, command = 0.0, None
         elif s.confidence < self.threshold(s.command):
             reason, conf, command = "low_confidence", s.confidence, None
+        elif twin >= n.max_twin_ratio:
+            reason, conf, command = "confusable_twin", s.confidence, None  # "nine" may have been heard as "five"
         elif s.command.kind is not CommandKind.STOP and s.member_agreement < n.min_member_agreement:
             reason, conf, command = "networks_disagree", s.confidence, None  # stop is never held back here
         else:
@@ -432,7 +455,41 @@ class NeuralRecognizer:
             s.n_frames,
             (time.perf_counter() - t0) * 1000.0,
             s.member_agreement,
+            twin,
         )
+
+
+def confusable_twins(language: CommandLanguage, pairs) -> dict[str, tuple[str, ...]]:
+    """For every command whose spoken phrase holds the first word of a pair of ``pairs``
+    (``[speech.recognizer.neural] confusable_twins``), the commands (canonical forms) it becomes with
+    that word replaced by the pair's second word: "alpha bravo five" (AB5) -> AB9 for (five, nine).
+
+    Raises
+    ------
+    ValueError
+        a word of a pair is not in the command vocabulary (named).
+    """
+    vocabulary = set(language.vocabulary())
+    unknown = sorted({w for pair in pairs for w in pair} - vocabulary)
+    if unknown:
+        raise ValueError(
+            f"[speech.recognizer.neural] confusable_twins: {', '.join(map(repr, unknown))} not in the "
+            "command vocabulary"
+        )
+    out: dict[str, list[str]] = {}
+    for text, command in phrases(language):
+        words = text.split()
+        for heard, meant in pairs:
+            for i, w in enumerate(words):
+                if w != heard:
+                    continue
+                try:
+                    twin = language.parse(" ".join(words[:i] + [meant] + words[i + 1 :])).canonical
+                except CommandError:
+                    continue
+                if twin != command.canonical and twin not in out.setdefault(command.canonical, []):
+                    out[command.canonical].append(twin)
+    return {k: tuple(v) for k, v in out.items()}
 
 
 def _softmax(ll: np.ndarray) -> np.ndarray:

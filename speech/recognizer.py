@@ -54,6 +54,9 @@ class Recognition:
     decode_ms: float
     # neural ensemble: the smallest network's own posterior of the command (1.0 otherwise)
     member_agreement: float = 1.0
+    # neural engine: the largest posterior of a confusable twin of the best command ("AB9" for
+    # "AB5") over the command's own (0.0 without twins, or for other engines)
+    twin_ratio: float = 0.0
 
     @property
     def canonical(self) -> str | None:

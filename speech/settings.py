@@ -106,7 +106,9 @@ class NeuralRecognizerSettings(_Section):
     # (`python -m speech.sweep --search`); stop lowest; motion also waits for the read-back confirm
     # (round 6, four networks: the same search with no false command at any SNR and <= 0.5 % out-of-grammar
     # accepts, after <= 1 % / 2 % gave 0.6 / 0.6 / 0.55 and 2 % false at 5 dB on held-out voices: NOTES)
-    min_confidence: float = Field(0.65, ge=0.0, le=1.0)  # targets, display and control words
+    min_confidence: float = Field(0.65, ge=0.0, le=1.0)  # targets (guide-plate holes and depths)
+    # arm, disarm, confirm, cancel, next, show / hide path; unset = min_confidence (as before round 7)
+    min_confidence_control: float | None = Field(None, ge=0.0, le=1.0)
     min_confidence_motion: float = Field(0.7, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
     min_confidence_stop: float = Field(0.55, ge=0.0, le=1.0)  # a missed stop is worse than a false one
     # also score every proper prefix of a target and every lone non-command word ("show", "alpha bravo")
@@ -128,6 +130,13 @@ class NeuralRecognizerSettings(_Section):
     # a command other than stop is also rejected when one network of the ensemble, on its own, gives it
     # less posterior than this (reason "networks_disagree"); 0 = off (round 6, NOTES)
     min_member_agreement: float = Field(0.0, ge=0.0, le=1.0)
+    # confusable twins (round 7, NOTES): a command whose phrase holds the first word of a pair is
+    # rejected (reason "confusable_twin") when the command with that word replaced by the second one
+    # has at least max_twin_ratio of its posterior.  In loud noise a depth "nine" loses its nasals and
+    # is heard as "five" with confidence 0.75-0.97 (never the other way round on validation), while a
+    # true "five" leaves almost no posterior on "nine"; [] = off
+    confusable_twins: list[tuple[str, str]] = Field(default_factory=lambda: [("five", "nine")], max_length=32)
+    max_twin_ratio: float = Field(0.1, gt=0.0, le=1.0)
 
 
 class RecognizerSettings(_Section):

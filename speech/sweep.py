@@ -32,10 +32,16 @@ GRID = [
 
 
 def decide(
-    records: list[dict], language, thresholds: tuple[float, float, float], min_agreement: float = 0.0
+    records: list[dict],
+    language,
+    thresholds: tuple[float, float, float],
+    min_agreement: float = 0.0,
+    max_twin_ratio: float | None = None,
 ) -> dict[str, dict]:
     """Per SNR: exact / false / OOG accept % and stops accepted / present, at ``thresholds`` (and, for
-    every command but stop, ``min_agreement``: the records' ``member_agreement``, 1.0 when absent)."""
+    every command but stop, ``min_agreement``: the records' ``member_agreement``, 1.0 when absent;
+    with ``max_twin_ratio``, a command whose ``twin_ratio`` reaches it is rejected: the confusable-twin
+    rule; None keeps the run's own decisions on that rule, i.e. drops only the records it rejected)."""
     from rtctl.language import CommandError, CommandKind
 
     t_any, t_motion, t_stop = thresholds
@@ -53,7 +59,11 @@ def decide(
             if c is not None:
                 need = t_stop if c.kind is CommandKind.STOP else t_motion if c.moves_arm else t_any
                 agrees = c.kind is CommandKind.STOP or r.get("member_agreement", 1.0) >= min_agreement
-                command = c.canonical if r["confidence"] >= need and agrees else None
+                if max_twin_ratio is None:
+                    twin_ok = r.get("reason") != "confusable_twin"
+                else:
+                    twin_ok = r.get("twin_ratio", 0.0) < max_twin_ratio
+                command = c.canonical if r["confidence"] >= need and agrees and twin_ok else None
         if r["truth"] is None:
             e["n_oog"] += 1
             e["oog"] += int(command is not None)
@@ -81,13 +91,21 @@ def fine_grid() -> list[tuple[float, float, float]]:
     return [(a, m, st) for a in steps for m in steps if m >= a for st in steps if st <= a]
 
 
-def search(records, language, max_false: float, max_oog: float, top: int = 8, min_agreement: float = 0.0):
+def search(
+    records,
+    language,
+    max_false: float,
+    max_oog: float,
+    top: int = 8,
+    min_agreement: float = 0.0,
+    max_twin_ratio: float | None = None,
+):
     """The ``top`` triples of :func:`fine_grid` with the most exact commands over all SNRs, among those
     with at most ``max_false`` % false commands at every SNR and ``max_oog`` % out-of-grammar accepts
     pooled over the SNRs; ties go to the higher thresholds (fewer surprises on unseen voices)."""
     scored = []
     for th in fine_grid():
-        res = decide(records, language, th, min_agreement)
+        res = decide(records, language, th, min_agreement, max_twin_ratio)
         if max(v["false_pct"] for v in res.values()) > max_false:
             continue
         if sum(v["oog_pct"] for v in res.values()) / len(res) > max_oog:
@@ -118,6 +136,13 @@ def main(argv: list[str] | None = None) -> int:
         default=0.0,
         help="also reject a command (not stop) that one network alone gives less posterior than this",
     )
+    p.add_argument(
+        "--max-twin-ratio",
+        type=float,
+        default=None,
+        help="reject a command whose confusable twin has this share of its posterior (records' twin_ratio); "
+        "default: as the run decided",
+    )
     args = p.parse_args(argv)
     data = json.loads(open(args.json).read())
     records = [r for r in data["clips"] if r["system"] == args.system]
@@ -128,12 +153,17 @@ def main(argv: list[str] | None = None) -> int:
     voices = data.get("voice_set") or ("held-out" if data.get("held_out") else "tuning")
     print(f"{args.json} ({voices} voices): thresholds targets & control / motion / stop,")  # noqa: T201
     print("then per SNR exact / false / OOG accept % (stops accepted)")  # noqa: T201
-    grid = search(records, language, args.max_false, args.max_oog, min_agreement=args.min_agreement) if args.search else GRID
+    grid = (
+        search(records, language, args.max_false, args.max_oog, min_agreement=args.min_agreement,
+               max_twin_ratio=args.max_twin_ratio)
+        if args.search
+        else GRID
+    )
     if args.search:
         print(f"best of the fine grid with <= {args.max_false:g} % false at every SNR and <= "  # noqa: T201
               f"{args.max_oog:g} % out-of-grammar accepts pooled (most exact first):")
     for th in grid:
-        res = decide(records, language, th, args.min_agreement)
+        res = decide(records, language, th, args.min_agreement, args.max_twin_ratio)
         cells = "  ".join(
             f"{s} dB {v['exact_pct']:.0f}/{v['false_pct']:.0f}/{v['oog_pct']:.0f} ({v['stops']})"
             for s, v in res.items()

@@ -75,6 +75,9 @@ def test_config_validation_names_the_key(tmp_path):
         ("[speech.training]\nrecognizer_snr_min_db = 30.0\n", "recognizer_snr_min_db"),  # above the max
         ("[speech.training.wide_recognizer]\nsnr_max_db = -20.0\n", "snr_max_db"),
         ("[speech.recognizer.neural]\nframe_phases = 0\n", "frame_phases"),
+        ("[speech.recognizer.neural]\nmax_twin_ratio = 0.0\n", "max_twin_ratio"),
+        ('[speech.recognizer.neural]\nconfusable_twins = [["five"]]\n', "confusable_twins"),
+        ("[speech.recognizer.neural]\nmin_confidence_control = 2.0\n", "min_confidence_control"),
         ("[speech.training]\nrecognizer_emphasis_fraction = 1.5\n", "recognizer_emphasis_fraction"),
         ("[speech.training.wide_recognizer]\nemphasis_fraction = -0.1\n", "emphasis_fraction"),
     ):
@@ -417,11 +420,11 @@ def test_member_agreement_is_the_least_sure_networks_own_posterior(language, set
     assert fused.command.canonical == "AB3" and fused.member_agreement == pytest.approx(alone.confidence, abs=0.02)
     assert fused.member_agreement < 0.6 < fused.confidence
     # the recognizer's rule: a command the doubtful network alone gives < min_member_agreement is rejected
-    recognizer = neural.NeuralRecognizer.__new__(neural.NeuralRecognizer)
-    recognizer.language, recognizer.decoder = language, neural.NeuralDecoder(
-        sure, classes, language, extra_networks=(doubtful,)
+    recognizer = neural.NeuralRecognizer(
+        language,
+        settings.recognizer.model_copy(deep=True),
+        decoder=neural.NeuralDecoder(sure, classes, language, extra_networks=(doubtful,)),
     )
-    recognizer.settings = settings.recognizer.model_copy(deep=True)
     recognizer.settings.neural.min_confidence = 0.5
     assert recognizer.recognize(audio).reason == "accepted"  # off by default
     recognizer.settings.neural.min_member_agreement = 0.6
@@ -433,3 +436,52 @@ def test_member_agreement_is_the_least_sure_networks_own_posterior(language, set
     recognizer.settings.neural.min_confidence_stop = 0.1
     r = recognizer.recognize(audio)
     assert r.command is not None and r.command.canonical == "stop" and r.member_agreement < 0.6
+
+
+def test_confusable_twins_map_a_heard_word_to_the_command_it_may_have_been(language):
+    twins = neural.confusable_twins(language, [("five", "nine")])
+    assert twins["AB5"] == ("AB9",) and twins["MM5"] == ("MM9",)
+    assert "AB9" not in twins and "stop" not in twins  # one direction only; no five, no twin
+    assert len(twins) == 13 * 13  # every column x row at depth five (NATO columns and rows A-M)
+    assert neural.confusable_twins(language, []) == {}
+    with pytest.raises(ValueError, match="'niner'"):
+        neural.confusable_twins(language, [("five", "niner")])
+
+
+def _five_or_nine(classes, p_nine: float):
+    return _FixedNet(_frames(classes, {5: {"alpha": 0.9}, 10: {"bravo": 0.9}, 15: {"five": 0.95 - p_nine, "nine": p_nine}}))
+
+
+def test_a_five_that_may_be_a_nine_is_rejected_not_misheard(language, settings):
+    classes = neural.classes_for(language)
+    audio = np.zeros(16000, np.float32)
+    s = settings.recognizer.model_copy(deep=True)
+    s.neural.min_confidence = 0.5
+    assert s.neural.confusable_twins == [("five", "nine")] and s.neural.max_twin_ratio == 0.1  # the defaults
+    doubtful = neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(_five_or_nine(classes, 0.2), classes, language))
+    r = doubtful.recognize(audio)
+    # AB5 wins with about 0.75 / 0.95 of the posterior (over 0.5) but AB9 holds about a third of that
+    assert r.command is None and r.reason == "confusable_twin" and r.confidence > 0.5
+    assert r.twin_ratio == pytest.approx(0.2 / 0.75, rel=0.05)
+    clear = neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(_five_or_nine(classes, 0.01), classes, language))
+    r = clear.recognize(audio)
+    assert r.canonical == "AB5" and r.reason == "accepted" and r.twin_ratio < 0.1
+    # a nine is never held back by the five (one direction), and [] switches the rule off
+    nine = _FixedNet(_frames(classes, {5: {"alpha": 0.9}, 10: {"bravo": 0.9}, 15: {"nine": 0.75, "five": 0.2}}))
+    assert neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(nine, classes, language)).recognize(audio).canonical == "AB9"
+    s.neural.confusable_twins = []
+    off = neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(_five_or_nine(classes, 0.2), classes, language))
+    assert off.recognize(audio).canonical == "AB5"
+
+
+def test_control_words_take_their_own_threshold_when_set(language, settings):
+    s = settings.recognizer.model_copy(deep=True)
+    classes = neural.classes_for(language)
+    rec = neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(_FixedNet(_frames(classes, {})), classes, language))
+    arm, target = language.parse("arm"), language.parse("alpha bravo three")
+    s.neural.min_confidence, s.neural.min_confidence_control = 0.7, None
+    assert rec.threshold(arm) == rec.threshold(target) == 0.7  # unset: min_confidence, as before
+    s.neural.min_confidence_control = 0.6
+    assert (rec.threshold(arm), rec.threshold(target)) == (0.6, 0.7)
+    assert rec.threshold(language.parse("stop")) == s.neural.min_confidence_stop
+    assert rec.threshold(language.parse("go")) == s.neural.min_confidence_motion

@@ -43,3 +43,17 @@ def test_min_agreement_rejects_disputed_commands_but_never_stop(language):
     on = sweep.decide(records, language, (0.5, 0.5, 0.5), min_agreement=0.5)["20"]
     # every command but the stop is disputed: only the stop is still accepted
     assert (on["exact_pct"], on["false_pct"], on["oog_pct"], on["stops"]) == (25.0, 0.0, 0.0, "1/1")
+
+
+def test_twin_ratio_rejects_a_five_that_may_be_a_nine(language):
+    nine_as_five = dict(_rec(0.0, "AB9", "alpha bravo nine", "alpha bravo five", 0.85), twin_ratio=0.2)
+    true_five = dict(_rec(0.0, "CD5", "charlie delta five", "charlie delta five", 0.9), twin_ratio=0.01)
+    rejected = dict(nine_as_five, reason="confusable_twin")  # what a run with the rule on recorded
+    records = [nine_as_five, true_five]
+    off = sweep.decide(records, language, (0.5, 0.5, 0.5))["0"]
+    assert (off["exact_pct"], off["false_pct"]) == (50.0, 50.0)  # records without the rule's reason
+    on = sweep.decide(records, language, (0.5, 0.5, 0.5), max_twin_ratio=0.1)["0"]
+    assert (on["exact_pct"], on["false_pct"]) == (50.0, 0.0)
+    assert sweep.decide([rejected, true_five], language, (0.5, 0.5, 0.5))["0"]["false_pct"] == 0.0
+    # a lenient ratio re-admits what the run rejected
+    assert sweep.decide([rejected, true_five], language, (0.5, 0.5, 0.5), max_twin_ratio=0.5)["0"]["false_pct"] == 50.0
