@@ -440,8 +440,9 @@ class NeuralRecognizer:
             conf, command = 0.0, None
         elif s.confidence < self.threshold(s.command):
             reason, conf, command = "low_confidence", s.confidence, None
-        elif twin >= n.max_twin_ratio:
-            reason, conf, command = "confusable_twin", s.confidence, None  # "nine" may have been heard as "five"
+        elif s.command.kind is not CommandKind.STOP and twin >= n.max_twin_ratio:
+            # "nine" may have been heard as "five"; a stop is never held back (a missed stop is worse)
+            reason, conf, command = "confusable_twin", s.confidence, None
         elif s.command.kind is not CommandKind.STOP and s.member_agreement < n.min_member_agreement:
             reason, conf, command = "networks_disagree", s.confidence, None  # stop is never held back here
         else:

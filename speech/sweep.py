@@ -61,8 +61,8 @@ def decide(
                 agrees = c.kind is CommandKind.STOP or r.get("member_agreement", 1.0) >= min_agreement
                 if max_twin_ratio is None:
                     twin_ok = r.get("reason") != "confusable_twin"
-                else:
-                    twin_ok = r.get("twin_ratio", 0.0) < max_twin_ratio
+                else:  # as the recognizer: a stop is never held back by a twin
+                    twin_ok = c.kind is CommandKind.STOP or r.get("twin_ratio", 0.0) < max_twin_ratio
                 command = c.canonical if r["confidence"] >= need and agrees and twin_ok else None
         if r["truth"] is None:
             e["n_oog"] += 1

@@ -469,6 +469,11 @@ def test_a_five_that_may_be_a_nine_is_rejected_not_misheard(language, settings):
     # a nine is never held back by the five (one direction), and [] switches the rule off
     nine = _FixedNet(_frames(classes, {5: {"alpha": 0.9}, 10: {"bravo": 0.9}, 15: {"nine": 0.75, "five": 0.2}}))
     assert neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(nine, classes, language)).recognize(audio).canonical == "AB9"
+    # a stop is never held back by a twin, even one configured against it
+    s.neural.confusable_twins, s.neural.min_confidence_stop = [("stop", "up")], 0.3
+    heard_stop = _FixedNet(_frames(classes, {8: {"stop": 0.6, "up": 0.35}}))
+    r = neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(heard_stop, classes, language)).recognize(audio)
+    assert r.canonical == "stop" and r.twin_ratio > 0.1
     s.neural.confusable_twins = []
     off = neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(_five_or_nine(classes, 0.2), classes, language))
     assert off.recognize(audio).canonical == "AB5"
