@@ -103,23 +103,31 @@ class NeuralRecognizerSettings(_Section):
     weights: str = ""  # "" = speech/weights/recognizer.pt (written by `rtctl train-denoiser --only recognizer`)
     # round 4, chosen on the validation voices (never trained on; 200 commands + 100 out-of-grammar per
     # SNR): the most exact commands with <= 1 % false at every SNR and <= 2 % out-of-grammar accepts
-    # (`python -m speech.sweep --search`); stop lowest; motion also waits for the read-back confirm
-    # (round 6, four networks: the same search with no false command at any SNR and <= 0.5 % out-of-grammar
-    # accepts, after <= 1 % / 2 % gave 0.6 / 0.6 / 0.55 and 2 % false at 5 dB on held-out voices: NOTES)
-    min_confidence: float = Field(0.65, ge=0.0, le=1.0)  # targets (guide-plate holes and depths)
+    # (`python -m speech.sweep --search`); stop lowest; motion also waits for the read-back confirm.
+    # Round 7 (five networks, the confusable-twin rule): a larger validation run (seed 2043, 600 commands
+    # + 160 out-of-grammar per SNR) with the most exact at 0 dB under <= 0.67 % false at every SNR and
+    # <= 1.5 % out-of-grammar accepts pooled, motion >= targets >= stop (speech/NOTES.md "Round 7")
+    min_confidence: float = Field(0.7, ge=0.0, le=1.0)  # targets (guide-plate holes and depths)
     # arm, disarm, confirm, cancel, next, show / hide path; unset = min_confidence (as before round 7)
-    min_confidence_control: float | None = Field(None, ge=0.0, le=1.0)
+    min_confidence_control: float | None = Field(0.65, ge=0.0, le=1.0)
     min_confidence_motion: float = Field(0.7, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
-    min_confidence_stop: float = Field(0.55, ge=0.0, le=1.0)  # a missed stop is worse than a false one
+    min_confidence_stop: float = Field(0.5, ge=0.0, le=1.0)  # a missed stop is worse than a false one
     # also score every proper prefix of a target and every lone non-command word ("show", "alpha bravo")
     # as "no command" (speech.neural.partial_phrases; round 4, speech/NOTES.md)
     partial_alternatives: bool = False
     # an ensemble: these networks (file names in speech/weights, or paths; the classes of `weights`) also
     # score every alternative and the log-likelihoods are averaged (round 6: recognizer_wide.pt,
     # recognizer_wide_s6.pt, `rtctl train-denoiser --only recognizer_wide [--seed 6]`, and the low-SNR
-    # recognizer_wide_s7.pt, `--seed 7 --config config/examples/train-wide-low-snr.toml`); [] = one network
+    # recognizer_wide_s7.pt, `--seed 7 --config config/examples/train-wide-low-snr.toml`; round 7: the
+    # confusable-word recognizer_wide_s8.pt, `--seed 8 --config config/examples/train-wide-confusable.toml`);
+    # [] = one network
     ensemble_weights: list[str] = Field(
-        default_factory=lambda: ["recognizer_wide.pt", "recognizer_wide_s6.pt", "recognizer_wide_s7.pt"],
+        default_factory=lambda: [
+            "recognizer_wide.pt",
+            "recognizer_wide_s6.pt",
+            "recognizer_wide_s7.pt",
+            "recognizer_wide_s8.pt",
+        ],
         max_length=4,
     )
     # test-time frame phases: every network also scores the log-mel frames shifted by 1 .. phases-1

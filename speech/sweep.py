@@ -3,9 +3,12 @@
     rtctl bench speech --tuning --seed 2027 --engines neural --front-ends raw \
         --commands 100 --oog 50 --json T.json
     python -m speech.sweep T.json [--system neural/raw]
+    python -m speech.sweep V1.json V2.json --search --split-control --at-snr 0 \
+        --max-false 0.67 --max-oog 1.5 --max-twin-ratio 0.1      # round 7's choice (speech/NOTES.md)
 
 Every clip record holds the best command's words (``heard``) and its posterior (``confidence``,
-also for rejected commands), so each (targets & control, motion, stop) threshold triple is decided
+also for rejected commands), so each (targets & control, motion, stop) threshold triple, or with
+``--split-control`` each (targets, control, motion, stop) tuple, is decided
 offline: exact / false / out-of-grammar accepts % per SNR, and the stops accepted.  Thresholds
 are chosen on tuning (or `--validation`: never-trained espeak-ng voices) clips, never on a held-out run.
 """
@@ -31,64 +34,119 @@ GRID = [
 ]
 
 
-def decide(
-    records: list[dict],
-    language,
-    thresholds: tuple[float, float, float],
-    min_agreement: float = 0.0,
-    max_twin_ratio: float | None = None,
-) -> dict[str, dict]:
-    """Per SNR: exact / false / OOG accept % and stops accepted / present, at ``thresholds`` (and, for
-    every command but stop, ``min_agreement``: the records' ``member_agreement``, 1.0 when absent;
-    with ``max_twin_ratio``, a command whose ``twin_ratio`` reaches it is rejected: the confusable-twin
-    rule; None keeps the run's own decisions on that rule, i.e. drops only the records it rejected)."""
+def _prepare(records: list[dict], language) -> list[tuple]:
+    """Each record parsed once: (SNR key, truth, is a stop clip, command heard or None, its category,
+    confidence, member agreement, twin ratio, the run rejected it by the twin rule)."""
     from rtctl.language import CommandError, CommandKind
 
-    t_any, t_motion, t_stop = thresholds
-    out: dict[str, dict] = {}
+    out = []
     for r in records:
-        e = out.setdefault(
-            f"{r['snr_db']:g}", dict.fromkeys(("n", "exact", "false", "oog", "n_oog", "stops", "stops_ok"), 0)
-        )
-        command = None
+        c = None
         if r["confidence"] > 0 and r["heard"]:
             try:
                 c = language.parse(r["heard"])
             except CommandError:
                 c = None
-            if c is not None:
-                need = t_stop if c.kind is CommandKind.STOP else t_motion if c.moves_arm else t_any
-                agrees = c.kind is CommandKind.STOP or r.get("member_agreement", 1.0) >= min_agreement
-                if max_twin_ratio is None:
-                    twin_ok = r.get("reason") != "confusable_twin"
-                else:  # as the recognizer: a stop is never held back by a twin
-                    twin_ok = c.kind is CommandKind.STOP or r.get("twin_ratio", 0.0) < max_twin_ratio
-                command = c.canonical if r["confidence"] >= need and agrees and twin_ok else None
-        if r["truth"] is None:
+        category = None
+        if c is not None:
+            category = (
+                "stop" if c.kind is CommandKind.STOP else "motion" if c.moves_arm
+                else "target" if c.kind is CommandKind.TARGET else "control"
+            )
+        stop_clip = r["truth"] is not None and language.parse(r["text"]).kind is CommandKind.STOP
+        out.append(
+            (
+                f"{r['snr_db']:g}",
+                r["truth"],
+                stop_clip,
+                c.canonical if c is not None else None,
+                category,
+                r["confidence"],
+                r.get("member_agreement", 1.0),
+                r.get("twin_ratio", 0.0),
+                r.get("reason") == "confusable_twin",
+            )
+        )
+    return out
+
+
+def _thresholds(thresholds) -> dict[str, float]:
+    """(targets & control, motion, stop) or (targets, control, motion, stop) -> per category."""
+    if len(thresholds) == 3:
+        a, m, st = thresholds
+        return {"target": a, "control": a, "motion": m, "stop": st}
+    t, c, m, st = thresholds
+    return {"target": t, "control": c, "motion": m, "stop": st}
+
+
+def _decide(prepared, thresholds, min_agreement: float = 0.0, max_twin_ratio: float | None = None):
+    need = _thresholds(thresholds)
+    out: dict[str, dict] = {}
+    for snr, truth, stop_clip, heard, category, conf, agreement, twin, twin_rejected in prepared:
+        e = out.setdefault(snr, dict.fromkeys(("n", "exact", "false", "oog", "n_oog", "stops", "stops_ok"), 0))
+        command = None
+        if heard is not None and conf >= need[category]:
+            if category == "stop":  # never held back by disagreement or a twin
+                command = heard
+            elif agreement >= min_agreement:
+                twin_ok = not twin_rejected if max_twin_ratio is None else twin < max_twin_ratio
+                command = heard if twin_ok else None
+        if truth is None:
             e["n_oog"] += 1
             e["oog"] += int(command is not None)
             continue
         e["n"] += 1
-        stop = language.parse(r["text"]).kind is CommandKind.STOP
-        e["stops"] += int(stop)
-        e["stops_ok"] += int(stop and command == r["truth"])
+        e["stops"] += int(stop_clip)
+        e["stops_ok"] += int(stop_clip and command == truth)
         if command is not None:
-            e["exact" if command == r["truth"] else "false"] += 1
+            e["exact" if command == truth else "false"] += 1
     return {
         snr: {
             "exact_pct": 100.0 * e["exact"] / max(1, e["n"]),
             "false_pct": 100.0 * e["false"] / max(1, e["n"]),
             "oog_pct": 100.0 * e["oog"] / max(1, e["n_oog"]),
+            "oog": e["oog"],
+            "n_oog": e["n_oog"],
             "stops": f"{e['stops_ok']}/{e['stops']}",
         }
         for snr, e in out.items()
     }
 
 
-def fine_grid() -> list[tuple[float, float, float]]:
-    """Triples on a 0.05 grid with stop <= targets & control <= motion (the asymmetric policy)."""
-    steps = [round(0.3 + 0.05 * k, 2) for k in range(14)]  # 0.30 .. 0.95
-    return [(a, m, st) for a in steps for m in steps if m >= a for st in steps if st <= a]
+def decide(
+    records: list[dict],
+    language,
+    thresholds: tuple[float, ...],
+    min_agreement: float = 0.0,
+    max_twin_ratio: float | None = None,
+) -> dict[str, dict]:
+    """Per SNR: exact / false / OOG accept % and stops accepted / present, at ``thresholds`` ((targets &
+    control, motion, stop) or (targets, control, motion, stop)); for every command but stop also
+    ``min_agreement`` (the records' ``member_agreement``, 1.0 when absent) and, with ``max_twin_ratio``,
+    the confusable-twin rule on the records' ``twin_ratio`` (None keeps the run's own twin decisions:
+    only the records it rejected with reason confusable_twin stay rejected)."""
+    return _decide(_prepare(records, language), thresholds, min_agreement, max_twin_ratio)
+
+
+STEPS = [round(0.3 + 0.05 * k, 2) for k in range(14)]  # 0.30 .. 0.95
+
+
+def fine_grid(split_control: bool = False) -> list[tuple[float, ...]]:
+    """Threshold tuples on a 0.05 grid under the asymmetric policy: (targets & control, motion, stop)
+    with stop <= targets & control <= motion, or with ``split_control`` (targets, control, motion,
+    stop) with stop <= targets <= motion and stop <= control <= motion."""
+    if not split_control:
+        return [(a, m, st) for a in STEPS for m in STEPS if m >= a for st in STEPS if st <= a]
+    return [
+        (t, c, m, st)
+        for m in STEPS
+        for t in STEPS
+        if t <= m
+        for c in STEPS
+        if c <= m
+        for st in STEPS
+        if st <= min(t, c)
+    ]
 
 
 def search(
@@ -99,19 +157,24 @@ def search(
     top: int = 8,
     min_agreement: float = 0.0,
     max_twin_ratio: float | None = None,
+    split_control: bool = False,
+    at_snr: str | None = None,
 ):
-    """The ``top`` triples of :func:`fine_grid` with the most exact commands over all SNRs, among those
-    with at most ``max_false`` % false commands at every SNR and ``max_oog`` % out-of-grammar accepts
-    pooled over the SNRs; ties go to the higher thresholds (fewer surprises on unseen voices)."""
+    """The ``top`` tuples of :func:`fine_grid` with the most exact commands (at the SNR ``at_snr``, then
+    over all SNRs; or over all SNRs), among those with at most ``max_false`` % false commands at every
+    SNR and ``max_oog`` % out-of-grammar accepts pooled over the clips; ties go to the higher
+    thresholds (fewer surprises on unseen voices)."""
+    prepared = _prepare(records, language)
     scored = []
-    for th in fine_grid():
-        res = decide(records, language, th, min_agreement, max_twin_ratio)
+    for th in fine_grid(split_control):
+        res = _decide(prepared, th, min_agreement, max_twin_ratio)
         if max(v["false_pct"] for v in res.values()) > max_false:
             continue
-        if sum(v["oog_pct"] for v in res.values()) / len(res) > max_oog:
+        if 100.0 * sum(v["oog"] for v in res.values()) / max(1, sum(v["n_oog"] for v in res.values())) > max_oog:
             continue
-        scored.append((sum(v["exact_pct"] for v in res.values()), th))
-    scored.sort(key=lambda x: (-x[0], tuple(-t for t in x[1])))
+        total = sum(v["exact_pct"] for v in res.values())
+        scored.append(((res[at_snr]["exact_pct"] if at_snr in res else 0.0, total), th))
+    scored.sort(key=lambda x: (-x[0][0], -x[0][1], tuple(-t for t in x[1])))
     return [th for _, th in scored[:top]]
 
 
@@ -120,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     from rtctl.language import CommandLanguage
 
     p = argparse.ArgumentParser(prog="python -m speech.sweep", description=__doc__.splitlines()[0])
-    p.add_argument("json", help="a `rtctl bench speech --json` file")
+    p.add_argument("json", nargs="+", help="`rtctl bench speech --json` files (their clips are pooled)")
     p.add_argument("--system", default="neural/raw")
     p.add_argument("--config", default=None, help="TOML override file (the language)")
     p.add_argument(
@@ -130,6 +193,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--max-false", type=float, default=1.0, help="false commands %% allowed at every SNR")
     p.add_argument("--max-oog", type=float, default=2.0, help="out-of-grammar accepts %% allowed, pooled")
+    p.add_argument(
+        "--split-control",
+        action="store_true",
+        help="search targets and control words apart: (targets, control, motion, stop)",
+    )
+    p.add_argument("--at-snr", default=None, help="rank by the exact commands at this SNR (dB) first")
     p.add_argument(
         "--min-agreement",
         type=float,
@@ -144,18 +213,21 @@ def main(argv: list[str] | None = None) -> int:
         "default: as the run decided",
     )
     args = p.parse_args(argv)
-    data = json.loads(open(args.json).read())
-    records = [r for r in data["clips"] if r["system"] == args.system]
+    runs = [json.loads(open(f).read()) for f in args.json]
+    data = runs[0]
+    records = [r for run in runs for r in run["clips"] if r["system"] == args.system]
     if not records:
-        print(f"no clips of {args.system} in {args.json}")  # noqa: T201
+        print(f"no clips of {args.system} in {', '.join(args.json)}")  # noqa: T201
         return 2
     language = CommandLanguage.from_config(load_config(args.config))
     voices = data.get("voice_set") or ("held-out" if data.get("held_out") else "tuning")
-    print(f"{args.json} ({voices} voices): thresholds targets & control / motion / stop,")  # noqa: T201
+    names = "targets / control / motion / stop" if args.split_control else "targets & control / motion / stop"
+    print(f"{', '.join(args.json)} ({voices} voices): thresholds {names},")  # noqa: T201
     print("then per SNR exact / false / OOG accept % (stops accepted)")  # noqa: T201
     grid = (
         search(records, language, args.max_false, args.max_oog, min_agreement=args.min_agreement,
-               max_twin_ratio=args.max_twin_ratio)
+               max_twin_ratio=args.max_twin_ratio, split_control=args.split_control,
+               at_snr=f"{float(args.at_snr):g}" if args.at_snr is not None else None)
         if args.search
         else GRID
     )
@@ -165,11 +237,12 @@ def main(argv: list[str] | None = None) -> int:
     for th in grid:
         res = decide(records, language, th, args.min_agreement, args.max_twin_ratio)
         cells = "  ".join(
-            f"{s} dB {v['exact_pct']:.0f}/{v['false_pct']:.0f}/{v['oog_pct']:.0f} ({v['stops']})"
+            f"{s} dB {v['exact_pct']:.1f}/{v['false_pct']:.2f}/{v['oog_pct']:.1f} ({v['stops']})"
             for s, v in res.items()
         )
         worst = max(v["false_pct"] for v in res.values())
-        print(f"{th[0]:.2f}/{th[1]:.2f}/{th[2]:.2f}  {cells}  max false {worst:.1f}")  # noqa: T201
+        oog = 100.0 * sum(v["oog"] for v in res.values()) / max(1, sum(v["n_oog"] for v in res.values()))
+        print("/".join(f"{t:.2f}" for t in th) + f"  {cells}  max false {worst:.2f}  OOG pooled {oog:.2f}")  # noqa: T201
     return 0
 
 

@@ -392,9 +392,9 @@ def test_ensemble_members_must_share_the_classes(tmp_path, language):
     assert len(neural.NeuralDecoder.load(tmp_path / "a.pt", language, extra_paths=(tmp_path / "a.pt",)).networks) == 2
 
 
-def test_the_shipped_engine_is_the_four_network_ensemble(engine):
-    # recognizer.pt + recognizer_wide.pt + recognizer_wide_s6.pt + recognizer_wide_s7.pt
-    assert len(engine.decoder.networks) == 4
+def test_the_shipped_engine_is_the_five_network_ensemble(engine):
+    # recognizer.pt + recognizer_wide.pt + recognizer_wide_s6.pt + recognizer_wide_s7.pt + recognizer_wide_s8.pt
+    assert len(engine.decoder.networks) == 5
     with pytest.raises(ValueError, match="missing"):
         neural.NeuralDecoder.load(neural.DEFAULT_WEIGHTS, CommandLanguage(), extra_paths=("/nonexistent/w.pt",))
 
