@@ -422,7 +422,9 @@ class NeuralRecognizer:
         if s.command is None or not s.posteriors:
             return 0.0
         own = s.posteriors[s.command.canonical]
-        return max((s.posteriors.get(t, 0.0) / own for t in self.twins.get(s.command.canonical, ())), default=0.0)
+        return max(
+            (s.posteriors.get(t, 0.0) / own for t in self.twins.get(s.command.canonical, ())), default=0.0
+        )
 
     def recognize(self, samples: np.ndarray, raw: np.ndarray | None = None):
         """Decode and decide one utterance (n,) float32; never raises for odd audio content."""

@@ -222,7 +222,9 @@ def synthesize_items(settings, language, n: int, rng, exclude: set[str]):
     all_phrases = neural.phrases(language)
     targets = [p for p, c in all_phrases if c.column]
     controls = [p for p, c in all_phrases if not c.column]
-    emphasis = settings.training.recognizer_emphasis_fraction if settings.training.recognizer_emphasis_words else 0.0
+    emphasis = (
+        settings.training.recognizer_emphasis_fraction if settings.training.recognizer_emphasis_words else 0.0
+    )
     stressed = emphasis_pools(language, settings.training.recognizer_emphasis_words, all_phrases)
     plan = []  # (text, voice, tract factor): drawn first, then synthesised in one batch
     for k in range(n):
@@ -360,7 +362,9 @@ def train_recognizer(settings, language, seed: int, exclude: set[str] | None = N
     t1 = time.perf_counter()
     for step in range(1, t.recognizer_steps + 1):
         start = int(rng.integers(0, max(1, len(order) - bucket + 1)))
-        idx = rng.choice(order[start : start + bucket], size=min(t.recognizer_batch, len(order)), replace=False)
+        idx = rng.choice(
+            order[start : start + bucket], size=min(t.recognizer_batch, len(order)), replace=False
+        )
         audio, flat, lengths = make_batch(
             items, idx, noises, rng, rate, floor_rms, (t.recognizer_snr_min_db, t.recognizer_snr_max_db)
         )

@@ -83,7 +83,9 @@ def _decide(prepared, thresholds, min_agreement: float = 0.0, max_twin_ratio: fl
     need = _thresholds(thresholds)
     out: dict[str, dict] = {}
     for snr, truth, stop_clip, heard, category, conf, agreement, twin, twin_rejected in prepared:
-        e = out.setdefault(snr, dict.fromkeys(("n", "exact", "false", "oog", "n_oog", "stops", "stops_ok"), 0))
+        e = out.setdefault(
+            snr, dict.fromkeys(("n", "exact", "false", "oog", "n_oog", "stops", "stops_ok"), 0)
+        )
         command = None
         if heard is not None and conf >= need[category]:
             if category == "stop":  # never held back by disagreement or a twin
@@ -170,7 +172,10 @@ def search(
         res = _decide(prepared, th, min_agreement, max_twin_ratio)
         if max(v["false_pct"] for v in res.values()) > max_false:
             continue
-        if 100.0 * sum(v["oog"] for v in res.values()) / max(1, sum(v["n_oog"] for v in res.values())) > max_oog:
+        if (
+            100.0 * sum(v["oog"] for v in res.values()) / max(1, sum(v["n_oog"] for v in res.values()))
+            > max_oog
+        ):
             continue
         total = sum(v["exact_pct"] for v in res.values())
         scored.append(((res[at_snr]["exact_pct"] if at_snr in res else 0.0, total), th))
@@ -225,15 +230,24 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{', '.join(args.json)} ({voices} voices): thresholds {names},")  # noqa: T201
     print("then per SNR exact / false / OOG accept % (stops accepted)")  # noqa: T201
     grid = (
-        search(records, language, args.max_false, args.max_oog, min_agreement=args.min_agreement,
-               max_twin_ratio=args.max_twin_ratio, split_control=args.split_control,
-               at_snr=f"{float(args.at_snr):g}" if args.at_snr is not None else None)
+        search(
+            records,
+            language,
+            args.max_false,
+            args.max_oog,
+            min_agreement=args.min_agreement,
+            max_twin_ratio=args.max_twin_ratio,
+            split_control=args.split_control,
+            at_snr=f"{float(args.at_snr):g}" if args.at_snr is not None else None,
+        )
         if args.search
         else GRID
     )
     if args.search:
-        print(f"best of the fine grid with <= {args.max_false:g} % false at every SNR and <= "  # noqa: T201
-              f"{args.max_oog:g} % out-of-grammar accepts pooled (most exact first):")
+        print(  # noqa: T201
+            f"best of the fine grid with <= {args.max_false:g} % false at every SNR and <= "
+            f"{args.max_oog:g} % out-of-grammar accepts pooled (most exact first):"
+        )
     for th in grid:
         res = decide(records, language, th, args.min_agreement, args.max_twin_ratio)
         cells = "  ".join(

@@ -346,7 +346,7 @@ def run(args: argparse.Namespace) -> int:
             try:
                 emphasis_pools(language, words, neural.phrases(language), key)
             except ValueError as exc:
-                print(f"rtctl train-denoiser: {exc}")
+                print(f"rtctl train-denoiser: {exc}")  # noqa: T201
                 return 2
     t0 = time.perf_counter()
     clips = []

@@ -187,7 +187,9 @@ def test_confusable_word_emphasis_draws_more_of_those_commands(monkeypatch, lang
     )
 
     def share(texts, targets: bool) -> float:
-        cmds = [t for t in texts if t in set(p for p, c in neural.phrases(language) if bool(c.column) == targets)]
+        cmds = [
+            t for t in texts if t in set(p for p, c in neural.phrases(language) if bool(c.column) == targets)
+        ]
         hit = [t for t in cmds if {"five", "nine", "up"} & set(t.split())]
         return len(hit) / len(cmds)
 
@@ -197,9 +199,14 @@ def test_confusable_word_emphasis_draws_more_of_those_commands(monkeypatch, lang
     with pytest.raises(ValueError, match="'fivee'"):
         neural_train.emphasis_pools(language, ["fivee", "nine"], neural.phrases(language))
     wide = wide_settings(
-        SpeechSettings.model_validate({"training": {"wide_recognizer": {"emphasis_words": ["up"], "emphasis_fraction": 0.3}}})
+        SpeechSettings.model_validate(
+            {"training": {"wide_recognizer": {"emphasis_words": ["up"], "emphasis_fraction": 0.3}}}
+        )
     )
-    assert wide.training.recognizer_emphasis_words == ["up"] and wide.training.recognizer_emphasis_fraction == 0.3
+    assert (
+        wide.training.recognizer_emphasis_words == ["up"]
+        and wide.training.recognizer_emphasis_fraction == 0.3
+    )
 
 
 def test_training_negatives_and_masking(language):
@@ -332,17 +339,26 @@ def test_an_ensemble_fuses_phrase_scores_between_its_members(language):
     """Members' CTC log-likelihoods are averaged per phrase: the fused confidence lies between theirs."""
     classes = neural.classes_for(language)
     audio = np.zeros(16000, np.float32)
-    sure, unsure = _FixedNet(_frames(classes, {8: {"stop": 0.9}})), _FixedNet(_frames(classes, {8: {"stop": 0.3}}))
+    sure, unsure = (
+        _FixedNet(_frames(classes, {8: {"stop": 0.9}})),
+        _FixedNet(_frames(classes, {8: {"stop": 0.3}})),
+    )
     alone = [neural.NeuralDecoder(net, classes, language).score(audio).confidence for net in (sure, unsure)]
     fused = neural.NeuralDecoder(sure, classes, language, extra_networks=(unsure,)).score(audio)
-    assert fused.command.canonical == "stop" and alone[1] < fused.confidence < alone[0], (alone, fused.confidence)
+    assert fused.command.canonical == "stop" and alone[1] < fused.confidence < alone[0], (
+        alone,
+        fused.confidence,
+    )
 
 
 def test_every_members_greedy_path_is_an_alternative(language):
     """A member that hears "show" (not a command) adds that path, which takes probability from stop."""
     classes = neural.classes_for(language)
     audio = np.zeros(16000, np.float32)
-    stop, show = _FixedNet(_frames(classes, {8: {"stop": 0.6}})), _FixedNet(_frames(classes, {8: {"show": 0.6}}))
+    stop, show = (
+        _FixedNet(_frames(classes, {8: {"stop": 0.6}})),
+        _FixedNet(_frames(classes, {8: {"show": 0.6}})),
+    )
     alone = neural.NeuralDecoder(stop, classes, language).score(audio)
     both = neural.NeuralDecoder(stop, classes, language, extra_networks=(show,)).score(audio)
     assert alone.command.canonical == "stop" and both.command is None and both.free_text == "stop"
@@ -389,14 +405,19 @@ def test_ensemble_members_must_share_the_classes(tmp_path, language):
         neural.save_state(tmp_path / name, net, member_classes, {"hidden": 8, "channels": 8})
     with pytest.raises(ValueError, match="ensemble member .*b.pt has other classes"):
         neural.NeuralDecoder.load(tmp_path / "a.pt", language, extra_paths=(tmp_path / "b.pt",))
-    assert len(neural.NeuralDecoder.load(tmp_path / "a.pt", language, extra_paths=(tmp_path / "a.pt",)).networks) == 2
+    assert (
+        len(neural.NeuralDecoder.load(tmp_path / "a.pt", language, extra_paths=(tmp_path / "a.pt",)).networks)
+        == 2
+    )
 
 
 def test_the_shipped_engine_is_the_five_network_ensemble(engine):
     # recognizer.pt + recognizer_wide.pt + recognizer_wide_s6.pt + recognizer_wide_s7.pt + recognizer_wide_s8.pt
     assert len(engine.decoder.networks) == 5
     with pytest.raises(ValueError, match="missing"):
-        neural.NeuralDecoder.load(neural.DEFAULT_WEIGHTS, CommandLanguage(), extra_paths=("/nonexistent/w.pt",))
+        neural.NeuralDecoder.load(
+            neural.DEFAULT_WEIGHTS, CommandLanguage(), extra_paths=("/nonexistent/w.pt",)
+        )
 
 
 def test_frame_phases_on_audio_too_short_to_shift(language):
@@ -412,12 +433,16 @@ def test_member_agreement_is_the_least_sure_networks_own_posterior(language, set
     audio = np.zeros(16000, np.float32)
     target = {5: {"alpha": 0.9}, 10: {"bravo": 0.9}, 15: {"three": 0.9}}
     sure = _FixedNet(_frames(classes, target))
-    doubtful = _FixedNet(_frames(classes, {5: {"alpha": 0.9}, 10: {"bravo": 0.9}, 15: {"three": 0.45, "four": 0.45}}))
+    doubtful = _FixedNet(
+        _frames(classes, {5: {"alpha": 0.9}, 10: {"bravo": 0.9}, 15: {"three": 0.45, "four": 0.45}})
+    )
     one = neural.NeuralDecoder(sure, classes, language).score(audio)
     alone = neural.NeuralDecoder(doubtful, classes, language).score(audio)
     fused = neural.NeuralDecoder(sure, classes, language, extra_networks=(doubtful,)).score(audio)
     assert one.member_agreement == 1.0  # one network: nothing to disagree with
-    assert fused.command.canonical == "AB3" and fused.member_agreement == pytest.approx(alone.confidence, abs=0.02)
+    assert fused.command.canonical == "AB3" and fused.member_agreement == pytest.approx(
+        alone.confidence, abs=0.02
+    )
     assert fused.member_agreement < 0.6 < fused.confidence
     # the recognizer's rule: a command the doubtful network alone gives < min_member_agreement is rejected
     recognizer = neural.NeuralRecognizer(
@@ -431,7 +456,10 @@ def test_member_agreement_is_the_least_sure_networks_own_posterior(language, set
     r = recognizer.recognize(audio)
     assert r.command is None and r.reason == "networks_disagree" and r.member_agreement < 0.6
     # stop is never held back by disagreement
-    stop_sure, stop_doubtful = _FixedNet(_frames(classes, {8: {"stop": 0.9}})), _FixedNet(_frames(classes, {8: {"stop": 0.3}}))
+    stop_sure, stop_doubtful = (
+        _FixedNet(_frames(classes, {8: {"stop": 0.9}})),
+        _FixedNet(_frames(classes, {8: {"stop": 0.3}})),
+    )
     recognizer.decoder = neural.NeuralDecoder(stop_sure, classes, language, extra_networks=(stop_doubtful,))
     recognizer.settings.neural.min_confidence_stop = 0.1
     r = recognizer.recognize(audio)
@@ -449,7 +477,9 @@ def test_confusable_twins_map_a_heard_word_to_the_command_it_may_have_been(langu
 
 
 def _five_or_nine(classes, p_nine: float):
-    return _FixedNet(_frames(classes, {5: {"alpha": 0.9}, 10: {"bravo": 0.9}, 15: {"five": 0.95 - p_nine, "nine": p_nine}}))
+    return _FixedNet(
+        _frames(classes, {5: {"alpha": 0.9}, 10: {"bravo": 0.9}, 15: {"five": 0.95 - p_nine, "nine": p_nine}})
+    )
 
 
 def test_a_five_that_may_be_a_nine_is_rejected_not_misheard(language, settings):
@@ -458,31 +488,48 @@ def test_a_five_that_may_be_a_nine_is_rejected_not_misheard(language, settings):
     s = settings.recognizer.model_copy(deep=True)
     s.neural.min_confidence = 0.5
     assert s.neural.confusable_twins == [("five", "nine")] and s.neural.max_twin_ratio == 0.1  # the defaults
-    doubtful = neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(_five_or_nine(classes, 0.2), classes, language))
+    doubtful = neural.NeuralRecognizer(
+        language, s, decoder=neural.NeuralDecoder(_five_or_nine(classes, 0.2), classes, language)
+    )
     r = doubtful.recognize(audio)
     # AB5 wins with about 0.75 / 0.95 of the posterior (over 0.5) but AB9 holds about a third of that
     assert r.command is None and r.reason == "confusable_twin" and r.confidence > 0.5
     assert r.twin_ratio == pytest.approx(0.2 / 0.75, rel=0.05)
-    clear = neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(_five_or_nine(classes, 0.01), classes, language))
+    clear = neural.NeuralRecognizer(
+        language, s, decoder=neural.NeuralDecoder(_five_or_nine(classes, 0.01), classes, language)
+    )
     r = clear.recognize(audio)
     assert r.canonical == "AB5" and r.reason == "accepted" and r.twin_ratio < 0.1
     # a nine is never held back by the five (one direction), and [] switches the rule off
-    nine = _FixedNet(_frames(classes, {5: {"alpha": 0.9}, 10: {"bravo": 0.9}, 15: {"nine": 0.75, "five": 0.2}}))
-    assert neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(nine, classes, language)).recognize(audio).canonical == "AB9"
+    nine = _FixedNet(
+        _frames(classes, {5: {"alpha": 0.9}, 10: {"bravo": 0.9}, 15: {"nine": 0.75, "five": 0.2}})
+    )
+    assert (
+        neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(nine, classes, language))
+        .recognize(audio)
+        .canonical
+        == "AB9"
+    )
     # a stop is never held back by a twin, even one configured against it
     s.neural.confusable_twins, s.neural.min_confidence_stop = [("stop", "up")], 0.3
     heard_stop = _FixedNet(_frames(classes, {8: {"stop": 0.6, "up": 0.35}}))
-    r = neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(heard_stop, classes, language)).recognize(audio)
+    r = neural.NeuralRecognizer(
+        language, s, decoder=neural.NeuralDecoder(heard_stop, classes, language)
+    ).recognize(audio)
     assert r.canonical == "stop" and r.twin_ratio > 0.1
     s.neural.confusable_twins = []
-    off = neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(_five_or_nine(classes, 0.2), classes, language))
+    off = neural.NeuralRecognizer(
+        language, s, decoder=neural.NeuralDecoder(_five_or_nine(classes, 0.2), classes, language)
+    )
     assert off.recognize(audio).canonical == "AB5"
 
 
 def test_control_words_take_their_own_threshold_when_set(language, settings):
     s = settings.recognizer.model_copy(deep=True)
     classes = neural.classes_for(language)
-    rec = neural.NeuralRecognizer(language, s, decoder=neural.NeuralDecoder(_FixedNet(_frames(classes, {})), classes, language))
+    rec = neural.NeuralRecognizer(
+        language, s, decoder=neural.NeuralDecoder(_FixedNet(_frames(classes, {})), classes, language)
+    )
     arm, target = language.parse("arm"), language.parse("alpha bravo three")
     s.neural.min_confidence, s.neural.min_confidence_control = 0.7, None
     assert rec.threshold(arm) == rec.threshold(target) == 0.7  # unset: min_confidence, as before

@@ -56,7 +56,10 @@ def test_twin_ratio_rejects_a_five_that_may_be_a_nine(language):
     assert (on["exact_pct"], on["false_pct"]) == (50.0, 0.0)
     assert sweep.decide([rejected, true_five], language, (0.5, 0.5, 0.5))["0"]["false_pct"] == 0.0
     # a lenient ratio re-admits what the run rejected
-    assert sweep.decide([rejected, true_five], language, (0.5, 0.5, 0.5), max_twin_ratio=0.5)["0"]["false_pct"] == 50.0
+    assert (
+        sweep.decide([rejected, true_five], language, (0.5, 0.5, 0.5), max_twin_ratio=0.5)["0"]["false_pct"]
+        == 50.0
+    )
 
 
 def test_split_control_search_ranks_by_the_chosen_snr(language, tmp_path, capsys):
@@ -69,8 +72,12 @@ def test_split_control_search_ranks_by_the_chosen_snr(language, tmp_path, capsys
     # control words apart from targets: the 4-tuple keeps AB3 and the right arm, not the false one
     res = sweep.decide(records, language, (0.7, 0.65, 0.7, 0.5))["0"]
     assert (res["exact_pct"], res["false_pct"]) == (200 / 3, 0.0)
-    assert sweep.decide(records, language, (0.7, 0.7, 0.5))["0"]["exact_pct"] == 100 / 3  # one threshold: arm lost
-    assert sweep.decide(records, language, (0.7, 0.7, 0.5)) == sweep.decide(records, language, (0.7, 0.7, 0.7, 0.5))
+    assert (
+        sweep.decide(records, language, (0.7, 0.7, 0.5))["0"]["exact_pct"] == 100 / 3
+    )  # one threshold: arm lost
+    assert sweep.decide(records, language, (0.7, 0.7, 0.5)) == sweep.decide(
+        records, language, (0.7, 0.7, 0.7, 0.5)
+    )
     best = sweep.search(records, language, max_false=0.0, max_oog=100.0, split_control=True, at_snr="0")
     t, c, m, st = best[0]
     assert t <= 0.72 and c == 0.65 and st <= min(t, c) and m >= max(t, c)  # the policy's order
@@ -78,6 +85,9 @@ def test_split_control_search_ranks_by_the_chosen_snr(language, tmp_path, capsys
     f1, f2 = tmp_path / "a.json", tmp_path / "b.json"
     f1.write_text(json.dumps({"held_out": False, "clips": records[:2]}))
     f2.write_text(json.dumps({"held_out": False, "clips": records[2:]}))
-    assert sweep.main([str(f1), str(f2), "--search", "--split-control", "--at-snr", "0", "--max-false", "0"]) == 0
+    assert (
+        sweep.main([str(f1), str(f2), "--search", "--split-control", "--at-snr", "0", "--max-false", "0"])
+        == 0
+    )
     out = capsys.readouterr().out
     assert "targets / control / motion / stop" in out and "0 dB 66.7/0.00" in out

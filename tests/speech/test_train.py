@@ -84,9 +84,13 @@ def test_missing_synthesiser_is_named_before_training(tmp_path, monkeypatch, cap
 
 def test_unknown_emphasis_word_is_named_before_training(tmp_path, capsys):
     cfg = tmp_path / "emph.toml"
-    cfg.write_text('[speech.training.wide_recognizer]\nemphasis_words = ["five", "niner"]\nemphasis_fraction = 0.3\n')
+    cfg.write_text(
+        '[speech.training.wide_recognizer]\nemphasis_words = ["five", "niner"]\nemphasis_fraction = 0.3\n'
+    )
     out = tmp_path / "w"
-    args = argparse.Namespace(config=str(cfg), seed=1, utterances=None, out=str(out), only=["recognizer_wide"])
+    args = argparse.Namespace(
+        config=str(cfg), seed=1, utterances=None, out=str(out), only=["recognizer_wide"]
+    )
     assert train.run(args) == 2
     msg = capsys.readouterr().out
     assert "'niner'" in msg and "[speech.training.wide_recognizer] emphasis_words" in msg
@@ -99,9 +103,12 @@ def test_the_wide_member_is_the_recognizer_trained_with_its_settings(tmp_path, e
     import torch
 
     wide = TINY + TINY_WIDE
-    plain = TINY.replace("recognizer_utterances = 6", "recognizer_utterances = 5").replace(
-        "recognizer_hidden = 8", "recognizer_hidden = 6").replace(
-        "recognizer_channels = 8", "recognizer_channels = 6") + "recognizer_espeak_variants = true\n"
+    plain = (
+        TINY.replace("recognizer_utterances = 6", "recognizer_utterances = 5")
+        .replace("recognizer_hidden = 8", "recognizer_hidden = 6")
+        .replace("recognizer_channels = 8", "recognizer_channels = 6")
+        + "recognizer_espeak_variants = true\n"
+    )
     outs = []
     for name, body, only in (("wide", wide, "recognizer_wide"), ("plain", plain, "recognizer")):
         cfg = tmp_path / f"{name}.toml"
@@ -114,4 +121,6 @@ def test_the_wide_member_is_the_recognizer_trained_with_its_settings(tmp_path, e
     assert a["__hyper__"] == b["__hyper__"] == {"hidden": 6, "channels": 6}
     assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("__"))
     report = json.loads((tmp_path / "wide" / "training.json").read_text())
-    assert report["recognizer_wide"]["espeak_variants"] is True and report["recognizer_wide"]["utterances"] == 5
+    assert (
+        report["recognizer_wide"]["espeak_variants"] is True and report["recognizer_wide"]["utterances"] == 5
+    )
