@@ -21,11 +21,14 @@ blank-only path (noise).  The confidence of a command is its posterior
 among all those alternatives (phrases with the same meaning, "go" and
 "confirm", add up; so do free-loop paths that parse to it, e.g. "... stop").
 An ensemble (``[speech.recognizer.neural] ensemble_weights``; shipped: the
-round-2 network plus three larger ones trained on 420 more espeak-ng voices with
-seeds 5 and 6 and, on a low-SNR mix, seed 7, NOTES "Round 4" to "Round 6") scores
-every alternative with each network and averages the log-likelihoods
-(``frame_phases`` also scores shifted framings, measured and off).  ``partial_alternatives`` (off, measured) also scores every
-target prefix and lone non-command word ("show", "alpha bravo") as no command.
+round-2 network plus four larger ones trained on 420 more espeak-ng voices with
+seeds 5 and 6, on a low-SNR mix seed 7, and with more of the confusable words seed 8,
+NOTES "Round 4" to "Round 7") scores every alternative with each network and averages
+the log-likelihoods (``frame_phases`` also scores shifted framings, measured and off).
+A command with a confusable twin that keeps too much posterior (a "five" whose "nine"
+is close: ``confusable_twins``) is rejected rather than accepted.  ``partial_alternatives``
+(off, measured) also scores every target prefix and lone non-command word ("show", "alpha
+bravo") as no command.
 """
 
 from __future__ import annotations
@@ -409,13 +412,12 @@ class NeuralRecognizer:
     def threshold(self, command: Command) -> float:
         """Confidence needed to accept ``command`` (asymmetric: stop lowest, motion highest)."""
         n = self.settings.neural
-        if command.kind is CommandKind.STOP:
-            return n.min_confidence_stop
-        if command.moves_arm:
-            return n.min_confidence_motion
-        if command.kind is CommandKind.TARGET or n.min_confidence_control is None:
-            return n.min_confidence
-        return n.min_confidence_control
+        return {
+            "stop": n.min_confidence_stop,
+            "motion": n.min_confidence_motion,
+            "target": n.min_confidence,
+            "control": n.min_confidence if n.min_confidence_control is None else n.min_confidence_control,
+        }[threshold_class(command)]
 
     def twin_ratio(self, s: Scores) -> float:
         """The largest posterior of a confusable twin of ``s.command`` over the command's own (0 without)."""
@@ -460,6 +462,16 @@ class NeuralRecognizer:
             s.member_agreement,
             twin,
         )
+
+
+def threshold_class(command: Command) -> str:
+    """Which of the neural engine's thresholds ``command`` takes: stop, motion (go, jogs), target or
+    control (the other control words); speech.sweep decides offline with the same classes."""
+    if command.kind is CommandKind.STOP:
+        return "stop"
+    if command.moves_arm:
+        return "motion"
+    return "target" if command.kind is CommandKind.TARGET else "control"
 
 
 def confusable_twins(language: CommandLanguage, pairs) -> dict[str, tuple[str, ...]]:

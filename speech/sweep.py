@@ -38,6 +38,7 @@ def _prepare(records: list[dict], language) -> list[tuple]:
     """Each record parsed once: (SNR key, truth, is a stop clip, command heard or None, its category,
     confidence, member agreement, twin ratio, the run rejected it by the twin rule)."""
     from rtctl.language import CommandError, CommandKind
+    from speech.neural import threshold_class
 
     out = []
     for r in records:
@@ -47,12 +48,7 @@ def _prepare(records: list[dict], language) -> list[tuple]:
                 c = language.parse(r["heard"])
             except CommandError:
                 c = None
-        category = None
-        if c is not None:
-            category = (
-                "stop" if c.kind is CommandKind.STOP else "motion" if c.moves_arm
-                else "target" if c.kind is CommandKind.TARGET else "control"
-            )
+        category = threshold_class(c) if c is not None else None
         stop_clip = r["truth"] is not None and language.parse(r["text"]).kind is CommandKind.STOP
         out.append(
             (
@@ -218,7 +214,17 @@ def main(argv: list[str] | None = None) -> int:
         "default: as the run decided",
     )
     args = p.parse_args(argv)
-    runs = [json.loads(open(f).read()) for f in args.json]
+    runs = []
+    for f in args.json:
+        try:
+            with open(f) as fh:
+                runs.append(json.load(fh))
+        except (OSError, ValueError) as exc:  # missing, unreadable or not JSON: a sentence, not a traceback
+            print(f"python -m speech.sweep: cannot read {f}: {exc}")  # noqa: T201
+            return 2
+        if not isinstance(runs[-1], dict) or not isinstance(runs[-1].get("clips"), list):
+            print(f"python -m speech.sweep: {f} is not a `rtctl bench speech --json` file (no clips)")  # noqa: T201
+            return 2
     data = runs[0]
     records = [r for run in runs for r in run["clips"] if r["system"] == args.system]
     if not records:
@@ -248,8 +254,9 @@ def main(argv: list[str] | None = None) -> int:
             f"best of the fine grid with <= {args.max_false:g} % false at every SNR and <= "
             f"{args.max_oog:g} % out-of-grammar accepts pooled (most exact first):"
         )
+    prepared = _prepare(records, language)  # parsed once for every printed row
     for th in grid:
-        res = decide(records, language, th, args.min_agreement, args.max_twin_ratio)
+        res = _decide(prepared, th, args.min_agreement, args.max_twin_ratio)
         cells = "  ".join(
             f"{s} dB {v['exact_pct']:.1f}/{v['false_pct']:.2f}/{v['oog_pct']:.1f} ({v['stops']})"
             for s, v in res.items()

@@ -91,3 +91,16 @@ def test_split_control_search_ranks_by_the_chosen_snr(language, tmp_path, capsys
     )
     out = capsys.readouterr().out
     assert "targets / control / motion / stop" in out and "0 dB 66.7/0.00" in out
+
+
+def test_missing_or_foreign_json_is_a_sentence_not_a_traceback(tmp_path, capsys):
+    assert sweep.main([str(tmp_path / "none.json")]) == 2
+    assert "cannot read" in capsys.readouterr().out
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    assert sweep.main([str(bad)]) == 2
+    assert "cannot read" in capsys.readouterr().out
+    other = tmp_path / "other.json"
+    other.write_text('{"benchmark": "loop"}')
+    assert sweep.main([str(other)]) == 2
+    assert "not a `rtctl bench speech --json` file" in capsys.readouterr().out
