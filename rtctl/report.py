@@ -35,6 +35,20 @@ def summarize(samples: Iterable[float], percentiles: Sequence[float] = (50, 99))
     return out
 
 
+def rate_ci95_pct(k: int, n: int) -> tuple[float, float]:
+    """95 % Wilson score interval (lower, upper) in % of ``k`` events in ``n`` trials (NaN for n = 0).
+
+    Wilson (scipy's binomtest), not the normal approximation: the rates benchmarks report sit near 0 %
+    and 100 % (false commands, accuracy at 20 dB), where the normal interval leaves [0, 100].
+    """
+    if n <= 0:
+        return (math.nan, math.nan)
+    from scipy.stats import binomtest
+
+    ci = binomtest(int(k), int(n)).proportion_ci(confidence_level=0.95, method="wilson")
+    return (100.0 * float(ci.low), 100.0 * float(ci.high))
+
+
 def _fmt(value: Any) -> str:
     if isinstance(value, float):
         if math.isnan(value):

@@ -11,7 +11,9 @@ SNR and for every front end (paired comparison).  Each clip is one
 utterance, decoded like `rtctl recognize` does.
 
 Reported per SNR and front end: exact-command accuracy, false-command rate
-and rejection rate (in-grammar clips), out-of-grammar false-accept rate
+(with 95 % Wilson intervals: 600 clips pin a 1 % rate only to about 0.5-2 %; and
+the share of false commands that were a "stop", the safe direction the
+asymmetric policy accepts) and rejection rate (in-grammar clips), out-of-grammar false-accept rate
 (out-of-grammar speech and noise), stop recall; per front end: end of
 speech -> command latency (hangover + denoise + decode, p50/p95), decode
 latency p50/p99, denoiser real-time factor, SNR after denoising, and the
@@ -129,8 +131,9 @@ def systems(engines: list[str], front_ends: list[str]) -> list[tuple[str, str]]:
 def _score(clips, pipe, n_cmd: int, n_oog: int, language) -> tuple[dict, list[dict], dict]:
     """Run one system over one SNR's clips: (rates, per-clip records, latency samples)."""
     from rtctl.language import CommandKind
+    from rtctl.report import rate_ci95_pct
 
-    correct = false = rejected = oog_accepts = stops = stops_ok = 0
+    correct = false = false_stops = rejected = oog_accepts = stops = stops_ok = 0
     records = []
     lat = {"denoise_ms": [], "decode_ms": [], "rtf": [], "e2e_ms": []}
     rate = pipe.settings.audio.sample_rate_hz
@@ -170,10 +173,15 @@ def _score(clips, pipe, n_cmd: int, n_oog: int, language) -> tuple[dict, list[di
             correct += 1
         else:
             false += 1
+            false_stops += int(r.command.kind is CommandKind.STOP)  # the safe direction: the arm halts
     n_in = max(1, n_cmd)
     entry = {
         "accuracy_pct": 100.0 * correct / n_in,
+        "accuracy_ci95_pct": rate_ci95_pct(correct, n_cmd),
         "false_command_pct": 100.0 * false / n_in,
+        "false_command_ci95_pct": rate_ci95_pct(false, n_cmd),
+        # false commands that were a "stop" heard for another command (counted in false_command_pct)
+        "false_stop_pct": 100.0 * false_stops / n_in,
         "rejection_pct": 100.0 * rejected / n_in,
         "oog_false_accept_pct": 100.0 * oog_accepts / max(1, n_oog),
         "stop_recall_pct": 100.0 * stops_ok / stops if stops else float("nan"),
@@ -266,7 +274,10 @@ def run(args: argparse.Namespace) -> int:
                     f"{snr:g}",
                     name,
                     entry["accuracy_pct"],
+                    "{:.1f}-{:.1f}".format(*entry["accuracy_ci95_pct"]),
                     entry["false_command_pct"],
+                    "{:.2f}-{:.2f}".format(*entry["false_command_ci95_pct"]),
+                    entry["false_stop_pct"],
                     entry["rejection_pct"],
                     entry["oog_false_accept_pct"],
                     entry["stop_recall_pct"],
@@ -278,12 +289,16 @@ def run(args: argparse.Namespace) -> int:
     wall_s = time.perf_counter() - t_start
     print_table(
         f"voice commands, {voice_set} voices, {n_cmd} commands + {n_oog} "
-        f"out-of-grammar per SNR (engine/front end; shared 2-core machine)",
+        f"out-of-grammar per SNR (engine/front end; shared 2-core machine; 95 % Wilson intervals; "
+        "'of which stop': false commands that were a stop, the safe direction)",
         [
             "SNR dB",
             "engine/front end",
             "exact %",
+            "exact 95% CI",
             "false %",
+            "false 95% CI",
+            "of which stop %",
             "rejected %",
             "OOG accept %",
             "stop recall %",

@@ -28,6 +28,11 @@ def test_tiny_held_out_run_writes_every_measure(tmp_path, espeak, capsys):
     entry = data["results"]["neural/raw"]["20"]
     for key in ("accuracy_pct", "false_command_pct", "rejection_pct", "oog_false_accept_pct", "e2e_p95_ms"):
         assert key in entry
+    lo, hi = entry["accuracy_ci95_pct"]  # a 95 % interval around the measured rate, inside [0, 100]
+    assert 0.0 <= lo <= entry["accuracy_pct"] <= hi <= 100.0
+    lo, hi = entry["false_command_ci95_pct"]
+    assert 0.0 <= lo <= entry["false_command_pct"] <= hi <= 100.0
+    assert 0.0 <= entry["false_stop_pct"] <= entry["false_command_pct"]
     assert data["timing"]["neural/spectral"]["rtf"]["n"] == 4
     assert set(data["snr_after_db"]) == {"raw", "spectral"}
     assert "neural/raw" in capsys.readouterr().out
