@@ -4,8 +4,9 @@ against the ctc_loss baseline (what speech/neural.py used up to round 5), in the
 For utterances of 1-4 s (noise-mixed espeak-ng commands when espeak-ng is installed, else noise),
 per network of the shipped ensemble: the time to score every phrase of the grammar with
 ``PhraseTrie.log_likelihoods`` and with one batched ``ctc_loss`` call, their ratio and largest
-difference; then the whole ``NeuralDecoder.score`` (features, every network, fusion).  torch runs on
-one thread, as in `rtctl bench speech`.
+difference; then the whole ``NeuralDecoder.score`` (features, every network, fusion) with the
+networks on ``decode_threads`` against the same networks one after another.  Each torch kernel runs
+on one thread (``torch.set_num_threads(1)``), as in `rtctl bench speech`.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from rtctl.config import load_config
     from rtctl.language import CommandLanguage
     from rtctl.report import print_table, summarize, write_json
-    from speech.neural import NeuralRecognizer
+    from speech.neural import NeuralDecoder, NeuralRecognizer
 
     if args.repeats < 1:
         print("rtctl bench decode: --repeats must be at least 1")  # noqa: T201
@@ -97,15 +98,31 @@ def run(args: argparse.Namespace) -> int:
          "ratio p50", "max |diff| nats", "underflowed"],
         rows,
     )
+    # the whole decode on the configured decode_threads against the same networks one after another
+    # (the baseline), interleaved run by run so both see the same machine load
+    threads = decoder.decode_threads
+    serial = NeuralDecoder(
+        decoder.network, decoder.classes, decoder.language, decoder.rate_hz, bool(decoder.partials),
+        tuple(decoder.networks[1:]), decoder.frame_phases, decode_threads=1,
+    )
     whole = []
     for seconds, audio in utterances:
-        s = timed(lambda audio=audio: decoder.score(audio), args.repeats)
-        whole.append({"seconds": seconds, "score_ms": s})
+        base, got = [], []
+        for _ in range(args.repeats):
+            for dec, out in ((serial, base), (decoder, got)):
+                t0 = time.perf_counter()
+                dec.score(audio)
+                out.append((time.perf_counter() - t0) * 1000.0)
+        b, s = summarize(base), summarize(got)
+        whole.append({"seconds": seconds, "score_ms": s, "one_thread_ms": b, "ratio_p50": b["p50"] / s["p50"]})
     print_table(
-        f"NeuralDecoder.score, {len(decoder.networks)} networks (features + networks + trie + fusion)",
-        ["utterance s", "p50 ms", "p99 ms"],
-        [[w["seconds"], w["score_ms"]["p50"], w["score_ms"]["p99"]] for w in whole],
+        f"NeuralDecoder.score, {len(decoder.networks)} networks (features + networks + trie + fusion) on "
+        f"decode_threads = {threads}, against one thread (baseline, same process, interleaved)",
+        ["utterance s", "p50 ms", "p99 ms", "1 thread p50 ms", "1 thread p99 ms", "speed-up p50"],
+        [[w["seconds"], w["score_ms"]["p50"], w["score_ms"]["p99"], w["one_thread_ms"]["p50"],
+          w["one_thread_ms"]["p99"], w["ratio_p50"]] for w in whole],
     )
     write_json(args.json, {"benchmark": "decode", "phrase_scoring": records, "score": whole,
-                           "networks": len(decoder.networks), "repeats": args.repeats})
+                           "networks": len(decoder.networks), "decode_threads": threads,
+                           "repeats": args.repeats})
     return 0

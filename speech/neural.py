@@ -21,9 +21,9 @@ blank-only path (noise).  The confidence of a command is its posterior
 among all those alternatives (phrases with the same meaning, "go" and
 "confirm", add up; so do free-loop paths that parse to it, e.g. "... stop").
 An ensemble (``[speech.recognizer.neural] ensemble_weights``; shipped: the
-round-2 network plus four larger ones trained on 420 more espeak-ng voices with
-seeds 5 and 6, on a low-SNR mix seed 7, and with more of the confusable words seed 8,
-NOTES "Round 4" to "Round 7") scores every alternative with each network and averages
+round-2 network plus five larger ones trained on 420 more espeak-ng voices with
+seeds 5 and 6, on a low-SNR mix seed 7, with more of the confusable words seed 8, and
+with more of the confused control words seed 9, NOTES "Round 4" to "Round 8") scores every alternative with each network and averages
 the log-likelihoods (``frame_phases`` also scores shifted framings, measured and off).
 A command with a confusable twin that keeps too much posterior (a "five" whose "nine"
 is close: ``confusable_twins``) is rejected rather than accepted.  ``partial_alternatives``
@@ -216,10 +216,17 @@ class NeuralDecoder:
         partials: bool = False,
         extra_networks: tuple = (),
         frame_phases: int = 1,
+        decode_threads: int = 1,
     ):
         if not 1 <= int(frame_phases) <= SUBSAMPLE:
             raise ValueError(f"frame_phases must be 1..{SUBSAMPLE}, got {frame_phases}")
+        if not 1 <= int(decode_threads) <= 8:
+            raise ValueError(f"decode_threads must be 1..8, got {decode_threads}")
         self.frame_phases = int(frame_phases)
+        # the ensemble's networks run on this many threads (torch releases the GIL inside its
+        # kernels, so two threads use both cores); the scores are the same as one after another
+        self.decode_threads = int(decode_threads)
+        self._pool = None
         self.network = network.eval()
         # an ensemble: every network scores every alternative, the scores are fused (see score)
         self.networks = [self.network] + [n.eval() for n in extra_networks]
@@ -250,6 +257,7 @@ class NeuralDecoder:
         partials: bool = False,
         extra_paths: tuple = (),
         frame_phases: int = 1,
+        decode_threads: int = 1,
     ) -> "NeuralDecoder":
         """The recognizer in ``path`` (and the ensemble members in ``extra_paths``, which must have the
         same classes); ValueError names a missing, corrupt or mismatched file."""
@@ -260,7 +268,7 @@ class NeuralDecoder:
             if member_classes != classes:
                 raise ValueError(f"ensemble member {other} has other classes than {path}; retrain it")
             extra.append(member)
-        return cls(net, classes, language, rate_hz, partials, tuple(extra), frame_phases)
+        return cls(net, classes, language, rate_hz, partials, tuple(extra), frame_phases, decode_threads)
 
     def member_log_probs(self, samples: np.ndarray) -> list:
         """(frames, n_classes) log-probabilities of one utterance (torch, no grad) from every network
@@ -270,12 +278,29 @@ class NeuralDecoder:
         with torch.no_grad():
             mel = features(samples, self.rate_hz)  # (1, frames, N_MELS)
             if self.frame_phases == 1 or mel.shape[1] < 2 * self.frame_phases:  # too short to shift
-                return [net(mel)[0] for net in self.networks]
+                return [lp[0] for lp in self._run_networks(mel)]
             # the shifted framings as one batch, cut to a common length (the last <= 20 ms of the
             # unshifted one go): 3 phases cost 1.3 single passes instead of 3 (measured, one thread)
             n = mel.shape[1] - (self.frame_phases - 1)
             batch = torch.cat([mel[:, shift : shift + n] for shift in range(self.frame_phases)], dim=0)
-            return [lp for net in self.networks for lp in net(batch)]
+            return [lp for out in self._run_networks(batch) for lp in out]
+
+    def _run_networks(self, mel) -> list:
+        """Every network on ``mel``, in ensemble order: one after another, or on ``decode_threads``."""
+        import torch
+
+        if self.decode_threads == 1 or len(self.networks) == 1:
+            return [net(mel) for net in self.networks]
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(self.decode_threads, thread_name_prefix="ensemble")
+
+        def run(net):
+            with torch.no_grad():  # grad mode is per thread
+                return net(mel)
+
+        return list(self._pool.map(run, self.networks))
 
     def _greedy(self, lp) -> tuple[list[int], list[tuple[str, int, int]]]:
         best = lp.argmax(dim=1).tolist()
@@ -405,6 +430,7 @@ class NeuralRecognizer:
             n.partial_alternatives,
             tuple(_weights_path(w) for w in n.ensemble_weights),
             n.frame_phases,
+            n.decode_threads,
         )
         # the first torch call allocates and initialises kernels (~150 ms): not in the first command
         self.decoder.score(np.random.default_rng(0).standard_normal(sample_rate_hz).astype(np.float32) * 1e-3)

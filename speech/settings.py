@@ -106,12 +106,14 @@ class NeuralRecognizerSettings(_Section):
     # (`python -m speech.sweep --search`); stop lowest; motion also waits for the read-back confirm.
     # Round 7 (five networks, the confusable-twin rule): a larger validation run (seed 2043, 600 commands
     # + 160 out-of-grammar per SNR) with the most exact at 0 dB under <= 0.67 % false at every SNR and
-    # <= 1.5 % out-of-grammar accepts pooled, motion >= targets >= stop (speech/NOTES.md "Round 7")
-    min_confidence: float = Field(0.7, ge=0.0, le=1.0)  # targets (guide-plate holes and depths)
+    # <= 1.5 % out-of-grammar accepts pooled, motion >= targets >= stop (speech/NOTES.md "Round 7").
+    # Round 8 (six networks): the same rule on two validation samples (seeds 2043 and 2044, 1200
+    # commands + 320 out-of-grammar per SNR), where the -5 dB false commands are mostly control words
+    min_confidence: float = Field(0.6, ge=0.0, le=1.0)  # targets (guide-plate holes and depths)
     # arm, disarm, confirm, cancel, next, show / hide path; unset = min_confidence (as before round 7)
-    min_confidence_control: float | None = Field(0.65, ge=0.0, le=1.0)
-    min_confidence_motion: float = Field(0.7, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
-    min_confidence_stop: float = Field(0.5, ge=0.0, le=1.0)  # a missed stop is worse than a false one
+    min_confidence_control: float | None = Field(0.75, ge=0.0, le=1.0)
+    min_confidence_motion: float = Field(0.75, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
+    min_confidence_stop: float = Field(0.6, ge=0.0, le=1.0)  # a missed stop is worse than a false one
     # also score every proper prefix of a target and every lone non-command word ("show", "alpha bravo")
     # as "no command" (speech.neural.partial_phrases; round 4, speech/NOTES.md)
     partial_alternatives: bool = False
@@ -119,22 +121,28 @@ class NeuralRecognizerSettings(_Section):
     # score every alternative and the log-likelihoods are averaged (round 6: recognizer_wide.pt,
     # recognizer_wide_s6.pt, `rtctl train-denoiser --only recognizer_wide [--seed 6]`, and the low-SNR
     # recognizer_wide_s7.pt, `--seed 7 --config config/examples/train-wide-low-snr.toml`; round 7: the
-    # confusable-word recognizer_wide_s8.pt, `--seed 8 --config config/examples/train-wide-confusable.toml`);
-    # [] = one network
+    # confusable-word recognizer_wide_s8.pt, `--seed 8 --config config/examples/train-wide-confusable.toml`;
+    # round 8: the control-word recognizer_wide_s9.pt, `--seed 9 --config
+    # config/examples/train-wide-controls.toml`); [] = one network
     ensemble_weights: list[str] = Field(
         default_factory=lambda: [
             "recognizer_wide.pt",
             "recognizer_wide_s6.pt",
             "recognizer_wide_s7.pt",
             "recognizer_wide_s8.pt",
+            "recognizer_wide_s9.pt",
         ],
-        max_length=4,
+        max_length=5,
     )
     # test-time frame phases: every network also scores the log-mel frames shifted by 1 .. phases-1
     # 10-ms frames (its first convolution has stride 3, so a shift is another 30-ms framing of the
     # same audio) and the log-likelihoods of all of them are averaged; 1 = off (round 6, NOTES: 3 phases
     # gave 3 more exact clips of 1000 on validation for 1.6x the decode time)
     frame_phases: int = Field(1, ge=1, le=3)
+    # threads the ensemble's networks run on (the same scores as one after another; round 8, NOTES):
+    # the speech node may take the second core, the control loop and simulator run at real-time
+    # priority above it (SCHED_FIFO, [bus] realtime_priority and the loop's own)
+    decode_threads: int = Field(2, ge=1, le=8)
     # a command other than stop is also rejected when one network of the ensemble, on its own, gives it
     # less posterior than this (reason "networks_disagree"); 0 = off (round 6, NOTES)
     min_member_agreement: float = Field(0.0, ge=0.0, le=1.0)

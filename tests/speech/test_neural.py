@@ -411,9 +411,9 @@ def test_ensemble_members_must_share_the_classes(tmp_path, language):
     )
 
 
-def test_the_shipped_engine_is_the_five_network_ensemble(engine):
-    # recognizer.pt + recognizer_wide.pt + recognizer_wide_s6.pt + recognizer_wide_s7.pt + recognizer_wide_s8.pt
-    assert len(engine.decoder.networks) == 5
+def test_the_shipped_engine_is_the_six_network_ensemble(engine):
+    # recognizer.pt + recognizer_wide.pt + recognizer_wide_s6 / _s7 / _s8 / _s9.pt
+    assert len(engine.decoder.networks) == 6
     with pytest.raises(ValueError, match="missing"):
         neural.NeuralDecoder.load(
             neural.DEFAULT_WEIGHTS, CommandLanguage(), extra_paths=("/nonexistent/w.pt",)
@@ -537,3 +537,31 @@ def test_control_words_take_their_own_threshold_when_set(language, settings):
     assert (rec.threshold(arm), rec.threshold(target)) == (0.6, 0.7)
     assert rec.threshold(language.parse("stop")) == s.neural.min_confidence_stop
     assert rec.threshold(language.parse("go")) == s.neural.min_confidence_motion
+
+
+def test_decode_threads_give_the_same_scores_as_one_after_another(engine, language):
+    """The shipped ensemble on two threads: every network's log-probabilities and the decision are
+    exactly those of the sequential run, in ensemble order."""
+    import torch
+
+    rng = np.random.default_rng(3)  # 1.5 s of a tone in noise: any audio, the same for both
+    t = np.arange(24000) / 16000.0
+    audio = (0.1 * np.sin(2 * np.pi * 220 * t) + 0.03 * rng.standard_normal(t.size)).astype(np.float32)
+    serial = neural.NeuralDecoder(
+        engine.decoder.network, engine.decoder.classes, language, extra_networks=tuple(engine.decoder.networks[1:])
+    )
+    threaded = neural.NeuralDecoder(
+        engine.decoder.network,
+        engine.decoder.classes,
+        language,
+        extra_networks=tuple(engine.decoder.networks[1:]),
+        decode_threads=2,
+    )
+    a, b = serial.member_log_probs(audio), threaded.member_log_probs(audio)
+    assert len(a) == len(b) == len(engine.decoder.networks)
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    assert not any(lp.requires_grad for lp in b)  # no autograd graph kept on the worker threads
+    s, t = serial.score(audio), threaded.score(audio)
+    assert (s.command, s.confidence, s.member_agreement) == (t.command, t.confidence, t.member_agreement)
+    with pytest.raises(ValueError, match="decode_threads must be 1..8"):
+        neural.NeuralDecoder(engine.decoder.network, engine.decoder.classes, language, decode_threads=0)
