@@ -547,14 +547,13 @@ def test_decode_threads_give_the_same_scores_as_one_after_another(engine, langua
     rng = np.random.default_rng(3)  # 1.5 s of a tone in noise: any audio, the same for both
     t = np.arange(24000) / 16000.0
     audio = (0.1 * np.sin(2 * np.pi * 220 * t) + 0.03 * rng.standard_normal(t.size)).astype(np.float32)
-    serial = neural.NeuralDecoder(
-        engine.decoder.network, engine.decoder.classes, language, extra_networks=tuple(engine.decoder.networks[1:])
-    )
+    others = tuple(engine.decoder.networks[1:])
+    serial = neural.NeuralDecoder(engine.decoder.network, engine.decoder.classes, language, extra_networks=others)
     threaded = neural.NeuralDecoder(
         engine.decoder.network,
         engine.decoder.classes,
         language,
-        extra_networks=tuple(engine.decoder.networks[1:]),
+        extra_networks=others,
         decode_threads=2,
     )
     a, b = serial.member_log_probs(audio), threaded.member_log_probs(audio)
