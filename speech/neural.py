@@ -23,8 +23,9 @@ among all those alternatives (phrases with the same meaning, "go" and
 An ensemble (``[speech.recognizer.neural] ensemble_weights``; shipped: the
 round-2 network plus five larger ones trained on 420 more espeak-ng voices with
 seeds 5 and 6, on a low-SNR mix seed 7, with more of the confusable words seed 8, and
-with more of the confused control words seed 9, NOTES "Round 4" to "Round 8") scores every alternative with each network and averages
-the log-likelihoods (``frame_phases`` also scores shifted framings, measured and off).
+with more of the confused control words seed 9, NOTES "Round 4" to "Round 8") scores every
+alternative with each network (on ``decode_threads`` threads) and averages the log-likelihoods
+(``frame_phases`` also scores shifted framings, measured and off).
 A command with a confusable twin that keeps too much posterior (a "five" whose "nine"
 is close: ``confusable_twins``) is rejected rather than accepted.  ``partial_alternatives``
 (off, measured) also scores every target prefix and lone non-command word ("show", "alpha
