@@ -75,6 +75,7 @@ def test_config_validation_names_the_key(tmp_path):
         ("[speech.training]\nrecognizer_snr_min_db = 30.0\n", "recognizer_snr_min_db"),  # above the max
         ("[speech.training.wide_recognizer]\nsnr_max_db = -20.0\n", "snr_max_db"),
         ("[speech.recognizer.neural]\nframe_phases = 0\n", "frame_phases"),
+        ("[speech.recognizer.neural]\ndecode_threads = 0\n", "decode_threads"),
         ("[speech.recognizer.neural]\nmax_twin_ratio = 0.0\n", "max_twin_ratio"),
         ('[speech.recognizer.neural]\nconfusable_twins = [["five"]]\n', "confusable_twins"),
         ("[speech.recognizer.neural]\nmin_confidence_control = 2.0\n", "min_confidence_control"),
