@@ -2,14 +2,14 @@
 
 Each benchmark module defines ``add_arguments(parser)`` and ``run(args) -> int``
 and reports through :mod:`rtctl.report` (a printed table plus JSON with
-``--json FILE``).  Heavy imports stay inside ``run``.
+``--json FILE``).  Heavy imports stay inside ``run``; only the module of the
+benchmark named on the command line is imported to build its arguments.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 
 # name -> (module, one-line help)
 BENCHMARKS: dict[str, tuple[str, str]] = {
@@ -26,22 +26,16 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
 }
 
 
-def _available(module: str) -> bool:
-    try:
-        return importlib.util.find_spec(module) is not None
-    except ModuleNotFoundError:
-        return False
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
+def add_arguments(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> None:
+    """Every benchmark listed; only the one named first in ``argv`` (the words after ``bench``) imported."""
+    selected = next((word for word in argv or [] if not word.startswith("-")), None)
     sub = parser.add_subparsers(dest="bench", metavar="NAME", required=True)
     for name, (module, help_text) in BENCHMARKS.items():
-        if not _available(module):
-            continue
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.add_argument("--json", metavar="FILE", help="write the measured figures as JSON to FILE")
         p.set_defaults(_bench_module=module)
-        importlib.import_module(module).add_arguments(p)
+        if name == selected:
+            importlib.import_module(module).add_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:

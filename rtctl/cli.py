@@ -1,17 +1,19 @@
 """The `rtctl` command line: one entry point, subcommands found from a table.
 
 Each subcommand lives in its own module, which defines
-``add_arguments(parser)`` and ``run(args) -> int``.  Command modules are
-imported to build the parser, so they keep heavy imports (torch, SimpleITK,
-ur-rtde, zenoh) inside ``run``: ``rtctl --help`` stays fast.  A module that is not present (work in progress in
-another package) is simply not listed.
+``add_arguments(parser)`` and ``run(args) -> int``.  Only the module of the
+subcommand named on the command line is imported: ``rtctl --help`` lists the
+table without importing any of them (importing every module pulled in scipy,
+SimpleITK and the speech front end, seconds of start-up for a help text).
+Command modules still keep heavy imports (torch, ur-rtde, zenoh) inside
+``run``, so ``rtctl NAME --help`` stays fast too.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
+import inspect
 import logging
 import sys
 
@@ -37,28 +39,43 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def _available(module: str) -> bool:
-    try:
-        return importlib.util.find_spec(module) is not None
-    except ModuleNotFoundError:
-        return False
+def selected_command(argv: list[str]) -> str | None:
+    """The subcommand named in ``argv`` (the first word that is not an option), or None."""
+    for word in argv:
+        if word == "--":
+            return None
+        if not word.startswith("-"):
+            return word if word in COMMANDS else None
+    return None
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(selected: str | None = None, rest: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser with every subcommand listed and only ``selected``'s arguments added.
+
+    Listing a subcommand costs nothing; adding its arguments imports its module.  A module
+    whose ``add_arguments`` takes ``argv`` (``rtctl bench``: subcommands of its own) gets
+    ``rest``, the words after its name, to import only the one they name.
+    """
     parser = argparse.ArgumentParser(prog="rtctl", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
-        if not _available(module):
-            continue
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_module=module)
-        importlib.import_module(module).add_arguments(p)
+        if name == selected:
+            add_arguments = importlib.import_module(module).add_arguments
+            if "argv" in inspect.signature(add_arguments).parameters:
+                add_arguments(p, argv=rest or [])
+            else:
+                add_arguments(p)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    selected = selected_command(argv)
+    rest = argv[argv.index(selected) + 1 :] if selected else []
+    parser = build_parser(selected, rest)
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
