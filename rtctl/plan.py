@@ -247,7 +247,7 @@ class Plan:
                 data = tomllib.load(fh)
         except FileNotFoundError:
             raise PlanError("plan_not_found", f"plan file not found: {path}") from None
-        except tomllib.TOMLDecodeError as exc:
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:  # a non-UTF-8 file is not TOML either
             raise PlanError("invalid_plan", f"plan file {path} is not valid TOML: {exc}") from None
         return cls.from_dict(data, template, str(path))
 

@@ -118,7 +118,7 @@ def load_credentials(path: str | Path) -> Credentials:
         raise AccessError(
             f"credentials file {p} not found; make one with `rtctl credentials --out {p}`"
         ) from None
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:  # a non-UTF-8 file is not TOML either
         raise AccessError(f"credentials file {p} is not valid TOML: {exc}") from None
     try:
         return Credentials.model_validate(data)

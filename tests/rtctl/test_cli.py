@@ -18,7 +18,10 @@ def _modules_after(code: str) -> list[str]:
     """Run ``code`` in a fresh interpreter and return the names in its sys.modules."""
     out = subprocess.run(
         [sys.executable, "-c", f"{code}\nimport json, sys\nprint(json.dumps(sorted(sys.modules)))"],
-        capture_output=True, text=True, check=True, timeout=120,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
     )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
