@@ -331,31 +331,38 @@ def test_wav_of_any_bytes_is_read_or_refused_with_audio_format_error(mutation, r
             pass
 
 
-# --- image volumes (NIfTI / NRRD / MetaImage headers) ------------------------------------------------
+# --- image volumes (NIfTI / NRRD / MetaImage / DICOM headers) ------------------------------------------------
+
+
+VOXELS = np.arange(4 * 5 * 6, dtype=np.uint16).reshape(4, 5, 6)  # uint16: GDCM writes no signed 16-bit
 
 
 def _valid_volume_bytes(suffix: str) -> bytes:
-    from perception.imaging.io import Volume, write_volume
+    """A small volume with its geometry, written uncompressed so header bytes can be mutated."""
+    import SimpleITK as sitk
 
-    vol = Volume(
-        np.arange(4 * 5 * 6, dtype=np.int16).reshape(4, 5, 6), (0.5, 0.5, 3.0), (1.0, 2.0, 3.0), np.eye(3)
-    )
+    img = sitk.GetImageFromArray(VOXELS)
+    img.SetSpacing((0.5, 0.5, 3.0))
+    img.SetOrigin((1.0, 2.0, 3.0))
     with tempfile.TemporaryDirectory() as d:
-        path = write_volume(vol, Path(d) / f"v{suffix}")
-        if suffix == ".nrrd":  # uncompressed text header + raw data for header mutations
-            import SimpleITK as sitk
-
-            sitk.WriteImage(sitk.ReadImage(str(path)), str(path), useCompression=False)
+        path = Path(d) / f"v{suffix}"
+        sitk.WriteImage(img, str(path), useCompression=False)
         return path.read_bytes()
 
 
+VOLUME_SUFFIXES = [".nii", ".nrrd", ".mha", ".dcm"]
+VALID_VOLUMES = {}
+
+
 @FUZZ
-@given(suffix=st.sampled_from([".nii", ".nrrd", ".mha"]), mutation=mutations)
+@given(suffix=st.sampled_from(VOLUME_SUFFIXES), mutation=mutations)
 def test_volume_header_mutated_is_read_or_refused_with_image_error(suffix, mutation):
     from perception.imaging.io import ImageError, read_volume
 
-    valid = _valid_volume_bytes(suffix)
-    header_len = 348 if suffix == ".nii" else max(1, valid.find(b"\n\n") + 1 if suffix == ".nrrd" else 200)
+    if suffix not in VALID_VOLUMES:
+        VALID_VOLUMES[suffix] = _valid_volume_bytes(suffix)
+    valid = VALID_VOLUMES[suffix]
+    header_len = len(valid) - VOXELS.nbytes  # every format here: header, then the raw voxels
     data = _mutate(valid, [p % header_len for p in mutation[0]], mutation[1])
     path = _write(data, suffix)
     try:
