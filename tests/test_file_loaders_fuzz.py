@@ -331,7 +331,7 @@ def test_wav_of_any_bytes_is_read_or_refused_with_audio_format_error(mutation, r
             pass
 
 
-# --- image volumes (NIfTI / NRRD / MetaImage / DICOM headers) ------------------------------------------------
+# --- image volumes (NIfTI / NRRD / MetaImage / DICOM headers) ---------------------------------------
 
 
 VOXELS = np.arange(4 * 5 * 6, dtype=np.uint16).reshape(4, 5, 6)  # uint16: GDCM writes no signed 16-bit
