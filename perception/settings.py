@@ -98,6 +98,14 @@ class StereoSettings(_Section):
     focal_px: float = Field(1500.0, gt=10.0, le=50000.0)
     baseline_mm: float = Field(120.0, gt=1.0, le=2000.0)
     radial_k1: float = Field(-0.05, ge=-1.0, le=1.0)
+    # "chessboard" (board_columns x board_rows inner corners) or "charuco" (tolerates partial views)
+    board: str = Field("chessboard", pattern=r"^(chessboard|charuco)$")
+    charuco_squares_x: int = Field(7, ge=3, le=40)  # squares (not corners) along x
+    charuco_squares_y: int = Field(5, ge=3, le=40)
+    charuco_marker_mm: float = Field(15.0, gt=0.0, le=200.0)  # ArUco side inside a white square (square_mm)
+    charuco_dictionary: str = Field("DICT_4X4_50", pattern=r"^(DICT_[A-Za-z0-9_]+|.+\.ya?ml)$")
+    charuco_min_corners: int = Field(8, ge=6, le=1000)  # per view and camera; fewer: the view is skipped
+    check_max_epipolar_px: float = Field(1.0, gt=0.0, le=50.0)  # `calibrate --check` passes below this RMS
 
 
 class TrackingSettings(_Section):
@@ -124,6 +132,44 @@ class TrackingSettings(_Section):
     sim_plan_to_base_translation_mm: Vec3Field = Field(default_factory=lambda: [400.0, -100.0, 200.0])
     camera_to_base_rotvec_rad: Vec3Field = Field(default_factory=lambda: [3.14159265, 0.0, 0.0])  # looking down
     camera_to_base_translation_mm: Vec3Field = Field(default_factory=lambda: [340.0, -100.0, 780.0])  # 0.5 m above
+    # "aruco": printed markers, identity from the printed ID (default for a new rig);
+    # "disc": bright discs paired by epipolar distance and matched by distance signatures
+    fiducial: str = Field("aruco", pattern=r"^(aruco|disc)$")
+    # cv2.aruco name (AprilTag: DICT_APRILTAG_36h11 ...) or a dictionary .yml file
+    aruco_dictionary: str = Field("DICT_4X4_50", pattern=r"^(DICT_[A-Za-z0-9_]+|.+\.ya?ml)$")
+    # printed ID at each plan marker, same order as markers_plan_mm; [] = 0, 1, 2, ...
+    marker_ids: list[int] = Field(default_factory=list, max_length=64)
+    marker_size_mm: float = Field(20.0, gt=1.0, le=200.0)  # side of the printed black square
+    corner_refinement_window_px: int = Field(5, ge=2, le=30)  # cornerSubPix half window
+    # a live registration above this FRE is not published (a marker knocked off the skin, a bad pair)
+    max_live_fre_mm: float = Field(2.0, gt=0.0, le=20.0)
+
+    @model_validator(mode="after")
+    def _marker_ids(self) -> "TrackingSettings":
+        ids = self.marker_ids
+        if ids and (len(ids) != len(self.markers_plan_mm) or len(set(ids)) != len(ids) or min(ids) < 0):
+            raise ValueError(
+                f"marker_ids must be empty or {len(self.markers_plan_mm)} distinct non-negative IDs "
+                f"(one per plan marker), got {ids}"
+            )
+        return self
+
+    def plan_marker_ids(self) -> list[int]:
+        """Printed ID of each plan marker."""
+        return list(self.marker_ids) if self.marker_ids else list(range(len(self.markers_plan_mm)))
+
+
+class CameraSettings(_Section):
+    """Stereo camera sources ([perception.cameras], perception/cameras.py)."""
+
+    width_px: int = Field(0, ge=0, le=8192)  # requested from the device; 0 = the device's default
+    height_px: int = Field(0, ge=0, le=8192)
+    fps: float = Field(30.0, ge=1.0, le=240.0)  # requested frame rate; image folders play at this rate
+    exposure_us: float = Field(0.0, ge=0.0, le=1e6)  # 0 = automatic exposure; motion blur needs < ~8000
+    # a left/right pair whose capture times differ by more than this is dropped, never triangulated:
+    # breathing moves the skin at up to ~20 mm/s, so 5 ms is 0.1 mm of false parallax
+    pair_tolerance_ms: float = Field(5.0, gt=0.0, le=100.0)
+    stale_after_s: float = Field(0.5, gt=0.0, le=10.0)  # a camera silent for this long is a stale input
 
 
 class ArSettings(_Section):
@@ -148,4 +194,5 @@ class PerceptionSettings(_Section):
     imaging: ImagingSettings = Field(default_factory=ImagingSettings)
     stereo: StereoSettings = Field(default_factory=StereoSettings)
     tracking: TrackingSettings = Field(default_factory=TrackingSettings)
+    cameras: CameraSettings = Field(default_factory=CameraSettings)
     ar: ArSettings = Field(default_factory=ArSettings)

@@ -24,7 +24,7 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -172,10 +172,21 @@ class LiveSample:
     points_base_mm: np.ndarray  # (k, 3) matched tracked markers, base frame
     plan_index: np.ndarray  # (k,) which plan marker each is
     process_s: float  # detection -> registration wall time
+    marker_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # (k,) printed IDs (aruco)
+    epipolar_error_px: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (k,) per marker (aruco)
+    points_camera_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (k, 3) left-camera frame
+    detect_s: float = 0.0  # detection in both images, wall time
 
 
 class MarkerTracker:
-    """Stereo frames -> plan-to-base registration."""
+    """Stereo frames -> plan-to-base registration.
+
+    ``tracking.fiducial`` chooses the markers: "aruco" (printed markers; the
+    printed ID names the plan marker, ``tracking.plan_marker_ids()``) or
+    "disc" (bright discs, paired by epipolar distance, matched by distance
+    signatures).  A frame whose registration FRE exceeds
+    ``tracking.max_live_fre_mm`` is a :class:`TrackingError`: it is never published.
+    """
 
     def __init__(
         self,
@@ -191,15 +202,26 @@ class MarkerTracker:
         self.settings = tracking
         self.registration_settings = registration_settings
         self._last = None
+        self._detector = None
+        if getattr(tracking, "fiducial", "disc") == "aruco":
+            from perception.fiducials import ArucoMarkerDetector
+
+            self._detector = ArucoMarkerDetector(tracking.aruco_dictionary, tracking.corner_refinement_window_px)
+            ids = tracking.plan_marker_ids()
+            if len(ids) != len(self.plan):
+                raise ValueError(f"{len(ids)} marker IDs for {len(self.plan)} plan markers")
+            self._plan_index_of_id = {int(i): k for k, i in enumerate(ids)}
 
     def process(self, left: np.ndarray, right: np.ndarray, time_s: float) -> LiveSample:
         """Detect, pair, triangulate, match and register one stereo frame."""
+        if self._detector is not None:
+            return self._process_printed(left, right, time_s)
         from perception.registration import register
 
         t0 = time.perf_counter()
-        pts_cam = pair_and_triangulate(
-            self.calib, detect_markers(left), detect_markers(right), self.settings.max_epipolar_error_px
-        )
+        lp, rp = detect_markers(left), detect_markers(right)
+        t_det = time.perf_counter() - t0
+        pts_cam = pair_and_triangulate(self.calib, lp, rp, self.settings.max_epipolar_error_px)
         pts = _apply(self.camera_to_base, pts_cam)
         predicted = self._last.apply(self.plan) if self._last is not None else None
         pi, ci = match_to_plan(pts, self.plan, predicted)
@@ -207,8 +229,47 @@ class MarkerTracker:
             self._last = None  # lost: the next frame starts again from the distance signatures
             raise TrackingError(f"only {len(pi)} of {len(self.plan)} markers tracked (3 needed)")
         reg = register(self.plan[pi], pts[ci], settings=self.registration_settings)
+        self._check_fre(reg)
         self._last = reg
-        return LiveSample(time_s, reg, pts[ci], pi, time.perf_counter() - t0)
+        return LiveSample(
+            time_s, reg, pts[ci], pi, time.perf_counter() - t0, points_camera_mm=pts_cam[ci], detect_s=t_det
+        )
+
+    def _check_fre(self, reg) -> None:
+        limit = getattr(self.settings, "max_live_fre_mm", math.inf)
+        if not math.isfinite(reg.fre_mm) or reg.fre_mm > limit:
+            raise TrackingError(f"live registration FRE {reg.fre_mm:.2f} mm above max_live_fre_mm {limit} mm")
+
+    def _process_printed(self, left: np.ndarray, right: np.ndarray, time_s: float) -> LiveSample:
+        from perception.fiducials import locate_markers
+        from perception.registration import register
+
+        t0 = time.perf_counter()
+        dl, dr = self._detector.detect(left), self._detector.detect(right)
+        t_det = time.perf_counter() - t0
+        found = locate_markers(
+            self.calib, dl, dr, self.settings.max_epipolar_error_px, wanted_ids=self._plan_index_of_id
+        )
+        if len(found.ids) < 3:
+            why = "; ".join(f"ID {i}: {r}" for i, r in sorted(found.rejected.items()))
+            raise TrackingError(
+                f"only {len(found.ids)} of {len(self.plan)} markers tracked (3 needed)" + (f" ({why})" if why else "")
+            )
+        pi = np.array([self._plan_index_of_id[int(i)] for i in found.ids])
+        pts = _apply(self.camera_to_base, found.centres_mm)
+        reg = register(self.plan[pi], pts, settings=self.registration_settings)
+        self._check_fre(reg)
+        return LiveSample(
+            time_s,
+            reg,
+            pts,
+            pi,
+            time.perf_counter() - t0,
+            marker_ids=found.ids,
+            epipolar_error_px=found.epipolar_error_px,
+            points_camera_mm=found.centres_mm,
+            detect_s=t_det,
+        )
 
 
 # ------------------------------------------------------------------ simulation
@@ -219,10 +280,24 @@ class SimulatedMarkers:
     extrinsic come from [perception.tracking]; breathing translates the
     markers along ``breathing_axis`` by ``A sin(2 pi t / T)``.  Each marker is
     drawn as an anti-aliased disc at its projection (with the distortion of
-    the camera model) displaced by Gaussian pixel noise.
+    the camera model) displaced by Gaussian pixel noise, or, with
+    ``tracking.fiducial = "aruco"``, as a printed ArUco marker of its ID
+    (:mod:`perception.marker_render`) facing the camera, with grey-level image noise.
+
+    ``sway_deg`` adds a slow roll of the patient about the base x axis through
+    the markers' centroid (``sway_deg * sin(2 pi t / sway_period_s)``): the
+    phantom moves as well as breathes.
     """
 
-    def __init__(self, calib: StereoCalibration, tracking, seed: int = 0):
+    def __init__(
+        self,
+        calib: StereoCalibration,
+        tracking,
+        seed: int = 0,
+        sway_deg: float = 0.0,
+        sway_period_s: float = 11.0,
+        noise_grey: float = 2.0,
+    ):
         self.calib = calib
         self.settings = tracking
         self.plan = np.asarray(tracking.markers_plan_mm, dtype=float)
@@ -236,6 +311,19 @@ class SimulatedMarkers:
         axis = np.asarray(tracking.breathing_axis, float)
         self.axis = axis / max(np.linalg.norm(axis), 1e-12)
         self.rng = np.random.default_rng(seed)
+        self.sway_deg, self.sway_period_s, self.noise_grey = float(sway_deg), float(sway_period_s), noise_grey
+        self._printed = None
+        if getattr(tracking, "fiducial", "disc") == "aruco":
+            from perception.marker_render import PrintedMarkerRenderer, facing_frames
+
+            self.marker_ids = tracking.plan_marker_ids()
+            self._printed = [
+                PrintedMarkerRenderer(cam, tracking.aruco_dictionary, tracking.marker_size_mm)
+                for cam in (calib.left, calib.right)
+            ]
+            base = _apply(self.plan_to_base, self.plan)
+            frames_base = facing_frames(base, self.camera_to_base[:3, 3])
+            self.marker_rotation_plan = np.einsum("ji,njk->nik", self.plan_to_base[:3, :3], frames_base)
 
     def breathing_mm(self, t_s: float) -> np.ndarray:
         """Breathing displacement (3,) mm in the base frame at time ``t_s``."""
@@ -244,6 +332,15 @@ class SimulatedMarkers:
 
     def true_plan_to_base(self, t_s: float) -> np.ndarray:
         m = self.plan_to_base.copy()
+        if self.sway_deg:
+            from scipy.spatial.transform import Rotation
+
+            ang = math.radians(self.sway_deg) * math.sin(2 * math.pi * t_s / self.sway_period_s)
+            sway = np.eye(4)
+            sway[:3, :3] = Rotation.from_rotvec([ang, 0.0, 0.0]).as_matrix()
+            c = _apply(self.plan_to_base, self.plan).mean(axis=0)
+            sway[:3, 3] = c - sway[:3, :3] @ c
+            m = sway @ m
         m[:3, 3] += self.breathing_mm(t_s)
         return m
 
@@ -268,6 +365,8 @@ class SimulatedMarkers:
         """Grey (h, w) uint8 left and right frames at time ``t_s``."""
         import cv2
 
+        if self._printed is not None:
+            return self._render_printed(t_s)
         pts = self.markers_camera_mm(t_s)
         lp, rp = self.project(pts)
         frames = []
@@ -288,6 +387,25 @@ class SimulatedMarkers:
                 )
             frames.append(img)
         return frames[0], frames[1]
+
+
+    def marker_poses_camera(self, t_s: float) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """(id, R, t_mm) of every printed marker in the left-camera frame at ``t_s``."""
+        to_cam = self.base_to_camera @ self.true_plan_to_base(t_s)
+        centres = self.markers_camera_mm(t_s)
+        return [
+            (mid, to_cam[:3, :3] @ r, c)
+            for mid, r, c in zip(self.marker_ids, self.marker_rotation_plan, centres, strict=True)
+        ]
+
+    def _render_printed(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        poses = self.marker_poses_camera(t_s)
+        c = self.calib
+        right = [(mid, c.rotation @ r, c.rotation @ t + c.translation_mm) for mid, r, t in poses]
+        return (
+            self._printed[0].render(poses, noise_grey=self.noise_grey, rng=self.rng),
+            self._printed[1].render(right, noise_grey=self.noise_grey, rng=self.rng),
+        )
 
 
 # ------------------------------------------------------------------ publisher

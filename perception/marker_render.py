@@ -1,0 +1,142 @@
+"""Render printed ArUco markers seen by a calibrated camera (tests, benchmark, simulated camera).
+
+Each marker is a texture from ``cv2.aruco.generateImageMarker`` with a white
+sticker border, lying in its own plane at a known pose in the camera frame.
+The ideal (undistorted) image is drawn at 2x and area-averaged, then warped
+through the camera's lens distortion, as :class:`perception.stereo.BoardRenderer`
+does for the checkerboard, so that the corners the detector finds can be
+compared with the exact projections of the marker's corners.
+
+Marker plane coordinates: mm, origin at the marker centre, x to the right
+and y down in the printed image; the printed black square spans
+``[-s/2, s/2]^2`` for a side ``s``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from perception.fiducials import aruco_dictionary
+from perception.stereo import CameraModel
+
+_TEXTURE_PX_PER_MM = 6.0
+_BORDER_FRACTION = 0.25  # white sticker border each side, fraction of the marker side: the detector's quiet zone
+_SUPERSAMPLE = 2
+
+
+def marker_corners_plane_mm(side_mm: float) -> np.ndarray:
+    """(4, 3) corners of the black square in cv2.aruco order (TL, TR, BR, BL), marker plane, mm."""
+    h = side_mm / 2.0
+    return np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+
+
+class PrintedMarkerRenderer:
+    """Grey images of printed markers through one camera (pinhole + OpenCV distortion)."""
+
+    def __init__(self, camera: CameraModel, dictionary: str, marker_size_mm: float):
+        import cv2
+
+        self.camera = camera
+        self.dictionary = aruco_dictionary(dictionary)
+        self.side_mm = float(marker_size_mm)
+        self._textures: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        w, h = camera.size
+        u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+        und = cv2.undistortPoints(
+            pts,
+            camera.matrix,
+            camera.distortion,
+            R=None,
+            P=camera.matrix,
+            criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 1e-6),
+        )
+        self.map_x = und[:, 0, 0].reshape(h, w).astype(np.float32)
+        self.map_y = und[:, 0, 1].reshape(h, w).astype(np.float32)
+
+    def _texture(self, marker_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """(texture uint8, 3x3 marker-plane mm -> texture pixel-centre coordinates)."""
+        import cv2
+
+        if marker_id not in self._textures:
+            bits = self.dictionary.markerSize + 2  # data bits plus the black border
+            cell = max(4, int(round(self.side_mm * _TEXTURE_PX_PER_MM / bits)))
+            side_px = bits * cell
+            img = cv2.aruco.generateImageMarker(self.dictionary, int(marker_id), side_px, borderBits=1)
+            pad = int(round(side_px * _BORDER_FRACTION))
+            tex = cv2.copyMakeBorder(img, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=255)
+            s = side_px / self.side_mm  # texture px per mm
+            c = tex.shape[0] / 2.0 - 0.5  # plane origin (marker centre) in pixel-centre coordinates
+            self._textures[marker_id] = (tex, np.array([[s, 0, c], [0, s, c], [0, 0, 1.0]]))
+        return self._textures[marker_id]
+
+    def render(
+        self,
+        markers,
+        background_grey: float = 110.0,
+        noise_grey: float = 0.0,
+        rng=None,
+        contrast: tuple[float, float] = (25.0, 225.0),
+    ) -> np.ndarray:
+        """Grey uint8 image of ``markers``: iterable of (id, R (3, 3), t_mm (3,)) with X_cam = R X_plane + t.
+
+        ``contrast`` is the grey level of the printed black and white under the
+        rig's light.  Markers facing away from the camera are not drawn.
+        """
+        import cv2
+
+        w, h = self.camera.size
+        ss = _SUPERSAMPLE
+        big = np.full((h * ss, w * ss), background_grey, np.float32)
+        up = np.array([[ss, 0, (ss - 1) / 2.0], [0, ss, (ss - 1) / 2.0], [0, 0, 1.0]])
+        lo, hi = contrast
+        for marker_id, rot, t in markers:
+            rot = np.asarray(rot, float)
+            t = np.asarray(t, float).ravel()
+            if rot[:, 2] @ t <= 0:  # the printed side (-z of the plane) faces away from the camera
+                continue
+            tex, tex_from_plane = self._texture(int(marker_id))
+            hom = self.camera.matrix @ np.column_stack([rot[:, 0], rot[:, 1], t])
+            warp = up @ hom @ np.linalg.inv(tex_from_plane)  # texture px -> big image px
+            n = tex.shape[0]
+            corners = np.array([[-0.5, -0.5, 1], [n - 0.5, -0.5, 1], [n - 0.5, n - 0.5, 1], [-0.5, n - 0.5, 1]])
+            p = corners @ warp.T
+            if (p[:, 2] <= 0).any():
+                continue
+            p = p[:, :2] / p[:, 2:]
+            x0, y0 = np.floor(p.min(axis=0)).astype(int) - 1
+            x1, y1 = np.ceil(p.max(axis=0)).astype(int) + 2
+            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w * ss), min(y1, h * ss)
+            if x1 <= x0 or y1 <= y0:
+                continue
+            shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]]) @ warp
+            levels = (lo + tex.astype(np.float32) * ((hi - lo) / 255.0)).astype(np.float32)
+            patch = cv2.warpPerspective(levels, shift, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
+            mask = cv2.warpPerspective(
+                np.ones_like(levels), shift, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR
+            )
+            roi = big[y0:y1, x0:x1]
+            roi[:] = roi * (1.0 - mask) + patch * mask
+        ideal = cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
+        img = cv2.remap(ideal, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if noise_grey > 0:
+            rng = rng or np.random.default_rng()
+            img = img + rng.normal(0.0, noise_grey, img.shape).astype(np.float32)
+        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def facing_frames(centres_mm: np.ndarray, towards_mm: np.ndarray, up_hint=(1.0, 0.0, 0.0)) -> np.ndarray:
+    """Rotations (n, 3, 3) of marker planes at ``centres_mm`` whose normal (-z of the plane, the printed
+    side) faces the point ``towards_mm``: columns are the plane's x, y and z axes in the same frame."""
+    out = []
+    hint = np.asarray(up_hint, float)
+    for c in np.asarray(centres_mm, float):
+        front = np.asarray(towards_mm, float) - c
+        z = -front / np.linalg.norm(front)  # plane +z points away from the viewer
+        x = hint - (hint @ z) * z
+        if np.linalg.norm(x) < 1e-6:
+            x = np.array([0.0, 1.0, 0.0]) - z[1] * z
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        out.append(np.column_stack([x, y, z]))
+    return np.asarray(out)
