@@ -110,7 +110,12 @@ class ArucoMarkerDetector:
         self.window_px = int(refinement_window_px)
         self._detector = cv2.aruco.ArucoDetector(self.dictionary, params)
 
-    def detect(self, image: np.ndarray) -> MarkerDetections:
+    def detect(self, image: np.ndarray, roi=None) -> MarkerDetections:
+        """Markers in ``image``; ``roi`` (x0, y0, x1, y1) px restricts the search to that window.
+
+        Detection time grows with the searched area: a tracker passes the window around the
+        markers of the previous frame and searches the whole image when one goes missing.
+        """
         import cv2
 
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim not in (2, 3):
@@ -119,11 +124,18 @@ class ArucoMarkerDetector:
                 f"{getattr(image, 'dtype', type(image))} {getattr(image, 'shape', '')}"
             )
         grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
-        corners, ids, _rejected = self._detector.detectMarkers(grey)
+        ox = oy = 0
+        search = grey
+        if roi is not None:
+            h, w = grey.shape
+            x0, y0, x1, y1 = (int(v) for v in roi)
+            ox, oy = max(0, x0), max(0, y0)
+            search = np.ascontiguousarray(grey[oy : min(h, y1), ox : min(w, x1)])
+        corners, ids, _rejected = self._detector.detectMarkers(search)
         if ids is None or len(ids) == 0:
             return MarkerDetections(np.zeros(0, int), np.zeros((0, 4, 2)))
         ids = ids.ravel().astype(int)
-        pts = np.concatenate([c.reshape(4, 2) for c in corners]).astype(np.float32)
+        pts = np.concatenate([c.reshape(4, 2) for c in corners]).astype(np.float32) + np.float32([ox, oy])
         # window no larger than a third of the smallest marker side: the refinement must not reach the
         # neighbouring corner of the same square
         sides = np.linalg.norm(pts.reshape(-1, 4, 2) - np.roll(pts.reshape(-1, 4, 2), 1, axis=1), axis=2)

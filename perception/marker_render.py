@@ -22,6 +22,7 @@ from perception.stereo import CameraModel
 _TEXTURE_PX_PER_MM = 6.0
 _BORDER_FRACTION = 0.25  # white sticker border each side, fraction of the marker side: the detector's quiet zone
 _SUPERSAMPLE = 2
+_NOISE_MARGIN = 256  # px: offsets of the per-frame window into the noise field
 
 
 def marker_corners_plane_mm(side_mm: float) -> np.ndarray:
@@ -87,7 +88,14 @@ class PrintedMarkerRenderer:
 
         w, h = self.camera.size
         ss = _SUPERSAMPLE
-        big = np.full((h * ss, w * ss), background_grey, np.float32)
+        # the ideal 1x image is kept between frames: only the areas drawn last time go back to background
+        ideal = self.__dict__.get("_ideal")
+        if ideal is None or self._ideal_bg != background_grey:
+            ideal = self._ideal = np.full((h, w), background_grey, np.float32)
+            self._ideal_bg, self._dirty = background_grey, []
+        for y0, y1, x0, x1 in self._dirty:
+            ideal[y0:y1, x0:x1] = background_grey
+        self._dirty = []
         up = np.array([[ss, 0, (ss - 1) / 2.0], [0, ss, (ss - 1) / 2.0], [0, 0, 1.0]])
         lo, hi = contrast
         for marker_id, rot, t in markers:
@@ -97,32 +105,46 @@ class PrintedMarkerRenderer:
                 continue
             tex, tex_from_plane = self._texture(int(marker_id))
             hom = self.camera.matrix @ np.column_stack([rot[:, 0], rot[:, 1], t])
-            warp = up @ hom @ np.linalg.inv(tex_from_plane)  # texture px -> big image px
+            warp = up @ hom @ np.linalg.inv(tex_from_plane)  # texture px -> supersampled image px
             n = tex.shape[0]
             corners = np.array([[-0.5, -0.5, 1], [n - 0.5, -0.5, 1], [n - 0.5, n - 0.5, 1], [-0.5, n - 0.5, 1]])
             p = corners @ warp.T
             if (p[:, 2] <= 0).any():
                 continue
             p = p[:, :2] / p[:, 2:]
-            x0, y0 = np.floor(p.min(axis=0)).astype(int) - 1
-            x1, y1 = np.ceil(p.max(axis=0)).astype(int) + 2
-            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w * ss), min(y1, h * ss)
+            # patch bounds in 1x pixels, so that the supersampled patch averages down onto whole pixels
+            x0, y0 = np.floor(p.min(axis=0) / ss).astype(int) - 1
+            x1, y1 = np.ceil(p.max(axis=0) / ss).astype(int) + 2
+            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
             if x1 <= x0 or y1 <= y0:
                 continue
-            shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]]) @ warp
-            levels = (lo + tex.astype(np.float32) * ((hi - lo) / 255.0)).astype(np.float32)
-            patch = cv2.warpPerspective(levels, shift, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
-            mask = cv2.warpPerspective(
-                np.ones_like(levels), shift, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR
-            )
-            roi = big[y0:y1, x0:x1]
-            roi[:] = roi * (1.0 - mask) + patch * mask
-        ideal = cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
+            size = ((x1 - x0) * ss, (y1 - y0) * ss)
+            shift = np.array([[1, 0, -x0 * ss], [0, 1, -y0 * ss], [0, 0, 1.0]]) @ warp
+            levels = self._levels(int(marker_id), lo, hi)
+            patch = cv2.warpPerspective(levels, shift, size, flags=cv2.INTER_LINEAR)
+            mask = cv2.warpPerspective(np.ones_like(levels), shift, size, flags=cv2.INTER_LINEAR)
+            local = ideal[y0:y1, x0:x1]
+            under = cv2.resize(local, size, interpolation=cv2.INTER_NEAREST)  # what lies beneath, at 2x
+            blended = under * (1.0 - mask) + patch * mask
+            ideal[y0:y1, x0:x1] = cv2.resize(blended, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+            self._dirty.append((y0, y1, x0, x1))
         img = cv2.remap(ideal, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         if noise_grey > 0:
             rng = rng or np.random.default_rng()
-            img = img + rng.normal(0.0, noise_grey, img.shape).astype(np.float32)
-        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+            bank = self.__dict__.get("_noise")
+            if bank is None:  # white noise drawn once; each frame takes it at a random offset
+                bank = self._noise = rng.standard_normal((h + _NOISE_MARGIN, w + _NOISE_MARGIN), dtype=np.float32)
+            dy, dx = rng.integers(0, _NOISE_MARGIN, 2)
+            img += bank[dy : dy + h, dx : dx + w] * np.float32(noise_grey)
+        return cv2.convertScaleAbs(img)  # rounds and saturates to 0..255 (levels are positive)
+
+    def _levels(self, marker_id: int, lo: float, hi: float) -> np.ndarray:
+        key = (marker_id, lo, hi)
+        cache = self.__dict__.setdefault("_level_cache", {})
+        if key not in cache:
+            tex, _ = self._texture(marker_id)
+            cache[key] = (lo + tex.astype(np.float32) * ((hi - lo) / 255.0)).astype(np.float32)
+        return cache[key]
 
 
 def facing_frames(centres_mm: np.ndarray, towards_mm: np.ndarray, up_hint=(1.0, 0.0, 0.0)) -> np.ndarray:

@@ -240,12 +240,31 @@ class MarkerTracker:
         if not math.isfinite(reg.fre_mm) or reg.fre_mm > limit:
             raise TrackingError(f"live registration FRE {reg.fre_mm:.2f} mm above max_live_fre_mm {limit} mm")
 
+    def _detect_tracked(self, image: np.ndarray, camera: str):
+        """Detect in the window around last frame's markers; the whole image when one is missing."""
+        rois = self.__dict__.setdefault("_rois", {})
+        roi = rois.get(camera)
+        det = self._detector.detect(image, roi=roi[0]) if roi is not None else None
+        if det is None or len(np.intersect1d(det.ids, roi[1])) < len(roi[1]):
+            det = self._detector.detect(image)
+        wanted = [i for i in det.ids if int(i) in self._plan_index_of_id]
+        if wanted:
+            c = det.corners_px[np.isin(det.ids, wanted)].reshape(-1, 2)
+            lo, hi = c.min(axis=0), c.max(axis=0)
+            # margin: a marker side plus breathing motion between frames (tens of px at 0.5 m)
+            side = float(np.linalg.norm(det.corners_px[0, 0] - det.corners_px[0, 1]))
+            m = max(2.0 * side, 60.0)
+            rois[camera] = ((lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m), np.asarray(wanted))
+        else:
+            rois.pop(camera, None)
+        return det
+
     def _process_printed(self, left: np.ndarray, right: np.ndarray, time_s: float) -> LiveSample:
         from perception.fiducials import locate_markers
         from perception.registration import register
 
         t0 = time.perf_counter()
-        dl, dr = self._detector.detect(left), self._detector.detect(right)
+        dl, dr = self._detect_tracked(left, "left"), self._detect_tracked(right, "right")
         t_det = time.perf_counter() - t0
         found = locate_markers(
             self.calib, dl, dr, self.settings.max_epipolar_error_px, wanted_ids=self._plan_index_of_id
@@ -464,8 +483,119 @@ def run_live(
     return sent
 
 
+def simulated_pairs(camera: SimulatedMarkers, rate_hz: float, stop: threading.Event, start_wall_s=None):
+    """StereoPair items rendered by the simulated camera at ``rate_hz`` (missed frames are skipped).
+
+    Capture time is the wall clock of the render; the simulated patient's time is the time since start.
+    """
+    from perception.cameras import Frame, StereoPair
+
+    period = 1.0 / rate_hz
+    t_start = time.monotonic()
+    wall0 = time.time() if start_wall_s is None else start_wall_s
+    nxt = t_start
+    k = 0
+    while not stop.is_set():
+        now = time.monotonic()
+        if now < nxt and stop.wait(nxt - now):
+            break
+        nxt += period
+        if time.monotonic() > nxt:  # overran: skip the missed frames
+            nxt += period * math.floor((time.monotonic() - nxt) / period + 1)
+        t_sim = time.monotonic() - t_start
+        left, right = camera.render(t_sim)
+        t_cap = wall0 + t_sim
+        yield StereoPair(Frame("left", k, t_cap, left), Frame("right", k, t_cap, right))
+        k += 1
+
+
+@dataclass
+class TrackingStats:
+    """What ``run_stereo`` did with the pairs it received."""
+
+    published: int = 0
+    rejected: int = 0  # pairs that gave no registration (too few markers, FRE too large, bad image)
+    stale: list = field(default_factory=list)  # stale-camera messages
+    reasons: dict = field(default_factory=dict)  # first words of the rejection -> count
+
+
+def run_stereo(
+    session,
+    key: str,
+    tracker: MarkerTracker,
+    events,
+    stop: threading.Event,
+    max_frames: int | None = None,
+    on_sample=None,
+    on_event=None,
+    recorder=None,
+) -> TrackingStats:
+    """Track every StereoPair of ``events`` and publish RegistrationLiveMessage stamped with its capture time.
+
+    ``events`` is :meth:`perception.cameras.StereoStream.events` or :func:`simulated_pairs`.  A
+    :class:`perception.cameras.StaleCamera` item publishes nothing (``on_event`` is told): the
+    service's staleness check then sees the live registration stop.  A pair that gives no
+    registration is counted and skipped.  ``on_sample(sample, pair)`` runs after each publication.
+    """
+    from perception.cameras import StaleCamera
+    from rtctl.messages import RegistrationLiveMessage, encode
+
+    stats = TrackingStats()
+    pub = session.declare_publisher(key)
+    try:
+        for ev in events:
+            if stop.is_set():
+                break
+            if isinstance(ev, StaleCamera):
+                stats.stale.append(ev.message)
+                if on_event:
+                    on_event(ev)
+                continue
+            if recorder is not None:
+                recorder.write(ev.left, ev.right)
+            try:
+                sample = tracker.process(ev.left.image, ev.right.image, ev.capture_time_s)
+            except Exception as exc:  # a bad pair is skipped and counted, the stream goes on
+                stats.rejected += 1
+                why = str(exc).split(" (")[0]
+                stats.reasons[why] = stats.reasons.get(why, 0) + 1
+                log.warning("pair %d dropped: %s", ev.left.index, exc)
+                if on_event:
+                    on_event(exc)
+                continue
+            reg = sample.registration
+            pub.put(
+                encode(
+                    RegistrationLiveMessage(
+                        time_s=sample.time_s,
+                        rotation=reg.rotation.tolist(),
+                        translation_mm=reg.translation_mm.tolist(),
+                        fre_mm=reg.fre_mm,
+                        markers_used=reg.n_used,
+                    )
+                )
+            )
+            stats.published += 1
+            if on_sample:
+                on_sample(sample, ev)
+            if max_frames is not None and stats.published >= max_frames:
+                break
+    finally:
+        pub.undeclare()
+    return stats
+
+
 # ------------------------------------------------------------------ `rtctl track`
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.description = (
+        "Stereo marker tracking -> live registration on seed/registration/live.\n\n"
+        "  rtctl track --simulated                                   # rendered phantom (default)\n"
+        "  rtctl track --left 0 --right 1 --calibration calib.json   # two V4L2 cameras\n"
+        "  rtctl track --left l.mp4 --right r.mp4 --calibration calib.json\n"
+        "  rtctl track --simulated --record rec/ --frames 300         # save timestamped pairs\n"
+        "  rtctl track --replay rec/                                  # play them back (rec/calibration.json)\n"
+    )
     parser.add_argument(
         "--calibration", metavar="FILE", help="stereo calibration JSON (default: the simulated rig)"
     )
@@ -477,6 +607,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)"
     )
     parser.add_argument("--frames", type=int, help="stop after this many published frames")
+    parser.add_argument("--simulated", action="store_true", help="the rendered phantom camera (the default)")
+    parser.add_argument("--left", metavar="SRC", help="left camera: device index, /dev/videoN, video file or folder")
+    parser.add_argument("--right", metavar="SRC", help="right camera, as --left")
+    parser.add_argument("--replay", metavar="DIR", help="play back a folder written by --record")
+    parser.add_argument("--record", metavar="DIR", help="save the timestamped pairs (PNG + timestamps.csv)")
+    parser.add_argument(
+        "--fast", action="store_true", help="play folders and files as fast as tracked, not in real time"
+    )
+
+
+def _calibration(args, cfg):
+    from pathlib import Path
+
+    from perception.stereo import load_calibration, synthetic_rig
+
+    path = args.calibration
+    if path is None and args.replay and (Path(args.replay) / "calibration.json").is_file():
+        path = str(Path(args.replay) / "calibration.json")
+    if path:
+        return load_calibration(path)
+    if args.left or args.right or args.replay:
+        raise ValueError("real cameras need --calibration FILE (from `rtctl calibrate`)")
+    rig = synthetic_rig(cfg.perception.stereo)
+    return StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -484,30 +638,88 @@ def run(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from perception.stereo import CalibrationError, load_calibration, synthetic_rig
+    from perception.cameras import CameraError, StereoRecorder, StereoStream, open_recording, open_source
+    from perception.fiducials import FiducialError
+    from perception.stereo import CalibrationError, save_calibration
     from rtctl.bus import Keys, zenoh_config
     from rtctl.config import ConfigError, load_config
 
+    real = bool(args.left or args.right or args.replay)
+    if args.simulated and real:
+        sys.stderr.write("rtctl track: --simulated cannot be combined with --left/--right/--replay\n")
+        return 2
+    if (args.left is None) != (args.right is None):
+        sys.stderr.write("rtctl track: give both --left SRC and --right SRC\n")
+        return 2
+    if args.replay and args.left:
+        sys.stderr.write("rtctl track: --replay DIR replaces --left/--right\n")
+        return 2
+    stop = threading.Event()
+    stream = recorder = None
     try:
         cfg = load_config(args.config)
-        if args.calibration:
-            calib = load_calibration(args.calibration)
+        calib = _calibration(args, cfg)
+        tr, cams = cfg.perception.tracking, cfg.perception.cameras
+        camera_to_base = rigid(tr.camera_to_base_rotvec_rad, tr.camera_to_base_translation_mm)
+        tracker = MarkerTracker(calib, tr.markers_plan_mm, camera_to_base, tr, cfg.perception.registration)
+        if real:
+            if args.replay:
+                left, right = open_recording(args.replay, cams, realtime=not args.fast, stop=stop)
+            else:
+                from perception.cameras import PlaybackClock
+
+                clock = PlaybackClock(realtime=not args.fast, stop=stop)
+                left = open_source(args.left, "left", cams, clock)
+                right = open_source(args.right, "right", cams, clock)
+            for src in (left, right):
+                sys.stdout.write(f"tracking: {src.describe()}\n")
+                if getattr(src, "requested", None):
+                    sys.stdout.write(f"tracking:   requested {src.requested}\n")
+            stream = StereoStream(left, right, cams.pair_tolerance_ms / 1000.0, cams.stale_after_s, stop=stop)
+            events = stream.events()
+            rate = f"the cameras' rate (pairs within {cams.pair_tolerance_ms:g} ms)"
         else:
-            rig = synthetic_rig(cfg.perception.stereo)
-            calib = StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
-    except (ConfigError, CalibrationError) as exc:
-        sys.stderr.write(f"{exc}\n")
+            events = simulated_pairs(SimulatedMarkers(calib, tr), tr.camera_rate_hz, stop)
+            rate = f"{tr.camera_rate_hz:g} Hz (simulated {tr.fiducial} markers)"
+        if args.record:
+            recorder = StereoRecorder(args.record)
+            save_calibration(calib, f"{args.record}/calibration.json")
+    except (ConfigError, CalibrationError, CameraError, FiducialError, ValueError, OSError) as exc:
+        sys.stderr.write(f"rtctl track: {exc}\n")
+        if stream is not None:
+            stream.close()
         return 2
-    tr = cfg.perception.tracking
-    camera = SimulatedMarkers(calib, tr)
-    tracker = MarkerTracker(calib, tr.markers_plan_mm, camera.camera_to_base, tr, cfg.perception.registration)
-    stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     conf = zenoh_config(cfg.bus, listen=args.listen, connect=args.connect)
     key = Keys(cfg.bus.key_prefix).registration_live
-    with zenoh.open(conf) as session:
-        sys.stdout.write(f"tracking: publishing {key} at {tr.camera_rate_hz:g} Hz (Ctrl-C to stop)\n")
-        n = run_live(session, key, tracker, camera, tr.camera_rate_hz, stop, args.frames)
-    sys.stdout.write(f"tracking: {n} frames published\n")
+
+    def on_event(ev):
+        from perception.cameras import StaleCamera
+
+        if isinstance(ev, StaleCamera):
+            sys.stdout.write(f"tracking: {ev.message}\n")
+
+    try:
+        with zenoh.open(conf) as session:
+            sys.stdout.write(f"tracking: publishing {key} at {rate} (Ctrl-C to stop)\n")
+            stats = run_stereo(session, key, tracker, events, stop, args.frames, on_event=on_event, recorder=recorder)
+    finally:
+        stop.set()
+        if stream is not None:
+            stream.close()
+        if recorder is not None:
+            recorder.close()
+    sys.stdout.write(f"tracking: {stats.published} frames published, {stats.rejected} pairs gave no registration\n")
+    if stream is not None:
+        st = stream.stats
+        sys.stdout.write(
+            f"tracking: {st.pairs} pairs, {st.dropped_pairs} dropped out of sync "
+            f"(unpaired left {st.unpaired_frames['left']}, right {st.unpaired_frames['right']}), "
+            f"{st.skipped_pairs} skipped behind, stale events {st.stale_events}\n"
+        )
+    for why, n in sorted(stats.reasons.items()):
+        sys.stdout.write(f"tracking:   {n} x {why}\n")
+    if recorder is not None:
+        sys.stdout.write(f"tracking: {recorder.written} pairs recorded to {args.record} ({recorder.skipped} skipped)\n")
     return 0
