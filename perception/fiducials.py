@@ -265,7 +265,7 @@ def charuco_board(squares_x: int, squares_y: int, square_mm: float, marker_mm: f
     )
 
 
-def detect_charuco(image: np.ndarray, board) -> tuple[np.ndarray, np.ndarray]:
+def detect_charuco(image: np.ndarray, board, subpixel_window_px: int = 5) -> tuple[np.ndarray, np.ndarray]:
     """ChArUco corners of ``board`` in a grey or BGR image.
 
     Returns
@@ -283,4 +283,15 @@ def detect_charuco(image: np.ndarray, board) -> tuple[np.ndarray, np.ndarray]:
     corners, ids, _mc, _mi = det.detectBoard(grey)
     if ids is None or len(ids) == 0:
         return np.zeros(0, int), np.zeros((0, 2))
-    return ids.ravel().astype(int), corners.reshape(-1, 2).astype(np.float64)
+    # the detector's corners come from the marker homographies, refined with a small window; a
+    # saddle corner takes a window of a fraction of the square (no neighbouring corner inside)
+    pts = corners.reshape(-1, 1, 2).astype(np.float32)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
+    if len(pts) >= 2:
+        d = np.linalg.norm(pts[:, None, 0] - pts[None, :, 0], axis=2)
+        np.fill_diagonal(d, np.inf)
+        w = int(np.clip(np.floor(d.min() / 4.0), 2, subpixel_window_px))
+    else:
+        w = 2
+    pts = cv2.cornerSubPix(grey, pts, (w, w), (-1, -1), crit)
+    return ids.ravel().astype(int), pts.reshape(-1, 2).astype(np.float64)

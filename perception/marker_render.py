@@ -84,6 +84,16 @@ class PrintedMarkerRenderer:
         ``contrast`` is the grey level of the printed black and white under the
         rig's light.  Markers facing away from the camera are not drawn.
         """
+        lo, hi = contrast
+        planes = []
+        for marker_id, rot, t in markers:
+            tex, tex_from_plane = self._texture(int(marker_id))
+            planes.append((self._levels(int(marker_id), lo, hi), tex_from_plane, rot, t))
+        return self.render_planes(planes, background_grey, noise_grey, rng)
+
+    def render_planes(self, planes, background_grey: float = 110.0, noise_grey: float = 0.0, rng=None):
+        """Grey uint8 image of planar textures: iterable of (levels float32 (n, m), 3x3 plane mm -> texture
+        pixel-centre coordinates, R (3, 3), t_mm (3,)) with X_cam = R X_plane + t."""
         import cv2
 
         w, h = self.camera.size
@@ -97,17 +107,15 @@ class PrintedMarkerRenderer:
             ideal[y0:y1, x0:x1] = background_grey
         self._dirty = []
         up = np.array([[ss, 0, (ss - 1) / 2.0], [0, ss, (ss - 1) / 2.0], [0, 0, 1.0]])
-        lo, hi = contrast
-        for marker_id, rot, t in markers:
+        for levels, tex_from_plane, rot, t in planes:
             rot = np.asarray(rot, float)
             t = np.asarray(t, float).ravel()
             if rot[:, 2] @ t <= 0:  # the printed side (-z of the plane) faces away from the camera
                 continue
-            tex, tex_from_plane = self._texture(int(marker_id))
             hom = self.camera.matrix @ np.column_stack([rot[:, 0], rot[:, 1], t])
             warp = up @ hom @ np.linalg.inv(tex_from_plane)  # texture px -> supersampled image px
-            n = tex.shape[0]
-            corners = np.array([[-0.5, -0.5, 1], [n - 0.5, -0.5, 1], [n - 0.5, n - 0.5, 1], [-0.5, n - 0.5, 1]])
+            th, tw = levels.shape
+            corners = np.array([[-0.5, -0.5, 1], [tw - 0.5, -0.5, 1], [tw - 0.5, th - 0.5, 1], [-0.5, th - 0.5, 1]])
             p = corners @ warp.T
             if (p[:, 2] <= 0).any():
                 continue
@@ -120,7 +128,6 @@ class PrintedMarkerRenderer:
                 continue
             size = ((x1 - x0) * ss, (y1 - y0) * ss)
             shift = np.array([[1, 0, -x0 * ss], [0, 1, -y0 * ss], [0, 0, 1.0]]) @ warp
-            levels = self._levels(int(marker_id), lo, hi)
             patch = cv2.warpPerspective(levels, shift, size, flags=cv2.INTER_LINEAR)
             mask = cv2.warpPerspective(np.ones_like(levels), shift, size, flags=cv2.INTER_LINEAR)
             local = ideal[y0:y1, x0:x1]

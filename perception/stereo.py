@@ -82,6 +82,9 @@ class StereoCalibration:
     left_errors_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
     right_errors_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
     rectification: dict[str, np.ndarray] = field(default_factory=dict)
+    left_rms_px: float = float("nan")  # single-camera calibration RMS (calibrateCamera)
+    right_rms_px: float = float("nan")
+    warnings: list = field(default_factory=list)  # sentences for the user (too few pairs ...); not saved
 
     @property
     def baseline_mm(self) -> float:
@@ -105,6 +108,8 @@ class StereoCalibration:
             "rotation": self.rotation.tolist(),
             "translation_mm": self.translation_mm.ravel().tolist(),
             "rms_px": self.rms_px,
+            "left_rms_px": self.left_rms_px,
+            "right_rms_px": self.right_rms_px,
             "left_errors_px": np.asarray(self.left_errors_px).tolist(),
             "right_errors_px": np.asarray(self.right_errors_px).tolist(),
             "rectification": {k: np.asarray(v).tolist() for k, v in self.rectification.items()},
@@ -171,6 +176,8 @@ def load_calibration(path: str | Path) -> StereoCalibration:
         left_errors_px=np.asarray(d.get("left_errors_px", []), dtype=float),
         right_errors_px=np.asarray(d.get("right_errors_px", []), dtype=float),
         rectification=rect,
+        left_rms_px=float(d.get("left_rms_px", float("nan"))),
+        right_rms_px=float(d.get("right_rms_px", float("nan"))),
     )
 
 
@@ -201,6 +208,28 @@ def _view_errors(obj, img_pts, rvecs, tvecs, cam: CameraModel) -> np.ndarray:
     return np.asarray(errs)
 
 
+# Below this many views a planar-target calibration is not determined with any redundancy: each
+# view's homography gives 2 constraints on the intrinsics (Zhang 2000, section 3.1); fx, fy, cx, cy
+# (zero skew) need 2 views exactly, and a third is the least that over-determines them so that the
+# reprojection RMS means something.  Between this floor and min_pairs the calibration is made, with a warning.
+MIN_PAIRS_FLOOR = 3
+
+
+def pair_count_warning(n_pairs: int, min_pairs: int) -> str | None:
+    """The sentence for a pair count below ``min_pairs``; a CalibrationError below the hard floor."""
+    if n_pairs < MIN_PAIRS_FLOOR:
+        raise CalibrationError(
+            f"{n_pairs} usable pairs; at least {MIN_PAIRS_FLOOR} are needed to calibrate at all "
+            f"(each view constrains the intrinsics twice; 3 views over-determine them)"
+        )
+    if n_pairs < min_pairs:
+        return (
+            f"{n_pairs} usable pairs, fewer than min_pairs = {min_pairs}: calibrated anyway; check the RMS "
+            f"and the error chart, and add views covering the image corners and depth range"
+        )
+    return None
+
+
 def calibrate_stereo(
     left_corners: list[np.ndarray],
     right_corners: list[np.ndarray],
@@ -208,23 +237,33 @@ def calibrate_stereo(
     image_size: tuple[int, int],
     min_pairs: int = 20,
     max_rms_px: float = 1.0,
+    object_points: list[np.ndarray] | None = None,
 ) -> StereoCalibration:
     """Calibrate a stereo rig from corner detections of the same board poses in both cameras.
+
+    Fewer than ``min_pairs`` pairs is a warning (``calib.warnings``), fewer than
+    :data:`MIN_PAIRS_FLOOR` a refusal.
 
     Parameters
     ----------
     left_corners, right_corners : lists of (n, 1, 2) float32 px, one per pair, same order
     image_size : (width, height) px
+    object_points : per pair (n, 3) float32 board points (mm) of those corners; default: every
+        inner corner of ``board`` (a ChArUco view passes the corners it saw)
     """
     import cv2
 
     if len(left_corners) != len(right_corners):
         raise CalibrationError(f"{len(left_corners)} left views but {len(right_corners)} right views")
-    if len(left_corners) < min_pairs:
-        raise CalibrationError(
-            f"{len(left_corners)} usable checkerboard pairs; at least {min_pairs} are needed"
-        )
-    obj = [board.object_points()] * len(left_corners)
+    warning = pair_count_warning(len(left_corners), min_pairs)
+    if warning:
+        log.warning("%s", warning)
+    if object_points is None:
+        obj = [board.object_points()] * len(left_corners)
+    else:
+        if len(object_points) != len(left_corners):
+            raise CalibrationError(f"{len(object_points)} object point sets for {len(left_corners)} pairs")
+        obj = [np.asarray(o, np.float32).reshape(-1, 3) for o in object_points]
     # k3 stays 0: with ~20 views of a flat board it only fits noise
     flags = cv2.CALIB_FIX_K3
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-9)
@@ -258,6 +297,9 @@ def calibrate_stereo(
         left_errors_px=_view_errors(obj, left_corners, rv1, tv1, left),
         right_errors_px=_view_errors(obj, right_corners, rv2, tv2, right),
         rectification={"R1": r1, "R2": r2, "P1": p1, "P2": p2, "Q": q},
+        left_rms_px=float(rms_l),
+        right_rms_px=float(rms_r),
+        warnings=[warning] if warning else [],
     )
     log.info(
         "stereo RMS %.3f px (left %.3f, right %.3f), baseline %.2f mm", rms, rms_l, rms_r, calib.baseline_mm

@@ -116,10 +116,14 @@ def test_save_load_round_trip_and_corrupt_files(calib, tmp_path):
         load_calibration(tmp_path / "missing.json")
 
 
-def test_too_few_pairs_and_blank_images_are_refused(rig_and_views):
+def test_few_pairs_warn_down_to_the_floor_and_blank_images_are_refused(rig_and_views):
     st, board, rig, _p, left, right = rig_and_views
-    with pytest.raises(CalibrationError, match="at least 20"):
-        calibrate_stereo(left[:19], right[:19], board, rig.left.size, 20)
+    few = calibrate_stereo(left[:5], right[:5], board, rig.left.size, 20)
+    assert len(few.warnings) == 1 and "5 usable pairs, fewer than min_pairs = 20" in few.warnings[0]
+    assert few.left_rms_px < 0.5 and few.right_rms_px < 0.5  # px: calibrated anyway, per camera reported
+    assert calibrate_stereo(left, right, board, rig.left.size, 20).warnings == []
+    with pytest.raises(CalibrationError, match="at least 3 are needed"):
+        calibrate_stereo(left[:2], right[:2], board, rig.left.size, 20)
     with pytest.raises(CalibrationError, match="left views"):
         calibrate_stereo(left, right[:-1], board, rig.left.size, 20)
     assert detect_corners(np.full((480, 640), 128, np.uint8), board) is None
