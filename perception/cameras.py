@@ -125,6 +125,12 @@ class PlaybackClock:
         with self._lock:
             self._rec0 = recorded_t0_s if self._rec0 is None else min(self._rec0, recorded_t0_s)
 
+    def recorded_time(self, wall_s: float) -> float:
+        """The recorded time shown at wall-clock ``wall_s`` (after the first frame was delivered)."""
+        if self._wall0 is None:
+            raise RuntimeError("playback has not started")
+        return (self._rec0 or 0.0) + (wall_s - self._wall0)
+
     def deliver_at(self, recorded_s: float) -> float:
         """Wall-clock capture time of a recorded frame; in real time, wait until then."""
         with self._lock:
@@ -414,7 +420,7 @@ class StereoStream:
     def _playback_only(self) -> bool:
         """Both sources are recordings played as fast as read: merged in one thread, in time order."""
         return all(
-            isinstance(s, (ImageFolderSource, VideoFileSource)) and not s.clock.realtime
+            isinstance(getattr(s, "clock", None), PlaybackClock) and not s.clock.realtime
             for s in self.sources.values()
         )
 

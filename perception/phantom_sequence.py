@@ -35,6 +35,10 @@ class SequenceSpec:
     out_of_sync: list = field(default_factory=list)  # pair indices whose right frame is late
     skew_ms: float = 20.0
     gap: tuple | None = None  # (first, last+1) pair indices with no right frame
+    # ".png" is lossless but noisy frames compress slowly (~0.2 s per 1.2 MP image on a loaded machine);
+    # ".jpg" at quality 95 writes in ~10 ms, as an MJPEG camera delivers
+    image_suffix: str = ".png"
+    jpeg_quality: int = 95
 
 
 def write_sequence(folder, calib: StereoCalibration, tracking, spec: SequenceSpec) -> dict:
@@ -49,6 +53,12 @@ def write_sequence(folder, calib: StereoCalibration, tracking, spec: SequenceSpe
     save_calibration(calib, folder / "calibration.json")
     phantom = SimulatedMarkers(calib, tracking, seed=spec.seed, sway_deg=spec.sway_deg, noise_grey=spec.noise_grey)
     n = int(round(spec.seconds * spec.fps))
+    if spec.image_suffix == ".png":
+        params = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    elif spec.image_suffix == ".jpg":
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(spec.jpeg_quality)]
+    else:
+        raise ValueError(f"image_suffix must be .png or .jpg, got {spec.image_suffix!r}")
     writers, files = {}, {}
     for cam in ("left", "right"):
         files[cam] = (folder / cam / TIMESTAMPS_FILE).open("w", newline="")
@@ -72,11 +82,11 @@ def write_sequence(folder, calib: StereoCalibration, tracking, spec: SequenceSpe
             if k in spec.out_of_sync:
                 t_right = t + spec.skew_ms / 1000.0
                 _l, right = phantom.render(t_right)
-            name = f"{k:06d}.png"
-            cv2.imwrite(str(folder / "left" / name), left, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+            name = f"{k:06d}{spec.image_suffix}"
+            cv2.imwrite(str(folder / "left" / name), left, params)
             writers["left"].writerow([name, f"{spec.start_time_s + t:.6f}", k])
             if not (spec.gap and spec.gap[0] <= k < spec.gap[1]):
-                cv2.imwrite(str(folder / "right" / name), right, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                cv2.imwrite(str(folder / "right" / name), right, params)
                 writers["right"].writerow([name, f"{spec.start_time_s + t_right:.6f}", k])
             truth["pairs"].append(
                 {
