@@ -19,7 +19,9 @@ import threading
 import numpy as np
 
 
-def pair_correspondences(calib, left, right, st, board_kind: str, marker_detector) -> tuple[np.ndarray, np.ndarray]:
+def pair_correspondences(
+    calib, left, right, st, board_kind: str, marker_detector
+) -> tuple[np.ndarray, np.ndarray]:
     """Corresponding distorted points (n, 2), (n, 2) of the board and the markers in one pair."""
     from perception.stereo import Board, detect_corners
 
@@ -28,7 +30,11 @@ def pair_correspondences(calib, left, right, st, board_kind: str, marker_detecto
         from perception.fiducials import charuco_board, detect_charuco
 
         cb = charuco_board(
-            st.charuco_squares_x, st.charuco_squares_y, st.square_mm, st.charuco_marker_mm, st.charuco_dictionary
+            st.charuco_squares_x,
+            st.charuco_squares_y,
+            st.square_mm,
+            st.charuco_marker_mm,
+            st.charuco_dictionary,
         )
         li, lp = detect_charuco(left, cb)
         ri, rp = detect_charuco(right, cb)
@@ -68,7 +74,10 @@ def run_check(args, cfg, board_kind: str) -> int:
     try:
         calib = load_calibration(args.check)
         clock = PlaybackClock(realtime=False, stop=stop)
-        left, right = open_source(args.left, "left", cams, clock), open_source(args.right, "right", cams, clock)
+        left, right = (
+            open_source(args.left, "left", cams, clock),
+            open_source(args.right, "right", cams, clock),
+        )
         detector = ArucoMarkerDetector(tr.aruco_dictionary, tr.corner_refinement_window_px)
         stream = StereoStream(left, right, cams.pair_tolerance_ms / 1000.0, cams.stale_after_s, stop=stop)
         errors, per_pair, examined, stale = [], [], 0, []
@@ -81,7 +90,9 @@ def run_check(args, cfg, board_kind: str) -> int:
                 continue
             size = (ev.left.image.shape[1], ev.left.image.shape[0])
             if size != tuple(calib.left.size):
-                raise CalibrationError(f"camera images are {size} px but the calibration is for {calib.left.size}")
+                raise CalibrationError(
+                    f"camera images are {size} px but the calibration is for {calib.left.size}"
+                )
             examined += 1
             lp, rp = pair_correspondences(calib, ev.left.image, ev.right.image, st, board_kind, detector)
             if len(lp):
@@ -99,7 +110,8 @@ def run_check(args, cfg, board_kind: str) -> int:
             stream.close()
     if not errors:
         sys.stderr.write(
-            f"rtctl calibrate --check: {examined} pairs examined, no board ({board_kind}) or marker seen by both "
+            f"rtctl calibrate --check: {examined} pairs examined, no board ({board_kind}) or marker seen "
+            "by both "
             "cameras: nothing to measure\n"
         )
         return 2
@@ -120,9 +132,17 @@ def run_check(args, cfg, board_kind: str) -> int:
     ]
     print_table(f"rtctl calibrate --check {args.check}", ["quantity", "value"], rows)
     if getattr(args, "json", None):
-        write_json(args.json, {
-            "calibration": args.check, "pairs_examined": examined, "points": int(len(e)), "epipolar_rms_px": rms,
-            "epipolar_p95_px": float(np.percentile(e, 95)), "epipolar_max_px": float(e.max()), "pass": ok,
-            "per_pair": [{"index": i, "points": n, "rms_px": r} for i, n, r in per_pair],
-        })
+        write_json(
+            args.json,
+            {
+                "calibration": args.check,
+                "pairs_examined": examined,
+                "points": int(len(e)),
+                "epipolar_rms_px": rms,
+                "epipolar_p95_px": float(np.percentile(e, 95)),
+                "epipolar_max_px": float(e.max()),
+                "pass": ok,
+                "per_pair": [{"index": i, "points": n, "rms_px": r} for i, n, r in per_pair],
+            },
+        )
     return 0 if ok else 1

@@ -45,7 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--histogram", metavar="PNG", help="per-pair reprojection error chart (default: next to --out)"
     )
-    parser.add_argument("--board", choices=("chessboard", "charuco"), help="override [perception.stereo] board")
+    parser.add_argument(
+        "--board", choices=("chessboard", "charuco"), help="override [perception.stereo] board"
+    )
     parser.add_argument("--check", metavar="CALIB", help="report a live rig's epipolar error against CALIB")
     parser.add_argument("--frames", type=int, default=30, help="with --check: pairs to examine (default 30)")
     parser.add_argument("--json", metavar="FILE", help="with --check: write the measured figures as JSON")
@@ -84,7 +86,11 @@ def board_views(pairs, st, board_kind: str):
         from perception.fiducials import charuco_board, detect_charuco
 
         cb = charuco_board(
-            st.charuco_squares_x, st.charuco_squares_y, st.square_mm, st.charuco_marker_mm, st.charuco_dictionary
+            st.charuco_squares_x,
+            st.charuco_squares_y,
+            st.square_mm,
+            st.charuco_marker_mm,
+            st.charuco_dictionary,
         )
         corners3d = cb.getChessboardCorners()
         for name, lft, rgt in pairs:

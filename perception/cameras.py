@@ -195,9 +195,11 @@ class ImageFolderSource(FrameSource):
         if stamps:
             missing = [p.name for p in self.files if p.name not in stamps]
             if missing:
-                raise CameraError(f"{name} camera: {missing[0]} has no line in {self.folder / TIMESTAMPS_FILE}")
+                raise CameraError(
+                    f"{name} camera: {missing[0]} has no line in {self.folder / TIMESTAMPS_FILE}"
+                )
             self.times_s = [stamps[p.name] for p in self.files]
-            if any(b <= a for a, b in zip(self.times_s, self.times_s[1:])):
+            if any(b <= a for a, b in zip(self.times_s, self.times_s[1:], strict=False)):
                 raise CameraError(f"{name} camera: capture times in {TIMESTAMPS_FILE} are not increasing")
         else:
             self.times_s = [k / fps for k in range(len(self.files))]
@@ -372,6 +374,7 @@ class StereoStream:
         self._q: queue.Queue = queue.Queue(maxsize=64)
         self._threads: list[threading.Thread] = []
         self._monotonic = monotonic
+        self._delivered: dict[str, float] = {}  # reader threads: when each camera last delivered a frame
 
     def _reader(self, name: str) -> None:
         src = self.sources[name]
@@ -387,6 +390,8 @@ class StereoStream:
                 break
             if frame is None:
                 break
+            # staleness is the camera's silence, not the tracker's: stamped here, before any queueing
+            self._delivered[name] = self._monotonic()
             self._put((name, frame))
         self._put((name, _END))
 
@@ -474,7 +479,7 @@ class StereoStream:
                     pending[name].popleft()
                     self.stats.unpaired_frames[name] += 1
             for cam in ("left", "right"):
-                silent = now - last_arrival[cam]
+                silent = now - max(last_arrival[cam], self._delivered.get(cam, -math.inf))
                 if cam not in ended and not stale[cam] and silent > self.stale_after_s:
                     stale[cam] = True
                     self.stats.stale_events[cam] += 1
@@ -485,7 +490,9 @@ class StereoStream:
                 continue  # read everything waiting before pairing: only the newest pair is worth tracking
             ready = list(self._pair(pending))
             if ready:
-                self.stats.skipped_pairs += len(ready) - 1  # tracking slower than the cameras: older pairs skipped
+                self.stats.skipped_pairs += (
+                    len(ready) - 1
+                )  # tracking slower than the cameras: older pairs skipped
                 yield ready[-1]
             if ended and all(not pending[c] for c in ended):
                 break  # a finite source is exhausted: no partner can come any more
@@ -553,7 +560,9 @@ class StereoRecorder:
             k = self.written
             for frame in item:
                 name = f"{k:06d}.png"
-                cv2.imwrite(str(self.folder / frame.camera / name), frame.image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                cv2.imwrite(
+                    str(self.folder / frame.camera / name), frame.image, [cv2.IMWRITE_PNG_COMPRESSION, 1]
+                )
                 self._writers[frame.camera].writerow([name, f"{frame.capture_time_s:.6f}", frame.index])
             self.written += 1
 

@@ -156,7 +156,9 @@ def undistort_px(camera, pts_px: np.ndarray) -> np.ndarray:
     if len(pts) == 0:
         return np.zeros((0, 2))
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 30, 1e-9)
-    return cv2.undistortPoints(pts, camera.matrix, camera.distortion, R=None, P=camera.matrix, criteria=crit).reshape(-1, 2)
+    return cv2.undistortPoints(
+        pts, camera.matrix, camera.distortion, R=None, P=camera.matrix, criteria=crit
+    ).reshape(-1, 2)
 
 
 def fundamental_matrix(calib: StereoCalibration) -> np.ndarray:
@@ -259,7 +261,9 @@ def charuco_board(squares_x: int, squares_y: int, square_mm: float, marker_mm: f
     import cv2
 
     if not 0 < marker_mm < square_mm:
-        raise FiducialError(f"ChArUco marker side {marker_mm} mm must be below the square side {square_mm} mm")
+        raise FiducialError(
+            f"ChArUco marker side {marker_mm} mm must be below the square side {square_mm} mm"
+        )
     return cv2.aruco.CharucoBoard(
         (int(squares_x), int(squares_y)), float(square_mm), float(marker_mm), aruco_dictionary(dictionary)
     )

@@ -20,7 +20,9 @@ from perception.fiducials import aruco_dictionary
 from perception.stereo import CameraModel
 
 _TEXTURE_PX_PER_MM = 6.0
-_BORDER_FRACTION = 0.25  # white sticker border each side, fraction of the marker side: the detector's quiet zone
+_BORDER_FRACTION = (
+    0.25  # white sticker border each side, fraction of the marker side: the detector's quiet zone
+)
 _SUPERSAMPLE = 2
 _NOISE_MARGIN = 256  # px: offsets of the per-frame window into the noise field
 
@@ -115,7 +117,9 @@ class PrintedMarkerRenderer:
             hom = self.camera.matrix @ np.column_stack([rot[:, 0], rot[:, 1], t])
             warp = up @ hom @ np.linalg.inv(tex_from_plane)  # texture px -> supersampled image px
             th, tw = levels.shape
-            corners = np.array([[-0.5, -0.5, 1], [tw - 0.5, -0.5, 1], [tw - 0.5, th - 0.5, 1], [-0.5, th - 0.5, 1]])
+            corners = np.array(
+                [[-0.5, -0.5, 1], [tw - 0.5, -0.5, 1], [tw - 0.5, th - 0.5, 1], [-0.5, th - 0.5, 1]]
+            )
             p = corners @ warp.T
             if (p[:, 2] <= 0).any():
                 continue
@@ -140,7 +144,9 @@ class PrintedMarkerRenderer:
             rng = rng or np.random.default_rng()
             bank = self.__dict__.get("_noise")
             if bank is None:  # white noise drawn once; each frame takes it at a random offset
-                bank = self._noise = rng.standard_normal((h + _NOISE_MARGIN, w + _NOISE_MARGIN), dtype=np.float32)
+                bank = self._noise = rng.standard_normal(
+                    (h + _NOISE_MARGIN, w + _NOISE_MARGIN), dtype=np.float32
+                )
             dy, dx = rng.integers(0, _NOISE_MARGIN, 2)
             img += bank[dy : dy + h, dx : dx + w] * np.float32(noise_grey)
         return cv2.convertScaleAbs(img)  # rounds and saturates to 0..255 (levels are positive)

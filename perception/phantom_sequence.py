@@ -51,7 +51,9 @@ def write_sequence(folder, calib: StereoCalibration, tracking, spec: SequenceSpe
     for cam in ("left", "right"):
         (folder / cam).mkdir(parents=True, exist_ok=False)
     save_calibration(calib, folder / "calibration.json")
-    phantom = SimulatedMarkers(calib, tracking, seed=spec.seed, sway_deg=spec.sway_deg, noise_grey=spec.noise_grey)
+    phantom = SimulatedMarkers(
+        calib, tracking, seed=spec.seed, sway_deg=spec.sway_deg, noise_grey=spec.noise_grey
+    )
     n = int(round(spec.seconds * spec.fps))
     if spec.image_suffix == ".png":
         params = [cv2.IMWRITE_PNG_COMPRESSION, 1]

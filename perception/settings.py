@@ -8,7 +8,6 @@ from pydantic import Field, model_validator
 
 from rtctl.config_section import Section
 
-
 _Section = Section  # strict keys, validated on assignment (rtctl.config_section)
 
 
@@ -121,17 +120,27 @@ class TrackingSettings(_Section):
     # skin markers in the plan frame (mm) and where the plan sits for the simulated patient
     markers_plan_mm: list[Vec3Field] = Field(
         default_factory=lambda: [
-            [-60.0, -70.0, -20.0], [55.0, -72.0, -15.0], [-50.0, -80.0, 30.0],
-            [65.0, -78.0, 25.0], [5.0, -95.0, 5.0], [-20.0, -85.0, -40.0],
+            [-60.0, -70.0, -20.0],
+            [55.0, -72.0, -15.0],
+            [-50.0, -80.0, 30.0],
+            [65.0, -78.0, 25.0],
+            [5.0, -95.0, 5.0],
+            [-20.0, -85.0, -40.0],
         ],
         min_length=3,
         max_length=64,
     )
     # plan -> robot base of the simulated patient, and left camera -> robot base
-    sim_plan_to_base_rotvec_rad: Vec3Field = Field(default_factory=lambda: [-1.5708, 0.0, 0.0])  # supine: anterior up
+    sim_plan_to_base_rotvec_rad: Vec3Field = Field(
+        default_factory=lambda: [-1.5708, 0.0, 0.0]
+    )  # supine: anterior up
     sim_plan_to_base_translation_mm: Vec3Field = Field(default_factory=lambda: [400.0, -100.0, 200.0])
-    camera_to_base_rotvec_rad: Vec3Field = Field(default_factory=lambda: [3.14159265, 0.0, 0.0])  # looking down
-    camera_to_base_translation_mm: Vec3Field = Field(default_factory=lambda: [340.0, -100.0, 780.0])  # 0.5 m above
+    camera_to_base_rotvec_rad: Vec3Field = Field(
+        default_factory=lambda: [3.14159265, 0.0, 0.0]
+    )  # looking down
+    camera_to_base_translation_mm: Vec3Field = Field(
+        default_factory=lambda: [340.0, -100.0, 780.0]
+    )  # 0.5 m above
     # "aruco": printed markers, identity from the printed ID (default for a new rig);
     # "disc": bright discs paired by epipolar distance and matched by distance signatures
     fiducial: str = Field("aruco", pattern=r"^(aruco|disc)$")

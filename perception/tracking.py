@@ -206,7 +206,9 @@ class MarkerTracker:
         if getattr(tracking, "fiducial", "disc") == "aruco":
             from perception.fiducials import ArucoMarkerDetector
 
-            self._detector = ArucoMarkerDetector(tracking.aruco_dictionary, tracking.corner_refinement_window_px)
+            self._detector = ArucoMarkerDetector(
+                tracking.aruco_dictionary, tracking.corner_refinement_window_px
+            )
             ids = tracking.plan_marker_ids()
             if len(ids) != len(self.plan):
                 raise ValueError(f"{len(ids)} marker IDs for {len(self.plan)} plan markers")
@@ -272,7 +274,8 @@ class MarkerTracker:
         if len(found.ids) < 3:
             why = "; ".join(f"ID {i}: {r}" for i, r in sorted(found.rejected.items()))
             raise TrackingError(
-                f"only {len(found.ids)} of {len(self.plan)} markers tracked (3 needed)" + (f" ({why})" if why else "")
+                f"only {len(found.ids)} of {len(self.plan)} markers tracked (3 needed)"
+                + (f" ({why})" if why else "")
             )
         pi = np.array([self._plan_index_of_id[int(i)] for i in found.ids])
         pts = _apply(self.camera_to_base, found.centres_mm)
@@ -406,7 +409,6 @@ class SimulatedMarkers:
                 )
             frames.append(img)
         return frames[0], frames[1]
-
 
     def marker_poses_camera(self, t_s: float) -> list[tuple[int, np.ndarray, np.ndarray]]:
         """(id, R, t_mm) of every printed marker in the left-camera frame at ``t_s``."""
@@ -594,7 +596,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "  rtctl track --left 0 --right 1 --calibration calib.json   # two V4L2 cameras\n"
         "  rtctl track --left l.mp4 --right r.mp4 --calibration calib.json\n"
         "  rtctl track --simulated --record rec/ --frames 300         # save timestamped pairs\n"
-        "  rtctl track --replay rec/                                  # play them back (rec/calibration.json)\n"
+        "  rtctl track --replay rec/                                  # play back (rec/calibration.json)\n"
     )
     parser.add_argument(
         "--calibration", metavar="FILE", help="stereo calibration JSON (default: the simulated rig)"
@@ -608,7 +610,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--frames", type=int, help="stop after this many published frames")
     parser.add_argument("--simulated", action="store_true", help="the rendered phantom camera (the default)")
-    parser.add_argument("--left", metavar="SRC", help="left camera: device index, /dev/videoN, video file or folder")
+    parser.add_argument(
+        "--left", metavar="SRC", help="left camera: device index, /dev/videoN, video file or folder"
+    )
     parser.add_argument("--right", metavar="SRC", help="right camera, as --left")
     parser.add_argument("--replay", metavar="DIR", help="play back a folder written by --record")
     parser.add_argument("--record", metavar="DIR", help="save the timestamped pairs (PNG + timestamps.csv)")
@@ -703,14 +707,18 @@ def run(args: argparse.Namespace) -> int:
     try:
         with zenoh.open(conf) as session:
             sys.stdout.write(f"tracking: publishing {key} at {rate} (Ctrl-C to stop)\n")
-            stats = run_stereo(session, key, tracker, events, stop, args.frames, on_event=on_event, recorder=recorder)
+            stats = run_stereo(
+                session, key, tracker, events, stop, args.frames, on_event=on_event, recorder=recorder
+            )
     finally:
         stop.set()
         if stream is not None:
             stream.close()
         if recorder is not None:
             recorder.close()
-    sys.stdout.write(f"tracking: {stats.published} frames published, {stats.rejected} pairs gave no registration\n")
+    sys.stdout.write(
+        f"tracking: {stats.published} frames published, {stats.rejected} pairs gave no registration\n"
+    )
     if stream is not None:
         st = stream.stats
         sys.stdout.write(
@@ -721,5 +729,7 @@ def run(args: argparse.Namespace) -> int:
     for why, n in sorted(stats.reasons.items()):
         sys.stdout.write(f"tracking:   {n} x {why}\n")
     if recorder is not None:
-        sys.stdout.write(f"tracking: {recorder.written} pairs recorded to {args.record} ({recorder.skipped} skipped)\n")
+        sys.stdout.write(
+            f"tracking: {recorder.written} pairs recorded to {args.record} ({recorder.skipped} skipped)\n"
+        )
     return 0

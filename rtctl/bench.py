@@ -23,6 +23,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "speech": ("speech.bench_voice", "voice command accuracy, rejection and latency per SNR, engine, front end"),
     "decode": ("speech.bench_decode", "neural decode time; phrase scoring by the CTC trie against ctc_loss"),
     "voice": ("speech.bench_voice", "issue 5's `bench speech` under its first name (same program)"),
+    "tracking": ("perception.bench_tracking", "recorded stereo pairs -> markers -> registration -> loop"),
 }
 
 

@@ -68,7 +68,9 @@ def test_rendered_markers_found_with_their_ids_at_subpixel_corners(calib, phanto
         assert sorted(found.ids.tolist()) == sorted(truth)  # every marker, no stranger
         true_c = np.array([truth[int(i)] for i in found.ids])
         corner_errs.append(np.linalg.norm(found.corners_px - true_c, axis=2).ravel())
-        centre_errs.append(np.linalg.norm(_diagonal_crossing(found.corners_px) - _diagonal_crossing(true_c), axis=1))
+        centre_errs.append(
+            np.linalg.norm(_diagonal_crossing(found.corners_px) - _diagonal_crossing(true_c), axis=1)
+        )
     corner_rms = float(np.sqrt(np.mean(np.concatenate(corner_errs) ** 2)))
     centre_rms = float(np.sqrt(np.mean(np.concatenate(centre_errs) ** 2)))
     # cornerSubPix pulls the convex corner of a blurred black square ~0.1-0.15 px inwards (measured
@@ -128,7 +130,9 @@ def test_ambiguous_one_sided_and_off_epipolar_markers_are_rejected_not_guessed(c
 def test_apriltag_dictionary_and_dictionary_errors(calib):
     r = PrintedMarkerRenderer(calib.left, "DICT_APRILTAG_36h11", 30.0)
     rot = np.diag([1.0, 1.0, 1.0])
-    img = r.render([(7, rot, np.array([0.0, 0.0, 500.0])), (12, rot, np.array([60.0, 0.0, 500.0]))], noise_grey=1.0)
+    img = r.render(
+        [(7, rot, np.array([0.0, 0.0, 500.0])), (12, rot, np.array([60.0, 0.0, 500.0]))], noise_grey=1.0
+    )
     found = ArucoMarkerDetector("DICT_APRILTAG_36h11").detect(img)
     assert sorted(found.ids.tolist()) == [7, 12]
     with pytest.raises(FiducialError, match="unknown ArUco dictionary 'DICT_NOPE'"):
@@ -152,7 +156,9 @@ def test_charuco_partial_view_gives_identified_corners(calib):
     img = r.render_planes([(25 + tex * (200 / 255.0), tex_from_plane, rot, t)], noise_grey=1.0)
     ids, px = detect_charuco(img, board)
     obj = board.getChessboardCorners()[ids]
-    truth, _ = cv2.projectPoints(obj @ rot.T + t, np.zeros(3), np.zeros(3), calib.left.matrix, calib.left.distortion)
+    truth, _ = cv2.projectPoints(
+        obj @ rot.T + t, np.zeros(3), np.zeros(3), calib.left.matrix, calib.left.distortion
+    )
     assert 4 <= len(ids) < 24  # some corners, not all
     assert np.sqrt(np.mean(np.sum((px - truth.reshape(-1, 2)) ** 2, axis=1))) < 0.1  # px
 

@@ -55,7 +55,9 @@ def small_recording(tmp_path_factory):
 def _tracker(folder, tracking):
     calib = load_calibration(folder / "calibration.json")
     cam_to_base = rigid(tracking.camera_to_base_rotvec_rad, tracking.camera_to_base_translation_mm)
-    return MarkerTracker(calib, tracking.markers_plan_mm, cam_to_base, tracking, PerceptionSettings().registration)
+    return MarkerTracker(
+        calib, tracking.markers_plan_mm, cam_to_base, tracking, PerceptionSettings().registration
+    )
 
 
 def test_recorded_sequence_tracks_to_truth_and_faulty_pairs_give_nothing(recording):
@@ -76,7 +78,9 @@ def test_recorded_sequence_tracks_to_truth_and_faulty_pairs_give_nothing(recordi
         # identity: each marker is at its own ID's position and nearer to it than to any other marker
         assert (np.argmin(d, axis=1) == sample.plan_index).all() and (d.min(axis=1) < IDENTITY_GATE_MM).all()
         m_err.append(np.linalg.norm(sample.points_camera_mm - own, axis=1))
-        t_err.append(np.linalg.norm(sample.registration.translation_mm - np.asarray(tp["plan_to_base"])[:3, 3]))
+        t_err.append(
+            np.linalg.norm(sample.registration.translation_mm - np.asarray(tp["plan_to_base"])[:3, 3])
+        )
         indices.append(k)
     bad = set(SPEC.out_of_sync) | set(range(*SPEC.gap))
     assert not bad & set(indices)  # no registration from an out-of-sync pair or a lost camera
@@ -204,8 +208,13 @@ def test_real_time_replay_names_the_lost_camera_and_never_registers_faulty_pairs
         probe = LoopProbe(loop_s, key, (rest[:3, :3], rest[:3, 3]), BreathingSettings())
         try:
             stats = run_stereo(
-                track_s, key, tracker, stream.events(), stop,
-                on_sample=lambda s, pair: used.append(pair.left.index), on_event=events.append,
+                track_s,
+                key,
+                tracker,
+                stream.events(),
+                stop,
+                on_sample=lambda s, pair: used.append(pair.left.index),
+                on_event=events.append,
             )
             assert probe.wait_samples(stats.published, 20.0), "published samples did not all reach the loop"
         finally:

@@ -1,4 +1,4 @@
-"""The real OpenCV stereo sample rig (13 pairs, 9 x 6 chessboard): calibration, check, and a recorded sequence.
+"""The real OpenCV stereo sample rig (13 pairs, 9 x 6 chessboard): calibration, check, a recorded sequence.
 
 Runs only where /work/shared/data exists.  Truth is what OpenCV reports:
 its own calibration figures (README of the data folder) and, per pair, the
@@ -92,8 +92,13 @@ def test_check_command_on_held_out_real_pairs(tmp_path, capsys):
     override = tmp_path / "squares.toml"
     override.write_text("[perception.stereo]\nsquare_mm = 1.0\n")
     args = argparse.Namespace(
-        check=str(path), left=str(rec / "left"), right=str(rec / "right"), frames=30,
-        config=str(override), board=None, json=str(tmp_path / "check.json"),
+        check=str(path),
+        left=str(rec / "left"),
+        right=str(rec / "right"),
+        frames=30,
+        config=str(override),
+        board=None,
+        json=str(tmp_path / "check.json"),
     )
     assert run(args) == 0
     import json
