@@ -155,3 +155,50 @@ def test_video_file_source_uses_stream_timestamps(tmp_path):
     src.close()
     assert len(frames) == 10 and src.granted["fps"] == pytest.approx(25.0)
     np.testing.assert_allclose(np.diff([f.capture_time_s for f in frames]), 0.04, atol=1e-3)  # s
+
+
+class _FakeCapture:
+    """cv2.VideoCapture stand-in: grants 640 x 480 at 25 fps whatever is asked; stops after 2 frames."""
+
+    def __init__(self, device, backend):
+        self.props, self.asked, self.frames = {}, {}, 0
+
+    def isOpened(self):
+        return True
+
+    def set(self, prop, value):
+        self.asked[prop] = value
+        return True
+
+    def get(self, prop):
+        return {
+            cv2.CAP_PROP_FRAME_WIDTH: 640,
+            cv2.CAP_PROP_FRAME_HEIGHT: 480,
+            cv2.CAP_PROP_FPS: 25.0,
+            cv2.CAP_PROP_EXPOSURE: 50.0,
+            cv2.CAP_PROP_POS_MSEC: -1.0,
+        }.get(prop, 0.0)
+
+    def grab(self):
+        self.frames += 1
+        return self.frames <= 2
+
+    def retrieve(self):
+        return True, np.zeros((480, 640, 3), np.uint8)
+
+    def release(self):
+        pass
+
+
+def test_device_settings_requested_granted_reported_and_a_dead_device_named(monkeypatch):
+    monkeypatch.setattr(cv2, "VideoCapture", _FakeCapture)
+    settings = CameraSettings(width_px=1280, height_px=960, fps=60.0, exposure_us=4000.0)
+    src = open_source("/dev/video7", "left", settings, PlaybackClock(realtime=False))
+    assert src.cap.asked[cv2.CAP_PROP_FRAME_WIDTH] == 1280 and src.cap.asked[cv2.CAP_PROP_FPS] == 60.0
+    assert src.cap.asked[cv2.CAP_PROP_EXPOSURE] == pytest.approx(40.0)  # V4L2 units of 100 us
+    assert src.granted == {"width": 640, "height": 480, "fps": 25.0, "exposure_us": 5000.0}
+    assert "left camera: device" in src.describe() and "width 640" in src.describe()
+    assert src.read().image.shape == (480, 640, 3)
+    src.read()
+    with pytest.raises(CameraError, match="left camera: device '/dev/video7' delivered no frame"):
+        src.read()

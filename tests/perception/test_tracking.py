@@ -77,9 +77,10 @@ def test_triangulation_error_with_pixel_noise(calib):
     assert 0.05 < rms < NOISY_RMS_MAX_MM  # noise does show, and stays within the budget
 
 
-def test_live_registration_follows_breathing(calib):
+@pytest.mark.parametrize("fiducial", ["aruco", "disc"])  # printed markers (default) and the disc path
+def test_live_registration_follows_breathing(calib, fiducial):
     st = PerceptionSettings()
-    tr = TrackingSettings(breathing_amplitude_mm=5.0, breathing_period_s=4.0)
+    tr = TrackingSettings(breathing_amplitude_mm=5.0, breathing_period_s=4.0, fiducial=fiducial)
     cam = SimulatedMarkers(calib, tr, seed=2)
     tracker = MarkerTracker(calib, tr.markers_plan_mm, cam.camera_to_base, tr, st.registration)
     shifts = []
@@ -95,8 +96,9 @@ def test_live_registration_follows_breathing(calib):
     assert np.ptp(shifts) == pytest.approx(10.0, abs=1.5)  # peak-to-peak breathing seen, mm
 
 
-def test_too_few_markers_is_a_tracking_error(calib):
-    tr = TrackingSettings()
+@pytest.mark.parametrize("fiducial", ["aruco", "disc"])
+def test_too_few_markers_is_a_tracking_error(calib, fiducial):
+    tr = TrackingSettings(fiducial=fiducial)
     cam = SimulatedMarkers(calib, tr)
     tracker = MarkerTracker(calib, tr.markers_plan_mm, cam.camera_to_base, tr)
     left, right = cam.render(0.0)
@@ -151,3 +153,30 @@ def test_registration_live_is_published_on_zenoh(calib):
     truth = cam.true_plan_to_base(0.0)
     assert all(m.markers_used == len(tr.markers_plan_mm) for m in got)
     assert np.linalg.norm(np.asarray(got[0].translation_mm) - truth[:3, 3]) < 10.0  # mm (breathing +-4)
+
+
+def test_marker_ids_must_name_every_plan_marker_once():
+    with pytest.raises(ValueError, match="marker_ids must be empty or 6 distinct"):
+        TrackingSettings(marker_ids=[0, 1, 2])
+    with pytest.raises(ValueError, match="distinct"):
+        TrackingSettings(marker_ids=[0, 1, 2, 3, 4, 4])
+    assert TrackingSettings(marker_ids=[9, 8, 7, 6, 5, 4]).plan_marker_ids() == [9, 8, 7, 6, 5, 4]
+    with pytest.raises(ValueError, match="aruco_dictionary"):
+        TrackingSettings(aruco_dictionary="not a dictionary")
+
+
+def test_printed_ids_other_than_the_plans_are_ignored(calib):
+    """Markers printed with IDs 10..15 tracked under a plan that names them in another order."""
+    ids = [15, 11, 13, 10, 14, 12]
+    tr = TrackingSettings(marker_ids=ids)
+    cam = SimulatedMarkers(calib, tr, seed=1)
+    tracker = MarkerTracker(calib, tr.markers_plan_mm, cam.camera_to_base, tr)
+    sample = tracker.process(*cam.render(0.5), time_s=0.5)
+    assert sorted(sample.marker_ids.tolist()) == sorted(ids)
+    assert [ids[k] for k in sample.plan_index] == sample.marker_ids.tolist()  # ID -> its plan marker
+    truth = cam.true_plan_to_base(0.5)
+    assert np.linalg.norm(sample.registration.translation_mm - truth[:3, 3]) < 0.5  # mm
+    # the same scene under a plan expecting IDs 0..5: nothing of it is tracked
+    other = MarkerTracker(calib, tr.markers_plan_mm, cam.camera_to_base, TrackingSettings())
+    with pytest.raises(TrackingError, match="0 of 6 markers tracked"):
+        other.process(*cam.render(0.5), time_s=0.5)
