@@ -42,6 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--real", metavar="DIR", help="realimaging data folder (default: /work/shared/... if present)"
     )
+    parser.add_argument("--no-real", action="store_true", help="skip the real OpenCV data section")
     parser.add_argument("--keep", metavar="DIR", help="keep the rendered recordings in DIR")
     parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
 
@@ -84,6 +85,7 @@ def _run_rate(cfg, calib, fps: float, args, folder: Path) -> dict:
         out_of_sync=[int(0.25 * n), int(0.55 * n)],
         gap=(gap0, gap0 + int(round(0.6 * fps))),
         image_suffix=".jpg",
+        skew_ms=min(20.0, 700.0 / fps),  # beyond the pair tolerance, within one frame period
     )
     t0 = time.perf_counter()
     truth = write_sequence(folder, calib, tr, spec)
@@ -325,8 +327,12 @@ def run(args: argparse.Namespace) -> int:
         for r in results:
             cells.append(r[a] if b is None else f"{_fmt(r[a])} / {_fmt(r[b])}")
         table.append(cells)
+    import os
+
+    load = os.getloadavg()
     print_table(
-        f"A. Recorded phantom sequences ({args.seconds:g} s each) played back in real time on this machine",
+        f"A. Recorded phantom sequences ({args.seconds:g} s each) played back in real time on this machine "
+        f"(load average {load[0]:.1f} on {os.cpu_count()} CPUs)",
         ["quantity"] + [f"{r['fps']:g} fps" for r in results],
         table,
     )
@@ -334,6 +340,8 @@ def run(args: argparse.Namespace) -> int:
         for msg in r["stale_named"]:
             print(f"  {r['fps']:g} fps: {msg}")  # noqa: T201
     real_dir = Path(args.real) if args.real else (DEFAULT_REAL if DEFAULT_REAL.is_dir() else None)
+    if args.no_real:
+        real_dir = None
     real = None
     if real_dir is not None:
         try:
@@ -383,7 +391,7 @@ def run(args: argparse.Namespace) -> int:
         )
     for f in failures:
         print(f"FAILED {f}")  # noqa: T201
-    write_json(args.json, {"rates": results, "real": real, "failures": failures})
+    write_json(args.json, {"rates": results, "real": real, "failures": failures, "load_average": load})
     return 1 if failures else 0
 
 

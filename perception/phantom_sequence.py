@@ -55,6 +55,10 @@ def write_sequence(folder, calib: StereoCalibration, tracking, spec: SequenceSpe
         calib, tracking, seed=spec.seed, sway_deg=spec.sway_deg, noise_grey=spec.noise_grey
     )
     n = int(round(spec.seconds * spec.fps))
+    if spec.out_of_sync and not 0 < spec.skew_ms < 1000.0 / spec.fps:
+        raise ValueError(
+            f"skew_ms must be within one frame period ({1000.0 / spec.fps:.1f} ms), got {spec.skew_ms}"
+        )
     if spec.image_suffix == ".png":
         params = [cv2.IMWRITE_PNG_COMPRESSION, 1]
     elif spec.image_suffix == ".jpg":

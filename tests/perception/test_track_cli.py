@@ -1,0 +1,55 @@
+"""`rtctl track`: record the simulated camera, replay the folder, refuse bad source arguments."""
+
+from __future__ import annotations
+
+import argparse
+import socket
+
+import pytest
+
+from conftest import write_toml  # tests/ is on sys.path (rootdir conftest)
+from perception import tracking
+
+SMALL_RIG = {"perception.stereo": {"image_width_px": 640, "image_height_px": 480, "focal_px": 750.0}}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _args(**kw) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    tracking.add_arguments(p)
+    argv = []
+    for k, v in kw.items():
+        flag = "--" + k.replace("_", "-")
+        argv += [flag] if v is True else [flag, str(v)]
+    return p.parse_args(argv)
+
+
+@pytest.mark.integration
+def test_record_then_replay_the_folder(tmp_path, capsys):
+    cfg = write_toml(tmp_path / "small.toml", SMALL_RIG)
+    rec = tmp_path / "rec"
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    assert tracking.run(_args(simulated=True, record=rec, frames=6, config=cfg, listen=ep)) == 0
+    out = capsys.readouterr().out
+    assert "6 frames published" in out and "6 pairs recorded" in out
+    assert len(list((rec / "left").glob("*.png"))) == 6 and (rec / "calibration.json").is_file()
+    assert tracking.run(_args(replay=rec, fast=True, config=cfg, listen=ep)) == 0
+    out = capsys.readouterr().out
+    assert "6 frames published, 0 pairs gave no registration" in out
+    assert "6 pairs, 0 dropped out of sync" in out
+
+
+def test_bad_source_arguments_are_refused(tmp_path, capsys):
+    assert tracking.run(_args(left="0")) == 2
+    assert "give both --left SRC and --right SRC" in capsys.readouterr().err
+    assert tracking.run(_args(simulated=True, left="0", right="1")) == 2
+    assert "--simulated cannot be combined" in capsys.readouterr().err
+    (tmp_path / "l").mkdir()
+    (tmp_path / "r").mkdir()
+    assert tracking.run(_args(left=tmp_path / "l", right=tmp_path / "r")) == 2
+    assert "real cameras need --calibration FILE" in capsys.readouterr().err
