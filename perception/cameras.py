@@ -131,6 +131,13 @@ class PlaybackClock:
             raise RuntimeError("playback has not started")
         return (self._rec0 or 0.0) + (wall_s - self._wall0)
 
+    def overdue(self, recorded_s: float) -> bool:
+        """In real time: the recorded frame's moment has passed (a camera would have overwritten it)."""
+        with self._lock:
+            if not self.realtime or self._wall0 is None:
+                return False
+            return self._wall0 + (recorded_s - (self._rec0 or 0.0)) <= time.time()
+
     def deliver_at(self, recorded_s: float) -> float:
         """Wall-clock capture time of a recorded frame; in real time, wait until then."""
         with self._lock:
@@ -206,6 +213,7 @@ class ImageFolderSource(FrameSource):
         self.clock = clock
         clock.set_origin(self.times_s[0])
         self._next = 0
+        self.skipped_late = 0  # real-time playback: frames already overdue when the reader got to them
         self.granted = {"frames": len(self.files), "timestamps": "recorded" if stamps else f"1/{fps:g} s"}
 
     def read(self) -> Frame | None:
@@ -214,7 +222,12 @@ class ImageFolderSource(FrameSource):
         k = self._next
         if k >= len(self.files):
             return None
-        self._next += 1
+        # real time and behind (a slow disk or decoder): skip to the newest frame already due, as a
+        # camera's driver overwrites the buffers nobody read; the frames keep their capture times
+        while k + 1 < len(self.files) and self.clock.overdue(self.times_s[k + 1]):
+            k += 1
+            self.skipped_late += 1
+        self._next = k + 1
         path = self.files[k]
         image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if image is None or image.dtype != np.uint8 or image.ndim not in (2, 3):
