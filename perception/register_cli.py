@@ -85,11 +85,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="touch the markers with the arm ([arm] host) in freedrive; type mark / redo K / accept / quit",
     )
-    parser.add_argument(
-        "--markers",
-        metavar="PLAN.csv",
-        help="planned markers to touch, in order (--teach; default [perception.tracking])",
-    )
+    parser.add_argument("--markers", metavar="PLAN.csv",
+                        help="planned markers to touch, in order (--teach; default [perception.tracking])")
     parser.add_argument("--out", metavar="FILE", help="write the accepted registration JSON here (--teach)")
     parser.add_argument("--targets", metavar="TARGETS.csv", help="plan-frame targets (mm) for predicted TRE")
     parser.add_argument("--plan", metavar="PLAN.toml", help="take the targets from a plan file instead")
@@ -121,9 +118,7 @@ def _teach(args: argparse.Namespace, config) -> int:
     from rtctl.teach import TeachAborted, acquire_registration
 
     try:
-        markers = (
-            read_points_csv(args.markers) if args.markers else config.perception.tracking.markers_plan_mm
-        )
+        markers = read_points_csv(args.markers) if args.markers else config.perception.tracking.markers_plan_mm
         targets = load_plan(args.plan, config.template).target_points_mm() if args.plan else None
     except (PointsFileError, PlanError) as exc:
         return _fail(str(exc))
