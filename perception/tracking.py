@@ -609,6 +609,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)"
     )
     parser.add_argument("--frames", type=int, help="stop after this many published frames")
+    parser.add_argument(
+        "--credentials", metavar="FILE", help="role credentials (default [bus.access] credentials_file)"
+    )
     parser.add_argument("--simulated", action="store_true", help="the rendered phantom camera (the default)")
     parser.add_argument(
         "--left", metavar="SRC", help="left camera: device index, /dev/videoN, video file or folder"
@@ -640,13 +643,13 @@ def _calibration(args, cfg):
 def run(args: argparse.Namespace) -> int:
     import signal
 
-    import zenoh
-
     from perception.cameras import CameraError, StereoRecorder, StereoStream, open_recording, open_source
     from perception.fiducials import FiducialError
     from perception.stereo import CalibrationError, save_calibration
-    from rtctl.bus import Keys, zenoh_config
+    from rtctl.bus import Keys
     from rtctl.config import ConfigError, load_config
+    from safety.access import AccessError, credentials_for, open_session
+    from safety.machine import Role
 
     real = bool(args.left or args.right or args.replay)
     if args.simulated and real:
@@ -695,7 +698,14 @@ def run(args: argparse.Namespace) -> int:
         return 2
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    conf = zenoh_config(cfg.bus, listen=args.listen, connect=args.connect)
+    try:
+        # the tracking node publishes seed/registration/live, which the ACL grants the service role only
+        creds = credentials_for(cfg, args.credentials)
+    except AccessError as exc:
+        sys.stderr.write(f"rtctl track: {exc}\n")
+        if stream is not None:
+            stream.close()
+        return 2
     key = Keys(cfg.bus.key_prefix).registration_live
 
     def on_event(ev):
@@ -705,7 +715,9 @@ def run(args: argparse.Namespace) -> int:
             sys.stdout.write(f"tracking: {ev.message}\n")
 
     try:
-        with zenoh.open(conf) as session:
+        with open_session(
+            cfg.bus, Role.SERVICE, creds, enforce=False, listen=args.listen, connect=args.connect
+        ) as session:
             sys.stdout.write(f"tracking: publishing {key} at {rate} (Ctrl-C to stop)\n")
             stats = run_stereo(
                 session, key, tracker, events, stop, args.frames, on_event=on_event, recorder=recorder

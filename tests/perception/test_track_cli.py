@@ -10,7 +10,10 @@ from conftest import write_toml  # tests/ is on sys.path (rootdir conftest)
 
 from perception import tracking
 
-SMALL_RIG = {"perception.stereo": {"image_width_px": 640, "image_height_px": 480, "focal_px": 750.0}}
+SMALL_RIG = {
+    "perception.stereo": {"image_width_px": 640, "image_height_px": 480, "focal_px": 750.0},
+    "bus.access": {"enabled": False},  # no service to log in to here
+}
 
 
 def _free_port() -> int:
@@ -53,3 +56,39 @@ def test_bad_source_arguments_are_refused(tmp_path, capsys):
     (tmp_path / "r").mkdir()
     assert tracking.run(_args(left=tmp_path / "l", right=tmp_path / "r")) == 2
     assert "real cameras need --calibration FILE" in capsys.readouterr().err
+
+
+@pytest.mark.integration
+def test_track_logs_in_to_the_service_peer_and_its_acl_lets_it_publish(tmp_path, capsys):
+    """`rtctl track` against an enforcing service session (passwords + ACL), as `rtctl run` opens it."""
+    import threading
+
+    from rtctl.bus import Keys
+    from rtctl.config import load_config
+    from rtctl.messages import RegistrationLiveMessage, decode
+    from safety.access import generate_credentials, load_credentials, open_session
+    from safety.machine import Role
+
+    creds_path = generate_credentials(tmp_path / "credentials.toml")
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    sections = {
+        "perception.stereo": SMALL_RIG["perception.stereo"],
+        "bus": {"service_endpoints": [ep]},
+        "bus.access": {"credentials_file": str(creds_path)},
+    }
+    cfg_path = write_toml(tmp_path / "access.toml", sections)
+    cfg = load_config(cfg_path)
+    got, three = [], threading.Event()
+
+    def on_sample(s):
+        got.append(decode(RegistrationLiveMessage, bytes(s.payload.to_bytes())))
+        if len(got) >= 3:
+            three.set()
+
+    with open_session(cfg.bus, Role.SERVICE, load_credentials(creds_path)) as service:
+        sub = service.declare_subscriber(Keys(cfg.bus.key_prefix).registration_live, on_sample)
+        assert tracking.run(_args(simulated=True, frames=30, config=cfg_path)) == 0
+        assert three.wait(10.0), f"only {len(got)} live registrations reached the service"
+        sub.undeclare()
+    assert "30 frames published" in capsys.readouterr().out
+    assert all(m.markers_used == 6 for m in got)
