@@ -157,14 +157,19 @@ def _run_rate(cfg, calib, fps: float, args, folder: Path) -> dict:
 
     unc, cor = probe.residuals(true_disp, cfg.perception.breathing.latency_s)
     lat = probe.latencies_s() * 1000
-    # baseline, same process, same frames: whole-image detection (no ROI from the previous frame)
+    # baseline, same process, same frames, interleaved pair by pair: whole-image detection against the
+    # tracker's search around the previous frame's markers (offline, so both see the same load)
     import cv2
 
     det = ArucoMarkerDetector(tr.aruco_dictionary, tr.corner_refinement_window_px)
-    full_ms = []
-    for k in per_pair["indices"][:: max(1, len(per_pair["indices"]) // 30)]:
+    offline = MarkerTracker(
+        calib, tr.markers_plan_mm, tracker.camera_to_base, tr, cfg.perception.registration
+    )
+    full_ms, roi_ms = [], []
+    for k in sorted(set(range(min(n, 60))) - bad):
         a = cv2.imread(str(folder / "left" / f"{k:06d}.jpg"), cv2.IMREAD_GRAYSCALE)
         b = cv2.imread(str(folder / "right" / f"{k:06d}.jpg"), cv2.IMREAD_GRAYSCALE)
+        roi_ms.append(offline.process(a, b, 0.0).detect_s * 1000)
         t = time.perf_counter()
         det.detect(a)
         det.detect(b)
@@ -193,7 +198,8 @@ def _run_rate(cfg, calib, fps: float, args, folder: Path) -> dict:
         "detect_ms_p50": _pct(per_pair["detect_ms"], 50),
         "detect_ms_p99": _pct(per_pair["detect_ms"], 99),
         "detect_full_image_ms_p50": _pct(full_ms, 50),
-        "detect_roi_vs_full": _pct(per_pair["detect_ms"], 50) / _pct(full_ms, 50) if full_ms else math.nan,
+        "detect_roi_offline_ms_p50": _pct(roi_ms, 50),
+        "detect_roi_vs_full": _pct(roi_ms, 50) / _pct(full_ms, 50) if full_ms else math.nan,
         "process_ms_p50": _pct(per_pair["process_ms"], 50),
         "process_ms_p99": _pct(per_pair["process_ms"], 99),
         "marker_3d_error_rms_mm": _rms(per_pair["marker_err_mm"]),
@@ -309,7 +315,12 @@ def run(args: argparse.Namespace) -> int:
         ("faulty pairs registered (must be 0)", "faulty_pairs_registered", None),
         ("misidentified markers (must be 0)", "misidentified_markers", "markers_located"),
         ("detection ms p50 / p99 (pair, ROI)", "detect_ms_p50", "detect_ms_p99"),
-        ("full-image detection ms p50 / ROI ratio", "detect_full_image_ms_p50", "detect_roi_vs_full"),
+        (
+            "offline: full-image / ROI detection ms p50",
+            "detect_full_image_ms_p50",
+            "detect_roi_offline_ms_p50",
+        ),
+        ("offline: ROI / full-image detection time", "detect_roi_vs_full", None),
         ("pair processing ms p50 / p99", "process_ms_p50", "process_ms_p99"),
         ("marker 3-D error RMS / p99 mm", "marker_3d_error_rms_mm", "marker_3d_error_p99_mm"),
         ("FRE p50 mm", "fre_p50_mm", None),
