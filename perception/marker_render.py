@@ -27,6 +27,13 @@ _SUPERSAMPLE = 2
 _NOISE_MARGIN = 256  # px: offsets of the per-frame window into the noise field
 
 
+def cv2_saturate(values: np.ndarray) -> np.ndarray:
+    """float -> uint8, rounded and saturated."""
+    import cv2
+
+    return cv2.convertScaleAbs(values)
+
+
 def marker_corners_plane_mm(side_mm: float) -> np.ndarray:
     """(4, 3) corners of the black square in cv2.aruco order (TL, TR, BR, BL), marker plane, mm."""
     h = side_mm / 2.0
@@ -132,24 +139,77 @@ class PrintedMarkerRenderer:
                 continue
             size = ((x1 - x0) * ss, (y1 - y0) * ss)
             shift = np.array([[1, 0, -x0 * ss], [0, 1, -y0 * ss], [0, 0, 1.0]]) @ warp
-            patch = cv2.warpPerspective(levels, shift, size, flags=cv2.INTER_LINEAR)
-            mask = cv2.warpPerspective(np.ones_like(levels), shift, size, flags=cv2.INTER_LINEAR)
+            # one warp of (level, coverage): with a zero border the level comes out premultiplied by the
+            # coverage, so the sticker's anti-aliased edge blends as  under * (1 - coverage) + level
+            both = cv2.warpPerspective(self._with_coverage(levels), shift, size, flags=cv2.INTER_LINEAR)
             local = ideal[y0:y1, x0:x1]
             under = cv2.resize(local, size, interpolation=cv2.INTER_NEAREST)  # what lies beneath, at 2x
-            blended = under * (1.0 - mask) + patch * mask
+            blended = under * (1.0 - both[:, :, 1]) + both[:, :, 0]
             ideal[y0:y1, x0:x1] = cv2.resize(blended, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
             self._dirty.append((y0, y1, x0, x1))
-        img = cv2.remap(ideal, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        if noise_grey > 0:
-            rng = rng or np.random.default_rng()
-            bank = self.__dict__.get("_noise")
-            if bank is None:  # white noise drawn once; each frame takes it at a random offset
-                bank = self._noise = rng.standard_normal(
-                    (h + _NOISE_MARGIN, w + _NOISE_MARGIN), dtype=np.float32
-                )
-            dy, dx = rng.integers(0, _NOISE_MARGIN, 2)
-            img += bank[dy : dy + h, dx : dx + w] * np.float32(noise_grey)
-        return cv2.convertScaleAbs(img)  # rounds and saturates to 0..255 (levels are positive)
+        # the lens distortion applied only where something was drawn: outside, the frame is background
+        rng = rng or np.random.default_rng()
+        sigma = np.float32(noise_grey)
+        dy, dx = (int(v) for v in rng.integers(0, _NOISE_MARGIN, 2)) if noise_grey > 0 else (0, 0)
+        img = self._background(background_grey, noise_grey, rng)[dy : dy + h, dx : dx + w].copy()
+        for bx0, by0, bx1, by1 in self._distorted_boxes(self._dirty):
+            if bx1 <= bx0 or by1 <= by0:
+                continue
+            patch = cv2.remap(
+                ideal,
+                self.map_x[by0:by1, bx0:bx1],
+                self.map_y[by0:by1, bx0:bx1],
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REPLICATE,
+            )
+            if noise_grey > 0:
+                patch += self._noise[dy + by0 : dy + by1, dx + bx0 : dx + bx1] * sigma
+            img[by0:by1, bx0:bx1] = cv2.convertScaleAbs(patch)  # rounds and saturates to 0..255
+        return img
+
+    def _background(self, grey: float, noise_grey: float, rng) -> np.ndarray:
+        """Noisy background uint8 (h + margin, w + margin), drawn once per level; frames take a window."""
+        w, h = self.camera.size
+        key = (grey, noise_grey)
+        if self.__dict__.get("_bg_key") != key:
+            if noise_grey > 0 and self.__dict__.get("_noise") is None:
+                self._noise = rng.standard_normal((h + _NOISE_MARGIN, w + _NOISE_MARGIN), dtype=np.float32)
+            field = np.full((h + _NOISE_MARGIN, w + _NOISE_MARGIN), grey, np.float32)
+            if noise_grey > 0:
+                field += self._noise * np.float32(noise_grey)
+            self._bg, self._bg_key = cv2_saturate(field), key
+        return self._bg
+
+    def _distorted_boxes(self, boxes) -> list[tuple[int, int, int, int]]:
+        """Distorted-image pixel boxes (x0, y0, x1, y1) holding ideal-image boxes (y0, y1, x0, x1)."""
+        import cv2
+
+        if not boxes:
+            return []
+        b = np.asarray(boxes, float)  # (n, 4): y0, y1, x0, x1
+        xs = np.stack([b[:, 2] - 1, (b[:, 2] + b[:, 3]) / 2, b[:, 3]], axis=1)  # (n, 3)
+        ys = np.stack([b[:, 0] - 1, (b[:, 0] + b[:, 1]) / 2, b[:, 1]], axis=1)
+        gx = np.repeat(xs, 3, axis=1).reshape(-1)  # the 3 x 3 grid of corners and edge midpoints
+        gy = np.tile(ys, (1, 3)).reshape(-1)
+        k = self.camera.matrix
+        norm = np.stack([(gx - k[0, 2]) / k[0, 0], (gy - k[1, 2]) / k[1, 1], np.ones(gx.size)], axis=1)
+        p, _ = cv2.projectPoints(norm, np.zeros(3), np.zeros(3), k, self.camera.distortion)
+        p = p.reshape(len(b), 9, 2)
+        w, h = self.camera.size
+        lo = np.floor(p.min(axis=1)).astype(int) - 3  # margin: the distortion bulges between grid points
+        hi = np.ceil(p.max(axis=1)).astype(int) + 4
+        return [(max(a, 0), max(c, 0), min(bb, w), min(d, h)) for (a, c), (bb, d) in zip(lo, hi, strict=True)]
+
+    def _with_coverage(self, levels: np.ndarray) -> np.ndarray:
+        """(h, w, 2) float32: the texture's levels and a coverage of ones (cached per texture array)."""
+        cache = self.__dict__.setdefault("_coverage_cache", {})
+        key = id(levels)
+        hit = cache.get(key)
+        if hit is None or hit[0] is not levels:
+            if len(cache) > 64:  # callers passing a fresh array per frame: keep the cache bounded
+                cache.clear()
+            hit = cache[key] = (levels, np.dstack([levels, np.ones_like(levels)]))
+        return hit[1]
 
     def _levels(self, marker_id: int, lo: float, hi: float) -> np.ndarray:
         key = (marker_id, lo, hi)
