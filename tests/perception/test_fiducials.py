@@ -198,9 +198,9 @@ def test_real_single_markers_and_charuco_photo():
     fs.release()
     board = charuco_board(5, 7, 0.04, 0.02, "DICT_6X6_250")  # the tutorial board: 5 x 7 squares, 4 cm / 2 cm
     ids, px = detect_charuco(cv2.imread(str(REAL / "choriginal.jpg")), board)
-    assert len(ids) >= 12
+    assert len(ids) == 24  # every corner of the 5 x 7 board
     obj = board.getChessboardCorners()[ids]
     ok, rvec, tvec = cv2.solvePnP(obj, px, k, d)
     proj, _ = cv2.projectPoints(obj, rvec, tvec, k, d)
     rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - px) ** 2, axis=1))))
-    assert ok and rms < 1.0  # px: the corners are the board's, in their order
+    assert ok and rms < 0.6  # px (0.30 measured): the corners are the board's, in their order

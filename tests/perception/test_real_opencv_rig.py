@@ -145,8 +145,8 @@ def test_real_sequence_replayed_triangulated_and_registered_against_opencv_board
         spacing.append(np.linalg.norm(np.diff(grid, axis=1), axis=2).ravel())
     assert stream.stats.pairs == len(HELD_OUT) and stream.stats.dropped_pairs == 0
     e = np.concatenate(tri_err)
-    # depth from one camera (solvePnP) and from two (triangulation) agree to ~1 % of the ~10-square range
-    assert float(np.sqrt(np.mean(e**2))) < 0.15  # squares
-    assert max(fre) < 0.03  # squares: the triangulated corners form the flat, square board
+    # depth from one camera (solvePnP) against two (triangulation): 0.019 squares RMS at 11-14 squares
+    assert float(np.sqrt(np.mean(e**2))) < 0.05  # squares
+    assert max(fre) < 0.03  # squares (0.014 measured): the triangulated corners form the flat, square board
     assert float(np.mean(np.concatenate(spacing))) == pytest.approx(1.0, abs=0.01)  # squares
     assert float(np.sqrt(np.mean(np.concatenate(epi) ** 2))) < 0.5  # px
