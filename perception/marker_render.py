@@ -50,6 +50,15 @@ class PrintedMarkerRenderer:
         self.dictionary = aruco_dictionary(dictionary)
         self.side_mm = float(marker_size_mm)
         self._textures: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._level_cache: dict = {}
+        self._coverage_cache: dict = {}
+        # frame buffers kept between frames (allocating 5-20 MB per frame costs page faults)
+        self._ideal: np.ndarray | None = None  # undistorted 1x image, background outside _dirty
+        self._ideal_bg: float | None = None
+        self._dirty: list = []
+        self._noise: np.ndarray | None = None  # white noise field, drawn once
+        self._bg: np.ndarray | None = None  # noisy background, uint8
+        self._bg_key = None
         w, h = camera.size
         u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
@@ -108,7 +117,7 @@ class PrintedMarkerRenderer:
         w, h = self.camera.size
         ss = _SUPERSAMPLE
         # the ideal 1x image is kept between frames: only the areas drawn last time go back to background
-        ideal = self.__dict__.get("_ideal")
+        ideal = self._ideal
         if ideal is None or self._ideal_bg != background_grey:
             ideal = self._ideal = np.full((h, w), background_grey, np.float32)
             self._ideal_bg, self._dirty = background_grey, []
@@ -171,8 +180,8 @@ class PrintedMarkerRenderer:
         """Noisy background uint8 (h + margin, w + margin), drawn once per level; frames take a window."""
         w, h = self.camera.size
         key = (grey, noise_grey)
-        if self.__dict__.get("_bg_key") != key:
-            if noise_grey > 0 and self.__dict__.get("_noise") is None:
+        if self._bg_key != key:
+            if noise_grey > 0 and self._noise is None:
                 self._noise = rng.standard_normal((h + _NOISE_MARGIN, w + _NOISE_MARGIN), dtype=np.float32)
             field = np.full((h + _NOISE_MARGIN, w + _NOISE_MARGIN), grey, np.float32)
             if noise_grey > 0:
@@ -202,7 +211,7 @@ class PrintedMarkerRenderer:
 
     def _with_coverage(self, levels: np.ndarray) -> np.ndarray:
         """(h, w, 2) float32: the texture's levels and a coverage of ones (cached per texture array)."""
-        cache = self.__dict__.setdefault("_coverage_cache", {})
+        cache = self._coverage_cache
         key = id(levels)
         hit = cache.get(key)
         if hit is None or hit[0] is not levels:
@@ -213,7 +222,7 @@ class PrintedMarkerRenderer:
 
     def _levels(self, marker_id: int, lo: float, hi: float) -> np.ndarray:
         key = (marker_id, lo, hi)
-        cache = self.__dict__.setdefault("_level_cache", {})
+        cache = self._level_cache
         if key not in cache:
             tex, _ = self._texture(marker_id)
             cache[key] = (lo + tex.astype(np.float32) * ((hi - lo) / 255.0)).astype(np.float32)

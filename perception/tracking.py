@@ -203,6 +203,7 @@ class MarkerTracker:
         self.registration_settings = registration_settings
         self._last = None
         self._detector = None
+        self._rois: dict = {}  # camera -> (search window px, IDs seen there last frame)
         if getattr(tracking, "fiducial", "disc") == "aruco":
             from perception.fiducials import ArucoMarkerDetector
 
@@ -244,7 +245,7 @@ class MarkerTracker:
 
     def _detect_tracked(self, image: np.ndarray, camera: str):
         """Detect in the window around last frame's markers; the whole image when one is missing."""
-        rois = self.__dict__.setdefault("_rois", {})
+        rois = self._rois
         roi = rois.get(camera)
         det = self._detector.detect(image, roi=roi[0]) if roi is not None else None
         if det is None or len(np.intersect1d(det.ids, roi[1])) < len(roi[1]):
