@@ -1,17 +1,21 @@
 """Skin-marker tracking with the stereo camera -> live registration on seed/registration/live.
 
-Per camera frame: find the bright marker blobs in both images (intensity-weighted
-centroids), pair them left-right by the epipolar constraint (Hungarian
-assignment on the epipolar distance of undistorted points), triangulate,
-move the points into the robot base frame (camera -> base extrinsic from
-config), match them to the planned markers, and register plan -> base with
-:func:`perception.registration.register`.
+Per stereo pair, with printed markers (``fiducial = "aruco"``, the default for a
+new rig): detect the ArUco / AprilTag markers in both images, pair them by
+their printed ID, check each against the epipolar geometry, triangulate its
+centre (:mod:`perception.fiducials`), name the plan marker by the ID
+(``marker_ids``), move the points into the robot base frame (camera -> base
+extrinsic from config) and register plan -> base with
+:func:`perception.registration.register`.  With bright discs
+(``fiducial = "disc"``): intensity-weighted blob centroids, paired by the
+epipolar constraint (Hungarian assignment), matched to the plan by distance
+signatures or the previous registration.
 
-For the simulator and the demo, :class:`SimulatedMarkers` renders the
-markers through the calibrated cameras with pixel noise and a breathing
-motion, so that detection, triangulation and registration run on images as
-they would with a real camera.  ``rtctl track`` publishes the result at the
-camera rate.
+Frames come from :mod:`perception.cameras` (devices, video files, image
+folders, recordings; paired by capture time) or, for the simulator and the
+demo, from :class:`SimulatedMarkers`, which renders the markers through the
+calibrated cameras on a breathing (and optionally swaying) patient.
+``rtctl track`` publishes each registration stamped with the pair's capture time.
 
 Frames: camera = left camera (OpenCV: x right, y down, z forward), mm.
 """
