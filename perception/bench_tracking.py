@@ -43,6 +43,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--real", metavar="DIR", help="realimaging data folder (default: /work/shared/... if present)"
     )
     parser.add_argument("--no-real", action="store_true", help="skip the real OpenCV data section")
+    parser.add_argument(
+        "--image-scale",
+        type=float,
+        default=1.0,
+        help="scale the simulated rig's image size and focal length (0.5: 640 x 480, f 750 px)",
+    )
     parser.add_argument("--keep", metavar="DIR", help="keep the rendered recordings in DIR")
     parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
 
@@ -296,7 +302,19 @@ def run(args: argparse.Namespace) -> int:
     from rtctl.report import print_table, write_json
 
     cfg = load_config(args.config)
-    rig = synthetic_rig(cfg.perception.stereo)
+    st = cfg.perception.stereo
+    if not 0.1 <= args.image_scale <= 4.0:
+        print(f"rtctl bench tracking: --image-scale must be within 0.1..4, got {args.image_scale}")  # noqa: T201
+        return 2
+    if args.image_scale != 1.0:
+        st = st.model_copy(
+            update={
+                "image_width_px": int(round(st.image_width_px * args.image_scale)),
+                "image_height_px": int(round(st.image_height_px * args.image_scale)),
+                "focal_px": st.focal_px * args.image_scale,
+            }
+        )
+    rig = synthetic_rig(st)
     calib = StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
     results, failures = [], []
     with tempfile.TemporaryDirectory(prefix="bench-tracking-") as tmp:
@@ -345,7 +363,8 @@ def run(args: argparse.Namespace) -> int:
     load = os.getloadavg()
     print_table(
         f"A. Recorded phantom sequences ({args.seconds:g} s each) played back in real time on this machine "
-        f"(load average {load[0]:.1f} on {os.cpu_count()} CPUs)",
+        f"(rig {rig.left.size[0]} x {rig.left.size[1]} px, f {rig.left.matrix[0, 0]:.0f} px; "
+        f"load average {load[0]:.1f} on {os.cpu_count()} CPUs)",
         ["quantity"] + [f"{r['fps']:g} fps" for r in results],
         table,
     )
