@@ -319,6 +319,19 @@ class DeviceSource(FrameSource):
         }
         self._index = 0
 
+    def mismatches(self) -> list[str]:
+        """Sentences for each setting the device did not grant as asked (tracking figures depend on them)."""
+        out = []
+        for key in ("width", "height", "fps", "exposure_us"):
+            want, got = self.requested[key], self.granted[key]
+            if (
+                isinstance(want, (int, float))
+                and isinstance(got, (int, float))
+                and abs(want - got) > 0.01 * want
+            ):
+                out.append(f"{self.name} camera granted {key} {got:g}, asked {want:g}")
+        return out
+
     def read(self) -> Frame | None:
         import cv2
 

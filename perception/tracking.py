@@ -687,6 +687,8 @@ def run(args: argparse.Namespace) -> int:
                 sys.stdout.write(f"tracking: {src.describe()}\n")
                 if getattr(src, "requested", None):
                     sys.stdout.write(f"tracking:   requested {src.requested}\n")
+                    for m in src.mismatches():
+                        sys.stdout.write(f"warning: {m}\n")
             stream = StereoStream(left, right, cams.pair_tolerance_ms / 1000.0, cams.stale_after_s, stop=stop)
             events = stream.events()
             rate = f"the cameras' rate (pairs within {cams.pair_tolerance_ms:g} ms)"

@@ -198,6 +198,12 @@ def test_device_settings_requested_granted_reported_and_a_dead_device_named(monk
     assert src.cap.asked[cv2.CAP_PROP_EXPOSURE] == pytest.approx(40.0)  # V4L2 units of 100 us
     assert src.granted == {"width": 640, "height": 480, "fps": 25.0, "exposure_us": 5000.0}
     assert "left camera: device" in src.describe() and "width 640" in src.describe()
+    assert src.mismatches() == [
+        "left camera granted width 640, asked 1280",
+        "left camera granted height 480, asked 960",
+        "left camera granted fps 25, asked 60",
+        "left camera granted exposure_us 5000, asked 4000",
+    ]
     assert src.read().image.shape == (480, 640, 3)
     src.read()
     with pytest.raises(CameraError, match="left camera: device '/dev/video7' delivered no frame"):
