@@ -629,6 +629,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _status_printer(every_s: float = 2.0):
+    """on_sample callback: a line every ``every_s`` with the markers, their epipolar errors and the FRE."""
+    last = [-math.inf]
+
+    def show(sample, pair) -> None:
+        now = time.monotonic()
+        if now - last[0] < every_s:
+            return
+        last[0] = now
+        ids = sample.marker_ids.tolist() if len(sample.marker_ids) else sample.plan_index.tolist()
+        epi = (
+            f", epipolar max {sample.epipolar_error_px.max():.2f} px" if len(sample.epipolar_error_px) else ""
+        )
+        sys.stdout.write(
+            f"tracking: pair {pair.left.index}: markers {ids}{epi}, FRE {sample.registration.fre_mm:.2f} mm, "
+            f"processed in {sample.process_s * 1000:.0f} ms, skew {pair.skew_s * 1000:.1f} ms\n"
+        )
+
+    return show
+
+
 def _calibration(args, cfg):
     from pathlib import Path
 
@@ -727,7 +748,15 @@ def run(args: argparse.Namespace) -> int:
         ) as session:
             sys.stdout.write(f"tracking: publishing {key} at {rate} (Ctrl-C to stop)\n")
             stats = run_stereo(
-                session, key, tracker, events, stop, args.frames, on_event=on_event, recorder=recorder
+                session,
+                key,
+                tracker,
+                events,
+                stop,
+                args.frames,
+                on_sample=_status_printer(),
+                on_event=on_event,
+                recorder=recorder,
             )
     finally:
         stop.set()
