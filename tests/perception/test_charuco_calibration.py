@@ -113,3 +113,36 @@ def test_calibrate_command_with_a_charuco_board(pairs, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "charuco" in out and "warning: " in out  # 14 views < the default min_pairs of 20
     assert (tmp_path / "calib.json").is_file() and (tmp_path / "calib.errors.png").is_file()
+
+
+def test_check_command_with_charuco_views(pairs, tmp_path):
+    from conftest import write_toml  # tests/ is on sys.path (rootdir conftest)
+
+    from perception.calibrate_cli import run
+    from perception.stereo import StereoCalibration, save_calibration
+
+    rig, views = pairs
+    for side, k in (("left", 1), ("right", 2)):
+        (tmp_path / side).mkdir()
+        for v in views[:5]:
+            cv2.imwrite(str(tmp_path / side / f"{v[0]}.png"), v[k])
+    truth = save_calibration(
+        StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan")),
+        tmp_path / "t.json",
+    )
+    keys = ("board", "charuco_squares_x", "charuco_squares_y", "square_mm", "charuco_marker_mm")
+    cfg = write_toml(tmp_path / "charuco.toml", {"perception.stereo": {k: getattr(ST, k) for k in keys}})
+    args = argparse.Namespace(
+        check=str(truth),
+        left=str(tmp_path / "left"),
+        right=str(tmp_path / "right"),
+        frames=30,
+        config=str(cfg),
+        board=None,
+        json=str(tmp_path / "check.json"),
+    )
+    assert run(args) == 0
+    import json
+
+    got = json.loads((tmp_path / "check.json").read_text())
+    assert got["pairs_examined"] == 5 and got["epipolar_rms_px"] < 0.2  # px, the true rig
