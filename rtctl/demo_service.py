@@ -57,7 +57,10 @@ def run_service_demo(cfg, sim, say) -> None:
     from safety.machine import Role
 
     tmp = Path(tempfile.mkdtemp(prefix="rtctl-demo-"))
-    tr = cfg.perception.tracking
+    # the demo's camera runs inside the service's process: rendered disc markers cost ~5 ms of CPU a frame,
+    # rendered printed markers ~19 ms, and with them the 500 Hz loop stalled past the RTDE watchdog on a
+    # loaded 2-core machine (3 of 3 runs; discs 1 of 1 passed); `rtctl track --simulated` renders printed ones
+    tr = cfg.perception.tracking.model_copy(update={"fiducial": "disc"})
     rig = synthetic_rig(cfg.perception.stereo)
     calib = StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
     patient = SimulatedMarkers(calib, tr)  # the simulated patient: where its markers really are
