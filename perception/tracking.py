@@ -1,17 +1,21 @@
 """Skin-marker tracking with the stereo camera -> live registration on seed/registration/live.
 
-Per camera frame: find the bright marker blobs in both images (intensity-weighted
-centroids), pair them left-right by the epipolar constraint (Hungarian
-assignment on the epipolar distance of undistorted points), triangulate,
-move the points into the robot base frame (camera -> base extrinsic from
-config), match them to the planned markers, and register plan -> base with
-:func:`perception.registration.register`.
+Per stereo pair, with printed markers (``fiducial = "aruco"``, the default for a
+new rig): detect the ArUco / AprilTag markers in both images, pair them by
+their printed ID, check each against the epipolar geometry, triangulate its
+centre (:mod:`perception.fiducials`), name the plan marker by the ID
+(``marker_ids``), move the points into the robot base frame (camera -> base
+extrinsic from config) and register plan -> base with
+:func:`perception.registration.register`.  With bright discs
+(``fiducial = "disc"``): intensity-weighted blob centroids, paired by the
+epipolar constraint (Hungarian assignment), matched to the plan by distance
+signatures or the previous registration.
 
-For the simulator and the demo, :class:`SimulatedMarkers` renders the
-markers through the calibrated cameras with pixel noise and a breathing
-motion, so that detection, triangulation and registration run on images as
-they would with a real camera.  ``rtctl track`` publishes the result at the
-camera rate.
+Frames come from :mod:`perception.cameras` (devices, video files, image
+folders, recordings; paired by capture time) or, for the simulator and the
+demo, from :class:`SimulatedMarkers`, which renders the markers through the
+calibrated cameras on a breathing (and optionally swaying) patient.
+``rtctl track`` publishes each registration stamped with the pair's capture time.
 
 Frames: camera = left camera (OpenCV: x right, y down, z forward), mm.
 """
@@ -24,7 +28,7 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -172,10 +176,21 @@ class LiveSample:
     points_base_mm: np.ndarray  # (k, 3) matched tracked markers, base frame
     plan_index: np.ndarray  # (k,) which plan marker each is
     process_s: float  # detection -> registration wall time
+    marker_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # (k,) printed IDs (aruco)
+    epipolar_error_px: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (k,) per marker (aruco)
+    points_camera_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (k, 3) left-camera frame
+    detect_s: float = 0.0  # detection in both images, wall time
 
 
 class MarkerTracker:
-    """Stereo frames -> plan-to-base registration."""
+    """Stereo frames -> plan-to-base registration.
+
+    ``tracking.fiducial`` chooses the markers: "aruco" (printed markers; the
+    printed ID names the plan marker, ``tracking.plan_marker_ids()``) or
+    "disc" (bright discs, paired by epipolar distance, matched by distance
+    signatures).  A frame whose registration FRE exceeds
+    ``tracking.max_live_fre_mm`` is a :class:`TrackingError`: it is never published.
+    """
 
     def __init__(
         self,
@@ -191,15 +206,29 @@ class MarkerTracker:
         self.settings = tracking
         self.registration_settings = registration_settings
         self._last = None
+        self._detector = None
+        self._rois: dict = {}  # camera -> (search window px, IDs seen there last frame)
+        if getattr(tracking, "fiducial", "disc") == "aruco":
+            from perception.fiducials import ArucoMarkerDetector
+
+            self._detector = ArucoMarkerDetector(
+                tracking.aruco_dictionary, tracking.corner_refinement_window_px
+            )
+            ids = tracking.plan_marker_ids()
+            if len(ids) != len(self.plan):
+                raise ValueError(f"{len(ids)} marker IDs for {len(self.plan)} plan markers")
+            self._plan_index_of_id = {int(i): k for k, i in enumerate(ids)}
 
     def process(self, left: np.ndarray, right: np.ndarray, time_s: float) -> LiveSample:
         """Detect, pair, triangulate, match and register one stereo frame."""
+        if self._detector is not None:
+            return self._process_printed(left, right, time_s)
         from perception.registration import register
 
         t0 = time.perf_counter()
-        pts_cam = pair_and_triangulate(
-            self.calib, detect_markers(left), detect_markers(right), self.settings.max_epipolar_error_px
-        )
+        lp, rp = detect_markers(left), detect_markers(right)
+        t_det = time.perf_counter() - t0
+        pts_cam = pair_and_triangulate(self.calib, lp, rp, self.settings.max_epipolar_error_px)
         pts = _apply(self.camera_to_base, pts_cam)
         predicted = self._last.apply(self.plan) if self._last is not None else None
         pi, ci = match_to_plan(pts, self.plan, predicted)
@@ -207,8 +236,67 @@ class MarkerTracker:
             self._last = None  # lost: the next frame starts again from the distance signatures
             raise TrackingError(f"only {len(pi)} of {len(self.plan)} markers tracked (3 needed)")
         reg = register(self.plan[pi], pts[ci], settings=self.registration_settings)
+        self._check_fre(reg)
         self._last = reg
-        return LiveSample(time_s, reg, pts[ci], pi, time.perf_counter() - t0)
+        return LiveSample(
+            time_s, reg, pts[ci], pi, time.perf_counter() - t0, points_camera_mm=pts_cam[ci], detect_s=t_det
+        )
+
+    def _check_fre(self, reg) -> None:
+        limit = getattr(self.settings, "max_live_fre_mm", math.inf)
+        if not math.isfinite(reg.fre_mm) or reg.fre_mm > limit:
+            raise TrackingError(f"live registration FRE {reg.fre_mm:.2f} mm above max_live_fre_mm {limit} mm")
+
+    def _detect_tracked(self, image: np.ndarray, camera: str):
+        """Detect in the window around last frame's markers; the whole image when one is missing."""
+        rois = self._rois
+        roi = rois.get(camera)
+        det = self._detector.detect(image, roi=roi[0]) if roi is not None else None
+        if det is None or len(np.intersect1d(det.ids, roi[1])) < len(roi[1]):
+            det = self._detector.detect(image)
+        wanted = [i for i in det.ids if int(i) in self._plan_index_of_id]
+        if wanted:
+            c = det.corners_px[np.isin(det.ids, wanted)].reshape(-1, 2)
+            lo, hi = c.min(axis=0), c.max(axis=0)
+            # margin: a marker side plus breathing motion between frames (tens of px at 0.5 m)
+            side = float(np.linalg.norm(det.corners_px[0, 0] - det.corners_px[0, 1]))
+            m = max(2.0 * side, 60.0)
+            rois[camera] = ((lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m), np.asarray(wanted))
+        else:
+            rois.pop(camera, None)
+        return det
+
+    def _process_printed(self, left: np.ndarray, right: np.ndarray, time_s: float) -> LiveSample:
+        from perception.fiducials import locate_markers
+        from perception.registration import register
+
+        t0 = time.perf_counter()
+        dl, dr = self._detect_tracked(left, "left"), self._detect_tracked(right, "right")
+        t_det = time.perf_counter() - t0
+        found = locate_markers(
+            self.calib, dl, dr, self.settings.max_epipolar_error_px, wanted_ids=self._plan_index_of_id
+        )
+        if len(found.ids) < 3:
+            why = "; ".join(f"ID {i}: {r}" for i, r in sorted(found.rejected.items()))
+            raise TrackingError(
+                f"only {len(found.ids)} of {len(self.plan)} markers tracked (3 needed)"
+                + (f" ({why})" if why else "")
+            )
+        pi = np.array([self._plan_index_of_id[int(i)] for i in found.ids])
+        pts = _apply(self.camera_to_base, found.centres_mm)
+        reg = register(self.plan[pi], pts, settings=self.registration_settings)
+        self._check_fre(reg)
+        return LiveSample(
+            time_s,
+            reg,
+            pts,
+            pi,
+            time.perf_counter() - t0,
+            marker_ids=found.ids,
+            epipolar_error_px=found.epipolar_error_px,
+            points_camera_mm=found.centres_mm,
+            detect_s=t_det,
+        )
 
 
 # ------------------------------------------------------------------ simulation
@@ -219,10 +307,24 @@ class SimulatedMarkers:
     extrinsic come from [perception.tracking]; breathing translates the
     markers along ``breathing_axis`` by ``A sin(2 pi t / T)``.  Each marker is
     drawn as an anti-aliased disc at its projection (with the distortion of
-    the camera model) displaced by Gaussian pixel noise.
+    the camera model) displaced by Gaussian pixel noise, or, with
+    ``tracking.fiducial = "aruco"``, as a printed ArUco marker of its ID
+    (:mod:`perception.marker_render`) facing the camera, with grey-level image noise.
+
+    ``sway_deg`` adds a slow roll of the patient about the base x axis through
+    the markers' centroid (``sway_deg * sin(2 pi t / sway_period_s)``): the
+    phantom moves as well as breathes.
     """
 
-    def __init__(self, calib: StereoCalibration, tracking, seed: int = 0):
+    def __init__(
+        self,
+        calib: StereoCalibration,
+        tracking,
+        seed: int = 0,
+        sway_deg: float = 0.0,
+        sway_period_s: float = 11.0,
+        noise_grey: float = 2.0,
+    ):
         self.calib = calib
         self.settings = tracking
         self.plan = np.asarray(tracking.markers_plan_mm, dtype=float)
@@ -236,6 +338,19 @@ class SimulatedMarkers:
         axis = np.asarray(tracking.breathing_axis, float)
         self.axis = axis / max(np.linalg.norm(axis), 1e-12)
         self.rng = np.random.default_rng(seed)
+        self.sway_deg, self.sway_period_s, self.noise_grey = float(sway_deg), float(sway_period_s), noise_grey
+        self._printed = None
+        if getattr(tracking, "fiducial", "disc") == "aruco":
+            from perception.marker_render import PrintedMarkerRenderer, facing_frames
+
+            self.marker_ids = tracking.plan_marker_ids()
+            self._printed = [
+                PrintedMarkerRenderer(cam, tracking.aruco_dictionary, tracking.marker_size_mm)
+                for cam in (calib.left, calib.right)
+            ]
+            base = _apply(self.plan_to_base, self.plan)
+            frames_base = facing_frames(base, self.camera_to_base[:3, 3])
+            self.marker_rotation_plan = np.einsum("ji,njk->nik", self.plan_to_base[:3, :3], frames_base)
 
     def breathing_mm(self, t_s: float) -> np.ndarray:
         """Breathing displacement (3,) mm in the base frame at time ``t_s``."""
@@ -244,6 +359,15 @@ class SimulatedMarkers:
 
     def true_plan_to_base(self, t_s: float) -> np.ndarray:
         m = self.plan_to_base.copy()
+        if self.sway_deg:
+            from scipy.spatial.transform import Rotation
+
+            ang = math.radians(self.sway_deg) * math.sin(2 * math.pi * t_s / self.sway_period_s)
+            sway = np.eye(4)
+            sway[:3, :3] = Rotation.from_rotvec([ang, 0.0, 0.0]).as_matrix()
+            c = _apply(self.plan_to_base, self.plan).mean(axis=0)
+            sway[:3, 3] = c - sway[:3, :3] @ c
+            m = sway @ m
         m[:3, 3] += self.breathing_mm(t_s)
         return m
 
@@ -268,6 +392,8 @@ class SimulatedMarkers:
         """Grey (h, w) uint8 left and right frames at time ``t_s``."""
         import cv2
 
+        if self._printed is not None:
+            return self._render_printed(t_s)
         pts = self.markers_camera_mm(t_s)
         lp, rp = self.project(pts)
         frames = []
@@ -288,6 +414,24 @@ class SimulatedMarkers:
                 )
             frames.append(img)
         return frames[0], frames[1]
+
+    def marker_poses_camera(self, t_s: float) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """(id, R, t_mm) of every printed marker in the left-camera frame at ``t_s``."""
+        to_cam = self.base_to_camera @ self.true_plan_to_base(t_s)
+        centres = self.markers_camera_mm(t_s)
+        return [
+            (mid, to_cam[:3, :3] @ r, c)
+            for mid, r, c in zip(self.marker_ids, self.marker_rotation_plan, centres, strict=True)
+        ]
+
+    def _render_printed(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        poses = self.marker_poses_camera(t_s)
+        c = self.calib
+        right = [(mid, c.rotation @ r, c.rotation @ t + c.translation_mm) for mid, r, t in poses]
+        return (
+            self._printed[0].render(poses, noise_grey=self.noise_grey, rng=self.rng),
+            self._printed[1].render(right, noise_grey=self.noise_grey, rng=self.rng),
+        )
 
 
 # ------------------------------------------------------------------ publisher
@@ -346,8 +490,119 @@ def run_live(
     return sent
 
 
+def simulated_pairs(camera: SimulatedMarkers, rate_hz: float, stop: threading.Event, start_wall_s=None):
+    """StereoPair items rendered by the simulated camera at ``rate_hz`` (missed frames are skipped).
+
+    Capture time is the wall clock of the render; the simulated patient's time is the time since start.
+    """
+    from perception.cameras import Frame, StereoPair
+
+    period = 1.0 / rate_hz
+    t_start = time.monotonic()
+    wall0 = time.time() if start_wall_s is None else start_wall_s
+    nxt = t_start
+    k = 0
+    while not stop.is_set():
+        now = time.monotonic()
+        if now < nxt and stop.wait(nxt - now):
+            break
+        nxt += period
+        if time.monotonic() > nxt:  # overran: skip the missed frames
+            nxt += period * math.floor((time.monotonic() - nxt) / period + 1)
+        t_sim = time.monotonic() - t_start
+        left, right = camera.render(t_sim)
+        t_cap = wall0 + t_sim
+        yield StereoPair(Frame("left", k, t_cap, left), Frame("right", k, t_cap, right))
+        k += 1
+
+
+@dataclass
+class TrackingStats:
+    """What ``run_stereo`` did with the pairs it received."""
+
+    published: int = 0
+    rejected: int = 0  # pairs that gave no registration (too few markers, FRE too large, bad image)
+    stale: list = field(default_factory=list)  # stale-camera messages
+    reasons: dict = field(default_factory=dict)  # first words of the rejection -> count
+
+
+def run_stereo(
+    session,
+    key: str,
+    tracker: MarkerTracker,
+    events,
+    stop: threading.Event,
+    max_frames: int | None = None,
+    on_sample=None,
+    on_event=None,
+    recorder=None,
+) -> TrackingStats:
+    """Track every StereoPair of ``events`` and publish RegistrationLiveMessage stamped with its capture time.
+
+    ``events`` is :meth:`perception.cameras.StereoStream.events` or :func:`simulated_pairs`.  A
+    :class:`perception.cameras.StaleCamera` item publishes nothing (``on_event`` is told): the
+    service's staleness check then sees the live registration stop.  A pair that gives no
+    registration is counted and skipped.  ``on_sample(sample, pair)`` runs after each publication.
+    """
+    from perception.cameras import StaleCamera
+    from rtctl.messages import RegistrationLiveMessage, encode
+
+    stats = TrackingStats()
+    pub = session.declare_publisher(key)
+    try:
+        for ev in events:
+            if stop.is_set():
+                break
+            if isinstance(ev, StaleCamera):
+                stats.stale.append(ev.message)
+                if on_event:
+                    on_event(ev)
+                continue
+            if recorder is not None:
+                recorder.write(ev.left, ev.right)
+            try:
+                sample = tracker.process(ev.left.image, ev.right.image, ev.capture_time_s)
+            except Exception as exc:  # a bad pair is skipped and counted, the stream goes on
+                stats.rejected += 1
+                why = str(exc).split(" (")[0]
+                stats.reasons[why] = stats.reasons.get(why, 0) + 1
+                log.warning("pair %d dropped: %s", ev.left.index, exc)
+                if on_event:
+                    on_event(exc)
+                continue
+            reg = sample.registration
+            pub.put(
+                encode(
+                    RegistrationLiveMessage(
+                        time_s=sample.time_s,
+                        rotation=reg.rotation.tolist(),
+                        translation_mm=reg.translation_mm.tolist(),
+                        fre_mm=reg.fre_mm,
+                        markers_used=reg.n_used,
+                    )
+                )
+            )
+            stats.published += 1
+            if on_sample:
+                on_sample(sample, ev)
+            if max_frames is not None and stats.published >= max_frames:
+                break
+    finally:
+        pub.undeclare()
+    return stats
+
+
 # ------------------------------------------------------------------ `rtctl track`
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.description = (
+        "Stereo marker tracking -> live registration on seed/registration/live.\n\n"
+        "  rtctl track --simulated                                   # rendered phantom (default)\n"
+        "  rtctl track --left 0 --right 1 --calibration calib.json   # two V4L2 cameras\n"
+        "  rtctl track --left l.mp4 --right r.mp4 --calibration calib.json\n"
+        "  rtctl track --simulated --record rec/ --frames 300         # save timestamped pairs\n"
+        "  rtctl track --replay rec/                                  # play back (rec/calibration.json)\n"
+    )
     parser.add_argument(
         "--calibration", metavar="FILE", help="stereo calibration JSON (default: the simulated rig)"
     )
@@ -359,37 +614,170 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)"
     )
     parser.add_argument("--frames", type=int, help="stop after this many published frames")
+    parser.add_argument(
+        "--credentials", metavar="FILE", help="role credentials (default [bus.access] credentials_file)"
+    )
+    parser.add_argument("--simulated", action="store_true", help="the rendered phantom camera (the default)")
+    parser.add_argument(
+        "--left", metavar="SRC", help="left camera: device index, /dev/videoN, video file or folder"
+    )
+    parser.add_argument("--right", metavar="SRC", help="right camera, as --left")
+    parser.add_argument("--replay", metavar="DIR", help="play back a folder written by --record")
+    parser.add_argument("--record", metavar="DIR", help="save the timestamped pairs (PNG + timestamps.csv)")
+    parser.add_argument(
+        "--fast", action="store_true", help="play folders and files as fast as tracked, not in real time"
+    )
+
+
+def _status_printer(every_s: float = 2.0):
+    """on_sample callback: a line every ``every_s`` with the markers, their epipolar errors and the FRE."""
+    last = [-math.inf]
+
+    def show(sample, pair) -> None:
+        now = time.monotonic()
+        if now - last[0] < every_s:
+            return
+        last[0] = now
+        ids = sample.marker_ids.tolist() if len(sample.marker_ids) else sample.plan_index.tolist()
+        epi = (
+            f", epipolar max {sample.epipolar_error_px.max():.2f} px" if len(sample.epipolar_error_px) else ""
+        )
+        sys.stdout.write(
+            f"tracking: pair {pair.left.index}: markers {ids}{epi}, FRE {sample.registration.fre_mm:.2f} mm, "
+            f"processed in {sample.process_s * 1000:.0f} ms, skew {pair.skew_s * 1000:.1f} ms\n"
+        )
+
+    return show
+
+
+def _calibration(args, cfg):
+    from pathlib import Path
+
+    from perception.stereo import load_calibration, synthetic_rig
+
+    path = args.calibration
+    if path is None and args.replay and (Path(args.replay) / "calibration.json").is_file():
+        path = str(Path(args.replay) / "calibration.json")
+    if path:
+        return load_calibration(path)
+    if args.left or args.right or args.replay:
+        raise ValueError("real cameras need --calibration FILE (from `rtctl calibrate`)")
+    rig = synthetic_rig(cfg.perception.stereo)
+    return StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
 
 
 def run(args: argparse.Namespace) -> int:
     import signal
 
-    import zenoh
-
-    from perception.stereo import CalibrationError, load_calibration, synthetic_rig
-    from rtctl.bus import Keys, zenoh_config
+    from perception.cameras import CameraError, StereoRecorder, StereoStream, open_recording, open_source
+    from perception.fiducials import FiducialError
+    from perception.stereo import CalibrationError, save_calibration
+    from rtctl.bus import Keys
     from rtctl.config import ConfigError, load_config
+    from safety.access import AccessError, credentials_for, open_session
+    from safety.machine import Role
 
+    real = bool(args.left or args.right or args.replay)
+    if args.simulated and real:
+        sys.stderr.write("rtctl track: --simulated cannot be combined with --left/--right/--replay\n")
+        return 2
+    if (args.left is None) != (args.right is None):
+        sys.stderr.write("rtctl track: give both --left SRC and --right SRC\n")
+        return 2
+    if args.replay and args.left:
+        sys.stderr.write("rtctl track: --replay DIR replaces --left/--right\n")
+        return 2
+    stop = threading.Event()
+    stream = recorder = None
     try:
         cfg = load_config(args.config)
-        if args.calibration:
-            calib = load_calibration(args.calibration)
+        calib = _calibration(args, cfg)
+        tr, cams = cfg.perception.tracking, cfg.perception.cameras
+        camera_to_base = rigid(tr.camera_to_base_rotvec_rad, tr.camera_to_base_translation_mm)
+        tracker = MarkerTracker(calib, tr.markers_plan_mm, camera_to_base, tr, cfg.perception.registration)
+        if real:
+            if args.replay:
+                left, right = open_recording(args.replay, cams, realtime=not args.fast, stop=stop)
+            else:
+                from perception.cameras import PlaybackClock
+
+                clock = PlaybackClock(realtime=not args.fast, stop=stop)
+                left = open_source(args.left, "left", cams, clock)
+                right = open_source(args.right, "right", cams, clock)
+            for src in (left, right):
+                sys.stdout.write(f"tracking: {src.describe()}\n")
+                if getattr(src, "requested", None):
+                    sys.stdout.write(f"tracking:   requested {src.requested}\n")
+                    for m in src.mismatches():
+                        sys.stdout.write(f"warning: {m}\n")
+            stream = StereoStream(left, right, cams.pair_tolerance_ms / 1000.0, cams.stale_after_s, stop=stop)
+            events = stream.events()
+            rate = f"the cameras' rate (pairs within {cams.pair_tolerance_ms:g} ms)"
         else:
-            rig = synthetic_rig(cfg.perception.stereo)
-            calib = StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
-    except (ConfigError, CalibrationError) as exc:
-        sys.stderr.write(f"{exc}\n")
+            events = simulated_pairs(SimulatedMarkers(calib, tr), tr.camera_rate_hz, stop)
+            rate = f"{tr.camera_rate_hz:g} Hz (simulated {tr.fiducial} markers)"
+        if args.record:
+            recorder = StereoRecorder(args.record)
+            save_calibration(calib, f"{args.record}/calibration.json")
+    except (ConfigError, CalibrationError, CameraError, FiducialError, ValueError, OSError) as exc:
+        sys.stderr.write(f"rtctl track: {exc}\n")
+        if stream is not None:
+            stream.close()
         return 2
-    tr = cfg.perception.tracking
-    camera = SimulatedMarkers(calib, tr)
-    tracker = MarkerTracker(calib, tr.markers_plan_mm, camera.camera_to_base, tr, cfg.perception.registration)
-    stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    conf = zenoh_config(cfg.bus, listen=args.listen, connect=args.connect)
+    try:
+        # the tracking node publishes seed/registration/live, which the ACL grants the service role only
+        creds = credentials_for(cfg, args.credentials)
+    except AccessError as exc:
+        sys.stderr.write(f"rtctl track: {exc}\n")
+        if stream is not None:
+            stream.close()
+        return 2
     key = Keys(cfg.bus.key_prefix).registration_live
-    with zenoh.open(conf) as session:
-        sys.stdout.write(f"tracking: publishing {key} at {tr.camera_rate_hz:g} Hz (Ctrl-C to stop)\n")
-        n = run_live(session, key, tracker, camera, tr.camera_rate_hz, stop, args.frames)
-    sys.stdout.write(f"tracking: {n} frames published\n")
+
+    def on_event(ev):
+        from perception.cameras import StaleCamera
+
+        if isinstance(ev, StaleCamera):
+            sys.stdout.write(f"tracking: {ev.message}\n")
+
+    try:
+        with open_session(
+            cfg.bus, Role.SERVICE, creds, enforce=False, listen=args.listen, connect=args.connect
+        ) as session:
+            sys.stdout.write(f"tracking: publishing {key} at {rate} (Ctrl-C to stop)\n")
+            stats = run_stereo(
+                session,
+                key,
+                tracker,
+                events,
+                stop,
+                args.frames,
+                on_sample=_status_printer(),
+                on_event=on_event,
+                recorder=recorder,
+            )
+    finally:
+        stop.set()
+        if stream is not None:
+            stream.close()
+        if recorder is not None:
+            recorder.close()
+    sys.stdout.write(
+        f"tracking: {stats.published} frames published, {stats.rejected} pairs gave no registration\n"
+    )
+    if stream is not None:
+        st = stream.stats
+        sys.stdout.write(
+            f"tracking: {st.pairs} pairs, {st.dropped_pairs} dropped out of sync "
+            f"(unpaired left {st.unpaired_frames['left']}, right {st.unpaired_frames['right']}), "
+            f"{st.skipped_pairs} skipped behind, stale events {st.stale_events}\n"
+        )
+    for why, n in sorted(stats.reasons.items()):
+        sys.stdout.write(f"tracking:   {n} x {why}\n")
+    if recorder is not None:
+        sys.stdout.write(
+            f"tracking: {recorder.written} pairs recorded to {args.record} ({recorder.skipped} skipped)\n"
+        )
     return 0
