@@ -70,6 +70,9 @@ class ImagingSettings(_Section):
     taubin_lambda: float = Field(0.5, gt=0.0, lt=1.0)
     taubin_mu: float = Field(-0.53, gt=-1.0, lt=0.0)
     max_faces_per_structure: int = Field(20000, ge=100, le=2_000_000)
+    # imported label maps: label value -> structure name ({"1" = "prostate"}); {} = a Slicer header,
+    # else the project's own values (1 prostate, 2 bladder, 3 rectum, 4 femur, 5 pubic bone)
+    label_structures: dict[str, str] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _thresholds(self) -> "ImagingSettings":

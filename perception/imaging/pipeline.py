@@ -51,3 +51,15 @@ def process_volume(volume: Volume, imaging, on_stage: Callable[[str], None] | No
     )
     times["surfaces"] = time.perf_counter() - t
     return PipelineResult(seg, surfaces, times)
+
+
+def surfaces_of_labels(labels: Volume, imaging, on_stage: Callable[[str], None] | None = None):
+    """Meshes of a label map that came from elsewhere (import, semi-automatic), same settings as above."""
+    return surfaces_from_labels(
+        labels,
+        on_structure=on_stage,
+        smoothing_iterations=imaging.smoothing_iterations,
+        taubin_lambda=imaging.taubin_lambda,
+        taubin_mu=imaging.taubin_mu,
+        max_faces=imaging.max_faces_per_structure,
+    )

@@ -168,3 +168,38 @@ def write_surfaces(surfaces: list[OrganSurface], out_dir: str | Path) -> dict[st
     glb.write_bytes(scene_glb(surfaces))
     paths["scene"] = glb
     return paths
+
+
+def surface_distances_mm(
+    a_vertices_mm: np.ndarray,
+    a_faces: np.ndarray,
+    b_vertices_mm: np.ndarray,
+    b_faces: np.ndarray,
+    samples_per_mm2: float = 20.0,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Distances (mm) from points spread over surface a to surface b, and from b's points to a.
+
+    Each surface is sampled uniformly by area (``samples_per_mm2``, 20 = points ~0.2 mm apart) and a
+    point's distance is to the nearest sample of the other surface, so it overstates the true
+    point-to-surface distance by at most about half that spacing.
+    """
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    def samples(v, f, n_seed):
+        mesh = trimesh.Trimesh(v, f, process=False)
+        n = int(max(1000, min(2_000_000, mesh.area * samples_per_mm2)))
+        pts, _ = trimesh.sample.sample_surface(mesh, n, seed=n_seed)
+        return np.vstack([pts, np.asarray(v)])
+
+    pa, pb = samples(a_vertices_mm, a_faces, seed), samples(b_vertices_mm, b_faces, seed + 1)
+    return cKDTree(pb).query(pa)[0], cKDTree(pa).query(pb)[0]
+
+
+def label_boundary_mesh(mask: np.ndarray, volume: Volume) -> tuple[np.ndarray, np.ndarray]:
+    """The unsmoothed marching-cubes boundary of a mask, in patient mm: the label's own surface."""
+    from skimage.measure import marching_cubes
+
+    v, f, _n, _v = marching_cubes(np.pad(mask, 1).astype(np.float32), level=0.5)
+    return volume.index_to_physical(v[:, ::-1] - 1.0), f.astype(np.int64)
