@@ -20,6 +20,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--points", type=int, default=2000, help="triangulated points (default 2000)")
     parser.add_argument("--seed", type=int, default=6, help="phantom and noise seed")
     parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
+    parser.add_argument(
+        "--real",
+        metavar="DIR",
+        help="real prostate MRI studies (t2w_tra.nii.gz + label_whole_gland_*.nii.gz per folder); "
+        "default /work/shared/data/realimaging/prostate_mri_prostatex when it exists",
+    )
+    parser.add_argument("--real-only", action="store_true", help="only the real-MRI part")
+    parser.add_argument("--no-real", action="store_true", help="skip the real-MRI part")
+    parser.add_argument(
+        "--box-jitter-mm",
+        type=float,
+        default=3.0,
+        help="simulated user's box error, +- mm per face (default 3)",
+    )
+    parser.add_argument("--box-draws", type=int, default=20, help="jittered boxes per study (default 20)")
 
 
 def _pipeline(args, cfg):
@@ -166,11 +181,26 @@ def _triangulation(args, cfg, calib, rig):
 
 def run(args: argparse.Namespace) -> int:
     import platform
+    from pathlib import Path
 
+    from perception.bench_real_mri import DEFAULT_DIR, print_real, run_real
     from rtctl.config import load_config
     from rtctl.report import print_table, write_json
 
     cfg = load_config(args.config)
+    real = None
+    if not args.no_real:
+        real = run_real(
+            Path(args.real) if args.real else DEFAULT_DIR,
+            cfg.perception.imaging,
+            args.box_jitter_mm,
+            args.box_draws,
+            args.seed,
+        )
+    if args.real_only:
+        print_real(real, print_table)
+        write_json(args.json, {"benchmark": "images", "machine": platform.machine(), "real_mri": real})
+        return 0
     pipe = _pipeline(args, cfg)
     calib, rig, stereo = _stereo(args, cfg)
     tri = _triangulation(args, cfg, calib, rig)
@@ -240,6 +270,8 @@ def run(args: argparse.Namespace) -> int:
             for k, v in tri.items()
         ],
     )
+    if real is not None:
+        print_real(real, print_table)
     import os
 
     load = os.getloadavg()[0]  # the machine is shared: say how busy it was
@@ -254,6 +286,7 @@ def run(args: argparse.Namespace) -> int:
             "pipeline": pipe,
             "stereo": stereo,
             "triangulation": tri,
+            "real_mri": real,
         },
     )
     return 0
