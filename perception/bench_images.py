@@ -81,6 +81,34 @@ def _pipeline(args, cfg):
     return out
 
 
+def _foreign(args, cfg) -> dict:
+    """The automatic path on pelvises another program made (phantom.make_foreign_pelvis)."""
+    import time
+
+    from perception.imaging.phantom import make_foreign_pelvis
+    from perception.imaging.pipeline import process_volume
+    from perception.imaging.segmentation import SegmentationError, dice
+
+    out = {}
+    for bias in (0.0, 0.3, 0.6):
+        ph = make_foreign_pelvis(bias_strength=bias, seed=args.seed)
+        for mode in ("none", "auto"):
+            settings = cfg.perception.imaging.model_copy(update={"bias_correction": mode})
+            t = time.perf_counter()
+            try:
+                res = process_volume(ph.image, settings)
+            except SegmentationError as exc:
+                out[f"gain {bias:g}, N4 {mode}"] = {"refused": str(exc), "seconds": time.perf_counter() - t}
+                continue
+            out[f"gain {bias:g}, N4 {mode}"] = {
+                "dice": dice(res.segmentation.labels.array, ph.labels.array),
+                "seconds": time.perf_counter() - t,
+                "classes": 5 if len(res.segmentation.thresholds_au) == 5 else 4,
+                "bias_corrected": res.bias_corrected,
+            }
+    return out
+
+
 def _stereo(args, cfg):
     import time
 
@@ -202,6 +230,7 @@ def run(args: argparse.Namespace) -> int:
         write_json(args.json, {"benchmark": "images", "machine": platform.machine(), "real_mri": real})
         return 0
     pipe = _pipeline(args, cfg)
+    foreign = _foreign(args, cfg)
     calib, rig, stereo = _stereo(args, cfg)
     tri = _triangulation(args, cfg, calib, rig)
 
@@ -234,6 +263,17 @@ def run(args: argparse.Namespace) -> int:
                 "yes" if v >= 0.95 else "NO",
             ]
             for k, v in d["dice"].items()
+        ],
+    )
+    names = list(d["dice"])
+    print_table(
+        "automatic path on a pelvis another program made (200 x 200 x 48, gain field exp(g ...), Rician 40)",
+        ["image, N4 mode", "classes", "N4 ran", *names, "s"],
+        [
+            [k, v["classes"], v["bias_corrected"], *[v["dice"][n] for n in names], v["seconds"]]
+            if "dice" in v
+            else [k, "refused", "", v["refused"][:60], *([""] * (len(names) - 1)), v["seconds"]]
+            for k, v in foreign.items()
         ],
     )
     print_table(
@@ -286,6 +326,7 @@ def run(args: argparse.Namespace) -> int:
             "pipeline": pipe,
             "stereo": stereo,
             "triangulation": tri,
+            "foreign_pelvis": foreign,
             "real_mri": real,
         },
     )

@@ -109,7 +109,8 @@ def _describe(path: str, details: dict) -> str:
         return f"{details['source_format']}: {mapped}{skipped}"
     if path == "semi-automatic":
         return ", ".join(f"{k} by {v}" for k, v in details["methods"].items())
-    return "thresholds au: " + ", ".join(f"{t:.0f}" for t in details["thresholds_au"])
+    n4 = "N4 bias correction, " if details.get("bias_corrected") else ""
+    return n4 + "thresholds au: " + ", ".join(f"{t:.0f}" for t in details["thresholds_au"])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -185,7 +186,10 @@ def run(args: argparse.Namespace) -> int:
                     ) from None
                 labels, surfaces = result.segmentation.labels, result.surfaces
                 volumes_ml = result.segmentation.volumes_ml
-                details = {"thresholds_au": list(result.segmentation.thresholds_au)}
+                details = {
+                    "thresholds_au": list(result.segmentation.thresholds_au),
+                    "bias_corrected": result.bias_corrected,
+                }
             else:
                 stage("denoise")
                 stage("segment")

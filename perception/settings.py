@@ -61,6 +61,9 @@ class ImagingSettings(_Section):
     # denoising: "slice" = 2-D median per slice as in the paper, "3d" = cubic median
     median_mode: str = Field("slice", pattern=r"^(slice|3d)$")
     median_size_vox: int = Field(3, ge=1, le=11)
+    # "n4": divide out the coil's gain field (SimpleITK N4) before the thresholds; "auto": only when the
+    # automatic thresholds fail without it; "none": never
+    bias_correction: str = Field("auto", pattern=r"^(none|auto|n4)$")
     # [body, rectum|bone, bone|soft tissue, soft tissue|prostate, prostate|bladder]; [] = automatic
     thresholds_au: list[float] = Field(default_factory=list, max_length=5)
     opening_radius_vox: int = Field(1, ge=0, le=5)

@@ -189,3 +189,49 @@ def phantom_from_settings(imaging) -> Phantom:
         blur_vox=imaging.phantom_blur_vox,
         seed=imaging.phantom_seed,
     )
+
+
+def make_foreign_pelvis(
+    rows: int = 200,
+    columns: int = 200,
+    slices: int = 48,
+    pixel_mm: float = 1.5,
+    slice_mm: float = 3.0,
+    noise_sigma_au: float = 40.0,
+    bias_strength: float = 0.3,
+    seed: int = 1,
+) -> Phantom:
+    """A pelvis as another program would make it: the same anatomy, other image physics.
+
+    Intensities differ from :data:`INTENSITY_AU` (tissue 260, prostate 520, urine 880 au),
+    femur and pubic bone share one intensity (120 au) and the rectal gas (40 au) sinks into it
+    once the Rician noise (``noise_sigma_au``) lifts it, so gas and bone make one dark peak;
+    the gain field is an exponential of a tilted linear-plus-saddle form (``bias_strength`` in
+    log units at the volume's corners), not the cosines of :func:`make_phantom`; no impulses.
+    """
+    shape = (int(slices), int(rows), int(columns))
+    spacing = (float(pixel_mm), float(pixel_mm), float(slice_mm))
+    origin = -0.5 * (np.array([columns, rows, slices], dtype=float) - 1.0) * np.array(spacing)
+    labels, body = truth_labels(shape, spacing, origin)
+    levels = {PROSTATE: 520.0, BLADDER: 880.0, RECTUM: 40.0, FEMUR: 120.0, PUBIC_BONE: 120.0}
+    image = np.where(body, 260.0, 0.0).astype(np.float32)
+    for value, level in levels.items():
+        image[labels == value] = level
+    image = ndimage.gaussian_filter(image, sigma=(0.4, 0.8, 0.8))
+    nz, ny, nx = shape
+    z, y, x = np.meshgrid(
+        np.linspace(-1, 1, nz, dtype=np.float32),
+        np.linspace(-1, 1, ny, dtype=np.float32),
+        np.linspace(-1, 1, nx, dtype=np.float32),
+        indexing="ij",
+    )
+    image *= np.exp(bias_strength * (0.8 * x + 0.5 * y - 0.3 * z + 0.4 * x * y))
+    rng = np.random.default_rng(seed)
+    n1 = rng.normal(0.0, noise_sigma_au, size=shape).astype(np.float32)
+    n2 = rng.normal(0.0, noise_sigma_au, size=shape).astype(np.float32)
+    image = np.sqrt((image + n1) ** 2 + n2**2)
+    direction = np.eye(3)
+    return Phantom(
+        image=Volume(image.astype(np.float32), spacing, tuple(origin), direction),
+        labels=Volume(labels, spacing, tuple(origin), direction),
+    )

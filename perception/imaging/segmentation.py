@@ -10,6 +10,17 @@ histogram):
     t3  soft tissue| prostate
     t4  prostate   | bladder urine
 
+On an image the phantom did not make, rectal gas and cortical bone often
+share one dark peak (noise lifts the gas above zero; bone is as dark), or
+show none, so the peaks are named by their role rather than counted: soft
+tissue is the tallest peak, the two most prominent above it are the prostate
+and the urine, the two most prominent below it gas and bone (five classes),
+or the one below it is the dark class both share (four classes; with no
+peak below, or one, the dark class is at least what lies under the air |
+tissue threshold inside the body).  With four classes, the dark class's components are told
+apart by position and shape: lateral ones are femur, midline ones in front
+of the prostate pubic bone, midline ones behind it rectum.
+
 Regions then decide what a class is: the body is the largest bright component
 with its holes filled slice by slice (so rectal gas inside counts as body);
 each class is opened to cut the one-voxel partial-volume rims that form where
@@ -70,16 +81,43 @@ def automatic_thresholds(
     hist, edges = np.histogram(values, bins=n_bins, range=(0.0, top))
     logh = ndimage.gaussian_filter1d(np.log1p(hist.astype(float)), 1.0)
     peaks, props = signal.find_peaks(logh, prominence=0.3)
-    if peaks.size < 5:
-        raise SegmentationError(
-            f"automatic thresholds need 5 intensity peaks inside the body, found {peaks.size}; "
-            "set [perception.imaging] thresholds_au"
-        )
-    best = np.sort(peaks[np.argsort(props["prominences"])[-5:]])
     centres = 0.5 * (edges[:-1] + edges[1:])
+    best = _role_peaks(peaks, props["prominences"], logh)
     pairs = zip(best[:-1], best[1:], strict=True)
     valleys = [float(centres[a + int(np.argmin(logh[a : b + 1]))]) for a, b in pairs]
+    if len(best) == 3:
+        # no dark peak: gas and bone lie below the air | tissue threshold, inside the body only because
+        # its holes were filled, so that threshold is the dark class's upper edge
+        return (t0, t0, *valleys)
+    if len(best) == 4:
+        # one dark peak, maybe only the gas with bone a shoulder above it: whatever lies inside the body
+        # below the air | tissue threshold is dark structure too
+        return (t0, max(t0, valleys[0]), *valleys[1:])
     return (t0, *valleys)
+
+
+def _role_peaks(peaks: np.ndarray, prominences: np.ndarray, logh: np.ndarray) -> np.ndarray:
+    """The histogram peaks named by their role, in ascending intensity.
+
+    Soft tissue is the tallest peak (it fills most of the pelvis); above it the two most
+    prominent peaks are the prostate and the urine; below it the two most prominent are rectal
+    gas and bone (five classes), or the one is the dark class both share (four).
+    """
+    found = f"found {peaks.size} intensity peaks inside the body"
+    if peaks.size < 3:
+        raise SegmentationError(
+            f"automatic thresholds need at least 3 peaks (soft tissue, prostate, urine), {found}; "
+            "set [perception.imaging] thresholds_au"
+        )
+    soft = int(peaks[np.argmax(logh[peaks])])
+    above = sorted(((pr, p) for p, pr in zip(peaks, prominences, strict=True) if p > soft), reverse=True)
+    below = sorted(((pr, p) for p, pr in zip(peaks, prominences, strict=True) if p < soft), reverse=True)
+    if len(above) < 2:
+        raise SegmentationError(
+            f"automatic thresholds: {found}, but not two (prostate, urine) above the soft tissue; "
+            "set [perception.imaging] thresholds_au"
+        )
+    return np.array(sorted([p for _pr, p in below[:2]] + [soft] + [p for _pr, p in above[:2]]))
 
 
 def _body_mask(array: np.ndarray, t0: float) -> np.ndarray:
@@ -188,6 +226,8 @@ def segment(
     min_vox = max(1, int(round(min_component_ml / volume.voxel_ml)))
     r = int(opening_radius_vox)
 
+    if len(t) == 4:  # gas and bone share the dark class: position and shape tell them apart
+        return _segment_four(volume, arr, body, t, r, min_vox)
     classes = {
         RECTUM: body & (arr <= t[1]),
         "bone": body & (arr > t[1]) & (arr <= t[2]),
@@ -215,6 +255,47 @@ def segment(
 
     vols = {name: float((labels == v).sum()) * volume.voxel_ml for v, name in STRUCTURES.items()}
     return Segmentation(labels=volume.with_array(labels), thresholds_au=t, volumes_ml=vols)
+
+
+def _centroid_mm(volume: Volume, comp: np.ndarray, box: tuple[slice, ...]) -> np.ndarray:
+    centroid_zyx = np.array(ndimage.center_of_mass(comp[box])) + [b.start for b in box]
+    return volume.index_to_physical(centroid_zyx[None, ::-1])[0]
+
+
+def _segment_four(volume: Volume, arr, body, t, r: int, min_vox: int) -> Segmentation:
+    """Four thresholds: prostate and bladder by intensity, the dark class split by position.
+
+    Femur: dark components whose centroid is more than PUBIC_MIDLINE_MM from the body's midline.
+    Of the midline ones, those in front of the prostate (anterior, -y in LPS) are pubic bone and
+    those behind it rectum (gas lumen with the dark wall).  Where there is no prostate, the body's
+    centre stands in for it.
+    """
+    dark = body & (arr <= t[1])
+    classes = {PROSTATE: body & (arr > t[2]) & (arr <= t[3]), BLADDER: body & (arr > t[3])}
+    soft = body & (arr > t[1]) & (arr <= t[2])
+    soft_level = float(np.median(arr[soft])) if soft.any() else 0.5 * (t[1] + t[2])
+    labels = np.zeros(arr.shape, dtype=np.uint8)
+    centre = volume.index_to_physical(np.array(ndimage.center_of_mass(body))[None, ::-1])[0]
+    anchor = centre
+    for value in (PROSTATE, BLADDER):
+        comps = _components(_clean(classes[value], r), min_vox)
+        if not comps:
+            log.warning("no %s found", STRUCTURES[value])
+            continue
+        comp, box, _ = comps[0]
+        if value == PROSTATE:
+            anchor = _centroid_mm(volume, comp, box)
+        _paint(labels, *_restore(comp, arr, classes[value], soft_level, box, r), value)
+    # patient axes in the image: LPS x (left) and y (posterior)
+    for comp, box, _size in _components(_clean(dark, r), min_vox):
+        c = _centroid_mm(volume, comp, box)
+        if abs(c[0] - centre[0]) >= PUBIC_MIDLINE_MM:
+            value = FEMUR
+        else:
+            value = RECTUM if c[1] > anchor[1] else PUBIC_BONE
+        _paint(labels, *_restore(comp, arr, dark, soft_level, box, r), value)
+    vols = {name: float((labels == v).sum()) * volume.voxel_ml for v, name in STRUCTURES.items()}
+    return Segmentation(labels=volume.with_array(labels), thresholds_au=tuple(t), volumes_ml=vols)
 
 
 def _paint(labels: np.ndarray, box: tuple[slice, ...], mask: np.ndarray, value: int) -> None:

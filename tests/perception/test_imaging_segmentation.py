@@ -105,3 +105,35 @@ def test_dice_is_one_for_identical_maps_and_nan_when_absent(coarse):
     assert np.isnan(dice(empty, empty)["prostate"])
     with pytest.raises(ValueError, match="shape"):
         dice(empty, empty[:-1])
+
+
+# a pelvis from another program (perception.imaging.phantom.make_foreign_pelvis), at a small grid
+FOREIGN_SMALL = dict(rows=120, columns=120, slices=30, pixel_mm=2.5, slice_mm=4.0)
+
+
+def test_automatic_path_on_a_pelvis_it_did_not_generate():
+    """Other intensities and noise, a different gain field, femur and pubic bone of one intensity and
+    rectal gas in the same dark peak: the five structures come out by role and position."""
+    from perception.imaging.phantom import make_foreign_pelvis
+    from perception.imaging.pipeline import process_volume
+    from perception.settings import ImagingSettings
+
+    ph = make_foreign_pelvis(**FOREIGN_SMALL, bias_strength=0.3)
+    res = process_volume(ph.image, ImagingSettings(bias_correction="none"))
+    assert len(res.segmentation.thresholds_au) == 4  # the four-class path
+    scores = dice(res.segmentation.labels.array, ph.labels.array)
+    assert all(v >= 0.85 for v in scores.values()), scores
+
+
+def test_strong_gain_field_needs_n4_and_auto_mode_applies_it():
+    from perception.imaging.phantom import make_foreign_pelvis
+    from perception.imaging.pipeline import process_volume
+    from perception.settings import ImagingSettings
+
+    ph = make_foreign_pelvis(**FOREIGN_SMALL, bias_strength=0.6)
+    with pytest.raises(SegmentationError, match="peaks"):
+        process_volume(ph.image, ImagingSettings(bias_correction="none"))
+    res = process_volume(ph.image, ImagingSettings(bias_correction="auto"))
+    assert res.bias_corrected and "n4" in res.stage_s
+    scores = dice(res.segmentation.labels.array, ph.labels.array)
+    assert all(v >= 0.9 for v in scores.values()), scores
