@@ -8,7 +8,13 @@ to the compositor (a task queued from the next animation-frame callback);
 latency = that time - the selection's ``time_s`` (one clock, one machine).
 Baselines in the same process and with the same peers: Zenoh put -> Python
 subscriber, and Zenoh put -> bridge -> a Python WebSocket client.
-Target (issue 6): <= 50 ms p95 (the paper's AR system took 0.25 s).
+Target: <= 50 ms p95 (the paper's AR system took 0.25 s).
+
+``--xr``: the page runs its immersive-ar mode in the vendored IWER emulator
+(a Meta Quest 3 profile, mono); each selection is acknowledged after the XR
+frame that drew it, with the selected target's pixel read back from that
+frame (a sync point, and the proof that the frame shows it): latency =
+that time - ``time_s``.  The XR frame rate over the run is reported too.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--warmup", type=int, default=10, help="selections not counted (default 10)")
     parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
     parser.add_argument("--screenshot", metavar="PNG", help="save the view at the end")
+    parser.add_argument("--xr", action="store_true", help="immersive-ar mode in the IWER headset emulator")
     parser.add_argument(
         "--chromium-flag",
         action="append",
@@ -76,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
     ack_event = threading.Event()
 
     def on_ack(a: dict) -> None:
+        if args.xr and a.get("mode") != "xr":
+            return  # drawn by the desktop path before the session began
         if a.get("topic") == "plan_active" and isinstance(a.get("time_s"), (int, float)):
             acks[float(a["time_s"])] = (float(a["shown_s"]), float(a.get("frame_s", "nan")))
             ack_event.set()
@@ -144,10 +153,21 @@ def run(args: argparse.Namespace) -> int:
 
             # the browser
             t = time.perf_counter()
-            with HeadlessChromium(bridge.url, extra_flags=args.chromium_flag) as browser:
+            url = bridge.url + ("?xr=emulate" if args.xr else "")
+            with HeadlessChromium(url, extra_flags=args.chromium_flag) as browser:
                 browser.wait_for("window.arState && window.arState.sceneLoaded", 120.0)
                 page_load_s = time.perf_counter() - t
-                browser.wait_for("window.arState.frames >= 1", 60.0)
+                if args.xr:
+                    browser.wait_for("window.arState.xr && window.arState.xr.supported", 60.0)
+                    browser.call(
+                        "Runtime.evaluate",
+                        {"expression": "window.arXr.enter()", "awaitPromise": True, "userGesture": True},
+                        timeout_s=60.0,
+                    )
+                    browser.wait_for("window.arState.xr.active && window.arState.xr.frames >= 3", 60.0)
+                    xr_frames0, xr_t0 = browser.evaluate("window.arState.xr.frames"), time.monotonic()
+                else:
+                    browser.wait_for("window.arState.frames >= 1", 60.0)
                 sent: list[float] = []
                 for k in range(args.warmup + args.selections):
                     ack_event.clear()
@@ -158,6 +178,12 @@ def run(args: argparse.Namespace) -> int:
                     ack_event.wait(1.0)
                     time.sleep(period)
                 fps = browser.evaluate("window.arState.frames")
+                xr_fps = None
+                if args.xr:
+                    xr_fps = (browser.evaluate("window.arState.xr.frames") - xr_frames0) / (
+                        time.monotonic() - xr_t0
+                    )
+                    xr_last = browser.evaluate("window.arState.xr.lastFrame")
                 if args.screenshot:
                     browser.screenshot(args.screenshot)
             deadline = time.monotonic() + 2.0
@@ -191,15 +217,21 @@ def run(args: argparse.Namespace) -> int:
         "lost_acks": len(sent) - len(blat),
         "ratio_browser_over_zenoh_p50": b["p50"] / z["p50"] if z["n"] else float("nan"),
         "page_draws": fps,
+        "xr": args.xr,
+        "xr_frames_per_s": xr_fps,
+        "xr_last_frame": xr_last if args.xr else None,
         "load_average_1min": load_1min,
     }
     rows = []
-    for name, s in (
-        ("Zenoh put -> subscriber", z),
-        ("Zenoh -> bridge -> WebSocket client", w),
-        ("Zenoh -> bridge -> browser: drawn (pixels read back)", b),
-        ("... -> browser: next frame to compositor", f),
-    ):
+    shown = (
+        [("Zenoh -> bridge -> headset (IWER): XR frame drawn (pixels read back)", b)]
+        if args.xr
+        else [
+            ("Zenoh -> bridge -> browser: drawn (pixels read back)", b),
+            ("... -> browser: next frame to compositor", f),
+        ]
+    )
+    for name, s in (("Zenoh put -> subscriber", z), ("Zenoh -> bridge -> WebSocket client", w), *shown):
         rows.append([name, s["n"], s["p50"] * 1000, s["p95"] * 1000, s["p99"] * 1000, s["max"] * 1000])
     print_table(
         f"published selection -> shown (ms), {args.selections} at {args.rate_hz:g} Hz, shared 2-core machine",
@@ -210,8 +242,20 @@ def run(args: argparse.Namespace) -> int:
         "context",
         ["quantity", "value"],
         [
-            ["target: browser p95 <= 50 ms (drawn)", "met" if b["p95"] * 1000 <= 50 else "NOT met"],
-            ["target: browser p95 <= 50 ms (next frame)", "met" if f["p95"] * 1000 <= 50 else "NOT met"],
+            [
+                f"target: {'XR frame' if args.xr else 'browser'} p95 <= 50 ms (drawn)",
+                "met" if b["p95"] * 1000 <= 50 else "NOT met",
+            ],
+            *(
+                [["XR frames per s during the run", xr_fps]]
+                if args.xr
+                else [
+                    [
+                        "target: browser p95 <= 50 ms (next frame)",
+                        "met" if f["p95"] * 1000 <= 50 else "NOT met",
+                    ]
+                ]
+            ),
             ["paper's AR system", "250 ms"],
             ["browser / Zenoh p50 ratio", results["ratio_browser_over_zenoh_p50"]],
             ["lost acks", results["lost_acks"]],

@@ -272,7 +272,7 @@ def run(args: argparse.Namespace) -> int:
         [
             [k, v["classes"], v["bias_corrected"], *[v["dice"][n] for n in names], v["seconds"]]
             if "dice" in v
-            else [k, "refused", "", v["refused"][:60], *([""] * (len(names) - 1)), v["seconds"]]
+            else [k, "refused", "", "(no peaks)", *([""] * (len(names) - 1)), v["seconds"]]
             for k, v in foreign.items()
         ],
     )

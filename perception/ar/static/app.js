@@ -11,6 +11,7 @@ const state = window.arState = {
 };
 const $ = (id) => document.getElementById(id);
 const lastTime = {};  // topic -> bridge_time_s of the envelope shown
+let xrActive = false;  // an immersive session draws the scene (xr.js)
 
 // Two canvases, one over the other.  The static layer (organs, plate, paths) changes only with the
 // scene or the camera; the live layer (selection, needle) is a transparent canvas on top.  A live
@@ -216,6 +217,10 @@ function showSafety(s) {
 
 function onEnvelope(env) {
   handle(env);
+  if (xrActive) {  // the headset's frame loop draws it, and acknowledges after the frame that did
+    if (pendingAck) { app.queueXrAck(pendingAck); pendingAck = null; }
+    return;
+  }
   drawNow();
   if (pendingAck && ws && ws.readyState === WebSocket.OPEN) {
     // shown_s: the selection's pixels exist.  Reading one pixel back is a true sync point (gl.finish()
@@ -252,7 +257,7 @@ function handle(env) {
 
 let ws = null;
 function connect() {
-  ws = new WebSocket(`ws://${location.host}/ws`);
+  ws = new WebSocket(`${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/ws`);
   ws.onopen = () => { state.connected = true; $('status').textContent = 'connected'; };
   ws.onclose = () => { state.connected = false; $('status').textContent = 'disconnected, retrying'; setTimeout(connect, 1000); };
   ws.onmessage = (ev) => {
@@ -274,7 +279,7 @@ function drawNow() {
   state.frames++;
 }
 function requestDraw() {
-  if (framePending) return;
+  if (framePending || xrActive) return;
   framePending = true;
   requestAnimationFrame(() => { framePending = false; drawNow(); });
 }
@@ -289,3 +294,36 @@ window.addEventListener('resize', () => {
   staticDirty = true;
   requestDraw();
 });
+
+// Immersive AR (perception/ar/static/xr.js): the same objects in a headset.  ?xr=emulate installs the
+// vendored IWER emulator first (tests, benchmarks, development without a headset).
+const app = {
+  state,
+  groups: { organs, plate, pathsGroup, selectedGroup, needle, staticScene: scene, liveScene: live },
+  organCentre: () => new THREE.Box3().setFromObject(organs).getCenter(new THREE.Vector3()),
+  sendAck: (ack) => { if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify(ack)); },
+  onXrChange: (active) => {
+    xrActive = active;
+    // the headset shows the XR layer only; the desktop canvases would cost compositing for nothing
+    for (const r of [renderer, liveRenderer]) r.domElement.style.display = active ? 'none' : '';
+    if (!active) { staticDirty = true; requestDraw(); }
+  },
+  queueXrAck: () => {},
+};
+window.arApp = app;  // tests and benchmarks inspect the groups
+(async () => {
+  try {
+    if (new URLSearchParams(location.search).get('xr') === 'emulate') {
+      const { XRDevice, metaQuest3 } = await import('./iwer/iwer.module.js');
+      // mono, no lens visibility mask: the emulator's frame is the app's frame, nothing drawn over it
+      const device = new XRDevice(metaQuest3, { stereoEnabled: false, visibilityMask: null });
+      device.installRuntime({ forceInstall: true });
+      state.xrEmulated = device.name || 'IWER';
+    }
+    const { initXr } = await import('./xr.js');
+    initXr(app);
+  } catch (e) {
+    state.errors.push(`xr: ${e}`);
+    console.error(e);
+  }
+})();
