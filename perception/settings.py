@@ -144,6 +144,13 @@ class ArSettings(_Section):
     image_to_plan_rotvec_rad: Vec3Field = Field(default_factory=lambda: [0.0, 0.0, 0.0])
     image_to_plan_translation_mm: Vec3Field = Field(default_factory=lambda: [30.0, 30.0, 70.0])
     max_scene_faces: int = Field(8000, ge=100, le=2_000_000)  # per structure in the scene reply
+    # the headset's copy (immersive-ar redraws every organ each frame): per structure
+    xr_max_scene_faces: int = Field(2000, ge=100, le=2_000_000)
+    # https / wss for headsets (WebXR needs a secure context off localhost); no cert = self-signed in tls_dir
+    https: bool = False
+    tls_cert: str = ""
+    tls_key: str = ""
+    tls_dir: str = "~/.cache/rtctl/ar-tls"
 
 
 class PerceptionSettings(_Section):

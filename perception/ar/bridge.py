@@ -62,6 +62,7 @@ class ArBridge:
     host, port : where to serve (port 0 = any free port; :attr:`port` tells which)
     robot_state_forward_hz : float
     on_ack : called with each ack dict a browser sends (bench, tests)
+    ssl_context : ssl.SSLContext to serve https and wss (a headset needs a secure context), or None
     """
 
     def __init__(
@@ -73,12 +74,14 @@ class ArBridge:
         robot_state_forward_hz: float = 30.0,
         on_ack: Callable[[dict], None] | None = None,
         static_dir: Path = STATIC_DIR,
+        ssl_context=None,
     ):
         self.session, self.keys = session, keys
         self.host, self.port = host, port
         self.static_dir = Path(static_dir).resolve()
         self.robot_period_s = 1.0 / robot_state_forward_hz
         self.on_ack = on_ack
+        self.ssl_context = ssl_context  # ssl.SSLContext: serve https / wss (perception/ar/tls.py)
         self.refused: dict[str, int] = {}
         self.forwarded: dict[str, int] = {}
         self._latest: dict[str, str] = {}
@@ -129,7 +132,13 @@ class ArBridge:
         self._stopped = asyncio.Event()
         # no per-message compression: selections are small, and deflate would only add latency
         async with serve(
-            self._handler, self.host, self.port, process_request=self._http, compression=None, max_size=2**16
+            self._handler,
+            self.host,
+            self.port,
+            process_request=self._http,
+            compression=None,
+            max_size=2**16,
+            ssl=self.ssl_context,
         ) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
@@ -137,7 +146,7 @@ class ArBridge:
 
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}/"
+        return f"{'https' if self.ssl_context else 'http'}://{self.host}:{self.port}/"
 
     # ----------------------------------------------------------------- HTTP
     def _http(self, connection, request):

@@ -9,6 +9,13 @@ state (seed/safety/state).
 
   rtctl images phantom --out out/ && rtctl ar --scene-dir out/
   rtctl ar --listen tcp/127.0.0.1:7447        # other nodes connect here
+  rtctl ar --host 0.0.0.0 --https             # a headset on the LAN: WebXR needs https
+  rtctl ar --host 0.0.0.0 --cert site.pem --key site.key
+
+On a headset, open the printed https URL and press "Enter AR (headset)": the
+scene appears 0.6 m ahead; select (trigger, pinch, air tap) on a surface or
+along the ray to place the anchor, thumbsticks nudge it.  ?xr=emulate runs
+the vendored IWER headset emulator instead (desktop, tests).
 """
 
 from __future__ import annotations
@@ -26,12 +33,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plan", metavar="FILE", help="plan TOML (default: [perception.ar] plan)")
     parser.add_argument("--port", type=int, help="HTTP/WebSocket port (default: [perception.ar] http_port)")
     parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
+    parser.add_argument("--host", help="address to serve on (default [perception.ar] host; 0.0.0.0 = LAN)")
+    parser.add_argument(
+        "--https", action="store_true", help="serve https/wss (self-signed unless --cert/--key)"
+    )
+    parser.add_argument("--cert", metavar="PEM", help="TLS certificate (chain) PEM; implies --https")
+    parser.add_argument("--key", metavar="PEM", help="TLS private key PEM, with --cert")
     parser.add_argument(
         "--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)"
     )
     parser.add_argument(
         "--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)"
     )
+
+
+def _tls(ar):
+    """The TLS context of [perception.ar] (None = plain http); prints where the certificate is."""
+    if not ar.https:
+        return None
+    from pathlib import Path
+
+    from perception.ar.tls import TlsError, default_names, fingerprint_sha256, self_signed, server_context
+
+    if ar.tls_cert:
+        if not ar.tls_key:
+            raise TlsError("a certificate needs its key: give --key (or [perception.ar] tls_key)")
+        cert, key = Path(ar.tls_cert), Path(ar.tls_key)
+        how = "certificate"
+    else:
+        names = default_names(ar.host)
+        cert, key = self_signed(Path(ar.tls_dir).expanduser(), names)
+        how = f"self-signed certificate for {', '.join(names)}"
+    ctx = server_context(cert, key)
+    sys.stdout.write(f"https: {how} {cert}\n  SHA-256 {fingerprint_sha256(cert)}\n")
+    return ctx
 
 
 def run(args: argparse.Namespace) -> int:
@@ -42,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
 
     from perception.ar.bridge import ArBridge
     from perception.ar.scene import SceneError, ScenePublisher, scene_from_config
+    from perception.ar.tls import TlsError
     from perception.imaging.io import ImageError
     from rtctl.bus import Keys, zenoh_config
     from rtctl.config import ConfigError, load_config
@@ -54,6 +90,14 @@ def run(args: argparse.Namespace) -> int:
         overrides["plan"] = args.plan
     if args.port is not None:
         overrides["http_port"] = args.port
+    if args.host:
+        overrides["host"] = args.host
+    if args.https or args.cert:
+        overrides["https"] = True
+    if args.cert:
+        overrides["tls_cert"] = args.cert
+    if args.key:
+        overrides["tls_key"] = args.key
     try:
         cfg = load_config(args.config, overrides={"perception": {"ar": overrides}} if overrides else None)
         sys.stdout.write("building the scene ...\n")
@@ -63,13 +107,20 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"rtctl ar: {exc}\n")
         return 2
     ar = cfg.perception.ar
+    try:
+        ssl_context = _tls(ar)
+    except (TlsError, OSError) as exc:
+        sys.stderr.write(f"rtctl ar: {exc}\n")
+        return 2
     keys = Keys(cfg.bus.key_prefix)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with zenoh.open(zenoh_config(cfg.bus, listen=args.listen, connect=args.connect)) as session:
         publisher = ScenePublisher(session, keys, doc)
-        bridge = ArBridge(session, keys, ar.host, ar.http_port, ar.robot_state_forward_hz)
+        bridge = ArBridge(
+            session, keys, ar.host, ar.http_port, ar.robot_state_forward_hz, ssl_context=ssl_context
+        )
         try:
             bridge.start()
         except RuntimeError as exc:

@@ -112,6 +112,7 @@ def build_scene(
     image_to_plan_mm: np.ndarray | None = None,
     registration: dict | None = None,
     max_faces: int = 8000,
+    xr_max_faces: int | None = None,
 ) -> dict:
     """The scene document.
 
@@ -122,22 +123,30 @@ def build_scene(
     plan : rtctl.plan.Plan or None
     image_to_plan_mm : (4, 4) transform applied to the mesh vertices (default identity)
     registration : {"rotation": 3x3, "translation_mm": 3, ...} plan -> robot base, or None
+    xr_max_faces : a lighter copy of each mesh above this many faces (``xr_vertices_b64`` /
+        ``xr_faces_b64``) for the headset's immersive mode, which redraws every organ in every frame;
+        None = none
     """
     m = np.eye(4) if image_to_plan_mm is None else np.asarray(image_to_plan_mm, float)
     meshes = []
     for s in surfaces:
         v, f = _decimated(s, max_faces)
         v = np.asarray(v) @ m[:3, :3].T + m[:3, 3]
-        meshes.append(
-            {
-                "name": s.name,
-                "colour_rgba": list(COLOURS.get(s.name, s.colour)),
-                "n_vertices": int(len(v)),
-                "n_faces": int(len(f)),
-                "vertices_b64": _b64(v, "<f4"),
-                "faces_b64": _b64(f, "<u4"),
-            }
-        )
+        entry = {
+            "name": s.name,
+            "colour_rgba": list(COLOURS.get(s.name, s.colour)),
+            "n_vertices": int(len(v)),
+            "n_faces": int(len(f)),
+            "vertices_b64": _b64(v, "<f4"),
+            "faces_b64": _b64(f, "<u4"),
+        }
+        if xr_max_faces is not None and len(f) > xr_max_faces:
+            xv, xf = _decimated(s, xr_max_faces)
+            xv = np.asarray(xv) @ m[:3, :3].T + m[:3, 3]
+            entry.update(
+                xr_n_faces=int(len(xf)), xr_vertices_b64=_b64(xv, "<f4"), xr_faces_b64=_b64(xf, "<u4")
+            )
+        meshes.append(entry)
     scene: dict = {
         "version": SCENE_VERSION,
         "frame": "plan",
@@ -193,7 +202,9 @@ def scene_from_config(cfg) -> dict:
     if ar.plan:
         path = Path(ar.plan)
         plan = Plan.load(path if path.is_absolute() else REPO_ROOT / path, template)
-    return build_scene(surfaces, template, plan, image_to_plan(ar), None, ar.max_scene_faces)
+    return build_scene(
+        surfaces, template, plan, image_to_plan(ar), None, ar.max_scene_faces, ar.xr_max_scene_faces
+    )
 
 
 class ScenePublisher:

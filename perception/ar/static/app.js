@@ -103,6 +103,13 @@ function loadScene(doc) {
       transparent: a < 255, opacity: a / 255, depthWrite: a >= 255 });
     const mesh = new THREE.Mesh(geom, mat);
     mesh.name = m.name;
+    if (m.xr_faces_b64) {  // the headset's lighter copy (xr.js swaps it in for the session)
+      const xg = new THREE.BufferGeometry();
+      xg.setAttribute('position', new THREE.BufferAttribute(b64ToArray(m.xr_vertices_b64, Float32Array), 3));
+      xg.setIndex(new THREE.BufferAttribute(b64ToArray(m.xr_faces_b64, Uint32Array), 1));
+      xg.computeVertexNormals();
+      mesh.userData.xrGeometry = xg;
+    }
     organs.add(mesh);
     legend.push(`<span><i style="background:rgb(${r},${g},${b})"></i>${m.name}</span>`);
   }

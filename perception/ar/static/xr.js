@@ -173,7 +173,15 @@ export function initXr(app) {
     if (!frame) return;
     const acks = queuedAcks.splice(0);  // selections handled before this frame began
     const viewer = frame.getViewerPose(refSpace);
-    if (viewer) lastViewer = new THREE.Matrix4().fromArray(viewer.transform.matrix);
+    if (viewer) {
+      lastViewer = new THREE.Matrix4().fromArray(viewer.transform.matrix);
+      // a mono device (IWER's mono mode, a phone) may still report a right view with a zero-width
+      // viewport; three.js would draw every object into it too: keep the objects to the left camera
+      const layer = session.renderState.baseLayer;
+      const mono = viewer.views.length === 2 && layer && layer.getViewport(viewer.views[1]).width === 0;
+      if (mono !== xr.mono) { xr.mono = mono; if (mono) camera.layers.disableAll(); else camera.layers.set(0); }
+      if (mono) for (const w of [world, liveWorld, camera]) w.traverse((o) => o.layers.enable(1));
+    }
     lastHit = null;
     if (hitSource) {
       const hits = frame.getHitTestResults(hitSource);
@@ -252,6 +260,9 @@ export function initXr(app) {
     // the scene's objects move into the XR world for the session, and back after
     const g = app.groups;
     scalePoints(0.001);
+    for (const m of g.organs.children) {
+      if (m.userData.xrGeometry) { m.userData.deskGeometry = m.geometry; m.geometry = m.userData.xrGeometry; }
+    }
     world.add(g.organs, g.plate, g.pathsGroup);
     liveWorld.add(g.selectedGroup, g.needle);
   }
@@ -259,6 +270,7 @@ export function initXr(app) {
   function release() {
     const g = app.groups;
     scalePoints(1000);
+    for (const m of g.organs.children) if (m.userData.deskGeometry) m.geometry = m.userData.deskGeometry;
     g.staticScene.add(g.organs, g.plate, g.pathsGroup);
     g.liveScene.add(g.selectedGroup, g.needle);
   }
@@ -292,6 +304,7 @@ export function initXr(app) {
       xr.hitTest = false;
     }
     adopt();
+    xr.emulated = !!state.xrEmulated;
     xr.active = true;
     app.onXrChange(true);
     renderer.setAnimationLoop(onFrame);
