@@ -31,6 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--screenshot", metavar="PNG", help="save the view at the end")
     parser.add_argument("--xr", action="store_true", help="immersive-ar mode in the IWER headset emulator")
     parser.add_argument(
+        "--window", default="1280x800", metavar="WxH", help="browser window, px (the emulator's framebuffer)"
+    )
+    parser.add_argument(
         "--chromium-flag",
         action="append",
         default=[],
@@ -154,7 +157,12 @@ def run(args: argparse.Namespace) -> int:
             # the browser
             t = time.perf_counter()
             url = bridge.url + ("?xr=emulate" if args.xr else "")
-            with HeadlessChromium(url, extra_flags=args.chromium_flag) as browser:
+            try:
+                width, height = (int(v) for v in args.window.lower().split("x"))
+            except ValueError:
+                sys.stdout.write(f"rtctl bench ar: --window must be WxH in pixels, got {args.window!r}\n")
+                return 2
+            with HeadlessChromium(url, width=width, height=height, extra_flags=args.chromium_flag) as browser:
                 browser.wait_for("window.arState && window.arState.sceneLoaded", 120.0)
                 page_load_s = time.perf_counter() - t
                 if args.xr:
@@ -207,6 +215,7 @@ def run(args: argparse.Namespace) -> int:
         "selections": args.selections,
         "rate_hz": args.rate_hz,
         "chromium_flags": args.chromium_flag,
+        "window": args.window,
         "scene_build_s": scene_build_s,
         "scene_json_bytes": scene_bytes,
         "page_load_to_scene_s": page_load_s,
