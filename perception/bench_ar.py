@@ -89,7 +89,11 @@ def run(args: argparse.Namespace) -> int:
         if args.xr and a.get("mode") != "xr":
             return  # drawn by the desktop path before the session began
         if a.get("topic") == "plan_active" and isinstance(a.get("time_s"), (int, float)):
-            acks[float(a["time_s"])] = (float(a["shown_s"]), float(a.get("frame_s", "nan")))
+            acks[float(a["time_s"])] = (
+                float(a["shown_s"]),
+                float(a.get("frame_s", "nan")),
+                float(a.get("received_s", "nan")),
+            )
             ack_event.set()
 
     def selection(k: int) -> PlanActiveMessage:
@@ -199,6 +203,7 @@ def run(args: argparse.Namespace) -> int:
                 ack_event.wait(0.05)
             blat = [acks[s][0] - s for s in sent if s in acks]
             flat = [acks[s][1] - s for s in sent if s in acks]
+            rlat = [acks[s][2] - s for s in sent if s in acks]
         finally:
             bridge.stop()
             pub.close()
@@ -208,6 +213,7 @@ def run(args: argparse.Namespace) -> int:
     load_1min = os.getloadavg()[0]  # the machine is shared: say how busy it was
     pct = (50, 95, 99)
     z, w, b, f = summarize(zlat, pct), summarize(wlat, pct), summarize(blat, pct), summarize(flat, pct)
+    rcv = summarize(rlat, pct)
     results = {
         "benchmark": "ar",
         "machine": platform.machine(),
@@ -223,6 +229,7 @@ def run(args: argparse.Namespace) -> int:
         "zenoh_websocket_ms": {k: v * 1000 if k != "n" else v for k, v in w.items()},
         "browser_shown_ms": {k: v * 1000 if k != "n" else v for k, v in b.items()},
         "browser_next_frame_ms": {k: v * 1000 if k != "n" else v for k, v in f.items()},
+        "browser_received_ms": {k: v * 1000 if k != "n" else v for k, v in rcv.items()},
         "lost_acks": len(sent) - len(blat),
         "ratio_browser_over_zenoh_p50": b["p50"] / z["p50"] if z["n"] else float("nan"),
         "page_draws": fps,
@@ -240,7 +247,13 @@ def run(args: argparse.Namespace) -> int:
             ("... -> browser: next frame to compositor", f),
         ]
     )
-    for name, s in (("Zenoh put -> subscriber", z), ("Zenoh -> bridge -> WebSocket client", w), *shown):
+    received = ("Zenoh -> bridge -> page's WebSocket handler", rcv)
+    for name, s in (
+        ("Zenoh put -> subscriber", z),
+        ("Zenoh -> bridge -> WebSocket client", w),
+        received,
+        *shown,
+    ):
         rows.append([name, s["n"], s["p50"] * 1000, s["p95"] * 1000, s["p99"] * 1000, s["max"] * 1000])
     print_table(
         f"published selection -> shown (ms), {args.selections} at {args.rate_hz:g} Hz, shared 2-core machine",

@@ -223,7 +223,9 @@ function showSafety(s) {
 }
 
 function onEnvelope(env) {
+  const receivedS = wallNow();
   handle(env);
+  if (pendingAck) pendingAck.received_s = receivedS;  // the bench splits transport from drawing
   if (xrActive) {  // the headset's frame loop draws it, and acknowledges after the frame that did
     if (pendingAck) { app.queueXrAck(pendingAck); pendingAck = null; }
     return;
