@@ -20,6 +20,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--points", type=int, default=2000, help="triangulated points (default 2000)")
     parser.add_argument("--seed", type=int, default=6, help="phantom and noise seed")
     parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
+    parser.add_argument(
+        "--real",
+        metavar="DIR",
+        help="real prostate MRI studies (t2w_tra.nii.gz + label_whole_gland_*.nii.gz per folder); "
+        "default /work/shared/data/realimaging/prostate_mri_prostatex when it exists",
+    )
+    parser.add_argument("--real-only", action="store_true", help="only the real-MRI part")
+    parser.add_argument("--no-real", action="store_true", help="skip the real-MRI part")
+    parser.add_argument(
+        "--box-jitter-mm",
+        type=float,
+        default=3.0,
+        help="simulated user's box error, +- mm per face (default 3)",
+    )
+    parser.add_argument("--box-draws", type=int, default=20, help="jittered boxes per study (default 20)")
 
 
 def _pipeline(args, cfg):
@@ -63,6 +78,34 @@ def _pipeline(args, cfg):
             "thresholds_au": list(result.segmentation.thresholds_au),
         }
     out["ratio_3d_over_slice_p50"] = out["3d"]["end_to_end_s"]["p50"] / out["slice"]["end_to_end_s"]["p50"]
+    return out
+
+
+def _foreign(args, cfg) -> dict:
+    """The automatic path on pelvises another program made (phantom.make_foreign_pelvis)."""
+    import time
+
+    from perception.imaging.phantom import make_foreign_pelvis
+    from perception.imaging.pipeline import process_volume
+    from perception.imaging.segmentation import SegmentationError, dice
+
+    out = {}
+    for bias in (0.0, 0.3, 0.6):
+        ph = make_foreign_pelvis(bias_strength=bias, seed=args.seed)
+        for mode in ("none", "auto"):
+            settings = cfg.perception.imaging.model_copy(update={"bias_correction": mode})
+            t = time.perf_counter()
+            try:
+                res = process_volume(ph.image, settings)
+            except SegmentationError as exc:
+                out[f"gain {bias:g}, N4 {mode}"] = {"refused": str(exc), "seconds": time.perf_counter() - t}
+                continue
+            out[f"gain {bias:g}, N4 {mode}"] = {
+                "dice": dice(res.segmentation.labels.array, ph.labels.array),
+                "seconds": time.perf_counter() - t,
+                "classes": 5 if len(res.segmentation.thresholds_au) == 5 else 4,
+                "bias_corrected": res.bias_corrected,
+            }
     return out
 
 
@@ -166,12 +209,28 @@ def _triangulation(args, cfg, calib, rig):
 
 def run(args: argparse.Namespace) -> int:
     import platform
+    from pathlib import Path
 
+    from perception.bench_real_mri import DEFAULT_DIR, print_real, run_real
     from rtctl.config import load_config
     from rtctl.report import print_table, write_json
 
     cfg = load_config(args.config)
+    real = None
+    if not args.no_real:
+        real = run_real(
+            Path(args.real) if args.real else DEFAULT_DIR,
+            cfg.perception.imaging,
+            args.box_jitter_mm,
+            args.box_draws,
+            args.seed,
+        )
+    if args.real_only:
+        print_real(real, print_table)
+        write_json(args.json, {"benchmark": "images", "machine": platform.machine(), "real_mri": real})
+        return 0
     pipe = _pipeline(args, cfg)
+    foreign = _foreign(args, cfg)
     calib, rig, stereo = _stereo(args, cfg)
     tri = _triangulation(args, cfg, calib, rig)
 
@@ -204,6 +263,17 @@ def run(args: argparse.Namespace) -> int:
                 "yes" if v >= 0.95 else "NO",
             ]
             for k, v in d["dice"].items()
+        ],
+    )
+    names = list(d["dice"])
+    print_table(
+        "automatic path on a pelvis another program made (200 x 200 x 48, gain field exp(g ...), Rician 40)",
+        ["image, N4 mode", "classes", "N4 ran", *names, "s"],
+        [
+            [k, v["classes"], v["bias_corrected"], *[v["dice"][n] for n in names], v["seconds"]]
+            if "dice" in v
+            else [k, "refused", "", "(no peaks)", *([""] * (len(names) - 1)), v["seconds"]]
+            for k, v in foreign.items()
         ],
     )
     print_table(
@@ -240,6 +310,8 @@ def run(args: argparse.Namespace) -> int:
             for k, v in tri.items()
         ],
     )
+    if real is not None:
+        print_real(real, print_table)
     import os
 
     load = os.getloadavg()[0]  # the machine is shared: say how busy it was
@@ -254,6 +326,8 @@ def run(args: argparse.Namespace) -> int:
             "pipeline": pipe,
             "stereo": stereo,
             "triangulation": tri,
+            "foreign_pelvis": foreign,
+            "real_mri": real,
         },
     )
     return 0

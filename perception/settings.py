@@ -60,6 +60,9 @@ class ImagingSettings(_Section):
     # denoising: "slice" = 2-D median per slice as in the paper, "3d" = cubic median
     median_mode: str = Field("slice", pattern=r"^(slice|3d)$")
     median_size_vox: int = Field(3, ge=1, le=11)
+    # "n4": divide out the coil's gain field (SimpleITK N4) before the thresholds; "auto": only when the
+    # automatic thresholds fail without it; "none": never
+    bias_correction: str = Field("auto", pattern=r"^(none|auto|n4)$")
     # [body, rectum|bone, bone|soft tissue, soft tissue|prostate, prostate|bladder]; [] = automatic
     thresholds_au: list[float] = Field(default_factory=list, max_length=5)
     opening_radius_vox: int = Field(1, ge=0, le=5)
@@ -69,6 +72,9 @@ class ImagingSettings(_Section):
     taubin_lambda: float = Field(0.5, gt=0.0, lt=1.0)
     taubin_mu: float = Field(-0.53, gt=-1.0, lt=0.0)
     max_faces_per_structure: int = Field(20000, ge=100, le=2_000_000)
+    # imported label maps: label value -> structure name ({"1" = "prostate"}); {} = a Slicer header,
+    # else the project's own values (1 prostate, 2 bladder, 3 rectum, 4 femur, 5 pubic bone)
+    label_structures: dict[str, str] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _thresholds(self) -> "ImagingSettings":
@@ -193,6 +199,13 @@ class ArSettings(_Section):
     image_to_plan_rotvec_rad: Vec3Field = Field(default_factory=lambda: [0.0, 0.0, 0.0])
     image_to_plan_translation_mm: Vec3Field = Field(default_factory=lambda: [30.0, 30.0, 70.0])
     max_scene_faces: int = Field(8000, ge=100, le=2_000_000)  # per structure in the scene reply
+    # the headset's copy (immersive-ar redraws every organ each frame): per structure
+    xr_max_scene_faces: int = Field(2000, ge=100, le=2_000_000)
+    # https / wss for headsets (WebXR needs a secure context off localhost); no cert = self-signed in tls_dir
+    https: bool = False
+    tls_cert: str = ""
+    tls_key: str = ""
+    tls_dir: str = "~/.cache/rtctl/ar-tls"
 
 
 class PerceptionSettings(_Section):
