@@ -15,6 +15,7 @@ import importlib.util
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "loop": ("rtctl.bench_loop", "500 Hz servoL loop against the simulator in another process, idle and loaded"),
     "stop": ("safety.bench_stop", "stop latency: Zenoh stop message -> servoStop at the arm"),
+    "deploy": ("safety.bench_deploy", "stop latency across a Zenoh router, the hosts in network namespaces"),
     "command": ("safety.bench_command", "go latency: Zenoh go message -> first servoL towards the goal"),
     "registration": ("perception.bench_registration", "registration accuracy (FRE/TRE) of the methods"),
     "targeting": ("perception.bench_registration", "issue 4's name for `bench registration` (same program)"),

@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "send": ("rtctl.send", "send one command on Zenoh as a role"),
     "audit": ("safety.audit_cli", "verify or show an audit log (append-only JSON lines)"),
     "credentials": ("safety.credentials_cli", "write fresh Zenoh credentials per role, or show the ACL"),
+    "router": ("safety.router_cli", "Zenoh router of a several-machine deployment (passwords, per-user ACL)"),
     "register": ("perception.register_cli", "compute a plan-to-robot registration"),
     "images": ("perception.images_cli", "MRI volume -> denoise -> segment -> organ meshes"),
     "calibrate": ("perception.calibrate_cli", "stereo camera calibration from checkerboard pairs"),

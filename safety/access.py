@@ -23,10 +23,24 @@ Every role may subscribe to and query everything under the prefix, and
 receives everything the service publishes.  Only ``alive/<own role>/``
 tokens are allowed, so an operator cannot pose as a safety console.
 
-Credentials live in ``[bus.access] credentials_file`` (TOML, git-ignored;
-``rtctl credentials`` writes a fresh one, ``config/credentials.example.toml``
-shows the shape).  The service writes the Zenoh dictionary to a private
-temporary file only while its session opens.
+Credentials live in ``[bus.access] credentials_file`` (TOML, git-ignored,
+mode 0600: one that other users may read is refused; ``rtctl credentials``
+writes a fresh one, ``config/credentials.example.toml`` shows the shape).
+The service (and the router) write the Zenoh dictionary to a private
+temporary file only while their session opens.
+
+Several machines (``[bus.router] endpoints`` set): Zenoh authenticates and
+applies the ACL per link, so through a router the service would only see
+the router.  Hence every node, the service included, opens its link to the
+router (``rtctl router``), which checks each node's user/password and
+applies the per-user ACL above (the same rules, a ``headset`` user for the
+AR bridge added); the service listens on nothing and applies its own ACL to
+its one link, whose subject is the router's Zenoh id: over it only the keys
+other hosts' nodes may put arrive (operator and safety commands, the
+relayed machine-side keys), never the service's own state, events or plan,
+and only operator/safety/service liveliness tokens.  The gateway still
+takes a request's role from the key it arrived on (``roles_by_key``), which
+the router's ACL reserves per user.
 """
 
 from __future__ import annotations
@@ -75,24 +89,37 @@ class UserCredential(BaseModel):
 
     # ':' separates user and password in Zenoh's dictionary file, so neither may contain it
     user: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-\.]+$")
-    password: str = Field(min_length=12, max_length=256, pattern=r"^[^:\s]+$")
+    # repr=False: a logged or printed credential (or a validation error's context) never shows the password
+    password: str = Field(min_length=12, max_length=256, pattern=r"^[^:\s]+$", repr=False)
 
 
 class Credentials(BaseModel):
-    """One user per role (``[operator]``, ``[safety]``, ``[service]`` tables)."""
+    """One user per role (``[operator]``, ``[safety]``, ``[service]`` tables).
+
+    ``[headset]`` (optional): the AR bridge's user; it may serve the AR scene
+    and read everything, nothing else.
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     operator: UserCredential
     safety: UserCredential
     service: UserCredential
+    headset: UserCredential | None = None
 
     def of(self, role: Role) -> UserCredential:
         return getattr(self, role.value)
 
+    def users(self) -> list[UserCredential]:
+        return [self.of(r) for r in Role] + ([self.headset] if self.headset is not None else [])
+
     def dictionary(self) -> str:
         """Zenoh usrpwd dictionary (``user:password`` lines)."""
-        return "".join(f"{self.of(r).user}:{self.of(r).password}\n" for r in Role)
+        return "".join(f"{u.user}:{u.password}\n" for u in self.users())
+
+    def secrets(self) -> list[str]:
+        """Every password (what must never appear in a log, the audit log or an event)."""
+        return [u.password for u in self.users()]
 
 
 def resolve_path(path: str | Path) -> Path:
@@ -101,18 +128,45 @@ def resolve_path(path: str | Path) -> Path:
     return p if p.is_absolute() else _REPO / p
 
 
-def load_credentials(path: str | Path) -> Credentials:
-    """Read and validate a credentials file.
+def check_private(p: Path, st: os.stat_result) -> None:
+    """Refuse a credentials file that users other than its owner may read or write.
 
     Raises
     ------
     AccessError
-        missing file (with the command that makes one), bad TOML, or a field
-        that does not validate (named).
+        naming the file, its mode and the fix.
+    """
+    import stat
+
+    if not stat.S_ISREG(st.st_mode):
+        raise AccessError(f"credentials file {p} is not a regular file")
+    mode = stat.S_IMODE(st.st_mode)
+    if mode & 0o077:
+        raise AccessError(
+            f"credentials file {p} is readable or writable by other users (mode {mode:04o}); "
+            f"make it private with `chmod 600 {p}` (and change the passwords with "
+            f"`rtctl credentials --force --out {p}` if others may have read them)"
+        )
+
+
+def load_credentials(path: str | Path, *, require_private: bool = True) -> Credentials:
+    """Read and validate a credentials file.
+
+    ``require_private=False`` only for the committed example
+    (``config/credentials.example.toml``, world-readable by design).
+
+    Raises
+    ------
+    AccessError
+        missing file (with the command that makes one), a file other users
+        may read (with the chmod that fixes it), bad TOML, or a field that
+        does not validate (named).
     """
     p = resolve_path(path)
     try:
         with open(p, "rb") as fh:
+            if require_private:
+                check_private(p, os.fstat(fh.fileno()))  # the opened file itself, not a path raced after
             data = tomllib.load(fh)
     except FileNotFoundError:
         raise AccessError(
@@ -144,8 +198,8 @@ def generate_credentials(path: str | Path, force: bool = False) -> Path:
         raise AccessError(f"{p} exists; pass --force to replace it (every node then needs the new file)")
     p.parent.mkdir(parents=True, exist_ok=True)
     lines = ["# Zenoh users of the seed robot; generated by `rtctl credentials`. Never commit this file.\n"]
-    for role in Role:
-        lines.append(f'\n[{role.value}]\nuser = "{role.value}"\npassword = "{secrets.token_urlsafe(24)}"\n')
+    for user in [r.value for r in Role] + ["headset"]:
+        lines.append(f'\n[{user}]\nuser = "{user}"\npassword = "{secrets.token_urlsafe(24)}"\n')
     fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as fh:
         fh.writelines(lines)
@@ -241,6 +295,21 @@ def acl_config(keys: Keys, access: "AccessSettings", credentials: Credentials) -
             }
         )
     subjects = [{"id": r.value, "usernames": [credentials.of(r).user]} for r in Role]
+    if credentials.headset is not None:
+        # the AR bridge: reads everything, serves the AR scene (a queryable), puts nothing
+        rules.append(
+            {
+                "id": "headset_serve",
+                "messages": ["declare_queryable", "reply"],
+                "flows": ["ingress"],
+                "permission": "allow",
+                "key_exprs": [keys.ar_scene],
+            }
+        )
+        subjects.append({"id": "headset", "usernames": [credentials.headset.user]})
+        policies.append(
+            {"id": "headset_policy", "subjects": ["headset"], "rules": ["subscribe", "query", "receive", "headset_serve"]}
+        )
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -248,6 +317,52 @@ def acl_config(keys: Keys, access: "AccessSettings", credentials: Credentials) -
         "subjects": subjects,
         "policies": policies,
     }
+
+
+def relayed_puts(keys: Keys, bus: "BusSettings") -> list[str]:
+    """Keys that may arrive at the service over its link to the router (puts of other hosts' nodes)."""
+    suffixes = [*bus.access.operator_put, *bus.access.safety_put, *bus.router.relayed_service_put]
+    return [f"{keys.prefix}/{s}" for s in suffixes]
+
+
+def service_acl_via_router(keys: Keys, bus: "BusSettings", credentials: Credentials) -> dict[str, Any]:
+    """The service's ACL when it sits behind a router: the desk ACL plus a policy for the router's link.
+
+    The router authenticated each node and applied the per-user ACL
+    (:func:`acl_config`); on its one link to the service everything arrives
+    under the router's Zenoh id.  That link may carry only what other
+    hosts' nodes put (:func:`relayed_puts`) and operator, safety and
+    service liveliness tokens: a forged robot/state, safety/state, event or
+    plan never reaches the service's subscribers, whatever the router does.
+    """
+    acl = acl_config(keys, bus.access, credentials)
+    acl["rules"] = [
+        *acl["rules"],
+        {
+            "id": "relayed_put",
+            "messages": ["put"],
+            "flows": ["ingress"],
+            "permission": "allow",
+            "key_exprs": relayed_puts(keys, bus),
+        },
+        {
+            "id": "relayed_token",
+            "messages": ["liveliness_token"],
+            "flows": ["ingress"],
+            "permission": "allow",
+            "key_exprs": [keys.alive(f"{r.value}/**") for r in Role],
+        },
+    ]
+    acl["subjects"] = [*acl["subjects"], {"id": "router", "zids": [bus.router.zid]}]
+    acl["policies"] = [
+        *acl["policies"],
+        {
+            "id": "router_policy",
+            "subjects": ["router"],
+            "rules": ["subscribe", "query", "receive", "relayed_put", "relayed_token"],
+        },
+    ]
+    return acl
 
 
 def node_token_key(keys: Keys, role: Role, node: str) -> str:
@@ -280,6 +395,14 @@ def session_json5(
     return extra
 
 
+def _private_dictionary(tmp: str, credentials: Credentials) -> str:
+    path = os.path.join(tmp, "users.txt")
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(credentials.dictionary())
+    return path
+
+
 def open_session(
     bus: "BusSettings",
     role: Role,
@@ -288,6 +411,7 @@ def open_session(
     enforce: bool | None = None,
     listen: list[str] | None = None,
     connect: list[str] | None = None,
+    user: UserCredential | None = None,
 ) -> "zenoh.Session":
     """Open a Zenoh session for a node of ``role``.
 
@@ -301,8 +425,12 @@ def open_session(
         this session checks peers' passwords and applies the ACL (default:
         ``role is Role.SERVICE``; only the service's session enforces).
     listen, connect : list of str, optional
-        endpoints; default: ``bus.listen``/``bus.connect`` if set, else the
-        enforcing node listens on ``bus.service_endpoints`` and others connect there.
+        endpoints; default: ``bus.listen``/``bus.connect`` if set; else with
+        ``[bus.router] endpoints`` every node (the service too) connects to
+        the router and listens on nothing; else the enforcing node listens on
+        ``bus.service_endpoints`` and others connect there.
+    user : UserCredential, optional
+        log in as this user instead of ``role``'s (the AR bridge's ``headset``).
     """
     import zenoh
 
@@ -312,24 +440,77 @@ def open_session(
         enforce = role is Role.SERVICE
     if bus.access.enabled and credentials is None:
         credentials = load_credentials(bus.access.credentials_file)
+    routed = bool(bus.router.endpoints)
     if listen is None:
-        listen = list(bus.listen) or (list(bus.service_endpoints) if enforce else [])
+        listen = list(bus.listen) or ([] if routed or not enforce else list(bus.service_endpoints))
     if connect is None:
-        connect = list(bus.connect) or ([] if enforce else list(bus.service_endpoints))
+        connect = list(bus.connect) or (
+            list(bus.router.endpoints) if routed else ([] if enforce else list(bus.service_endpoints))
+        )
+    extra = session_json5(bus, role, credentials)
+    if routed and not enforce:
+        # a node behind the router is its Zenoh client (checked with eclipse-zenoh 1.10.2: a peer-mode
+        # console behind the ACL-enforcing router never saw the service's subscribers)
+        extra["mode"] = "client"
+    if user is not None and "transport/auth/usrpwd" in extra:
+        extra["transport/auth/usrpwd"] = {"user": user.user, "password": user.password}
     if not (enforce and bus.access.enabled):
-        extra = session_json5(bus, role, credentials)
+        return zenoh.open(zenoh_config(bus, listen=listen, connect=connect, extra_json5=extra))
+    assert credentials is not None
+    keys = Keys(bus.key_prefix)
+    extra["access_control"] = (
+        service_acl_via_router(keys, bus, credentials) if routed else acl_config(keys, bus.access, credentials)
+    )
+    if not listen:  # nobody connects to this session: no dictionary to check them against
         return zenoh.open(zenoh_config(bus, listen=listen, connect=connect, extra_json5=extra))
     # the dictionary exists on disk (0600, private directory) only while the session opens
     with tempfile.TemporaryDirectory(prefix="rtctl-zenoh-") as tmp:
-        dict_path = os.path.join(tmp, "users.txt")
-        fd = os.open(dict_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        with os.fdopen(fd, "w") as fh:
-            fh.write(credentials.dictionary())  # type: ignore[union-attr]
-        extra = session_json5(bus, Role.SERVICE if role is Role.SERVICE else role, credentials, dict_path)
-        if role is not Role.SERVICE:  # an enforcing non-service node (tests): same ACL
-            extra["transport/auth/usrpwd"]["dictionary_file"] = dict_path
-            extra["access_control"] = acl_config(Keys(bus.key_prefix), bus.access, credentials)
+        extra["transport/auth/usrpwd"]["dictionary_file"] = _private_dictionary(tmp, credentials)
         return zenoh.open(zenoh_config(bus, listen=listen, connect=connect, extra_json5=extra))
+
+
+def router_listen(bus: "BusSettings") -> list[str]:
+    """Where the router listens: ``[bus.router] listen``, else the port of each endpoint on every address."""
+    if bus.router.listen:
+        return list(bus.router.listen)
+    out = []
+    for e in bus.router.endpoints:
+        proto, _, rest = e.partition("/")
+        out.append(f"{proto}/0.0.0.0:{rest.rsplit(':', 1)[1]}")
+    return sorted(set(out))
+
+
+def open_router(
+    bus: "BusSettings", credentials: Credentials | None, *, listen: list[str] | None = None
+) -> "zenoh.Session":
+    """Open the Zenoh router of a several-machine deployment (``rtctl router``).
+
+    Router mode, Zenoh id ``[bus.router] zid`` (the service trusts that id's
+    link), every node's user/password checked against the credentials (a
+    wrong or missing one: the link is refused, nothing is delivered), and
+    the per-user ACL of :func:`acl_config` on every link.
+    """
+    import zenoh
+
+    from rtctl.bus import zenoh_config
+
+    listen = router_listen(bus) if listen is None else listen
+    if not listen:
+        raise AccessError("the router needs [bus.router] endpoints (or listen) to listen on")
+    extra: dict[str, Any] = {
+        "mode": "router",
+        "id": bus.router.zid,
+        "scouting/gossip/enabled": False,
+        "transport/link/tx/lease": int(round(bus.lease_s * 1000)),
+    }
+    if not bus.access.enabled:
+        return zenoh.open(zenoh_config(bus, listen=listen, connect=[], extra_json5=extra))
+    if credentials is None:
+        credentials = load_credentials(bus.access.credentials_file)
+    extra["access_control"] = acl_config(Keys(bus.key_prefix), bus.access, credentials)
+    with tempfile.TemporaryDirectory(prefix="rtctl-zenoh-router-") as tmp:
+        extra["transport/auth/usrpwd"] = {"dictionary_file": _private_dictionary(tmp, credentials)}
+        return zenoh.open(zenoh_config(bus, listen=listen, connect=[], extra_json5=extra))
 
 
 def describe_acl(acl: Mapping[str, Any]) -> str:

@@ -54,11 +54,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _console(
-    bus_json: str, creds_path: str, trials: int, flood_s: float, out_q
+    bus_json: str, creds_path: str, trials: int, flood_s: float, out_q, netns: str | None = None
 ) -> None:  # pragma: no cover - child process
-    """The driving console (other process): returns put times of go and stop per trial."""
+    """The driving console (other process): returns put times of go and stop per trial.
+
+    ``netns``: play a host of a :class:`rtctl.netns_lab.NetnsLab` (`rtctl bench deploy`).
+    """
     import queue
     import threading
+
+    if netns is not None:  # before zenoh starts any thread
+        from rtctl.netns_lab import enter_netns
+
+        enter_netns(netns)
 
     from rtctl.bus import Keys
     from rtctl.messages import CommandMessage, SafetyMessage, SafetyStateMessage, decode, encode
@@ -209,8 +217,21 @@ def _match(puts: list[float], events: list[float], max_gap_s: float = 1.0) -> li
     return out
 
 
-def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, Any]:
-    """Run the trials; returns go and stop latencies (ms) and the loop's figures."""
+def measure(
+    trials: int,
+    config: str | None,
+    flood_s: float = 0.0,
+    *,
+    bus: Any = None,
+    credentials_path: str | Path | None = None,
+    console_netns: str | None = None,
+) -> dict[str, Any]:
+    """Run the trials; returns go and stop latencies (ms) and the loop's figures.
+
+    ``bus`` (a BusSettings), ``credentials_path`` and ``console_netns``: the
+    several-machine run of `rtctl bench deploy` (the service behind a router,
+    the console on another host); default: loopback, fresh credentials.
+    """
     import threading
 
     import numpy as np
@@ -226,13 +247,16 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
 
     cfg = load_config(config)
     tmp = tempfile.TemporaryDirectory(prefix="rtctl-bench-stop-")
-    creds_path = generate_credentials(Path(tmp.name) / "credentials.toml")
+    creds_path = credentials_path or generate_credentials(Path(tmp.name) / "credentials.toml")
     creds = load_credentials(creds_path)
     import socket
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        cfg.bus.service_endpoints = [f"tcp/127.0.0.1:{s.getsockname()[1]}"]
+    if bus is not None:
+        cfg.bus = bus
+    else:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            cfg.bus.service_endpoints = [f"tcp/127.0.0.1:{s.getsockname()[1]}"]
     stop_calls: list[float] = []
     stop_issued: list[float] = []
     stop_latched: list[float] = []
@@ -308,7 +332,7 @@ def measure(trials: int, config: str | None, flood_s: float = 0.0) -> dict[str, 
             out_q = multiprocessing.get_context("spawn").Queue()
             child = multiprocessing.get_context("spawn").Process(
                 target=_console,
-                args=(cfg.bus.model_dump_json(), str(creds_path), trials, flood_s, out_q),
+                args=(cfg.bus.model_dump_json(), str(creds_path), trials, flood_s, out_q, console_netns),
                 daemon=True,
             )
             child.start()

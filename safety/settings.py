@@ -59,6 +59,55 @@ class AccessSettings(_Section):
         return v
 
 
+class RouterSettings(_Section):
+    """Several machines: every node, the service included, connects to one Zenoh router.
+
+    Empty ``endpoints`` (the default): the desk topology, a star around the
+    service.  Set (the same ``[bus.router]`` on every host): each node opens
+    its session towards these endpoints and the service listens on nothing,
+    so its only link is the one it opened to the router.  The router
+    (``rtctl router``) checks every node's user/password and applies the
+    per-user ACL; the service applies its own ACL to that link (subject: the
+    router's Zenoh id ``zid``, configured on both sides).
+    """
+
+    endpoints: list[str] = Field(default_factory=list)
+    # where `rtctl router` listens (on the router host); empty: the port of ``endpoints`` on every address
+    listen: list[str] = Field(default_factory=list)
+    # the router's Zenoh id (1-32 lowercase hex digits, not all zero); the service trusts this id's link only
+    zid: str = Field("5eed0a11c0de0001", pattern=r"^[0-9a-f]{1,32}$")
+    # machine-side keys that nodes on other hosts put (a camera PC's tracking); the service's own
+    # (robot/state, safety/state, events, plan, ar/scene) never arrive over the router's link
+    relayed_service_put: list[str] = Field(default_factory=lambda: ["registration/live"])
+
+    @field_validator("endpoints", "listen")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        import re
+
+        for e in v:
+            if not re.match(r"^(tcp|tls|quic|udp)/[^\s]+:\d{1,5}$", e):
+                raise ValueError(f"{e!r} is not a Zenoh endpoint like 'tcp/169.254.77.1:7447'")
+        return v
+
+    @field_validator("relayed_service_put")
+    @classmethod
+    def _suffixes(cls, v: list[str]) -> list[str]:
+        import re
+
+        for s in v:
+            if not re.match(_SUFFIX_PATTERN, s):
+                raise ValueError(f"{s!r} is not a key suffix like 'registration/live'")
+        return v
+
+    @field_validator("zid")
+    @classmethod
+    def _zid(cls, v: str) -> str:
+        if not v.strip("0"):
+            raise ValueError("a Zenoh id may not be all zero")
+        return v
+
+
 class BusSettings(_Section):
     """Zenoh: peer mode on loopback with multicast scouting off by default.
 
@@ -83,6 +132,7 @@ class BusSettings(_Section):
     # a stop waiting in a normal-priority rx thread behind CPU-bound work reaches the loop late; 0: normal
     realtime_priority: int = Field(60, ge=0, le=99)
     access: AccessSettings = Field(default_factory=AccessSettings)
+    router: RouterSettings = Field(default_factory=RouterSettings)
 
 
 class StalenessSettings(_Section):

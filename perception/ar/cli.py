@@ -32,20 +32,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)"
     )
+    parser.add_argument(
+        "--credentials", metavar="FILE", help="credentials file (default [bus.access]); logs in as headset"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    import zenoh
-
     from perception.ar.bridge import ArBridge
     from perception.ar.scene import SceneError, ScenePublisher, scene_from_config
     from perception.imaging.io import ImageError
-    from rtctl.bus import Keys, zenoh_config
+    from rtctl.bus import Keys
     from rtctl.config import ConfigError, load_config
     from rtctl.plan import PlanError
+    from safety.access import AccessError, credentials_for, open_session
+    from safety.machine import Role
 
     overrides: dict = {}
     if args.scene_dir:
@@ -59,7 +62,14 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write("building the scene ...\n")
         sys.stdout.flush()
         doc = scene_from_config(cfg)
-    except (ConfigError, SceneError, PlanError, ImageError, ValueError) as exc:
+        # the headset user may serve the AR scene and read everything, nothing else (safety.access)
+        creds = credentials_for(cfg, args.credentials)
+        if creds is not None and creds.headset is None:
+            raise AccessError(
+                f"{cfg.bus.access.credentials_file} has no [headset] user for the AR bridge; "
+                "make a new file with `rtctl credentials --force` and copy it to every host"
+            )
+    except (ConfigError, SceneError, PlanError, ImageError, ValueError, AccessError) as exc:
         sys.stderr.write(f"rtctl ar: {exc}\n")
         return 2
     ar = cfg.perception.ar
@@ -67,7 +77,16 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with zenoh.open(zenoh_config(cfg.bus, listen=args.listen, connect=args.connect)) as session:
+    session = open_session(
+        cfg.bus,
+        Role.OPERATOR,  # only its liveliness keys would follow the role; the login is the headset user's
+        creds,
+        enforce=False,
+        listen=args.listen,
+        connect=args.connect,
+        user=creds.headset if creds is not None else None,
+    )
+    with session:
         publisher = ScenePublisher(session, keys, doc)
         bridge = ArBridge(session, keys, ar.host, ar.http_port, ar.robot_state_forward_hz)
         try:
