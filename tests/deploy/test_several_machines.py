@@ -25,7 +25,7 @@ from safety.access import generate_credentials, load_credentials
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLES = REPO / "config" / "examples" / "several-machines"
 NODE = Path(__file__).with_name("bus_node.py")
-TIMEOUT_S = 30.0
+TIMEOUT_S = 60.0  # process start-ups (imports, a Zenoh session) on the loaded 2-core machine
 _REASON = unavailable_reason()
 pytestmark = [pytest.mark.integration, pytest.mark.skipif(_REASON is not None, reason=str(_REASON))]
 ENV = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
@@ -98,7 +98,7 @@ class Proc:
         self.p.stdin.write(line + "\n")
         self.p.stdin.flush()
 
-    def stop(self) -> None:
+    def terminate(self) -> None:
         if self.p.poll() is None:
             if self.p.stdin:
                 try:
@@ -106,11 +106,15 @@ class Proc:
                 except OSError:
                     pass
             self.p.terminate()
-            try:
-                self.p.wait(15)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait(15)
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        self.terminate()
+        try:
+            self.p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.lines.append(f"[{self.name}: no exit {timeout_s} s after SIGTERM: killed]\n")
+            self.p.kill()
+            self.p.wait(10)
 
 
 @pytest.fixture
@@ -121,8 +125,10 @@ def lab():
         try:
             yield lab
         finally:
+            for p in procs:  # all at once: their shutdowns overlap
+                p.terminate()
             for p in reversed(procs):
-                p.stop()
+                p.stop(5.0)
     assert lab.leftovers() == []
 
 
@@ -311,6 +317,7 @@ with SimulatorProcess(host="127.0.0.2", config=sys.argv[1]) as sim:
             time.sleep(0.02)
 
 
+@pytest.mark.timeout(600)  # a speech node, the AR scene and the service start on the loaded 2-core machine
 def test_procedure_across_hosts_and_a_cut_safety_link(lab, tmp_path):
     """Select by voice, arm, go, stop, reset across the router; then the safety console's cable is cut while moving."""
     creds_path = generate_credentials(tmp_path / "credentials.toml")
@@ -357,19 +364,35 @@ def test_procedure_across_hosts_and_a_cut_safety_link(lab, tmp_path):
                                       str(mic_cfg)), timeout_s=300)
     lab.procs.append(_Done("listen", listen.stdout + listen.stderr))
     assert listen.returncode == 0 and ": FG2 (" in listen.stdout, listen.stdout + listen.stderr
-    deadline = time.monotonic() + 30
-    while (r := send("operator", op_cfg, "operator", "arm")).returncode != 0:  # until the console's token is seen
-        assert time.monotonic() < deadline, r.stdout + r.stderr
-    assert send("operator", op_cfg, "operator", "go").returncode == 0
-    arm.wait(lambda: arm.speed() > 0, "the arm never moved")
+    def arm_and_go() -> None:
+        """arm, go until moving; a stop the service raised by itself on the loaded machine (a stalled arm
+        stream: its audit record says which) is reset by the safety officer and the pair tried again"""
+        deadline = time.monotonic() + 60
+        while True:
+            assert time.monotonic() < deadline, "never moving" + _stops(audit)
+            r = send("operator", op_cfg, "operator", "arm")
+            if r.returncode == 0:
+                r = send("operator", op_cfg, "operator", "go")
+                if r.returncode == 0:
+                    break
+            if "reset first" in r.stdout:
+                assert send("safety", sf_cfg, "safety", "reset").returncode == 0
+            # else: the service has not seen the safety console's token yet; try again
+        arm.wait(lambda: arm.speed() > 0, "the arm never moved" + _stops(audit))
+
+    arm_and_go()
     console.send("stop from the console")
     arm.wait(lambda: arm.speed() == 0, "the arm did not stop", 5.0)
-    assert send("operator", op_cfg, "operator", "reset").returncode != 0  # only the safety officer resets
+    # only the safety officer resets: an operator's reset on the bus is dropped by the router, the arm stays stopped
+    forged = node(lab, "operator", "operator reset", config=str(op_cfg), role="operator",
+                  wait_key="seed/console/command",
+                  puts=[["seed/safety/reset", json.dumps({"seq": 1, "reason": "operator tries", "sender": "op"})]])
+    _ready(forged)
+    forged.wait_for(lambda ln: '"put"' in ln)
+    assert send("operator", op_cfg, "operator", "arm").returncode != 0  # still stopped
     assert send("safety", sf_cfg, "safety", "reset").returncode == 0
     # moving again, then the safety console's cable is pulled
-    assert send("operator", op_cfg, "operator", "arm").returncode == 0
-    assert send("operator", op_cfg, "operator", "go").returncode == 0
-    arm.wait(lambda: arm.speed() > 0, "the arm never moved (second go)")
+    arm_and_go()
     n_stops = len(arm.stop_times())
     t_cut = time.monotonic()
     lab.cut("safety")
@@ -399,11 +422,21 @@ def test_procedure_across_hosts_and_a_cut_safety_link(lab, tmp_path):
     assert not any(s in audit.read_text() for s in secrets)
 
 
+def _stops(audit: Path) -> str:
+    """The stop records of the service's audit log (for a failure message)."""
+    if not audit.exists():
+        return "\n(no audit log)"
+    return "\naudit stops:\n" + "\n".join(ln for ln in audit.read_text().splitlines() if '"kind":"stop"' in ln)
+
+
 class _Done:
     """A finished command's output, kept with the running ones for the password check."""
 
     def __init__(self, name: str, text: str):
         self.name, self.lines = name, [text]
 
-    def stop(self) -> None:
+    def terminate(self) -> None:
+        pass
+
+    def stop(self, timeout_s: float = 0.0) -> None:
         pass

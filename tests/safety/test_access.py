@@ -60,6 +60,7 @@ def test_bad_credentials_named(tmp_path):
     bad.write_text(
         '[operator]\nuser = "op"\npassword = "short"\n[safety]\nuser="s"\npassword="x:yyyyyyyyyyyyy"\n'
     )
+    bad.chmod(0o600)
     with pytest.raises(AccessError) as err:
         load_credentials(bad)
     msg = str(err.value)
@@ -67,12 +68,51 @@ def test_bad_credentials_named(tmp_path):
 
 
 def test_example_credentials_file_validates():
-    creds = load_credentials(REPO / "config" / "credentials.example.toml")
+    creds = load_credentials(REPO / "config" / "credentials.example.toml", require_private=False)
     assert creds.of(Role.SAFETY).user == "safety"
 
 
+@pytest.mark.parametrize("mode", [0o644, 0o604, 0o640, 0o660, 0o606])
+def test_credentials_readable_by_others_refused_with_the_fix(tmp_path, mode):
+    path = generate_credentials(tmp_path / "credentials.toml")
+    load_credentials(path)  # 0600 as written
+    path.chmod(mode)
+    with pytest.raises(AccessError) as err:
+        load_credentials(path)
+    msg = str(err.value)
+    assert str(path) in msg and f"{mode:04o}" in msg and f"chmod 600 {path}" in msg
+    path.chmod(0o600)
+    assert load_credentials(path).of(Role.SAFETY).user == "safety"
+
+
+def test_credentials_created_private_even_with_a_permissive_umask(tmp_path):
+    old = os.umask(0)
+    try:
+        path = generate_credentials(tmp_path / "sub" / "credentials.toml")
+        assert oct(path.stat().st_mode & 0o777) == "0o600"
+        forced = generate_credentials(path, force=True)
+        assert oct(forced.stat().st_mode & 0o777) == "0o600"
+    finally:
+        os.umask(old)
+
+
+def test_passwords_never_in_repr_or_errors(tmp_path):
+    creds = load_credentials(generate_credentials(tmp_path / "credentials.toml"))
+    shown = " ".join([repr(creds), str(creds), repr(creds.of(Role.SAFETY)), str(creds.model_fields_set)])
+    assert creds.secrets() and not any(p in shown for p in creds.secrets())
+    bad = tmp_path / "bad.toml"
+    fd = os.open(bad, os.O_WRONLY | os.O_CREAT, 0o600)
+    secret = "pass:word-with-colon-xyz"  # invalid (':'): the error names the field, never the value
+    with os.fdopen(fd, "w") as fh:
+        fh.write(f'[operator]\nuser = "o"\npassword = "{secret}"\n[safety]\nuser = "s"\npassword = "{"s" * 12}"\n'
+                 f'[service]\nuser = "v"\npassword = "{"v" * 12}"\n')
+    with pytest.raises(AccessError) as err:
+        load_credentials(bad)
+    assert "operator.password" in str(err.value) and secret not in str(err.value)
+
+
 def test_acl_generated_from_config():
-    creds = load_credentials(REPO / "config" / "credentials.example.toml")
+    creds = load_credentials(REPO / "config" / "credentials.example.toml", require_private=False)
     acl = acl_config(KEYS, AccessSettings(), creds)
     assert acl["default_permission"] == "deny"
     rules = {r["id"]: r for r in acl["rules"]}
@@ -178,7 +218,13 @@ def test_wrong_password_delivers_nothing(bus_rig):
     data = creds.model_dump()
     data["operator"]["password"] = "not-the-password-at-all"
     intruder = peer(Role.OPERATOR, Credentials.model_validate(data))
+    # nor can a wrong or a missing login read the command keys
+    anonymous = open_session(bus.model_copy(update={"access": AccessSettings(enabled=False)}), Role.OPERATOR)
+    read: queue.Queue = queue.Queue()
+    intruder_subs = [s.declare_subscriber(f"{KEYS.prefix}/**", lambda x: read.put(x.payload.to_string()))
+                     for s in (intruder, anonymous)]
     intruder.put(KEYS.console_command, "from intruder")
+    anonymous.put(KEYS.console_command, "from anonymous")
     # control: a correct session connected after the intruder is admitted and delivers
     operator = peer(Role.OPERATOR)
     console = operator.declare_publisher(KEYS.console_command)
@@ -186,9 +232,22 @@ def test_wrong_password_delivers_nothing(bus_rig):
     intruder.put(KEYS.console_command, "from intruder")
     console.put("from operator")
     assert got.get(timeout=TIMEOUT_S) == "from operator"
-    assert list(intruder.info.peers_zid()) == []
+    assert list(intruder.info.peers_zid()) == [] and list(anonymous.info.peers_zid()) == []
     assert [str(z) for z in service.info.peers_zid()] == [str(operator.zid())]
     assert got.empty()
+    # the service publishes on a command key too (a legitimate reader would get it): the intruders read nothing
+    reader = peer(Role.SAFETY)
+    seen: queue.Queue = queue.Queue()
+    reader_sub = reader.declare_subscriber(KEYS.console_command, lambda x: seen.put(x.payload.to_string()))
+    probe = service.declare_publisher(KEYS.console_command)
+    _wait_matching(probe)
+    probe.put("service-side sentinel")
+    assert seen.get(timeout=TIMEOUT_S) == "service-side sentinel"
+    # what they read is only what they put themselves (Zenoh delivers a session's puts to its own subscribers)
+    assert set(read.queue) <= {"from intruder", "from anonymous"}
+    for s in (*intruder_subs, reader_sub):
+        s.undeclare()
+    anonymous.close()
     sub.undeclare()
 
 
