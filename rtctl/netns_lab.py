@@ -114,8 +114,20 @@ class NetnsLab:
             _ip("netns", "add", h.netns)
             self._made.append(h.netns)
             # made inside the host's namespace, so no interface ever appears in the caller's namespace
-            _ip("-n", h.netns, "link", "add", h.host_port, "type", "veth", "peer", "name", h.switch_port,
-                "netns", self.lan)
+            _ip(
+                "-n",
+                h.netns,
+                "link",
+                "add",
+                h.host_port,
+                "type",
+                "veth",
+                "peer",
+                "name",
+                h.switch_port,
+                "netns",
+                self.lan,
+            )
             _ip("-n", h.netns, "addr", "add", f"{h.address}/24", "dev", h.host_port)
             _ip("-n", h.netns, "link", "set", h.host_port, "up")
             _ip("-n", h.netns, "link", "set", "lo", "up")

@@ -308,7 +308,11 @@ def acl_config(keys: Keys, access: "AccessSettings", credentials: Credentials) -
         )
         subjects.append({"id": "headset", "usernames": [credentials.headset.user]})
         policies.append(
-            {"id": "headset_policy", "subjects": ["headset"], "rules": ["subscribe", "query", "receive", "headset_serve"]}
+            {
+                "id": "headset_policy",
+                "subjects": ["headset"],
+                "rules": ["subscribe", "query", "receive", "headset_serve"],
+            }
         )
     return {
         "enabled": True,
@@ -458,9 +462,10 @@ def open_session(
         return zenoh.open(zenoh_config(bus, listen=listen, connect=connect, extra_json5=extra))
     assert credentials is not None
     keys = Keys(bus.key_prefix)
-    extra["access_control"] = (
-        service_acl_via_router(keys, bus, credentials) if routed else acl_config(keys, bus.access, credentials)
-    )
+    if routed:
+        extra["access_control"] = service_acl_via_router(keys, bus, credentials)
+    else:
+        extra["access_control"] = acl_config(keys, bus.access, credentials)
     if not listen:  # nobody connects to this session: no dictionary to check them against
         return zenoh.open(zenoh_config(bus, listen=listen, connect=connect, extra_json5=extra))
     # the dictionary exists on disk (0600, private directory) only while the session opens

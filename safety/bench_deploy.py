@@ -86,9 +86,10 @@ def measure_router(trials: int, config: str | None) -> dict[str, Any]:
     from safety.access import generate_credentials
 
     cfg = load_config(config)
-    with tempfile.TemporaryDirectory(prefix="rtctl-bench-deploy-") as tmp, NetnsLab(
-        ("router", "arm", "safety")
-    ) as lab:
+    with (
+        tempfile.TemporaryDirectory(prefix="rtctl-bench-deploy-") as tmp,
+        NetnsLab(("router", "arm", "safety")) as lab,
+    ):
         creds = generate_credentials(Path(tmp) / "credentials.toml")
         bus = cfg.bus.model_copy(deep=True)
         bus.router.endpoints = [lab.endpoint("router")]
@@ -100,8 +101,14 @@ def measure_router(trials: int, config: str | None) -> dict[str, Any]:
         )
         env = dict(os.environ, PYTHONPATH=str(_REPO))
         router = subprocess.Popen(
-            lab.hosts["router"].argv(sys.executable, "-m", "rtctl.cli", "router", "--config", str(router_cfg)),
-            cwd=_REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            lab.hosts["router"].argv(
+                sys.executable, "-m", "rtctl.cli", "router", "--config", str(router_cfg)
+            ),
+            cwd=_REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
         )
         try:
             _wait_line(router, "rtctl router: up", 60.0)
@@ -117,11 +124,18 @@ def measure_router(trials: int, config: str | None) -> dict[str, Any]:
             code = "import sys; from safety.bench_deploy import _inner; _inner(sys.argv[1])"
             arm = subprocess.run(
                 lab.hosts["arm"].argv(sys.executable, "-c", code, str(Path(tmp) / "spec.json")),
-                cwd=_REPO, env=env, capture_output=True, text=True, timeout=600 + 5 * trials,
+                cwd=_REPO,
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=600 + 5 * trials,
             )
             out = Path(spec["out"])
             if not out.exists():
-                return {"error": f"the arm PC's run ended ({arm.returncode}) without figures: {arm.stderr[-2000:]}"}
+                return {
+                    "error": f"the arm PC's run ended ({arm.returncode}) without figures: "
+                    f"{arm.stderr[-2000:]}"
+                }
             data = json.loads(out.read_text())
             data["topology"] = {
                 "router": lab.endpoint("router"),
@@ -162,20 +176,39 @@ def run(args: argparse.Namespace) -> int:
             continue
         seen = summarize(data["stop_seen_ms"], (50, 99))
         latched = summarize(data["stop_latched_ms"], (50, 99))
-        rows.append([
-            name, len(data["stop_seen_ms"]), seen["p50"], seen["p99"], seen["max"], latched["p99"],
-            data["trial_failures"], data["loop"]["overruns"],
-        ])
+        rows.append(
+            [
+                name,
+                len(data["stop_seen_ms"]),
+                seen["p50"],
+                seen["p99"],
+                seen["max"],
+                latched["p99"],
+                data["trial_failures"],
+                data["loop"]["overruns"],
+            ]
+        )
         out["runs"][name] = {
             "trials": len(data["stop_seen_ms"]),
             "latency_ms": {"p50": seen["p50"], "p99": seen["p99"], "max": seen["max"]},
             "latched_latency_ms": {"p50": latched["p50"], "p99": latched["p99"], "max": latched["max"]},
             "samples_ms": data["stop_seen_ms"],
-            "other": {k: v for k, v in data.items() if k not in ("stop_seen_ms", "go_seen_ms", "console_encode_ms")},
+            "other": {
+                k: v for k, v in data.items() if k not in ("stop_seen_ms", "go_seen_ms", "console_encode_ms")
+            },
         }
     print_table(
         "rtctl bench deploy: safety/stop put -> servoStop seen by the simulator, loopback vs across a router",
-        ["topology", "trials", "p50 ms", "p99 ms", "max ms", "latched p99 ms", "failed trials", "loop overruns"],
+        [
+            "topology",
+            "trials",
+            "p50 ms",
+            "p99 ms",
+            "max ms",
+            "latched p99 ms",
+            "failed trials",
+            "loop overruns",
+        ],
         rows,
     )
     router = out["runs"].get("router", {})

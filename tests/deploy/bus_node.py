@@ -17,11 +17,11 @@ import threading
 
 def main() -> None:
     spec = json.loads(sys.argv[1])
+    from rtctl.bus import Keys
     from rtctl.config import load_config
     from safety.access import UserCredential, load_credentials, open_session
     from safety.liveliness import declare_node_token
     from safety.machine import Role
-    from rtctl.bus import Keys
 
     cfg = load_config(spec["config"])
     role = Role(spec["role"])
@@ -46,13 +46,18 @@ def main() -> None:
     keys = Keys(cfg.bus.key_prefix)
     objs = []
     if spec.get("subscribe"):
-        objs.append(session.declare_subscriber(
-            spec["subscribe"], lambda s: say(got=str(s.key_expr), payload=s.payload.to_bytes().decode("utf-8", "replace"))
-        ))
+        objs.append(
+            session.declare_subscriber(
+                spec["subscribe"],
+                lambda s: say(got=str(s.key_expr), payload=s.payload.to_bytes().decode("utf-8", "replace")),
+            )
+        )
     if spec.get("watch_alive"):  # every liveliness token this session sees appear
-        objs.append(session.liveliness().declare_subscriber(
-            keys.alive_all, lambda s: say(alive=str(s.key_expr), kind=str(s.kind)), history=True
-        ))
+        objs.append(
+            session.liveliness().declare_subscriber(
+                keys.alive_all, lambda s: say(alive=str(s.key_expr), kind=str(s.kind)), history=True
+            )
+        )
     if spec.get("raw_token"):  # any key, as a forger would
         objs.append(session.liveliness().declare_token(spec["raw_token"]))
     if spec.get("token"):
@@ -64,8 +69,12 @@ def main() -> None:
         listener = pub.declare_matching_listener(lambda st: st.matching and ready.set())
         matched = pub.matching_status.matching or ready.wait(spec.get("wait_s", 10.0))
         listener.undeclare()
-    say(ready=True, matched=bool(matched), routers=[str(z) for z in session.info.routers_zid()],
-        peers=[str(z) for z in session.info.peers_zid()])
+    say(
+        ready=True,
+        matched=bool(matched),
+        routers=[str(z) for z in session.info.routers_zid()],
+        peers=[str(z) for z in session.info.peers_zid()],
+    )
     for key, payload in spec.get("puts", []):
         session.put(key, payload)
         say(put=key)

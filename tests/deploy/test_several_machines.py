@@ -17,8 +17,8 @@ import tomllib
 from pathlib import Path
 
 import pytest
-
 from conftest import SIM_TEST_OVERRIDE, write_toml  # tests/ is on sys.path (rootdir conftest)
+
 from rtctl.netns_lab import NetnsLab, unavailable_reason
 from safety.access import generate_credentials, load_credentials
 
@@ -61,7 +61,12 @@ class Proc:
         self.lines: list[str] = []
         self._q: queue.Queue = queue.Queue()
         self.p = subprocess.Popen(
-            argv, cwd=REPO, env=ENV, text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            argv,
+            cwd=REPO,
+            env=ENV,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
             stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
         )
         threading.Thread(target=self._read, daemon=True).start()
@@ -147,8 +152,9 @@ def node(lab, host: str, name: str, **spec) -> Proc:
 
 
 def run_on(lab, host: str, argv: list[str], timeout_s: float = 60.0) -> subprocess.CompletedProcess:
-    return subprocess.run(lab.hosts[host].argv(*argv), cwd=REPO, env=ENV, capture_output=True, text=True,
-                          timeout=timeout_s)
+    return subprocess.run(
+        lab.hosts[host].argv(*argv), cwd=REPO, env=ENV, capture_output=True, text=True, timeout=timeout_s
+    )
 
 
 def _router(lab, tmp: Path, creds: Path, **extra) -> Proc:
@@ -179,39 +185,90 @@ def test_roles_hold_through_the_router(lab, tmp_path):
     arm = _cfg(tmp_path, "arm-pc", creds_path)
     op_cfg = _cfg(tmp_path, "operator-console", creds_path)
     sf_cfg = _cfg(tmp_path, "safety-console", creds_path)
-    service = node(lab, "arm", "service", config=str(arm), role="service", enforce=True, subscribe="seed/**",
-                   watch_alive=True)
+    service = node(
+        lab,
+        "arm",
+        "service",
+        config=str(arm),
+        role="service",
+        enforce=True,
+        subscribe="seed/**",
+        watch_alive=True,
+    )
     assert _ready(service)["routers"] == ["5eed0a11c0de0001"]
     # intruders on the microphone PC's and the headset's host: a wrong password, and no login at all
-    wrong = node(lab, "mic", "wrong-password", config=str(op_cfg), role="operator", user="operator",
-                 password="not-the-password-at-all", subscribe="seed/**",
-                 puts=[["seed/console/command", '{"seq": 1, "text": "arm"}'], ["seed/safety/reset", "{}"]])
-    anonymous = node(lab, "headset", "no-login", config=str(op_cfg), role="operator", no_login=True,
-                     subscribe="seed/**", puts=[["seed/console/command", '{"seq": 2, "text": "go"}']])
+    wrong = node(
+        lab,
+        "mic",
+        "wrong-password",
+        config=str(op_cfg),
+        role="operator",
+        user="operator",
+        password="not-the-password-at-all",
+        subscribe="seed/**",
+        puts=[["seed/console/command", '{"seq": 1, "text": "arm"}'], ["seed/safety/reset", "{}"]],
+    )
+    anonymous = node(
+        lab,
+        "headset",
+        "no-login",
+        config=str(op_cfg),
+        role="operator",
+        no_login=True,
+        subscribe="seed/**",
+        puts=[["seed/console/command", '{"seq": 2, "text": "go"}']],
+    )
     # nothing on the lab's switch reaches the service directly: it listens on nothing
-    direct = run_on(lab, "mic", [sys.executable, "-c",
-                                 "import socket; socket.create_connection(('169.254.77.10', 7447), 3)"])
+    direct = run_on(
+        lab,
+        "mic",
+        [sys.executable, "-c", "import socket; socket.create_connection(('169.254.77.10', 7447), 3)"],
+    )
     assert "ConnectionRefusedError" in direct.stderr
     for intruder in (wrong, anonymous):
         d = _ready(intruder)
         assert d.get("routers", []) == [] or "error" in d, f"{intruder.name} got a link: {d}"
     operator = node(
-        lab, "operator", "operator", config=str(op_cfg), role="operator", wait_key="seed/console/command",
+        lab,
+        "operator",
+        "operator",
+        config=str(op_cfg),
+        role="operator",
+        wait_key="seed/console/command",
         raw_token="seed/alive/safety/fake-console",
-        puts=[["seed/safety/stop", "op-stop"], ["seed/safety/reset", "op-reset"],
-              ["seed/robot/state", "op-forged-state"], ["seed/events", "op-forged-event"],
-              ["seed/console/command", "op-sentinel"]],
+        puts=[
+            ["seed/safety/stop", "op-stop"],
+            ["seed/safety/reset", "op-reset"],
+            ["seed/robot/state", "op-forged-state"],
+            ["seed/events", "op-forged-event"],
+            ["seed/console/command", "op-sentinel"],
+        ],
     )
     assert _ready(operator)["matched"]
     service.wait_for(lambda ln: "op-sentinel" in ln)
-    safety = node(lab, "safety", "safety", config=str(sf_cfg), role="safety", wait_key="seed/safety/stop",
-                  token="officer", subscribe="seed/console/**",
-                  puts=[["seed/safety/stop", "officer-stop"]])
+    safety = node(
+        lab,
+        "safety",
+        "safety",
+        config=str(sf_cfg),
+        role="safety",
+        wait_key="seed/safety/stop",
+        token="officer",
+        subscribe="seed/console/**",
+        puts=[["seed/safety/stop", "officer-stop"]],
+    )
     assert _ready(safety)["matched"]
     service.wait_for(lambda ln: "officer-stop" in ln)
     # a legitimate reader elsewhere sees the operator's commands; the intruders, subscribed first, nothing
-    operator2 = node(lab, "operator", "operator-2", config=str(op_cfg), role="operator",
-                     wait_key="seed/console/command", puts=[["seed/console/command", "op-sentinel-2"]])
+    operator2 = node(
+        lab,
+        "operator",
+        "operator-2",
+        config=str(op_cfg),
+        role="operator",
+        wait_key="seed/console/command",
+        puts=[["seed/console/command", "op-sentinel-2"]],
+    )
     assert _ready(operator2)["matched"]
     service.wait_for(lambda ln: "op-sentinel-2" in ln)
     safety.wait_for(lambda ln: "op-sentinel-2" in ln)
@@ -236,7 +293,8 @@ cfg = load_config(sys.argv[1])
 creds = load_credentials(cfg.bus.access.credentials_file)
 with tempfile.TemporaryDirectory() as tmp:
     open(tmp + "/users.txt", "w").write(creds.dictionary())
-    extra = {"mode": "router", "id": cfg.bus.router.zid, "transport/auth/usrpwd": {"dictionary_file": tmp + "/users.txt"}}
+    auth = {"dictionary_file": tmp + "/users.txt"}
+    extra = {"mode": "router", "id": cfg.bus.router.zid, "transport/auth/usrpwd": auth}
     s = zenoh.open(zenoh_config(cfg.bus, listen=["tcp/0.0.0.0:7447"], connect=[], extra_json5=extra))
 print("up", flush=True)
 threading.Event().wait()
@@ -244,7 +302,7 @@ threading.Event().wait()
 
 
 def test_service_trusts_only_the_router_link(lab, tmp_path):
-    """A router that applies no ACL cannot forge the service's own keys; a router of another id delivers nothing."""
+    """A router without an ACL cannot forge the service's keys; a router of another id delivers nothing."""
     creds_path = generate_credentials(tmp_path / "credentials.toml")
     arm = _cfg(tmp_path, "arm-pc", creds_path)
     op_cfg = _cfg(tmp_path, "operator-console", creds_path)
@@ -253,11 +311,22 @@ def test_service_trusts_only_the_router_link(lab, tmp_path):
     router.wait_for(lambda ln: "up" in ln)
     service = node(lab, "arm", "service", config=str(arm), role="service", enforce=True, subscribe="seed/**")
     assert _ready(service)["routers"] == ["5eed0a11c0de0001"]
-    forger = node(lab, "operator", "forger", config=str(op_cfg), role="operator",
-                  wait_key="seed/console/command",
-                  puts=[["seed/robot/state", "forged"], ["seed/safety/state", "forged"], ["seed/events", "forged"],
-                        ["seed/plan/active", "forged"], ["seed/ar/scene", "forged"],
-                        ["seed/console/command", "sentinel"]])
+    forger = node(
+        lab,
+        "operator",
+        "forger",
+        config=str(op_cfg),
+        role="operator",
+        wait_key="seed/console/command",
+        puts=[
+            ["seed/robot/state", "forged"],
+            ["seed/safety/state", "forged"],
+            ["seed/events", "forged"],
+            ["seed/plan/active", "forged"],
+            ["seed/ar/scene", "forged"],
+            ["seed/console/command", "sentinel"],
+        ],
+    )
     assert _ready(forger)["matched"], forger.lines
     service.wait_for(lambda ln: "sentinel" in ln)
     assert [p for _, p in _got(service)] == ["sentinel"]
@@ -265,11 +334,20 @@ def test_service_trusts_only_the_router_link(lab, tmp_path):
         p.stop()
     # a router under another Zenoh id at the same address: the service's link to it carries nothing
     _router(lab, tmp_path, creds_path, bus={"router": {"zid": "bad0bad0bad0bad0"}})
-    service = node(lab, "arm", "service-2", config=str(arm), role="service", enforce=True, subscribe="seed/**")
+    service = node(
+        lab, "arm", "service-2", config=str(arm), role="service", enforce=True, subscribe="seed/**"
+    )
     assert _ready(service)["routers"] == ["bad0bad0bad0bad0"]
-    operator = node(lab, "operator", "operator", config=str(op_cfg), role="operator",
-                    wait_key="seed/console/command", wait_s=3.0,
-                    puts=[["seed/console/command", "to-the-wrong-router"]])
+    operator = node(
+        lab,
+        "operator",
+        "operator",
+        config=str(op_cfg),
+        role="operator",
+        wait_key="seed/console/command",
+        wait_s=3.0,
+        puts=[["seed/console/command", "to-the-wrong-router"]],
+    )
     assert _ready(operator)["matched"] is False  # the service's subscriber never shows through that router
     time.sleep(0.5)  # nothing to wait for: a delivery would come within this; the check is that none came
     assert _got(service) == []
@@ -292,7 +370,9 @@ with SimulatorProcess(host="127.0.0.2", config=sys.argv[1]) as sim:
 """
 
     def __init__(self, lab, sim_cfg: Path):
-        self.proc = start(lab, "arm", [sys.executable, "-c", self.CODE, str(sim_cfg)], "simulator", stdin=True)
+        self.proc = start(
+            lab, "arm", [sys.executable, "-c", self.CODE, str(sim_cfg)], "simulator", stdin=True
+        )
         self.proc.wait_for(lambda ln: '"ready"' in ln, 60.0)
         self._lock = threading.Lock()
 
@@ -319,30 +399,67 @@ with SimulatorProcess(host="127.0.0.2", config=sys.argv[1]) as sim:
 
 @pytest.mark.timeout(600)  # a speech node, the AR scene and the service start on the loaded 2-core machine
 def test_procedure_across_hosts_and_a_cut_safety_link(lab, tmp_path):
-    """Select by voice, arm, go, stop, reset across the router; then the safety console's cable is cut while moving."""
+    """Select by voice, arm, go, stop, reset across the router; the safety console cut off while moving."""
     creds_path = generate_credentials(tmp_path / "credentials.toml")
     creds = load_credentials(creds_path)
     audit = tmp_path / "audit.jsonl"
     _router(lab, tmp_path, creds_path)
     sim_cfg = write_toml(tmp_path / "sim.toml", {"simulator": SIM_TEST_OVERRIDE["simulator"]})
-    arm_cfg = _cfg(tmp_path, "arm-pc", creds_path, loop=SIM_TEST_OVERRIDE["loop"], arm=SIM_TEST_OVERRIDE["arm"],
-                   safety={"audit_path": str(audit), "staleness": SIM_TEST_OVERRIDE["safety.staleness"]})
+    arm_cfg = _cfg(
+        tmp_path,
+        "arm-pc",
+        creds_path,
+        loop=SIM_TEST_OVERRIDE["loop"],
+        # the controller's RTDE watchdog at 1 Hz: on this loaded 2-core machine the service's start-up once
+        # stalled past 3 Hz's 333 ms and the script stopped before the first cycle (a stop no reset clears)
+        arm={**SIM_TEST_OVERRIDE["arm"], "watchdog_min_frequency_hz": 1.0},
+        safety={"audit_path": str(audit), "staleness": SIM_TEST_OVERRIDE["safety.staleness"]},
+    )
     mic_cfg = _cfg(tmp_path, "microphone-pc", creds_path)
     sf_cfg = _cfg(tmp_path, "safety-console", creds_path)
     op_cfg = _cfg(tmp_path, "operator-console", creds_path)
     hs_cfg = _cfg(tmp_path, "headset", creds_path)
     lease_s = 2.0  # [bus] lease_s, the default the examples keep
-    reg = subprocess.run(rtctl("register", "--from-files", "config/plans/markers_plan.csv",
-                               "config/plans/markers_robot_demo.csv", "--json"),
-                         cwd=REPO, env=ENV, capture_output=True, text=True, timeout=120)
+    reg = subprocess.run(
+        rtctl(
+            "register",
+            "--from-files",
+            "config/plans/markers_plan.csv",
+            "config/plans/markers_robot_demo.csv",
+            "--json",
+        ),
+        cwd=REPO,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert reg.returncode == 0, reg.stderr
     (tmp_path / "reg.json").write_text(reg.stdout)
     arm = ArmProbe(lab, sim_cfg)
-    service = start(lab, "arm", rtctl("-vv", "run", "--config", str(arm_cfg), "--plan", "config/plans/demo_plan.toml",
-                                      "--registration", str(tmp_path / "reg.json")), "service")
+    service = start(
+        lab,
+        "arm",
+        rtctl(
+            "-vv",
+            "run",
+            "--config",
+            str(arm_cfg),
+            "--plan",
+            "config/plans/demo_plan.toml",
+            "--registration",
+            str(tmp_path / "reg.json"),
+        ),
+        "service",
+    )
     service.wait_for(lambda ln: "service up" in ln, 60.0)
-    console = start(lab, "safety", rtctl("-vv", "console", "--role", "safety", "--config", str(sf_cfg),
-                                         "--sender", "officer"), "safety console", stdin=True)
+    console = start(
+        lab,
+        "safety",
+        rtctl("-vv", "console", "--role", "safety", "--config", str(sf_cfg), "--sender", "officer"),
+        "safety console",
+        stdin=True,
+    )
     console.wait_for(lambda ln: "connected as safety" in ln)
     # everything on the bus, seen from the operator's host (events included)
     watcher = node(lab, "operator", "watcher", config=str(op_cfg), role="operator", subscribe="seed/**")
@@ -359,11 +476,29 @@ def test_procedure_across_hosts_and_a_cut_safety_link(lab, tmp_path):
     scene = node(lab, "operator", "scene query", config=str(op_cfg), role="operator", get="seed/ar/scene")
     reply = json.loads(scene.wait_for(lambda ln: '"replies"' in ln, 30.0))
     assert reply["replies"] == 1 and reply["bytes"] > 1000, reply
-    # the operator's voice on the microphone PC selects the target
-    listen = run_on(lab, "mic", rtctl("listen", "--wav", "tests/speech/fixtures/fg2_10db.wav", "--config",
-                                      str(mic_cfg)), timeout_s=300)
-    lab.procs.append(_Done("listen", listen.stdout + listen.stderr))
-    assert listen.returncode == 0 and ": FG2 (" in listen.stdout, listen.stdout + listen.stderr
+    # the operator's voice on the microphone PC selects the target; a selection is refused in stopped, so
+    # a stop the service raised by itself (a stalled arm stream on the loaded machine) is reset first
+    for _ in range(3):
+        send("safety", sf_cfg, "safety", "reset")  # refused (non-zero) when not stopped: either is fine
+        refused_before = _refusals(audit, "display_in_stopped")
+        admitted_before = _admitted(audit, "FG2")
+        listen = run_on(
+            lab,
+            "mic",
+            rtctl("listen", "--wav", "tests/speech/fixtures/fg2_10db.wav", "--config", str(mic_cfg)),
+            timeout_s=300,
+        )
+        lab.procs.append(_Done("listen", listen.stdout + listen.stderr))
+        assert listen.returncode == 0 and ": FG2 (" in listen.stdout, listen.stdout + listen.stderr
+        deadline = time.monotonic() + TIMEOUT_S
+        while _admitted(audit, "FG2") == admitted_before:
+            assert time.monotonic() < deadline, "the voice command never reached the gateway" + _stops(audit)
+            time.sleep(0.05)
+        if _refusals(audit, "display_in_stopped") == refused_before:
+            break
+    else:
+        raise AssertionError("the voice selection was refused three times" + _stops(audit))
+
     def arm_and_go() -> None:
         """arm, go until moving; a stop the service raised by itself on the loaded machine (a stalled arm
         stream: its audit record says which) is reset by the safety officer and the pair tried again"""
@@ -383,34 +518,74 @@ def test_procedure_across_hosts_and_a_cut_safety_link(lab, tmp_path):
     arm_and_go()
     console.send("stop from the console")
     arm.wait(lambda: arm.speed() == 0, "the arm did not stop", 5.0)
-    # only the safety officer resets: an operator's reset on the bus is dropped by the router, the arm stays stopped
-    forged = node(lab, "operator", "operator reset", config=str(op_cfg), role="operator",
-                  wait_key="seed/console/command",
-                  puts=[["seed/safety/reset", json.dumps({"seq": 1, "reason": "operator tries", "sender": "op"})]])
+    # only the safety officer resets: an operator's reset is dropped by the router, the arm stays stopped
+    forged = node(
+        lab,
+        "operator",
+        "operator reset",
+        config=str(op_cfg),
+        role="operator",
+        wait_key="seed/console/command",
+        puts=[["seed/safety/reset", json.dumps({"seq": 1, "reason": "operator tries", "sender": "op"})]],
+    )
     _ready(forged)
     forged.wait_for(lambda ln: '"put"' in ln)
     assert send("operator", op_cfg, "operator", "arm").returncode != 0  # still stopped
     assert send("safety", sf_cfg, "safety", "reset").returncode == 0
-    # moving again, then the safety console's cable is pulled
-    arm_and_go()
-    n_stops = len(arm.stop_times())
-    t_cut = time.monotonic()
-    lab.cut("safety")
-    arm.wait(lambda: len(arm.stop_times()) > n_stops, "no stop after the safety link was cut", 3 * lease_s)
-    cut_to_stop_s = arm.stop_times()[n_stops] - t_cut
-    arm.wait(lambda: arm.speed() == 0, "the arm did not come to rest after the cut", 5.0)
-    print(f"\nsafety link cut -> servoStop at the controller: {cut_to_stop_s * 1000:.0f} ms (lease {lease_s} s)")
-    # the lease bounds the detection (Zenoh's keep-alives come every lease/4, so 0.75-1.0 lease after the cut);
+    # replays from outside: the watcher (an operator login) captured the accepted arm and go; put again
+    # as they were, they are refused (duplicate seq) and the arm stays at rest
+    captured = [d["payload"] for d in watcher.json_lines() if d.get("got") == "seed/console/command"]
+    replayed = [p for p in captured if json.loads(p).get("text") in ("arm", "go")][-2:]
+    assert len(replayed) == 2, captured
+    refusals_before = _refusals(audit, "duplicate")
+    replayer = node(
+        lab,
+        "operator",
+        "replayer",
+        config=str(op_cfg),
+        role="operator",
+        wait_key="seed/console/command",
+        puts=[["seed/console/command", p] for p in replayed],
+    )
+    _ready(replayer)
+    deadline = time.monotonic() + TIMEOUT_S
+    while _refusals(audit, "duplicate") < refusals_before + 2:
+        assert time.monotonic() < deadline, "the replays were not refused" + _stops(audit)
+        time.sleep(0.05)
+    assert arm.speed() == 0
+    # moving again, then the safety console's cable is pulled; measured only when the first stop after the cut
+    # is the console's loss (a stop the loaded machine raised first is reset, the cable put back, tried again)
+    cut_to_stop_s = None
+    for _ in range(3):
+        arm_and_go()
+        n_stops = len(arm.stop_times())
+        t_cut, t_cut_wall = time.monotonic(), time.time()
+        lab.cut("safety")
+        arm.wait(lambda n=n_stops: len(arm.stop_times()) > n, "no stop after the link was cut", 3 * lease_s)
+        first_stop_s = arm.stop_times()[n_stops] - t_cut
+        arm.wait(lambda: arm.speed() == 0, "the arm did not come to rest after the cut", 5.0)
+        deadline = time.monotonic() + TIMEOUT_S
+        while not (after := _stop_codes_after(audit, t_cut_wall)):
+            assert time.monotonic() < deadline, "no stop in the audit log after the cut" + _stops(audit)
+            time.sleep(0.05)
+        lab.restore("safety")
+        if after[0] == "safety_console_lost":
+            cut_to_stop_s = first_stop_s
+            break
+    assert cut_to_stop_s is not None, "the cut never was the first stop" + _stops(audit)
+    shown = f"{cut_to_stop_s * 1000:.0f} ms (lease {lease_s} s)"
+    print(f"\nsafety link cut -> servoStop at the controller: {shown}")
+    # the lease bounds the detection (keep-alives come every lease/4: 0.75-1.0 lease after the cut);
     # 0.3 s on top for the router's undeclaration to cross and one supervisor cycle on a loaded machine
     assert 0.5 * lease_s <= cut_to_stop_s <= lease_s + 0.3
-    lab.restore("safety")
     service.stop()
     assert service.p.returncode == 0, "".join(service.lines)[-3000:]
     records = [json.loads(ln) for ln in audit.read_text().splitlines()]
     stops = [r["code"] for r in records if r["kind"] == "stop"]
     assert "safety_console_lost" in stops, stops
-    verify = subprocess.run(rtctl("audit", "verify", str(audit)), cwd=REPO, env=ENV, capture_output=True,
-                            text=True, timeout=60)
+    verify = subprocess.run(
+        rtctl("audit", "verify", str(audit)), cwd=REPO, env=ENV, capture_output=True, text=True, timeout=60
+    )
     assert verify.returncode == 0, verify.stdout + verify.stderr
     # no password in any host's output (router and service at -vv), the audit log or the bus traffic
     watcher.stop()
@@ -422,11 +597,36 @@ def test_procedure_across_hosts_and_a_cut_safety_link(lab, tmp_path):
     assert not any(s in audit.read_text() for s in secrets)
 
 
+def _admitted(audit: Path, text: str) -> int:
+    if not audit.exists():
+        return 0
+    lines = audit.read_text().splitlines()
+    return sum(1 for ln in lines if '"code":"admitted"' in ln and f'"text":"{text}"' in ln)
+
+
+def _stop_codes_after(audit: Path, wall_s: float) -> list[str]:
+    """Codes of the audit's stop records written after ``wall_s`` (time.time), in order."""
+    if not audit.exists():
+        return []
+    recs = [json.loads(ln) for ln in audit.read_text().splitlines() if '"kind":"stop"' in ln]
+    return [r["code"] for r in recs if r["time_s"] > wall_s]
+
+
+def _refusals(audit: Path, code: str) -> int:
+    if not audit.exists():
+        return 0
+    return sum(
+        1 for ln in audit.read_text().splitlines() if '"kind":"refusal"' in ln and f'"code":"{code}"' in ln
+    )
+
+
 def _stops(audit: Path) -> str:
     """The stop records of the service's audit log (for a failure message)."""
     if not audit.exists():
         return "\n(no audit log)"
-    return "\naudit stops:\n" + "\n".join(ln for ln in audit.read_text().splitlines() if '"kind":"stop"' in ln)
+    return "\naudit stops:\n" + "\n".join(
+        ln for ln in audit.read_text().splitlines() if '"kind":"stop"' in ln
+    )
 
 
 class _Done:

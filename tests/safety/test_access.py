@@ -104,7 +104,8 @@ def test_passwords_never_in_repr_or_errors(tmp_path):
     fd = os.open(bad, os.O_WRONLY | os.O_CREAT, 0o600)
     secret = "pass:word-with-colon-xyz"  # invalid (':'): the error names the field, never the value
     with os.fdopen(fd, "w") as fh:
-        fh.write(f'[operator]\nuser = "o"\npassword = "{secret}"\n[safety]\nuser = "s"\npassword = "{"s" * 12}"\n'
+        fh.write(f'[operator]\nuser = "o"\npassword = "{secret}"\n'
+                 f'[safety]\nuser = "s"\npassword = "{"s" * 12}"\n'
                  f'[service]\nuser = "v"\npassword = "{"v" * 12}"\n')
     with pytest.raises(AccessError) as err:
         load_credentials(bad)
@@ -235,7 +236,7 @@ def test_wrong_password_delivers_nothing(bus_rig):
     assert list(intruder.info.peers_zid()) == [] and list(anonymous.info.peers_zid()) == []
     assert [str(z) for z in service.info.peers_zid()] == [str(operator.zid())]
     assert got.empty()
-    # the service publishes on a command key too (a legitimate reader would get it): the intruders read nothing
+    # the service publishes on a command key too (a legitimate reader gets it): the intruders read nothing
     reader = peer(Role.SAFETY)
     seen: queue.Queue = queue.Queue()
     reader_sub = reader.declare_subscriber(KEYS.console_command, lambda x: seen.put(x.payload.to_string()))
