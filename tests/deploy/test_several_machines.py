@@ -533,11 +533,11 @@ def test_procedure_across_hosts_and_a_cut_safety_link(lab, tmp_path):
     assert send("operator", op_cfg, "operator", "arm").returncode != 0  # still stopped
     assert send("safety", sf_cfg, "safety", "reset").returncode == 0
     # replays from outside: the watcher (an operator login) captured the accepted arm and go; put again
-    # as they were, they are refused (duplicate seq) and the arm stays at rest
+    # as they were, they are refused (the latest seq a duplicate, the older one a replay); the arm stays still
     captured = [d["payload"] for d in watcher.json_lines() if d.get("got") == "seed/console/command"]
     replayed = [p for p in captured if json.loads(p).get("text") in ("arm", "go")][-2:]
     assert len(replayed) == 2, captured
-    refusals_before = _refusals(audit, "duplicate")
+    refusals_before = _refusals(audit, "duplicate") + _refusals(audit, "replay")
     replayer = node(
         lab,
         "operator",
@@ -549,7 +549,7 @@ def test_procedure_across_hosts_and_a_cut_safety_link(lab, tmp_path):
     )
     _ready(replayer)
     deadline = time.monotonic() + TIMEOUT_S
-    while _refusals(audit, "duplicate") < refusals_before + 2:
+    while _refusals(audit, "duplicate") + _refusals(audit, "replay") < refusals_before + 2:
         assert time.monotonic() < deadline, "the replays were not refused" + _stops(audit)
         time.sleep(0.05)
     assert arm.speed() == 0

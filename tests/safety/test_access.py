@@ -320,3 +320,28 @@ def test_liveliness_loss_of_killed_safety_console_stops_a_moving_arm(
         fake.undeclare()
         own.undeclare()
         live.undeclare()
+
+
+def test_router_acls_generated_from_config(tmp_path):
+    """The router's ACL has the headset user; the service lets the router's link carry commands only."""
+    from safety.access import relayed_puts, router_listen, service_acl_via_router
+
+    creds = load_credentials(generate_credentials(tmp_path / "credentials.toml"))
+    assert creds.headset is not None and len(set(creds.secrets())) == 4
+    bus = BusSettings(router={"endpoints": ["tcp/169.254.77.1:7447"], "zid": "abc123"})
+    acl = acl_config(KEYS, bus.access, creds)
+    rules = {r["id"]: r for r in acl["rules"]}
+    policy = {p["id"]: p for p in acl["policies"]}
+    assert rules["headset_serve"]["key_exprs"] == ["seed/ar/scene"]
+    assert not {"operator_put", "safety_put", "service_put"} & set(policy["headset_policy"]["rules"])
+    svc = service_acl_via_router(KEYS, bus, creds)
+    assert {"id": "router", "zids": ["abc123"]} in svc["subjects"]
+    router_rules = {p["id"]: p for p in svc["policies"]}["router_policy"]["rules"]
+    relayed = {r["id"]: r for r in svc["rules"]}["relayed_put"]["key_exprs"]
+    assert relayed == relayed_puts(KEYS, bus)
+    assert set(relayed) == {
+        "seed/voice/command", "seed/console/command", "seed/safety/stop", "seed/safety/reset",
+        "seed/registration/live",
+    }
+    assert "service_put" not in router_rules and "service_serve" not in router_rules
+    assert router_listen(bus) == ["tcp/0.0.0.0:7447"]
