@@ -17,12 +17,25 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from conftest import SIM_TEST_OVERRIDE, write_toml  # tests/ is on sys.path (rootdir conftest)
 
 from rtctl.netns_lab import NetnsLab, unavailable_reason
 from safety.access import generate_credentials, load_credentials
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+def _root_conftest():
+    """tests/conftest.py by path: `from conftest import` finds whichever package's conftest came first."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("rtctl_tests_root_conftest", REPO / "tests" / "conftest.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+_ROOT = _root_conftest()
+SIM_TEST_OVERRIDE, write_toml = _ROOT.SIM_TEST_OVERRIDE, _ROOT.write_toml
 EXAMPLES = REPO / "config" / "examples" / "several-machines"
 NODE = Path(__file__).with_name("bus_node.py")
 TIMEOUT_S = 60.0  # process start-ups (imports, a Zenoh session) on the loaded 2-core machine
@@ -409,11 +422,14 @@ def test_procedure_across_hosts_and_a_cut_safety_link(lab, tmp_path):
         tmp_path,
         "arm-pc",
         creds_path,
-        loop=SIM_TEST_OVERRIDE["loop"],
+        # arm-state age 0.5 s (the simulator tests' 0.3 s, widened): this test runs six hosts' processes on
+        # the loaded 2-core machine, and a stale-stream stop there was once followed by the RTDE script
+        # stopping for good (script_not_running after every reset), which ends the procedure
+        loop={**SIM_TEST_OVERRIDE["loop"], "max_state_age_s": 0.5},
         # the controller's RTDE watchdog at 1 Hz: on this loaded 2-core machine the service's start-up once
         # stalled past 3 Hz's 333 ms and the script stopped before the first cycle (a stop no reset clears)
         arm={**SIM_TEST_OVERRIDE["arm"], "watchdog_min_frequency_hz": 1.0},
-        safety={"audit_path": str(audit), "staleness": SIM_TEST_OVERRIDE["safety.staleness"]},
+        safety={"audit_path": str(audit), "staleness": {"robot_state_max_age_s": 0.5}},
     )
     mic_cfg = _cfg(tmp_path, "microphone-pc", creds_path)
     sf_cfg = _cfg(tmp_path, "safety-console", creds_path)
