@@ -82,6 +82,35 @@ def read_wav(path: str | Path | bytes, settings: AudioSettings) -> np.ndarray:
     return preprocess(x, int(rate), settings, source=source)
 
 
+def read_audio(path: str | Path, settings: AudioSettings) -> np.ndarray:
+    """Read a WAV or FLAC file (by content, not by name) as preprocessed mono float32 at the target rate.
+
+    FLAC goes through soundfile (libsndfile); WAV through :func:`read_wav`.
+
+    Raises
+    ------
+    AudioFormatError
+        as :func:`read_wav`; for FLAC also a corrupt stream.
+    """
+    source = str(path)
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(4)
+    except OSError as exc:
+        raise AudioFormatError(f"{source}: cannot open: {exc.strerror or exc}") from None
+    if magic != b"fLaC":
+        return read_wav(path, settings)
+    import soundfile
+
+    try:
+        data, rate = soundfile.read(source, dtype="float32", always_2d=True)
+    except Exception as exc:  # libsndfile reports every malformed stream as one error type or another
+        raise AudioFormatError(f"{source}: not a readable FLAC file ({exc})") from None
+    if data.size == 0:
+        raise AudioFormatError(f"{source}: FLAC file has no samples")
+    return preprocess(data.mean(axis=1), int(rate), settings, source=source)
+
+
 def write_wav(path: str | Path, samples: np.ndarray, sample_rate_hz: int) -> None:
     """Write float samples in [-1, 1] as 16-bit PCM mono."""
     pcm = np.clip(np.asarray(samples, dtype=np.float64), -1.0, 1.0)

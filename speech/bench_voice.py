@@ -40,14 +40,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--full", action="store_true", help="full run: 200 commands and 80 out-of-grammar per SNR"
     )
-    parser.add_argument("--snrs", default="20,10,5,0,-5", help="comma-separated SNRs in dB")
     parser.add_argument(
-        "--front-ends",
-        default="raw,spectral,bp,fusion,enhancer",
-        help="comma-separated; every engine runs on the first, the first engine on the others",
+        "--snrs", help="comma-separated SNRs in dB (default 20,10,5,0,-5; with --real: clean, or e.g. clean,10)"
     )
     parser.add_argument(
-        "--engines", default="neural,pocketsphinx,both", help="comma-separated recognition engines"
+        "--front-ends",
+        help="comma-separated; every engine runs on the first, the first engine on the others "
+        "(default raw,spectral,bp,fusion,enhancer; with --real: raw)",
+    )
+    parser.add_argument(
+        "--engines", help="comma-separated recognition engines (default neural,pocketsphinx,both; "
+        "with --real: neural,pocketsphinx)"
+    )
+    real = parser.add_argument_group("real recordings (speech/bench_real.py)")
+    real.add_argument("--real", metavar="DIR", help="a folder with manifest.csv (path,transcript,speaker,...)")
+    real.add_argument(
+        "--part", default="all", choices=("all", "train", "validation", "test"),
+        help="speakers of this part of the speaker split (default all: a user's own folder)",
+    )
+    real.add_argument("--coordinates", type=int, default=100, help="spliced coordinates (default 100)")
+    real.add_argument("--lone-digits", type=int, default=40, help="lone digits, out of grammar (default 40)")
+    real.add_argument("--noise-trials", type=int, default=40, help="noise-only trials (default 40)")
+    real.add_argument("--max-per-word", type=int, default=0, help="at most this many clips a word (0 = all)")
+    real.add_argument(
+        "--noise", choices=("room", "robot"), default="room",
+        help="what is mixed in at an SNR: the recordings' own non-speech stretches, or synthetic robot noise",
     )
     parser.add_argument(
         "--tuning", action="store_true", help="use the tuning voices and seeds (for tuning only)"
@@ -207,6 +224,13 @@ def run(args: argparse.Namespace) -> int:
         random_voice,
     )
 
+    if getattr(args, "real", None):
+        from speech import bench_real
+
+        return bench_real.run(args, load_config(args.config))
+    args.snrs = args.snrs or "20,10,5,0,-5"
+    args.front_ends = args.front_ends or "raw,spectral,bp,fusion,enhancer"
+    args.engines = args.engines or "neural,pocketsphinx,both"
     if not espeak_available():
         print("rtctl bench speech: espeak-ng is not installed (Debian: apt-get install -y espeak-ng)")
         return 2
