@@ -203,6 +203,29 @@ class WideRecognizerTraining(_Section):
         return self
 
 
+class RealTraining(_Section):
+    """Fine-tuning on real people (`rtctl train-denoiser --only recognizer_real --real-data DIR`,
+    speech/real_train.py, writes recognizer_real.pt): the mixture of each batch and its schedule."""
+
+    start_from: str = "recognizer.pt"  # a network in speech/weights (or a path) to start from
+    steps: int = Field(1500, ge=1, le=1_000_000)
+    learning_rate: float = Field(1e-3, gt=0.0, le=1.0)
+    real_fraction: float = Field(0.55, ge=0.0, le=1.0)  # real train-part recordings
+    spliced_fraction: float = Field(0.2, ge=0.0, le=1.0)  # synthetic letters + a real digit
+    synthetic_utterances: int = Field(1500, ge=4, le=1_000_000)  # the rest: synthetic utterances
+    letter_takes: int = Field(6, ge=1, le=1000)  # synthetic takes of each NATO word for the splices
+    snr_min_db: float = Field(0.0, ge=-30.0, le=60.0)
+    snr_max_db: float = Field(30.0, ge=-30.0, le=60.0)
+
+    @model_validator(mode="after")
+    def _fractions(self):
+        if self.real_fraction + self.spliced_fraction > 1.0:
+            raise ValueError("real_fraction + spliced_fraction must not exceed 1")
+        if self.snr_min_db >= self.snr_max_db:
+            raise ValueError(f"snr_min_db ({self.snr_min_db:g}) must be below snr_max_db ({self.snr_max_db:g})")
+        return self
+
+
 class TrainingSettings(_Section):
     """`rtctl train-denoiser`: data building and the paper's BP training parameters."""
 
@@ -247,6 +270,7 @@ class TrainingSettings(_Section):
     # voices; never a held-out or validation variant or dialect): round 4, speech/NOTES.md
     recognizer_espeak_variants: bool = False
     wide_recognizer: WideRecognizerTraining = Field(default_factory=WideRecognizerTraining)
+    real: RealTraining = Field(default_factory=RealTraining)
 
     @model_validator(mode="after")
     def _recognizer_snr_range(self):

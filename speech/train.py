@@ -26,7 +26,8 @@ import time
 from pathlib import Path
 
 log = logging.getLogger(__name__)
-STEPS = ("bp", "fusion", "enhancer", "verifier", "recognizer", "recognizer_wide")
+STEPS = ("bp", "fusion", "enhancer", "verifier", "recognizer", "recognizer_wide", "recognizer_real")
+DEFAULT_STEPS = STEPS[:-1]  # recognizer_real needs real recordings (--real-data): only when asked for
 
 
 def wide_settings(settings):
@@ -57,6 +58,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--utterances", type=int, help="training utterances (default [speech.training])")
     parser.add_argument("--out", help="weights directory (default speech/weights)")
     parser.add_argument("--only", action="append", choices=STEPS, help="train only this network (repeatable)")
+    parser.add_argument(
+        "--real-data", metavar="DIR",
+        help="real recordings in the manifest format (recognizer_real: e.g. /work/shared/data/realspeech)",
+    )
 
 
 def build_clips(settings, language, n: int, seed: int, snrs=(-5.0, 0.0, 5.0, 10.0, 20.0, 30.0)):
@@ -324,7 +329,11 @@ def run(args: argparse.Namespace) -> int:
         "training": t.model_dump(),
         "spectral_subtraction": settings.denoise.spectral.model_dump(),
     }
-    steps = set(args.only or STEPS)
+    steps = set(args.only or DEFAULT_STEPS)
+    real_data = getattr(args, "real_data", None)
+    if "recognizer_real" in steps and not real_data:
+        print("rtctl train-denoiser: --only recognizer_real needs --real-data DIR (a manifest folder)")
+        return 2
     if steps & {"recognizer", "recognizer_wide"}:  # say so before hours of other training, not after
         from speech.synthesis import missing_synthesisers
 
@@ -413,6 +422,22 @@ def run(args: argparse.Namespace) -> int:
             f"{name}: {stats['steps']} steps, CTC loss {stats['final_loss']:.3f}, {stats['parameters']} "
             f"parameters, {stats['train_s']:.1f} s"
         )
+    if "recognizer_real" in steps:
+        from speech import neural
+        from speech.real_corpus import ManifestError
+        from speech.real_train import fine_tune
+
+        t1 = time.perf_counter()
+        try:
+            net, classes, hyper, stats = fine_tune(settings, language, real_data, seed)
+        except (ManifestError, ValueError) as exc:
+            print(f"rtctl train-denoiser: {exc}")
+            return 2
+        neural.save_state(out / "recognizer_real.pt", net, classes, hyper)
+        stats["train_s"] = time.perf_counter() - t1
+        stats["seed"] = seed
+        report["recognizer_real"] = stats
+        print(f"recognizer_real: {stats['steps']} steps, CTC loss {stats['final_loss']:.3f}, {stats['train_s']:.1f} s")
     report["total_s"] = time.perf_counter() - t0
     (out / "training.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
     print(f"wrote weights to {out} in {report['total_s']:.1f} s")

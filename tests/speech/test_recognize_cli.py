@@ -73,3 +73,35 @@ def test_front_end_names_and_missing_weights(tmp_path, settings):
     for name in ("raw", "spectral", "bp", "fusion", "enhancer"):
         y = build_front_end(name, settings)(x)
         assert y.shape == x.shape and np.all(np.isfinite(y))
+
+
+@pytest.mark.integration
+def test_many_files_one_process_one_json_line_each(tmp_path, capsys, say):
+    import soundfile
+
+    from speech.audio import write_wav
+
+    wav, flac, bad = tmp_path / "a.wav", tmp_path / "b.flac", tmp_path / "c.wav"
+    write_wav(wav, say("charlie mike nine"), 16000)
+    soundfile.write(str(flac), say("stop"), 16000, format="FLAC")
+    bad.write_bytes(b"RIFF....WAVEnot really")
+    status = recognize_cli.run(_args(wav, wav=[str(wav), str(flac), str(bad)]))
+    lines = [json.loads(s) for s in capsys.readouterr().out.splitlines()]
+    assert [d["file"] for d in lines] == [str(wav), str(flac), str(bad)]
+    assert lines[0]["command"] == "CM9" and lines[1]["command"] == "stop"
+    assert set(lines[0]) >= {"command", "text", "confidence", "latency_ms", "reason", "engine"}
+    assert "not a readable WAV" in lines[2]["error"]
+    assert status == 2  # one file was bad input
+
+
+@pytest.mark.integration
+def test_many_files_exit_status_says_whether_any_was_accepted(tmp_path, capsys, say):
+    from speech.audio import write_wav
+
+    cmd, quiet = tmp_path / "a.wav", tmp_path / "b.wav"
+    write_wav(cmd, say("stop"), 16000)
+    write_wav(quiet, np.zeros(16000, np.float32), 16000)
+    assert recognize_cli.run(_args(cmd, wav=[str(quiet), str(cmd)], json=False)) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith(f"{quiet}: rejected") and out[1].startswith(f"{cmd}: command stop")
+    assert recognize_cli.run(_args(quiet, wav=[str(quiet), str(quiet)], json=False)) == 1
