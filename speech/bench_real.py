@@ -118,6 +118,14 @@ def per_group(records: list[dict], key: str) -> dict:
     return out
 
 
+def _parsed(language, text: str) -> str | None:
+    """The command a hypothesis names before any threshold (None: no command)."""
+    try:
+        return language.parse(text).canonical if text else None
+    except ValueError:
+        return None
+
+
 def run(args, config) -> int:
     """The --real benchmark; returns the exit status (2 with a sentence for bad input)."""
     from rtctl.language import CommandLanguage
@@ -192,11 +200,12 @@ def run(args, config) -> int:
                     "truth": t.command.canonical if t.command is not None else None,
                     "command": r.canonical,
                     "heard": r.text,
+                    "parsed": _parsed(language, r.text),
                     "confidence": r.confidence,
                     "reason": r.reason,
                     "decode_ms": res.decode_ms,
                     "latency_ms": res.latency_ms,
-                    **{k: v for k, v in (getattr(r, "evidence", None) or {}).items()},
+                    **dict(getattr(r, "evidence", ()) or ()),
                 }
                 if r.command is not None:
                     e2e.append(hangover_ms + res.latency_ms)

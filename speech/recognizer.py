@@ -36,6 +36,12 @@ FILLERS = {"<s>", "</s>", "<sil>", "[NOISE]", "[SPEECH]", "NULL"}
 DEFAULT_VERIFIER = Path(__file__).resolve().parent / "weights" / "verifier.pt"
 
 
+def _ln(density: float) -> float:
+    """ln of a pocketsphinx score (the Python API returns exp(score)); an underflow (a score below
+    ln 1e-308, only a very poor match) counts as -709."""
+    return float(np.log(density)) if density > 1e-308 else -709.0
+
+
 @dataclass(frozen=True)
 class Recognition:
     """Result of one utterance.
@@ -57,6 +63,8 @@ class Recognition:
     # neural engine: the largest posterior of a confusable twin of the best command ("AB9" for
     # "AB5") over the command's own (0.0 without twins, or for other engines)
     twin_ratio: float = 0.0
+    # what the rejection judged, by name (pocketsphinx's phone loop: the worst word's ratio, ...)
+    evidence: tuple[tuple[str, float], ...] = ()
 
     @property
     def canonical(self) -> str | None:
@@ -101,7 +109,20 @@ class GrammarRecognizer:
         self._decoder.add_jsgf_string("grammar", language.jsgf())
         self._decoder.activate_search("grammar")
         self.verifier = None
-        if verify:
+        self._loop = None
+        if verify and settings.rejection == "phone_loop":
+            # a second decoder: the free phone loop whose scores the grammar words must approach
+            self._loop = Decoder(
+                Config(
+                    hmm=str(model / "en-us"),
+                    allphone=str(model / "en-us-phone.lm.bin"),
+                    dict=str(dict_path),
+                    samprate=float(sample_rate_hz),
+                    loglevel="FATAL",
+                    lm=None,
+                )
+            )
+        elif verify:
             from speech.verifier import Verifier
 
             path = Path(verifier_path) if verifier_path else DEFAULT_VERIFIER
@@ -128,6 +149,51 @@ class GrammarRecognizer:
         hyp = d.hyp()
         segs = self._segments() if hyp is not None else []
         return " ".join(w for w, _, _ in segs), segs, d.n_frames()
+
+    def _loop_phones(self, pcm: bytes) -> list[tuple[int, int, float]]:
+        """The free phone loop's best path: (start frame, end frame, ln acoustic score) per phone."""
+        d = self._loop
+        d.start_utt()
+        d.process_raw(pcm, full_utt=True)
+        d.end_utt()
+        return [(g.start_frame, g.end_frame, _ln(g.ascore)) for g in d.seg()] if d.hyp() is not None else []
+
+    def word_ratios(self, samples: np.ndarray, words) -> list[float]:
+        """Per word segment (start, end, ln acoustic score): its score minus the phone loop's over the
+        same frames, in nats per 10 ms frame (pocketsphinx's scores are relative to each frame's best
+        senone, so both are <= 0 and the loop is close to 0)."""
+        phones = self._loop_phones(to_pcm16(np.asarray(samples, dtype=np.float32)))
+        out = []
+        for start, end, ln_score in words:
+            loop = 0.0
+            for ps, pe, pa in phones:  # the loop's phones pro rata of their overlap with the word
+                overlap = min(end, pe) - max(start, ps) + 1
+                if overlap > 0:
+                    loop += pa * overlap / (pe - ps + 1)
+            out.append((ln_score - loop) / max(1, end - start + 1))
+        return out
+
+    def _loop_decision(self, samples, command) -> tuple[float, tuple[tuple[str, float], ...]]:
+        """(worst word ratio, evidence) for the last grammar decode's words."""
+        words = [
+            (g.start_frame, g.end_frame, _ln(g.ascore)) for g in self._decoder.seg() if g.word not in FILLERS
+        ]
+        ratios = self.word_ratios(samples, words)
+        worst = min(ratios) if ratios else -1e9
+        shortest_ms = min((e - s + 1) * 10.0 for s, e, _ in words) if words else 0.0
+        return worst, (("loop_ratio_min", worst), ("loop_ratio_mean", float(np.mean(ratios)) if ratios else -1e9),
+                       ("shortest_word_ms", shortest_ms))
+
+    def loop_threshold(self, command: Command) -> float:
+        """Worst-word ratio needed to accept ``command`` (asymmetric: stop lowest)."""
+        p = self.settings.phone_loop
+        if command.kind is CommandKind.STOP:
+            return p.min_ratio_stop
+        if command.moves_arm:
+            return p.min_ratio_motion
+        if command.kind is CommandKind.TARGET:
+            return p.min_ratio_target
+        return p.min_ratio_control
 
     def align(self, samples: np.ndarray, text: str) -> list[tuple[str, int, int]]:
         """Forced alignment of ``text`` (vocabulary words) to (n,) audio: word segments."""
@@ -158,9 +224,12 @@ class GrammarRecognizer:
         t0 = time.perf_counter()
         text, segs, n_frames = self.decode(samples)
 
+        evidence: tuple = ()
+
         def result(command, conf, reason):
             return Recognition(
-                command, text, conf, reason, tuple(segs), n_frames, (time.perf_counter() - t0) * 1000.0
+                command, text, conf, reason, tuple(segs), n_frames, (time.perf_counter() - t0) * 1000.0,
+                evidence=evidence,
             )
 
         if n_frames < self.settings.min_frames:
@@ -171,6 +240,16 @@ class GrammarRecognizer:
             command = self.language.parse(text)
         except CommandError as err:
             return result(None, 0.0, err.code)
+        if self._loop is not None:
+            worst, evidence = self._loop_decision(samples, command)
+            # reported as a confidence in (0, 1]: exp of the worst word's ratio
+            conf = float(np.exp(max(worst, -50.0)))
+            if worst < self.loop_threshold(command):
+                return result(None, conf, "low_confidence")
+            p = self.settings.phone_loop
+            if command.kind is not CommandKind.STOP and dict(evidence)["shortest_word_ms"] < p.min_word_ms:
+                return result(None, conf, "too_short_word")  # a stop is never held back by it
+            return result(command, conf, "accepted")
         conf = (
             1.0 if self.verifier is None else self.verifier.agreement(samples if raw is None else raw, segs)
         )

@@ -155,6 +155,24 @@ class NeuralRecognizerSettings(_Section):
     max_twin_ratio: float = Field(0.1, gt=0.0, le=1.0)
 
 
+class PhoneLoopSettings(_Section):
+    """pocketsphinx's rejection by a free phone loop (``[speech.recognizer] rejection = "phone_loop"``).
+
+    Every hypothesised word's acoustic score is compared with the best free phone sequence over the
+    same frames (pocketsphinx's allphone search with en-us-phone.lm.bin): the ratio is in nats per
+    10 ms frame, <= 0 in practice, near 0 when the grammar word fits the audio as well as any phones
+    do.  A command is accepted when its worst word's ratio reaches the threshold of its class
+    (asymmetric: stop lowest).  Chosen on real train-part speakers, checked on validation speakers
+    (speech/NOTES.md "Real speakers").
+    """
+
+    min_ratio_target: float = Field(-0.5, ge=-50.0, le=0.0)
+    min_ratio_control: float = Field(-0.5, ge=-50.0, le=0.0)  # arm, disarm, cancel, next, back, show / hide
+    min_ratio_motion: float = Field(-0.5, ge=-50.0, le=0.0)  # go / confirm, jogs
+    min_ratio_stop: float = Field(-1.0, ge=-50.0, le=0.0)  # a missed stop is worse than a false one
+    min_word_ms: float = Field(0.0, ge=0.0, le=1000.0)  # a shorter word (not stop) is rejected; 0 = off
+
+
 class RecognizerSettings(_Section):
     """Recognition engine and the rejection policy (asymmetric: stop is easier to accept).
 
@@ -177,6 +195,10 @@ class RecognizerSettings(_Section):
     # non-stop clips, all at 0 / -5 dB)
     min_confidence_stop: float = Field(0.0, ge=0.0, le=1.0)
     min_frames: int = Field(15, ge=1, le=500)  # 10 ms frames; shorter utterances are rejected
+    # pocketsphinx's rejection: "verifier" (the torch word verifier, trained on espeak-ng voices) or
+    # "phone_loop" (grammar words against a free phone loop, [speech.recognizer.phone_loop])
+    rejection: str = Field("verifier", pattern=r"^(verifier|phone_loop)$")
+    phone_loop: PhoneLoopSettings = Field(default_factory=PhoneLoopSettings)
 
 
 class WideRecognizerTraining(_Section):

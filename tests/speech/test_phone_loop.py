@@ -1,0 +1,68 @@
+"""pocketsphinx's phone-loop rejection and the offline threshold choice on real-speaker records."""
+
+import numpy as np
+import pytest
+
+from speech import real_sweep
+
+
+@pytest.fixture(scope="module")
+def loop_recognizer(language, settings):
+    from speech.recognizer import GrammarRecognizer
+
+    loose = settings.recognizer.phone_loop.model_copy(
+        update={"min_ratio_target": -6.0, "min_ratio_control": -6.0, "min_ratio_motion": -6.0, "min_ratio_stop": -6.0}
+    )
+    s = settings.recognizer.model_copy(update={"rejection": "phone_loop", "phone_loop": loose})
+    return GrammarRecognizer(language, s, settings.audio.sample_rate_hz)
+
+
+@pytest.mark.integration
+def test_phone_loop_accepts_a_clear_command_and_records_its_evidence(loop_recognizer, say):
+    r = loop_recognizer.recognize(say("charlie mike nine"))
+    assert r.canonical == "CM9" and r.reason == "accepted"
+    ev = dict(r.evidence)
+    assert -50.0 < ev["loop_ratio_min"] <= ev["loop_ratio_mean"] <= 0.5
+    assert ev["shortest_word_ms"] >= 100.0
+    assert r.confidence == pytest.approx(np.exp(ev["loop_ratio_min"]))
+
+
+@pytest.mark.integration
+def test_phone_loop_threshold_is_asymmetric(language, settings, say):
+    from speech.recognizer import GrammarRecognizer
+
+    strict = settings.recognizer.phone_loop.model_copy(
+        update={"min_ratio_target": 0.0, "min_ratio_control": 0.0, "min_ratio_motion": 0.0, "min_ratio_stop": -8.0}
+    )
+    s = settings.recognizer.model_copy(update={"rejection": "phone_loop", "phone_loop": strict})
+    g = GrammarRecognizer(language, s, settings.audio.sample_rate_hz)
+    target = g.recognize(say("charlie mike nine"))
+    assert target.command is None and target.reason == "low_confidence"
+    stop = g.recognize(say("stop"))  # the stop threshold is its own (lowest): still accepted
+    assert stop.canonical == "stop"
+
+
+def _rec(kind, truth, parsed, score, cond="clean"):
+    return {"condition": cond, "kind": kind, "truth": truth, "parsed": parsed, "s": score}
+
+
+def test_threshold_search_meets_the_limits_and_keeps_stop_lowest(language):
+    recs = (
+        [_rec("control", "go", "go", v) for v in (-1.0, -2.0, -3.0, -4.0)]
+        + [_rec("control", "go", "up", -5.0)]  # a false command at a low score
+        + [_rec("out_of_grammar", None, "go", v) for v in (-4.5, -6.0)]
+        + [_rec("control", "stop", "stop", v) for v in (-2.0, -7.0)]
+        + [_rec("noise", None, "stop", -8.0)]
+        + [_rec("coordinate", "AB3", "AB3", -2.5), _rec("coordinate", "AB3", "AB8", -3.5)]
+    )
+    grid = np.array([-9.0, -7.5, -6.5, -5.5, -4.8, -4.2, -3.8, -3.2, -2.8, -1.5, 0.0])
+    tabs = real_sweep.tables(recs, language, "s", grid)
+    best = real_sweep.search(tabs, grid, max_false=0.0, max_oog=0.0, max_noise=0.0)
+    th = dict(zip(real_sweep.CLASSES, grid[list(best)]))
+    # go: accepts down to -4 (four exact) but not the oog at -4.5 or the false "up" at -5
+    assert -4.5 < th["motion"] <= -4.0
+    # target: AB3 at -2.5 in, AB8 at -3.5 out
+    assert -3.5 < th["target"] <= -2.5
+    # stop: the noise at -8 must stay out; stop at or below every other threshold
+    assert -8.0 < th["stop"] <= min(th["motion"], th["target"], th["control"])
+    assert th["stop"] <= -7.0
