@@ -24,10 +24,21 @@ ENGINES = ("neural", "pocketsphinx", "both")
 class AgreementRecognizer:
     """Neural primary, pocketsphinx agreement required (stop: either engine alone)."""
 
-    def __init__(self, neural, pocketsphinx):
+    def __init__(self, neural, pocketsphinx, agreement: str = "accepted"):
+        """``agreement``: ``accepted`` (pocketsphinx must accept the same command) or ``hypothesis``
+        (its grammar decode must name the same command, whatever its own rejection says)."""
         self.neural = neural
         self.pocketsphinx = pocketsphinx
         self.language = neural.language
+        self.agreement = agreement
+
+    def _pocketsphinx_says(self, p):
+        if self.agreement == "accepted" or not p.text:
+            return p.command
+        try:
+            return self.language.parse(p.text)
+        except ValueError:
+            return None
 
     def recognize(self, samples, raw=None):
         t0 = time.perf_counter()
@@ -40,7 +51,7 @@ class AgreementRecognizer:
             if p.command is not None and p.command.kind is CommandKind.STOP:
                 return dataclasses.replace(p, reason="accepted", decode_ms=ms)
             return dataclasses.replace(n, decode_ms=ms)
-        if p.command == n.command:
+        if self._pocketsphinx_says(p) == n.command:
             return dataclasses.replace(n, decode_ms=ms)
         return dataclasses.replace(n, command=None, reason="engines_disagree", decode_ms=ms)
 
@@ -74,5 +85,5 @@ def build_recognizer(engine: str, language: CommandLanguage, settings, shared: d
         return cache[name]
 
     if engine == "both":
-        return AgreementRecognizer(get("neural"), get("pocketsphinx"))
+        return AgreementRecognizer(get("neural"), get("pocketsphinx"), settings.recognizer.agreement)
     return get(engine)

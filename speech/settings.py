@@ -198,6 +198,9 @@ class RecognizerSettings(_Section):
     # pocketsphinx's rejection: "verifier" (the torch word verifier, trained on espeak-ng voices) or
     # "phone_loop" (grammar words against a free phone loop, [speech.recognizer.phone_loop])
     rejection: str = Field("verifier", pattern=r"^(verifier|phone_loop)$")
+    # engine "both": pocketsphinx must accept the neural command ("accepted"), or its grammar decode must only
+    # name it ("hypothesis": its own rejection ignored; the neural thresholds decide)
+    agreement: str = Field("accepted", pattern=r"^(accepted|hypothesis)$")
     phone_loop: PhoneLoopSettings = Field(default_factory=PhoneLoopSettings)
 
 

@@ -66,3 +66,49 @@ def test_threshold_search_meets_the_limits_and_keeps_stop_lowest(language):
     # stop: the noise at -8 must stay out; stop at or below every other threshold
     assert -8.0 < th["stop"] <= min(th["motion"], th["target"], th["control"])
     assert th["stop"] <= -7.0
+
+
+class _Fixed:
+    def __init__(self, language, rec):
+        self.language, self.rec, self.calls = language, rec, 0
+
+    def recognize(self, samples, raw=None):
+        self.calls += 1
+        return self.rec
+
+
+def _recognition(language, text, accepted):
+    from speech.recognizer import Recognition
+
+    cmd = language.parse(text) if accepted else None
+    return Recognition(cmd, text, 0.9 if accepted else 0.1, "accepted" if accepted else "low_confidence", (), 100, 1.0)
+
+
+@pytest.mark.parametrize(
+    ("agreement", "ps_text", "ps_accepts", "expected"),
+    [
+        ("accepted", "alpha bravo three", False, None),  # pocketsphinx heard it but rejected it
+        ("hypothesis", "alpha bravo three", False, "AB3"),  # its decode names the command: enough
+        ("hypothesis", "alpha bravo eight", False, None),  # a different command: disagreement
+        ("hypothesis", "", False, None),
+    ],
+)
+def test_agreement_by_hypothesis_or_by_acceptance(language, agreement, ps_text, ps_accepts, expected):
+    from speech.engines import AgreementRecognizer
+
+    neural = _Fixed(language, _recognition(language, "alpha bravo three", True))
+    from speech.recognizer import Recognition
+
+    nothing = Recognition(None, "", 0.0, "no_hypothesis", (), 100, 1.0)
+    ps = _Fixed(language, _recognition(language, ps_text, ps_accepts) if ps_text else nothing)
+    r = AgreementRecognizer(neural, ps, agreement).recognize(np.zeros(1600, np.float32))
+    assert r.canonical == expected
+
+
+def test_agreement_never_holds_back_a_stop(language):
+    from speech.engines import AgreementRecognizer
+
+    neural = _Fixed(language, _recognition(language, "stop", True))
+    ps = _Fixed(language, _recognition(language, "go", True))
+    r = AgreementRecognizer(neural, ps, "hypothesis").recognize(np.zeros(1600, np.float32))
+    assert r.canonical == "stop" and ps.calls == 0
