@@ -188,6 +188,8 @@ def run(args, config) -> int:
                  for k, t in enumerate(trials)]
         for name, pipe in pipelines.items():
             recs, e2e = [], []
+            t_sys = time.perf_counter()
+            print(f"  {cname} {name}: {len(trials)} trials ...", flush=True)
             for t, x in zip(trials, mixed):
                 res = pipe.process(x)
                 r = res.recognition
@@ -211,6 +213,7 @@ def run(args, config) -> int:
                     e2e.append(hangover_ms + res.latency_ms)
                 recs.append(rec)
             records += recs
+            print(f"  {cname} {name}: done in {time.perf_counter() - t_sys:.0f} s", flush=True)
             entry = {"kinds": summarize_records(recs), "e2e_ms": summarize(e2e, (50, 95))}
             entry["per_word"] = per_group([r for r in recs if r["kind"] != "noise"], "word")
             entry["per_speaker"] = per_group([r for r in recs if r["kind"] in ("control", "coordinate")],

@@ -125,16 +125,18 @@ def read_audio_file(path: Path, settings) -> np.ndarray:
 
 
 def speech_mask(x: np.ndarray, rate_hz: int, margin_db: float = 15.0) -> np.ndarray:
-    """Per 10 ms frame: True where the frame is within ``margin_db`` of the clip's loudest frames."""
+    """Per 10 ms frame: True where the frame is within ``margin_db`` of the clip's loudest frames and
+    6 dB above its quietest (the room), whichever is higher."""
     k = rate_hz // 100
     frames = x[: x.size // k * k].reshape(-1, k).astype(np.float64)
     db = 10 * np.log10(np.mean(frames**2, axis=1) + 1e-12)
-    return db > np.percentile(db, 95) - margin_db
+    return db > max(np.percentile(db, 95) - margin_db, np.percentile(db, 10) + 6.0)
 
 
-def trim(x: np.ndarray, rate_hz: int, pad_s: float = 0.02) -> np.ndarray:
-    """The clip from its first to its last speech frame (plus ``pad_s``): the isolated word."""
-    m = speech_mask(x, rate_hz)
+def trim(x: np.ndarray, rate_hz: int, pad_s: float = 0.05, margin_db: float = 30.0) -> np.ndarray:
+    """The clip from its first to its last frame within ``margin_db`` of its loudest (plus ``pad_s``):
+    the isolated word with its weak consonants ("six", "eight")."""
+    m = speech_mask(x, rate_hz, margin_db)
     if not m.any():
         return x
     k = rate_hz // 100

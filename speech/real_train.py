@@ -105,8 +105,11 @@ def spliced_coordinate(language, letters: dict, digits, rate: int, rng):
     return np.round(np.concatenate(out) * 32767).astype(np.int16), f"{col} {row} {dtext}"
 
 
-def fine_tune(settings, language, folder, seed: int, progress=print):
-    """The fine-tuned network; returns (network, classes, hyper-parameters, report)."""
+def fine_tune(settings, language, folder, seed: int, progress=print, checkpoint=None):
+    """The fine-tuned network; returns (network, classes, hyper-parameters, report).
+
+    ``checkpoint(network, classes, hyper, step)``, when given, is called every 50 steps (a long run on
+    a loaded machine leaves usable weights behind)."""
     import torch
 
     from speech import neural
@@ -173,8 +176,12 @@ def fine_tune(settings, language, folder, seed: int, progress=print):
         opt.step()
         sched.step()
         losses.append(float(loss.item()))
-        if step % 100 == 0 or step == r.steps:
-            progress(f"recognizer_real step {step}/{r.steps}: CTC loss {np.mean(losses[-100:]):.3f} "
+        if checkpoint is not None and step % 50 == 0 and step < r.steps:
+            net.eval()
+            checkpoint(net, classes, hyper, step)
+            net.train()
+        if step % 25 == 0 or step == r.steps:
+            progress(f"recognizer_real step {step}/{r.steps}: CTC loss {np.mean(losses[-25:]):.3f} "
                      f"({time.perf_counter() - t1:.0f} s)")
     net.eval()
     report = {

@@ -429,7 +429,10 @@ def run(args: argparse.Namespace) -> int:
 
         t1 = time.perf_counter()
         try:
-            net, classes, hyper, stats = fine_tune(settings, language, real_data, seed)
+            def checkpoint(net, classes, hyper, step):
+                neural.save_state(out / f"recognizer_real_step{step}.pt", net, classes, hyper)
+
+            net, classes, hyper, stats = fine_tune(settings, language, real_data, seed, checkpoint=checkpoint)
         except (ManifestError, ValueError) as exc:
             print(f"rtctl train-denoiser: {exc}")
             return 2
