@@ -142,7 +142,7 @@ def run(args, config) -> int:
         rng = np.random.default_rng(args.seed)
         trials = build_trials(
             recordings, language, s.audio, args.part, rng, args.coordinates, args.lone_digits,
-            args.noise_trials, args.max_per_word,
+            args.noise_trials, args.max_per_word, max_per_speaker_word=getattr(args, "max_per_speaker_word", 0),
         )
     except (ManifestError, ValueError) as exc:
         print(f"rtctl bench speech --real: {exc}")

@@ -63,6 +63,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     real.add_argument("--noise-trials", type=int, default=40, help="noise-only trials (default 40)")
     real.add_argument("--max-per-word", type=int, default=0, help="at most this many clips a word (0 = all)")
     real.add_argument(
+        "--max-per-speaker-word", type=int, default=0,
+        help="at most this many clips of one word by one speaker (0 = all)",
+    )
+    real.add_argument(
         "--noise", choices=("room", "robot"), default="room",
         help="what is mixed in at an SNR: the recordings' own non-speech stretches, or synthetic robot noise",
     )

@@ -199,11 +199,13 @@ def build_trials(
     n_noise: int = 40,
     max_per_word: int = 0,
     progress=None,
+    max_per_speaker_word: int = 0,
 ) -> list[Trial]:
     """The trials of ``part`` ("all" = every recording; letters of :data:`LETTER_SPEAKERS` in any part).
 
-    ``max_per_word`` > 0 caps the clips of one word (a quick run); digits beyond the coordinates and
-    ``n_lone_digits`` lone digits (out of grammar) are left out.
+    ``max_per_word`` > 0 caps the clips of one word (a quick run), ``max_per_speaker_word`` > 0 those
+    of one word by one speaker (so that one prolific speaker does not stand for a word); digits beyond
+    the coordinates and ``n_lone_digits`` lone digits (out of grammar) are left out.
     """
     rate = settings.sample_rate_hz
     if part != "all" and part not in PARTS:
@@ -214,6 +216,15 @@ def build_trials(
         if part == "all" or split_of(r.speaker) == part
         or (r.speaker in LETTER_SPEAKERS and kind_of(language, r.transcript) == "letter")
     ]
+    if max_per_speaker_word > 0:
+        seen: dict[tuple[str, str], int] = {}
+        kept = []
+        for r in chosen:
+            key = (r.speaker, r.transcript)
+            seen[key] = seen.get(key, 0) + 1
+            if seen[key] <= max_per_speaker_word:
+                kept.append(r)
+        chosen = kept
     by_word: dict[str, list[Recording]] = {}
     for r in chosen:
         by_word.setdefault(r.transcript, []).append(r)

@@ -145,3 +145,13 @@ def test_flac_is_read_like_wav(tmp_path, settings):
     (tmp_path / "bad.flac").write_bytes(b"fLaC" + b"\x00" * 40)
     with pytest.raises(AudioFormatError, match="not a readable FLAC"):
         read_audio(tmp_path / "bad.flac", settings.audio)
+
+
+def test_one_prolific_speaker_is_capped(folder, language, settings):
+    recs = real_corpus.read_manifest(folder)
+    many = recs + [r for r in recs if r.speaker == "spk-a" and r.transcript == "stop"] * 4
+    trials = real_corpus.build_trials(
+        many, language, settings.audio, "all", np.random.default_rng(0), 0, 0, 0, max_per_speaker_word=2
+    )
+    stops = [t for t in trials if t.word == "stop"]
+    assert sorted(t.speaker for t in stops) == ["spk-a", "spk-a", "spk-b"]
