@@ -51,12 +51,12 @@ def condition_name(snr: float | None) -> str:
     return "clean" if snr is None else f"{snr:g}dB"
 
 
-def mix(trial, snr, noise_pool, speech_level_rms, rate, rng):
+def mix(trial, snr, noise_pool, speech_level_rms, rate, rng, floor_dbfs: float = -50.0):
     """The trial's audio (placed) in its condition; noise from ``noise_pool`` (a long (n,) array)."""
     from speech.real_corpus import place
     from speech.robot_noise import mix_at_snr
 
-    x = place(trial.audio, rate)
+    x = place(trial.audio, rate, floor_dbfs=floor_dbfs)
     if snr is None:
         return x
     off = int(rng.integers(0, max(1, noise_pool.size - x.size)))
@@ -184,7 +184,7 @@ def run(args, config) -> int:
     records, results, rows, lat_rows = [], {}, [], []
     for snr in conds:
         cname = condition_name(snr)
-        mixed = [mix(t, snr, noise_pool, level, rate, np.random.default_rng([args.seed, k, 11]))
+        mixed = [mix(t, snr, noise_pool, level, rate, np.random.default_rng([args.seed, k, 11]), s.audio.noise_floor_dbfs)
                  for k, t in enumerate(trials)]
         for name, pipe in pipelines.items():
             recs, e2e = [], []

@@ -272,7 +272,8 @@ def build_trials(
             pieces = []
             for j, p in enumerate(parts):
                 if j:
-                    pieces.append(np.zeros(int(rng.uniform(0.05, 0.15) * rate), np.float32))
+                    gap = int(rng.uniform(0.05, 0.15) * rate)  # the floor, as around every clip
+                    pieces.append((rng.standard_normal(gap) * 10 ** (settings.noise_floor_dbfs / 20)).astype(np.float32))
                 pieces.append(trim(audio(p), rate))
             trials.append(
                 Trial("coordinate", words, language.parse(words), d.speaker, np.concatenate(pieces),
@@ -287,8 +288,14 @@ def build_trials(
     return trials
 
 
-def place(x: np.ndarray, rate_hz: int, lead_s: float = 0.3, tail_s: float = 0.3) -> np.ndarray:
-    """``x`` with ``lead_s`` / ``tail_s`` of silence around it (the endpointer's pre-roll and hangover)."""
-    return np.concatenate(
-        [np.zeros(int(lead_s * rate_hz), np.float32), x.astype(np.float32), np.zeros(int(tail_s * rate_hz), np.float32)]
-    )
+def place(x: np.ndarray, rate_hz: int, lead_s: float = 0.3, tail_s: float = 0.3, floor_dbfs: float = -50.0) -> np.ndarray:
+    """``x`` with ``lead_s`` / ``tail_s`` around it (the endpointer's pre-roll and hangover), filled with
+    the white noise floor every preprocessed signal has (exact digital zeros never reach a decoder:
+    they break pocketsphinx and the log-mel normalisation of the neural engine)."""
+    from speech.audio import noise_floor
+    from speech.settings import AudioSettings
+
+    floor = AudioSettings(noise_floor_dbfs=floor_dbfs)
+    n_lead, n_tail = int(lead_s * rate_hz), int(tail_s * rate_hz)
+    pad = noise_floor(n_lead + n_tail, floor, seed=x.size)
+    return np.concatenate([pad[:n_lead], x.astype(np.float32), pad[n_lead:]])
