@@ -423,7 +423,7 @@ class NeuralRecognizer:
         if decoder is not None:
             self.decoder = decoder
             return
-        path = Path(weights) if weights else (Path(n.weights) if n.weights else DEFAULT_WEIGHTS)
+        path = Path(weights) if weights else (_weights_path(n.weights) if n.weights else DEFAULT_WEIGHTS)
         self.decoder = NeuralDecoder.load(
             path,
             language,
