@@ -112,3 +112,29 @@ def test_agreement_never_holds_back_a_stop(language):
     ps = _Fixed(language, _recognition(language, "go", True))
     r = AgreementRecognizer(neural, ps, "hypothesis").recognize(np.zeros(1600, np.float32))
     assert r.canonical == "stop" and ps.calls == 0
+
+
+@pytest.mark.integration
+def test_real_speech_example_config_builds_and_recognizes(say):
+    from pathlib import Path
+
+    from rtctl.config import load_config
+    from rtctl.language import CommandLanguage
+    from speech.pipeline import VoicePipeline
+
+    path = Path(__file__).resolve().parents[2] / "config" / "examples" / "real-speech.toml"
+    config = load_config(str(path))
+    assert config.speech.recognizer.engine == "both" and config.speech.recognizer.agreement == "hypothesis"
+    pipe = VoicePipeline(config.speech, CommandLanguage.from_config(config))
+    assert pipe.recognizer.neural.decoder is not None  # recognizer_real.pt found in speech/weights
+    r = pipe.process(say("stop")).recognition
+    assert r.canonical == "stop"
+
+
+def test_fine_tuning_settings_refuse_bad_fractions():
+    from pydantic import ValidationError
+
+    from speech.settings import RealTraining
+
+    with pytest.raises(ValidationError, match="must not exceed 1"):
+        RealTraining(real_fraction=0.8, spliced_fraction=0.3)

@@ -155,3 +155,36 @@ def test_one_prolific_speaker_is_capped(folder, language, settings):
     )
     stops = [t for t in trials if t.word == "stop"]
     assert sorted(t.speaker for t in stops) == ["spk-a", "spk-a", "spk-b"]
+
+
+@pytest.mark.integration
+def test_fine_tuning_runs_on_a_manifest_folder_and_checkpoints(tmp_path, settings, language, espeak):
+    import soundfile
+
+    from speech import real_train
+    from speech.synthesis import Voice, synthesize
+
+    speaker = next(f"speaker-{k}" for k in range(100) if real_corpus.split_of(f"speaker-{k}") == "train")
+    held = next(f"speaker-{k}" for k in range(100) if real_corpus.split_of(f"speaker-{k}") == "test")
+    rows = []
+    for who in (speaker, held):
+        for w in ("stop", "three", "yes"):
+            name = f"{who}_{w}.flac"
+            soundfile.write(str(tmp_path / name), synthesize(w, Voice("en-us", 160, 50), settings.audio), 16000)
+            rows.append([name, w, who, "synthetic", "test"])
+    with open(tmp_path / "manifest.csv", "w", newline="") as fh:
+        csv.writer(fh).writerows([["path", "transcript", "speaker", "source", "license"], *rows])
+    items, digits, sources = real_train.real_items(tmp_path, language, settings, progress=lambda _m: None)
+    assert sorted(t for _, t, _ in items) == ["stop", "three", "yes"]  # the train speaker's only
+    assert [t for _, t in digits] == ["three"] and sources == ["synthetic (test)"]
+    tiny = settings.model_copy(deep=True)
+    tiny.training.real = tiny.training.real.model_copy(
+        update={"steps": 51, "synthetic_utterances": 4, "letter_takes": 1}
+    )
+    tiny.training.recognizer_batch = 2
+    saved = []
+    net, classes, hyper, report = real_train.fine_tune(
+        tiny, language, tmp_path, 3, progress=lambda _m: None, checkpoint=lambda *a: saved.append(a[-1])
+    )
+    assert saved == [50] and report["steps"] == 51 and report["real_recordings"] == 3
+    assert np.isfinite(report["final_loss"]) and classes[-1] == "<garbage>"
