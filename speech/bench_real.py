@@ -142,7 +142,8 @@ def run(args, config) -> int:
         rng = np.random.default_rng(args.seed)
         trials = build_trials(
             recordings, language, s.audio, args.part, rng, args.coordinates, args.lone_digits,
-            args.noise_trials, args.max_per_word, max_per_speaker_word=getattr(args, "max_per_speaker_word", 0),
+            args.noise_trials, args.max_per_word,
+            max_per_speaker_word=getattr(args, "max_per_speaker_word", 0),
         )
     except (ManifestError, ValueError) as exc:
         print(f"rtctl bench speech --real: {exc}")
@@ -167,7 +168,8 @@ def run(args, config) -> int:
     if args.noise == "robot":
         from speech.robot_noise import robot_noise
 
-        noise_pool = robot_noise(60 * rate, rate, np.random.default_rng([args.seed, 7]), []).astype(np.float32)
+        noise_pool = robot_noise(60 * rate, rate, np.random.default_rng([args.seed, 7]), [])
+        noise_pool = noise_pool.astype(np.float32)
     else:
         noise_pool = room_noise(speech_clips, rate, 60.0, np.random.default_rng([args.seed, 7]))
     from speech.robot_noise import active_rms
@@ -184,13 +186,14 @@ def run(args, config) -> int:
     records, results, rows, lat_rows = [], {}, [], []
     for snr in conds:
         cname = condition_name(snr)
-        mixed = [mix(t, snr, noise_pool, level, rate, np.random.default_rng([args.seed, k, 11]), s.audio.noise_floor_dbfs)
+        floor = s.audio.noise_floor_dbfs
+        mixed = [mix(t, snr, noise_pool, level, rate, np.random.default_rng([args.seed, k, 11]), floor)
                  for k, t in enumerate(trials)]
         for name, pipe in pipelines.items():
             recs, e2e = [], []
             t_sys = time.perf_counter()
             print(f"  {cname} {name}: {len(trials)} trials ...", flush=True)
-            for t, x in zip(trials, mixed):
+            for t, x in zip(trials, mixed, strict=True):
                 res = pipe.process(x)
                 r = res.recognition
                 rec = {
@@ -252,7 +255,8 @@ def run(args, config) -> int:
         ex = [v["exact_pct"] for v in spk.values()]
         print(
             f"per speaker, {name}, {condition_name(conds[0])}: {len(spk)} speakers, exact % median "
-            f"{np.median(ex):.1f}, lowest " + ", ".join(f"{k} {v['exact_pct']:.0f} % of {v['n']}" for k, v in worst)
+            f"{np.median(ex):.1f}, lowest "
+            + ", ".join(f"{k} {v['exact_pct']:.0f} % of {v['n']}" for k, v in worst)
         )
     print(f"Run took {wall_s:.0f} s.")
     write_json(

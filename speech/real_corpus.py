@@ -273,7 +273,8 @@ def build_trials(
             for j, p in enumerate(parts):
                 if j:
                     gap = int(rng.uniform(0.05, 0.15) * rate)  # the floor, as around every clip
-                    pieces.append((rng.standard_normal(gap) * 10 ** (settings.noise_floor_dbfs / 20)).astype(np.float32))
+                    floor_rms = 10 ** (settings.noise_floor_dbfs / 20)
+                    pieces.append((rng.standard_normal(gap) * floor_rms).astype(np.float32))
                 pieces.append(trim(audio(p), rate))
             trials.append(
                 Trial("coordinate", words, language.parse(words), d.speaker, np.concatenate(pieces),
@@ -282,13 +283,15 @@ def build_trials(
     for d in order[used : used + n_lone_digits]:
         trials.append(Trial("out_of_grammar", d.transcript, None, d.speaker, audio(d), (str(d.path),)))
     speech_clips = [t.audio for t in trials if t.kind != "coordinate"]
-    for j in range(n_noise):
+    for _ in range(n_noise):
         x = room_noise(speech_clips, rate, float(rng.uniform(0.6, 1.5)), rng)
         trials.append(Trial("noise", "<noise>", None, "<room>", x, ()))
     return trials
 
 
-def place(x: np.ndarray, rate_hz: int, lead_s: float = 0.3, tail_s: float = 0.3, floor_dbfs: float = -50.0) -> np.ndarray:
+def place(
+    x: np.ndarray, rate_hz: int, lead_s: float = 0.3, tail_s: float = 0.3, floor_dbfs: float = -50.0
+) -> np.ndarray:
     """``x`` with ``lead_s`` / ``tail_s`` around it (the endpointer's pre-roll and hangover), filled with
     the white noise floor every preprocessed signal has (exact digital zeros never reach a decoder:
     they break pocketsphinx and the log-mel normalisation of the neural engine)."""

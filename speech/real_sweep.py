@@ -80,7 +80,9 @@ def main(argv=None) -> int:
     p.add_argument("json", nargs="+", help="bench speech --real --json files (pooled)")
     p.add_argument("--system", required=True, help="engine/front end, e.g. pocketsphinx/raw")
     p.add_argument("--score", default="confidence", help="record field compared with the thresholds")
-    p.add_argument("--grid", default="", help="comma-separated thresholds (default: 17 quantiles of the scores)")
+    p.add_argument(
+        "--grid", default="", help="comma-separated thresholds (default: 17 quantiles of the scores)"
+    )
     p.add_argument("--max-false", type=float, default=1.0, help="false commands, %% of command trials")
     p.add_argument("--max-oog", type=float, default=2.0, help="out-of-grammar accepts, %%")
     p.add_argument("--max-noise", type=float, default=0.5, help="noise-only accepts, %%")
@@ -107,14 +109,15 @@ def main(argv=None) -> int:
     if best is None:
         print("speech.real_sweep: no thresholds on the grid meet the limits")
         return 1
-    print("thresholds: " + ", ".join(f"{c} {grid[i]:.4g}" for c, i in zip(CLASSES, best)))
+    print("thresholds: " + ", ".join(f"{c} {grid[i]:.4g}" for c, i in zip(CLASSES, best, strict=True)))
     for name, cond in tabs.items():
         c = cond["counts"]
-        tot = sum(c[k][i] for k, i in zip(CLASSES, best))
+        tot = sum(c[k][i] for k, i in zip(CLASSES, best, strict=True))
         n = cond["n"]
         print(
-            f"  {name}: exact {100 * tot[0] / max(1, n['command']):.1f} %, false {100 * tot[1] / max(1, n['command']):.2f} %"
-            f" of {n['command']}; out-of-grammar accepted {100 * tot[2] / max(1, n['out_of_grammar']):.2f} % of "
+            f"  {name}: exact {100 * tot[0] / max(1, n['command']):.1f} %, "
+            f"false {100 * tot[1] / max(1, n['command']):.2f} % of {n['command']}; "
+            f"out-of-grammar accepted {100 * tot[2] / max(1, n['out_of_grammar']):.2f} % of "
             f"{n['out_of_grammar']}; noise accepted {100 * tot[3] / max(1, n['noise']):.2f} % of {n['noise']}"
         )
     return 0

@@ -39,7 +39,8 @@ def real_items(folder, language, settings, progress=print):
     classes = neural.classes_for(language)
     index = {w: i for i, w in enumerate(classes)}
     garbage = index[neural.GARBAGE]
-    letter_people = {s for s in LETTER_SPEAKERS} | {s.replace("-phonetic", "-roulette") for s in LETTER_SPEAKERS}
+    # the NATO voice and the same person's digits (his other recording session)
+    letter_people = set(LETTER_SPEAKERS) | {s.replace("-phonetic", "-roulette") for s in LETTER_SPEAKERS}
     items, digits, sources = [], [], set()
     for r in read_manifest(folder):
         if split_of(r.speaker) != "train" or r.speaker in letter_people or not r.transcript:
@@ -95,8 +96,11 @@ def spliced_coordinate(language, letters: dict, digits, rate: int, rng):
     col = NATO[ord(language.columns[int(rng.integers(len(language.columns)))]) - ord("A")]
     row = NATO[ord(language.rows[int(rng.integers(len(language.rows)))]) - ord("A")]
     dig, dtext = digits[int(rng.integers(len(digits)))]
-    parts = [letters[col][int(rng.integers(len(letters[col])))], letters[row][int(rng.integers(len(letters[row])))],
-             trim(dig.astype(np.float32) / 32767.0, rate)]
+    parts = [
+        letters[col][int(rng.integers(len(letters[col])))],
+        letters[row][int(rng.integers(len(letters[row])))],
+        trim(dig.astype(np.float32) / 32767.0, rate),
+    ]
     out = []
     for j, p in enumerate(parts):
         if j:
@@ -144,7 +148,9 @@ def fine_tune(settings, language, folder, seed: int, progress=print, checkpoint=
     garbage = index[neural.GARBAGE]
     state, _, hyper = neural.load_state(start)
     opt = torch.optim.AdamW(net.parameters(), lr=r.learning_rate, weight_decay=0.01)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=r.learning_rate, total_steps=r.steps, pct_start=0.1)
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=r.learning_rate, total_steps=r.steps, pct_start=0.1
+    )
     floor_rms = 10 ** (settings.audio.noise_floor_dbfs / 20)
     net.train()
     losses = []

@@ -1,4 +1,4 @@
-"""`rtctl recognize A.wav [B.flac ...] [--json]`: recognise audio files (one utterance each) and print the results.
+"""`rtctl recognize A.wav [B.flac ...] [--json]`: recognise audio files (an utterance each), print results.
 
 Every file is decoded by the same pipeline in one process (the models load once).  With ``--json``:
 one object a line with ``command`` (canonical written form, e.g. "AA3" or "stop", null when
@@ -41,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
     files = [args.wav] if isinstance(args.wav, str) else list(args.wav)
     try:
         config = load_config(args.config)
-        pipeline = VoicePipeline(config.speech, CommandLanguage.from_config(config), args.front_end, args.engine)
+        language = CommandLanguage.from_config(config)
+        pipeline = VoicePipeline(config.speech, language, args.front_end, args.engine)
     except (ConfigError, ValueError) as exc:
         print(f"rtctl recognize: {exc}")
         return 2
@@ -66,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
             verdict = f"command {r.canonical}" if r.command else f"rejected ({r.reason})"
             prefix = f"{path}: " if len(files) > 1 else ""
             print(
-                f"{prefix}{verdict}: heard {r.text!r}, confidence {r.confidence:.2f}, {result.latency_ms:.0f} ms "
+                f"{prefix}{verdict}: heard {r.text!r}, confidence {r.confidence:.2f}, "
+                f"{result.latency_ms:.0f} ms "
                 f"({result.front_end}, {result.engine})"
             )
     if 2 in statuses:

@@ -181,8 +181,9 @@ class GrammarRecognizer:
         ratios = self.word_ratios(samples, words)
         worst = min(ratios) if ratios else -1e9
         shortest_ms = min((e - s + 1) * 10.0 for s, e, _ in words) if words else 0.0
-        return worst, (("loop_ratio_min", worst), ("loop_ratio_mean", float(np.mean(ratios)) if ratios else -1e9),
-                       ("shortest_word_ms", shortest_ms))
+        mean = float(np.mean(ratios)) if ratios else -1e9
+        evidence = (("loop_ratio_min", worst), ("loop_ratio_mean", mean), ("shortest_word_ms", shortest_ms))
+        return worst, evidence
 
     def loop_threshold(self, command: Command) -> float:
         """Worst-word ratio needed to accept ``command`` (asymmetric: stop lowest)."""

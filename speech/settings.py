@@ -224,7 +224,9 @@ class WideRecognizerTraining(_Section):
     @model_validator(mode="after")
     def _snr_range(self):
         if self.snr_min_db >= self.snr_max_db:
-            raise ValueError(f"snr_min_db ({self.snr_min_db:g}) must be below snr_max_db ({self.snr_max_db:g})")
+            raise ValueError(
+                f"snr_min_db ({self.snr_min_db:g}) must be below snr_max_db ({self.snr_max_db:g})"
+            )
         return self
 
 
@@ -247,7 +249,9 @@ class RealTraining(_Section):
         if self.real_fraction + self.spliced_fraction > 1.0:
             raise ValueError("real_fraction + spliced_fraction must not exceed 1")
         if self.snr_min_db >= self.snr_max_db:
-            raise ValueError(f"snr_min_db ({self.snr_min_db:g}) must be below snr_max_db ({self.snr_max_db:g})")
+            raise ValueError(
+                f"snr_min_db ({self.snr_min_db:g}) must be below snr_max_db ({self.snr_max_db:g})"
+            )
         return self
 
 

@@ -440,7 +440,10 @@ def run(args: argparse.Namespace) -> int:
         stats["train_s"] = time.perf_counter() - t1
         stats["seed"] = seed
         report["recognizer_real"] = stats
-        print(f"recognizer_real: {stats['steps']} steps, CTC loss {stats['final_loss']:.3f}, {stats['train_s']:.1f} s")
+        print(
+            f"recognizer_real: {stats['steps']} steps, CTC loss {stats['final_loss']:.3f}, "
+            f"{stats['train_s']:.1f} s"
+        )
     report["total_s"] = time.perf_counter() - t0
     (out / "training.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
     print(f"wrote weights to {out} in {report['total_s']:.1f} s")

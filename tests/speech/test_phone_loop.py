@@ -11,7 +11,7 @@ def loop_recognizer(language, settings):
     from speech.recognizer import GrammarRecognizer
 
     loose = settings.recognizer.phone_loop.model_copy(
-        update={"min_ratio_target": -6.0, "min_ratio_control": -6.0, "min_ratio_motion": -6.0, "min_ratio_stop": -6.0}
+        update={f"min_ratio_{c}": -6.0 for c in ("target", "control", "motion", "stop")}
     )
     s = settings.recognizer.model_copy(update={"rejection": "phone_loop", "phone_loop": loose})
     return GrammarRecognizer(language, s, settings.audio.sample_rate_hz)
@@ -32,7 +32,8 @@ def test_phone_loop_threshold_is_asymmetric(language, settings, say):
     from speech.recognizer import GrammarRecognizer
 
     strict = settings.recognizer.phone_loop.model_copy(
-        update={"min_ratio_target": 0.0, "min_ratio_control": 0.0, "min_ratio_motion": 0.0, "min_ratio_stop": -8.0}
+        update={"min_ratio_target": 0.0, "min_ratio_control": 0.0, "min_ratio_motion": 0.0,
+                "min_ratio_stop": -8.0}
     )
     s = settings.recognizer.model_copy(update={"rejection": "phone_loop", "phone_loop": strict})
     g = GrammarRecognizer(language, s, settings.audio.sample_rate_hz)
@@ -58,7 +59,7 @@ def test_threshold_search_meets_the_limits_and_keeps_stop_lowest(language):
     grid = np.array([-9.0, -7.5, -6.5, -5.5, -4.8, -4.2, -3.8, -3.2, -2.8, -1.5, 0.0])
     tabs = real_sweep.tables(recs, language, "s", grid)
     best = real_sweep.search(tabs, grid, max_false=0.0, max_oog=0.0, max_noise=0.0)
-    th = dict(zip(real_sweep.CLASSES, grid[list(best)]))
+    th = dict(zip(real_sweep.CLASSES, grid[list(best)], strict=True))
     # go: accepts down to -4 (four exact) but not the oog at -4.5 or the false "up" at -5
     assert -4.5 < th["motion"] <= -4.0
     # target: AB3 at -2.5 in, AB8 at -3.5 out
@@ -81,7 +82,8 @@ def _recognition(language, text, accepted):
     from speech.recognizer import Recognition
 
     cmd = language.parse(text) if accepted else None
-    return Recognition(cmd, text, 0.9 if accepted else 0.1, "accepted" if accepted else "low_confidence", (), 100, 1.0)
+    reason = "accepted" if accepted else "low_confidence"
+    return Recognition(cmd, text, 0.9 if accepted else 0.1, reason, (), 100, 1.0)
 
 
 @pytest.mark.parametrize(

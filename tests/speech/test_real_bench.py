@@ -1,4 +1,4 @@
-"""Real-recording benchmark and corpus: a manifest folder synthesised here (the shared data is never needed)."""
+"""Real-recording benchmark, corpus and fine-tuning on a manifest folder synthesised here (no shared data)."""
 
 import argparse
 import csv
@@ -23,7 +23,8 @@ def folder(tmp_path_factory, settings, espeak):
     root = tmp_path_factory.mktemp("real")
     (root / "flac").mkdir()
     rows = []
-    for k, (speaker, voice) in enumerate((("spk-a", "en-us"), ("spk-b", "en-gb"), ("timkahn-phonetic", "en-us"))):
+    people = (("spk-a", "en-us"), ("spk-b", "en-gb"), ("timkahn-phonetic", "en-us"))
+    for k, (speaker, voice) in enumerate(people):
         for w in WORDS if speaker != "timkahn-phonetic" else ["alpha", "bravo", "mike"]:
             x = synthesize(w, Voice(voice, 150 + 20 * k, 40), settings.audio)
             x = np.concatenate([np.zeros(3000, np.float32), x, np.zeros(3000, np.float32)])
@@ -59,7 +60,8 @@ def test_manifest_problems_are_named(tmp_path):
 
 def test_trials_cover_every_kind_and_splice_coordinates(folder, language, settings):
     recs = real_corpus.read_manifest(folder)
-    trials = real_corpus.build_trials(recs, language, settings.audio, "all", np.random.default_rng(0), 3, 1, 2)
+    rng = np.random.default_rng(0)
+    trials = real_corpus.build_trials(recs, language, settings.audio, "all", rng, 3, 1, 2)
     kinds = {t.kind for t in trials}
     assert kinds == set(real_corpus.KINDS)
     coords = [t for t in trials if t.kind == "coordinate"]
@@ -170,7 +172,8 @@ def test_fine_tuning_runs_on_a_manifest_folder_and_checkpoints(tmp_path, setting
     for who in (speaker, held):
         for w in ("stop", "three", "yes"):
             name = f"{who}_{w}.flac"
-            soundfile.write(str(tmp_path / name), synthesize(w, Voice("en-us", 160, 50), settings.audio), 16000)
+            x = synthesize(w, Voice("en-us", 160, 50), settings.audio)
+            soundfile.write(str(tmp_path / name), x, 16000)
             rows.append([name, w, who, "synthetic", "test"])
     with open(tmp_path / "manifest.csv", "w", newline="") as fh:
         csv.writer(fh).writerows([["path", "transcript", "speaker", "source", "license"], *rows])
