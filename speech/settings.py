@@ -162,14 +162,15 @@ class PhoneLoopSettings(_Section):
     same frames (pocketsphinx's allphone search with en-us-phone.lm.bin): the ratio is in nats per
     10 ms frame, <= 0 in practice, near 0 when the grammar word fits the audio as well as any phones
     do.  A command is accepted when its worst word's ratio reaches the threshold of its class
-    (asymmetric: stop lowest).  Chosen on real train-part speakers, checked on validation speakers
-    (speech/NOTES.md "Real speakers").
+    (asymmetric: stop lowest).  The defaults are python -m speech.real_sweep's choice on the real
+    validation speakers at 3 % false / 5 % OOG / 5 % noise (at 1 % / 2 % / 0.5 % it kept 1.5 % of
+    the commands: the ratio does not separate right from wrong words on real voices; speech/NOTES.md).
     """
 
-    min_ratio_target: float = Field(-0.5, ge=-50.0, le=0.0)
-    min_ratio_control: float = Field(-0.5, ge=-50.0, le=0.0)  # arm, disarm, cancel, next, back, show / hide
-    min_ratio_motion: float = Field(-0.5, ge=-50.0, le=0.0)  # go / confirm, jogs
-    min_ratio_stop: float = Field(-1.0, ge=-50.0, le=0.0)  # a missed stop is worse than a false one
+    min_ratio_target: float = Field(-3.77, ge=-50.0, le=0.0)
+    min_ratio_control: float = Field(-3.98, ge=-50.0, le=0.0)  # arm, disarm, cancel, next, back, show / hide
+    min_ratio_motion: float = Field(-3.98, ge=-50.0, le=0.0)  # go / confirm, jogs
+    min_ratio_stop: float = Field(-4.0, ge=-50.0, le=0.0)  # a missed stop is worse than a false one
     min_word_ms: float = Field(0.0, ge=0.0, le=1000.0)  # a shorter word (not stop) is rejected; 0 = off
 
 
