@@ -155,6 +155,25 @@ class NeuralRecognizerSettings(_Section):
     max_twin_ratio: float = Field(0.1, gt=0.0, le=1.0)
 
 
+class PhoneLoopSettings(_Section):
+    """pocketsphinx's rejection by a free phone loop (``[speech.recognizer] rejection = "phone_loop"``).
+
+    Every hypothesised word's acoustic score is compared with the best free phone sequence over the
+    same frames (pocketsphinx's allphone search with en-us-phone.lm.bin): the ratio is in nats per
+    10 ms frame, <= 0 in practice, near 0 when the grammar word fits the audio as well as any phones
+    do.  A command is accepted when its worst word's ratio reaches the threshold of its class
+    (asymmetric: stop lowest).  The defaults are python -m speech.real_sweep's choice on the real
+    validation speakers at 3 % false / 5 % OOG / 5 % noise (at 1 % / 2 % / 0.5 % it kept 1.5 % of
+    the commands: the ratio does not separate right from wrong words on real voices; speech/NOTES.md).
+    """
+
+    min_ratio_target: float = Field(-3.77, ge=-50.0, le=0.0)
+    min_ratio_control: float = Field(-3.98, ge=-50.0, le=0.0)  # arm, disarm, cancel, next, back, show / hide
+    min_ratio_motion: float = Field(-3.98, ge=-50.0, le=0.0)  # go / confirm, jogs
+    min_ratio_stop: float = Field(-4.0, ge=-50.0, le=0.0)  # a missed stop is worse than a false one
+    min_word_ms: float = Field(0.0, ge=0.0, le=1000.0)  # a shorter word (not stop) is rejected; 0 = off
+
+
 class RecognizerSettings(_Section):
     """Recognition engine and the rejection policy (asymmetric: stop is easier to accept).
 
@@ -177,6 +196,13 @@ class RecognizerSettings(_Section):
     # non-stop clips, all at 0 / -5 dB)
     min_confidence_stop: float = Field(0.0, ge=0.0, le=1.0)
     min_frames: int = Field(15, ge=1, le=500)  # 10 ms frames; shorter utterances are rejected
+    # pocketsphinx's rejection: "verifier" (the torch word verifier, trained on espeak-ng voices) or
+    # "phone_loop" (grammar words against a free phone loop, [speech.recognizer.phone_loop])
+    rejection: str = Field("verifier", pattern=r"^(verifier|phone_loop)$")
+    # engine "both": pocketsphinx must accept the neural command ("accepted"), or its grammar decode must only
+    # name it ("hypothesis": its own rejection ignored; the neural thresholds decide)
+    agreement: str = Field("accepted", pattern=r"^(accepted|hypothesis)$")
+    phone_loop: PhoneLoopSettings = Field(default_factory=PhoneLoopSettings)
 
 
 class WideRecognizerTraining(_Section):
@@ -199,7 +225,34 @@ class WideRecognizerTraining(_Section):
     @model_validator(mode="after")
     def _snr_range(self):
         if self.snr_min_db >= self.snr_max_db:
-            raise ValueError(f"snr_min_db ({self.snr_min_db:g}) must be below snr_max_db ({self.snr_max_db:g})")
+            raise ValueError(
+                f"snr_min_db ({self.snr_min_db:g}) must be below snr_max_db ({self.snr_max_db:g})"
+            )
+        return self
+
+
+class RealTraining(_Section):
+    """Fine-tuning on real people (`rtctl train-denoiser --only recognizer_real --real-data DIR`,
+    speech/real_train.py, writes recognizer_real.pt): the mixture of each batch and its schedule."""
+
+    start_from: str = "recognizer.pt"  # a network in speech/weights (or a path) to start from
+    steps: int = Field(1500, ge=1, le=1_000_000)
+    learning_rate: float = Field(1e-3, gt=0.0, le=1.0)
+    real_fraction: float = Field(0.55, ge=0.0, le=1.0)  # real train-part recordings
+    spliced_fraction: float = Field(0.2, ge=0.0, le=1.0)  # synthetic letters + a real digit
+    synthetic_utterances: int = Field(1500, ge=4, le=1_000_000)  # the rest: synthetic utterances
+    letter_takes: int = Field(6, ge=1, le=1000)  # synthetic takes of each NATO word for the splices
+    snr_min_db: float = Field(0.0, ge=-30.0, le=60.0)
+    snr_max_db: float = Field(30.0, ge=-30.0, le=60.0)
+
+    @model_validator(mode="after")
+    def _fractions(self):
+        if self.real_fraction + self.spliced_fraction > 1.0:
+            raise ValueError("real_fraction + spliced_fraction must not exceed 1")
+        if self.snr_min_db >= self.snr_max_db:
+            raise ValueError(
+                f"snr_min_db ({self.snr_min_db:g}) must be below snr_max_db ({self.snr_max_db:g})"
+            )
         return self
 
 
@@ -247,6 +300,7 @@ class TrainingSettings(_Section):
     # voices; never a held-out or validation variant or dialect): round 4, speech/NOTES.md
     recognizer_espeak_variants: bool = False
     wide_recognizer: WideRecognizerTraining = Field(default_factory=WideRecognizerTraining)
+    real: RealTraining = Field(default_factory=RealTraining)
 
     @model_validator(mode="after")
     def _recognizer_snr_range(self):
