@@ -29,6 +29,19 @@ SAFETY_MODE_PROTECTIVE_STOP = 3
 RUNTIME_PLAYING = 2
 
 
+# ur-rtde 1.6.5 calls std::terminate from an interface's destructor (and from disconnect) once the
+# controller has gone away under it ("terminate called ... read: End of file", checked against a killed
+# `rtctl sim`): interfaces whose link died are kept here, never disconnected nor destroyed, for the
+# life of the process (see :func:`abandoned_interfaces`)
+_ABANDONED: list = []
+
+
+def abandoned_interfaces() -> int:
+    """How many dead ur-rtde interfaces this process keeps (a process holding any must end with
+    ``os._exit``: running their destructors at interpreter exit aborts it)."""
+    return len(_ABANDONED)
+
+
 class ArmError(RuntimeError):
     """A failure talking to the arm.
 
@@ -201,8 +214,25 @@ class ArmAdapter:
     def connected(self) -> bool:
         return self._control is not None and self._receive is not None
 
+    def link_alive(self) -> bool:
+        """Both RTDE interfaces exist and ur-rtde sees their connections up (no round trip)."""
+        r, c = self._receive, self._control
+        try:
+            return r is not None and c is not None and bool(r.isConnected()) and bool(c.isConnected())
+        except RuntimeError:
+            return False
+
     def disconnect(self) -> None:
-        """Close every interface (ur-rtde sleeps about 0.5 s per interface)."""
+        """Close every interface (ur-rtde sleeps about 0.5 s per interface).
+
+        Interfaces whose link is down are abandoned instead (see ``_ABANDONED``): closing them
+        aborts the process in ur-rtde 1.6.5.
+        """
+        if self.connected and not self.link_alive():
+            _ABANDONED.extend(i for i in (self._io, self._control, self._receive) if i is not None)
+            self._io = self._control = self._receive = None
+            log.warning("RTDE link was down: its ur-rtde interfaces are abandoned, not closed")
+            return
         for name in ("_io", "_control", "_receive"):
             iface = getattr(self, name)
             if iface is not None:
@@ -217,7 +247,7 @@ class ArmAdapter:
     # ------------------------------------------------------------------ state
     def read_state(self) -> ArmState:
         """Read the latest state the controller streamed (no round trip)."""
-        r = self._receive
+        r, c = self._receive, self._control  # locals: a recovery thread may replace them meanwhile
         if r is None:
             raise ArmError("disconnected", "arm adapter is not connected")
         connected = bool(r.isConnected())
@@ -230,7 +260,7 @@ class ArmAdapter:
             robot_mode=int(r.getRobotMode()),
             safety_mode=int(r.getSafetyMode()),
             runtime_state=runtime,
-            connected=connected and self._control is not None and bool(self._control.isConnected()),
+            connected=connected and c is not None and bool(c.isConnected()),
             program_running=runtime == RUNTIME_PLAYING,
             protective_stopped=bool(r.isProtectiveStopped()),
             emergency_stopped=bool(r.isEmergencyStopped()),
@@ -239,9 +269,65 @@ class ArmAdapter:
 
     # ------------------------------------------------------------------ commands
     def _ctl(self):
-        if self._control is None:
+        c = self._control
+        if c is None:
             raise ArmError("disconnected", "arm adapter is not connected")
-        return self._control
+        # a command on a dead link blocks in ur-rtde's automatic reconnect (4 s seen against a killed
+        # simulator) and can end in std::terminate: checked first (two flag reads, no round trip)
+        r = self._receive
+        if not c.isConnected() or (r is not None and not r.isConnected()):
+            raise ArmError("disconnected", f"the RTDE link to {self.settings.host} is down: no command sent")
+        return c
+
+    # ------------------------------------------------------------------ recovery
+    def reconnect(self) -> None:
+        """New interfaces after the controller went away and came back (the old ones are abandoned).
+
+        Raises ArmError as :meth:`connect` (``unreachable`` while the controller is still away).
+        """
+        self.disconnect()
+        self.connect()
+        self.arm_watchdog()
+
+    def restart_script(self, timeout_s: float = 5.0) -> None:
+        """Upload the control script again after the controller stopped it (RTDE watchdog, a stop
+        on the teach pendant) and re-arm the watchdog; raises ``ArmError("recovery_failed")``."""
+        c = self._ctl()
+        try:
+            ok = bool(c.reuploadScript())
+        except RuntimeError as exc:
+            raise ArmError("recovery_failed", f"reuploading the control script failed: {exc}") from None
+        deadline = time.monotonic() + timeout_s
+        while ok and not c.isProgramRunning():
+            if time.monotonic() > deadline:
+                ok = False
+                break
+            time.sleep(0.01)  # the controller reports the script running a few packages later
+        if not ok:
+            raise ArmError(
+                "recovery_failed",
+                f"the control script did not start on {self.settings.host} within {timeout_s:g} s: "
+                "check that the controller is in remote control and powered on, then reset again",
+            )
+        self.arm_watchdog()
+
+    def restore(self) -> str:
+        """Make the arm commandable again after a stop whose cause is gone; returns what was done
+        ("" when nothing was needed).  Protective and emergency stops are not touched here.
+
+        Raises
+        ------
+        ArmError
+            ``unreachable`` / ``connect_failed`` / ``script_not_running`` / ``recovery_failed`` with
+            a sentence that says what the user must do.
+        """
+        if not self.link_alive():
+            self.reconnect()
+            return f"reconnected to {self.settings.host} and uploaded the control script"
+        if not self._ctl().isProgramRunning():
+            self.restart_script()
+            return "the control script was uploaded again"
+        return ""
 
     def servo_l(self, pose) -> bool:
         """Stream one servoL target (t = control period, configured lookahead and gain)."""
@@ -286,9 +372,10 @@ class ArmAdapter:
         """Set standard digital output ``output`` (0..7), e.g. the seed deposit actuator."""
         if not 0 <= int(output) <= 7:
             raise ArmError("command_failed", f"standard digital output must be 0..7, got {output}")
-        if self._io is None:
+        io = self._io
+        if io is None or not self.link_alive():
             raise ArmError("disconnected", "arm adapter is not connected")
-        return bool(self._io.setStandardDigitalOut(int(output), bool(level)))
+        return bool(io.setStandardDigitalOut(int(output), bool(level)))
 
     def teach_mode(self, enabled: bool) -> bool:
         """Enter (True) or leave (False) teach / freedrive mode."""

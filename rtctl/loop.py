@@ -28,7 +28,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -104,6 +104,9 @@ class ControlLoop:
         self._record = record_cycles > 0
         self._inbox: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
         self._stop_request: tuple[str, str] | None = None
+        # a stop asked for while another is pending or done: the halt is sent again (stopping twice is safe)
+        self._repeat_stop: tuple[str, str] | None = None
+        self.repeated_stops = 0
         self._halted = False
         self.active = False  # streaming servoL (moving or holding)
         self.last_target: np.ndarray | None = None
@@ -127,10 +130,15 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ API for other threads
     def request_stop(self, code: str, reason: str) -> None:
-        """Ask for a stop (any thread).  The loop wakes and its next cycle sends servoStop first."""
+        """Ask for a stop (any thread).  The loop wakes and its next cycle sends servoStop first.
+
+        A stop asked for while another is pending or has halted the loop is not dropped: the next
+        cycle sends the halt again (the first stop stays the recorded cause)."""
         if self._stop_request is None:
             self._stop_request = (code, reason)
-            self._wake.set()
+        else:
+            self._repeat_stop = (code, reason)
+        self._wake.set()
 
     def _sleep_or_wake(self, seconds: float) -> None:
         if self._wake.wait(seconds):
@@ -149,6 +157,7 @@ class ControlLoop:
         """Allow motion again after a stop (the supervisor calls this on a safety officer's reset)."""
         self._halted = False
         self._stop_request = None
+        self._repeat_stop = None
 
     def move_to(self, goal_pose, max_speed_m_s: float | None = None) -> None:
         """Start (or retarget) a Ruckig motion to ``goal_pose`` (6,) m, rad.  Loop thread only.
@@ -173,11 +182,24 @@ class ControlLoop:
         to command and no watchdog to kick), then it resumes.  The halt stays
         latched; the supervisor's reset clears it.
         """
-        self.call(lambda: setattr(self, "_arm_io_suspended", True))
+        self.with_arm_io_suspended(lambda: self.arm.recover_protective_stop(timeout_s))
+
+    def with_arm_io_suspended(self, work: Callable[[], object], timeout_s: float = 2.0) -> object:
+        """Run ``work`` (a recovery: reconnect, script upload) in the caller's thread while the loop
+        keeps cycling but sends nothing to the arm; returns its result.  Loop halted only.
+
+        Afterwards the arm-state clock offset is measured anew (a reconnected controller restarts
+        its timestamps)."""
+        self.call(lambda: setattr(self, "_arm_io_suspended", True), timeout_s)
         try:
-            self.arm.recover_protective_stop(timeout_s)
+            return work()
         finally:
-            self.call(lambda: setattr(self, "_arm_io_suspended", False))
+            def resume() -> None:
+                self._arm_io_suspended = False
+                self._clock_offset = None
+                self._program_was_running = True  # the recovery armed the watchdog of the new script
+
+            self.call(resume, timeout_s)
 
     def pulse_output(self, output: int, seconds: float) -> None:
         """Raise standard digital output ``output`` now and lower it after ``seconds`` (loop time)."""
@@ -221,7 +243,25 @@ class ControlLoop:
                 cb(rec)
             except Exception:  # a failing observer must never undo a stop
                 log.exception("stop observer failed")
+        # the observers' own echo of this stop (the supervisor's halt raising the flag again) needs no
+        # second halt; a stop command from elsewhere is latched too and comes back through the supervisor
+        self._repeat_stop = None
         return dt_us
+
+    def _halt_again(self) -> float:
+        """A stop during or after another: send the halt again (the first stop stays the cause)."""
+        code, reason = self._repeat_stop or ("", "")
+        self._repeat_stop = None
+        t0 = self.clock()
+        st = self.state
+        self.repeated_stops += 1
+        if self._halted and not self._arm_io_suspended and st is not None and st.connected and st.program_running:
+            try:
+                self.arm.servo_stop(self.config.stop.deceleration_m_s2)
+            except ArmError as exc:
+                log.error("repeated stop command failed (%s); relying on the controller watchdog", exc)
+        log.warning("STOP %s again while stopped (%s): halt sent again", code, reason)
+        return (self.clock() - t0) * 1e6
 
     def cycle(self) -> CycleRecord:
         """Run one cycle (without pacing)."""
@@ -231,6 +271,8 @@ class ControlLoop:
         req = self._stop_request
         if req is not None and not self._halted:
             call_us += self._halt(*req)
+        elif self._repeat_stop is not None:
+            call_us += self._halt_again()
         # 2. read
         try:
             state = self.arm.read_state()
@@ -238,6 +280,10 @@ class ControlLoop:
             state = None
             if not self._halted:
                 call_us += self._halt("arm_disconnected", f"reading the arm state failed: {exc}")
+            if self.state is not None:
+                # the last reading, marked disconnected: the hooks (supervisor, commands, a reset) keep
+                # running while the adapter has no link (between an abandoned and a new connection)
+                state = replace(self.state, connected=False, program_running=False)
         self.state = state if state is not None else self.state
         now = self.clock()
         # posted work and hooks (gateway, supervisor, reactions of issue 3)
@@ -270,6 +316,8 @@ class ControlLoop:
         req = self._stop_request
         if req is not None and not self._halted:
             call_us += self._halt(*req)
+        elif self._repeat_stop is not None and self._halted:
+            call_us += self._halt_again()
         # 4. write
         target = None
         tracking_mm = float("nan")

@@ -3,17 +3,28 @@
 Payloads are JSON objects.  Anything that does not decode and validate raises
 :class:`MessageError` with a reason code and a sentence naming what was wrong;
 the caller refuses the message and records it, never half-applying it.
+
+Validation is strict: a JSON integer field takes a JSON integer only (not
+``"123"``, ``12.0``, ``true`` or ``" 7 "``), a number field a JSON number (an
+integer is a number; a boolean or a string is not), a string field a JSON
+string, a boolean field ``true`` / ``false``.  Integer literals longer than
+:data:`MAX_INT_DIGITS` digits are refused before Python converts them (the
+conversion's cost grows with the square of the length).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 MAX_PAYLOAD_BYTES = 64 * 1024  # commands are small; a huge payload is refused before parsing
+# no field of any schema needs more than 19 digits (seq <= 2**63 - 1); far below Python's 4300-digit limit
+MAX_INT_DIGITS = 40
+_LONG_INT = re.compile(rb"[0-9]{%d}" % (MAX_INT_DIGITS + 1))
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
@@ -29,7 +40,7 @@ class MessageError(ValueError):
 
 
 class Message(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=False, frozen=True)
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
 
 class CommandMessage(Message):
@@ -113,16 +124,24 @@ def decode(model: type[M], payload: bytes | str) -> M:
         ``too_large``, ``not_json``, ``not_object`` or ``invalid`` (with the
         field names and what was wrong).
     """
-    if isinstance(payload, (bytes, bytearray, memoryview)):
-        if len(payload) > MAX_PAYLOAD_BYTES:
-            raise MessageError("too_large", f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
-        try:
-            payload = bytes(payload).decode("utf-8")
-        except UnicodeDecodeError as exc:
-            raise MessageError("not_json", f"payload is not UTF-8: {exc}") from None
+    raw = bytes(payload) if isinstance(payload, (bytes, bytearray, memoryview)) else str(payload).encode(
+        "utf-8", "surrogatepass"
+    )
+    if len(raw) > MAX_PAYLOAD_BYTES:
+        raise MessageError("too_large", f"payload of {len(raw)} bytes exceeds {MAX_PAYLOAD_BYTES}")
     try:
-        data = json.loads(payload)
-    except (json.JSONDecodeError, RecursionError) as exc:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise MessageError("not_json", f"payload is not UTF-8: {exc}") from None
+    # before json.loads: its int() of a long digit run is quadratic and above 4300 digits raises a
+    # ValueError that is not a JSONDecodeError (digits inside a string are refused too: no field needs them)
+    if _LONG_INT.search(raw):
+        raise MessageError(
+            "number_too_long", f"payload holds a run of more than {MAX_INT_DIGITS} digits (no field needs one)"
+        )
+    try:
+        data = json.loads(text)
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError is a ValueError, as is int-string overflow
         raise MessageError("not_json", f"payload is not JSON: {exc}") from None
     if not isinstance(data, dict):
         raise MessageError("not_object", f"payload must be a JSON object, got {type(data).__name__}")

@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -93,6 +94,7 @@ class Service:
         self._telemetry: threading.Thread | None = None
         self._pinning: ServiceCpuPinning | None = None
         self._closing = threading.Event()
+        self._recovery: threading.Thread | None = None
         self.loop.hooks.append(self._hook)
         self.loop.on_stop.append(self._loop_stopped)
         self.loop.motion_finished = self.runner.on_motion_finished
@@ -122,8 +124,43 @@ class Service:
                     loop.request_stop("planning_failed", f"could not start the needle sequence: {exc}")
             elif d.accepted and d.event is SafetyEvent.RESET:
                 self.runner.abort()
-                loop.clear_halt()
+                self._reset_accepted(loop, state)
         self.runner.cycle()
+
+    def _reset_accepted(self, loop, state) -> None:
+        """Loop thread: a reset was accepted.  A commandable arm: clear the halt now.  Otherwise (the
+        controller went away, or its RTDE watchdog stopped the control script) the arm is restored
+        in a recovery thread first; the halt stays latched until that has worked."""
+        if state.connected and state.program_running and self.arm.link_alive():
+            loop.clear_halt()
+            return
+        if self._recovery is not None and self._recovery.is_alive():
+            return  # the first reset's recovery is still running
+        self._recovery = threading.Thread(target=self._recover_arm, name="arm-recovery", daemon=True)
+        self._recovery.start()
+
+    def _recover_arm(self) -> None:
+        """Recovery thread: reconnect / re-upload the control script, then clear the halt; on failure
+        back to stopped with a sentence that says what to do."""
+        from rtctl.arm import ArmError
+        from safety.machine import StopReason
+
+        audit = self.supervision.audit
+        audit.submit("info", "arm_recovery", "reset: the arm is not commandable; restoring the connection "
+                     "and the control script", {})
+        try:
+            done = self.loop.with_arm_io_suspended(self.arm.restore)
+        except (ArmError, TimeoutError) as exc:
+            code = getattr(exc, "code", "timeout")
+            why = StopReason(
+                "arm_not_ready",
+                f"the arm is not ready after the reset ({code}): {exc}; reset again once that is fixed",
+                "arm",
+            )
+            self.loop.post(lambda: self.supervision.supervisor.stop(why))
+            return
+        audit.submit("info", "arm_recovered", f"{done or 'the arm was ready'}: arm and go again", {})
+        self.loop.post(self.loop.clear_halt)
 
     def _step_started(self, kind) -> None:
         from rtctl.needle import StepKind
@@ -252,7 +289,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtctl.arm import ArmError
+    from rtctl.arm import ArmError, abandoned_interfaces
     from rtctl.config import ConfigError, load_config
     from rtctl.targeting import Targeting
     from safety.access import AccessError, credentials_for, open_session
@@ -283,4 +320,10 @@ def run(args: argparse.Namespace) -> int:
     done.wait(None if math.isinf(args.seconds) else args.seconds)
     service.close()
     session.close()
+    if abandoned_interfaces():
+        # ur-rtde aborts in the destructor of an interface whose controller vanished: end without them
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     return 0

@@ -140,7 +140,8 @@ class CommandIntake:
         who the ACL lets put on each key (``safety.access.roles_by_key``);
         default: the channel's own role.
     max_senders : int
-        senders remembered for replay detection; a new one beyond is refused.
+        senders remembered per role for replay detection; a new one beyond is
+        refused, except for a stop (honoured without being remembered).
     max_queued : int
         admitted commands waiting for the loop; beyond, new ones are refused (flood).
     max_rate_per_key_hz, burst : float
@@ -175,7 +176,7 @@ class CommandIntake:
         self.max_queued = max_queued
         self._clock = clock
         self.inbox: queue.SimpleQueue[Request] = queue.SimpleQueue()
-        self._last_seq: dict[tuple[str, str], int] = {}
+        self._last_seq: dict[Role, dict[tuple[str, str], int]] = {}  # role -> (channel, sender) -> seq
         # held only by Zenoh callback threads (several subscribers may call at once), never by the loop
         self._lock = threading.Lock()
         self.admitted = 0
@@ -230,28 +231,32 @@ class CommandIntake:
         base.update(sender=msg.sender, seq=msg.seq)
         command, event, text, problem = self._interpret(channel, msg)
         base["text"] = text
-        # sequence check: per (channel, sender), strictly increasing
+        is_stop = command is not None and command.kind is CommandKind.STOP
+        # sequence check: per (channel, sender), strictly increasing; each role has its own table of
+        # senders, so one role's senders never evict or block another's, and a stop goes through even
+        # when its sender cannot be remembered (stopping twice is safe; ignoring a stop is not)
         with self._lock:
+            table = self._last_seq.setdefault(role, {})
             ident = (channel.name, msg.sender)
-            last = self._last_seq.get(ident)
-            if last is None and len(self._last_seq) >= self.max_senders:
-                return self._refuse(
-                    key,
-                    Refusal(
-                        "too_many_senders", f"more than {self.max_senders} senders; {msg.sender!r} refused"
-                    ),
-                    base,
+            last = table.get(ident)
+            if last is None and len(table) >= self.max_senders:
+                full = Refusal(
+                    "too_many_senders",
+                    f"more than {self.max_senders} {role.value} senders; {msg.sender!r} refused",
                 )
-            if last is not None and msg.seq <= last:
+                if not is_stop:
+                    return self._refuse(key, full, base)
+                base["seq_problem"] = full.code  # honoured, not remembered
+            elif last is not None and msg.seq <= last:
                 dup = Refusal(
                     "duplicate" if msg.seq == last else "replay",
                     f"seq {msg.seq} from {msg.sender!r} on {channel.name} already seen (last {last})",
                 )
-                if command is None or command.kind is not CommandKind.STOP:
+                if not is_stop:
                     return self._refuse(key, dup, base)
                 base["seq_problem"] = dup.code  # a stop is honoured anyway (see module docstring)
             else:
-                self._last_seq[ident] = msg.seq
+                table[ident] = msg.seq
         if problem is not None:
             return self._refuse(key, problem, base)
         req = Request(role, channel.name, msg.sender, msg.seq, text, command, event, now_s)

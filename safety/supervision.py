@@ -256,12 +256,17 @@ class Supervision:
         return CycleResult(stop, decisions)
 
     def on_loop_stop(self, code: str, message: str) -> None:
-        """The loop halted the arm by itself (its own reactions): bring the supervisor to stopped.
+        """The loop halted the arm: bring the supervisor to stopped, with the cause that halted it.
 
-        A latched stop command is the reason if one is pending (the loop
-        acted on ``stop_flag``).
+        When the loop acted on ``stop_flag`` (code ``stop_command``) the latched command is that
+        cause (with its sender).  Otherwise the loop's own reaction is, and a stop command waiting
+        in the latch stays there: the next cycle records it as a stop while stopped and sends
+        the halt again.
         """
-        reason = self.latch.take() or StopReason(code, message, "loop")
+        reason = None
+        if code == "stop_command":
+            reason = self.latch.take()
+        reason = reason or StopReason(code, message, "loop")
         if self.supervisor.state is not SafetyState.STOPPED:
             self.supervisor.stop(reason)
 
