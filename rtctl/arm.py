@@ -124,6 +124,7 @@ class ArmAdapter:
         self._receive = None
         self._io = None
         self.rtde_thread_ids: set[int] = set()  # ur-rtde's threads of the last connect (kernel ids)
+        self._link_lost = False  # these interfaces lost their link once (never close them: see _ABANDONED)
 
     # ------------------------------------------------------------------ connection
     def connect(self) -> None:
@@ -218,19 +219,23 @@ class ArmAdapter:
         """Both RTDE interfaces exist and ur-rtde sees their connections up (no round trip)."""
         r, c = self._receive, self._control
         try:
-            return r is not None and c is not None and bool(r.isConnected()) and bool(c.isConnected())
+            alive = r is not None and c is not None and bool(r.isConnected()) and bool(c.isConnected())
         except RuntimeError:
-            return False
+            alive = False
+        if not alive and r is not None:
+            self._link_lost = True
+        return alive
 
     def disconnect(self) -> None:
         """Close every interface (ur-rtde sleeps about 0.5 s per interface).
 
-        Interfaces whose link is down are abandoned instead (see ``_ABANDONED``): closing them
-        aborts the process in ur-rtde 1.6.5.
+        Interfaces whose link is down, or was down once (reconnected since), are abandoned instead
+        (see ``_ABANDONED``): closing them aborts the process in ur-rtde 1.6.5.
         """
-        if self.connected and not self.link_alive():
+        if self.connected and (self._link_lost or not self.link_alive()):
             _ABANDONED.extend(i for i in (self._io, self._control, self._receive) if i is not None)
             self._io = self._control = self._receive = None
+            self._link_lost = False
             log.warning("RTDE link was down: its ur-rtde interfaces are abandoned, not closed")
             return
         for name in ("_io", "_control", "_receive"):
@@ -276,29 +281,55 @@ class ArmAdapter:
         # simulator) and can end in std::terminate: checked first (two flag reads, no round trip)
         r = self._receive
         if not c.isConnected() or (r is not None and not r.isConnected()):
+            self._link_lost = True
             raise ArmError("disconnected", f"the RTDE link to {self.settings.host} is down: no command sent")
         return c
 
     # ------------------------------------------------------------------ recovery
     def reconnect(self) -> None:
-        """New interfaces after the controller went away and came back (the old ones are abandoned).
+        """Reconnect after the controller went away and came back, on the same interfaces.
+
+        ur-rtde 1.6.5's control interface keeps reconnecting by itself after a lost link and holds
+        the controller's input registers meanwhile, so new interfaces would be refused ("input
+        registers are already in use"), and closing the old ones aborts the process: each interface
+        is reconnected instead (``reconnect()``), after a fast probe of the ports.
 
         Raises ArmError as :meth:`connect` (``unreachable`` while the controller is still away).
         """
-        self.disconnect()
-        self.connect()
-        self.arm_watchdog()
+        host = self.settings.host
+        if self._receive is None or self._control is None:
+            self.connect()
+            self.arm_watchdog()
+            return
+        _probe(host, self.settings.rtde_port, self.settings.connect_timeout_s)
+        _probe(host, self.settings.dashboard_port, self.settings.connect_timeout_s)
+        # the threads ur-rtde starts here must not inherit a caller's pinning to the loop's CPU (see connect)
+        with spawn_mask(all_cpus()):
+            for name in ("_receive", "_control", "_io"):
+                iface = getattr(self, name)
+                try:
+                    if iface is not None and not (hasattr(iface, "isConnected") and iface.isConnected()):
+                        iface.reconnect()
+                except RuntimeError as exc:
+                    raise ArmError("connect_failed", f"reconnecting to {host} failed: {exc}") from None
+        if not self.link_alive():
+            raise ArmError("connect_failed", f"reconnecting to {host} failed: the RTDE link stays down")
+        log.info("reconnected to %s", host)
 
     def restart_script(self, timeout_s: float = 5.0) -> None:
         """Upload the control script again after the controller stopped it (RTDE watchdog, a stop
         on the teach pendant) and re-arm the watchdog; raises ``ArmError("recovery_failed")``."""
-        c = self._ctl()
+        c, r = self._ctl(), self._receive
+        t_sent = float(r.getTimestamp())
         try:
             ok = bool(c.reuploadScript())
         except RuntimeError as exc:
             raise ArmError("recovery_failed", f"reuploading the control script failed: {exc}") from None
         deadline = time.monotonic() + timeout_s
-        while ok and not c.isProgramRunning():
+        # running = a package newer than the upload says so (isProgramRunning can be a stale True)
+        while ok and not (
+            float(r.getTimestamp()) > t_sent and int(r.getRuntimeState()) == RUNTIME_PLAYING and c.isProgramRunning()
+        ):
             if time.monotonic() > deadline:
                 ok = False
                 break
@@ -321,13 +352,15 @@ class ArmAdapter:
             ``unreachable`` / ``connect_failed`` / ``script_not_running`` / ``recovery_failed`` with
             a sentence that says what the user must do.
         """
+        done = []
         if not self.link_alive():
             self.reconnect()
-            return f"reconnected to {self.settings.host} and uploaded the control script"
-        if not self._ctl().isProgramRunning():
+            done.append(f"reconnected to {self.settings.host}")
+        # after a reconnect the interfaces' flags can be stale: the script is uploaded in any case
+        if done or not self._ctl().isProgramRunning() or self._receive.getRuntimeState() != RUNTIME_PLAYING:
             self.restart_script()
-            return "the control script was uploaded again"
-        return ""
+            done.append("uploaded the control script again")
+        return " and ".join(done)
 
     def servo_l(self, pose) -> bool:
         """Stream one servoL target (t = control period, configured lookahead and gain)."""

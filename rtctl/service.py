@@ -145,6 +145,13 @@ class Service:
         from rtctl.arm import ArmError
         from safety.machine import StopReason
 
+        from rtctl.rt_threads import all_cpus
+
+        try:  # started from the loop thread: not its real-time priority nor its CPU (ur-rtde threads inherit)
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            os.sched_setaffinity(0, all_cpus())
+        except OSError as exc:
+            log.warning("arm recovery keeps the loop thread's scheduling: %s", exc)
         audit = self.supervision.audit
         audit.submit("info", "arm_recovery", "reset: the arm is not commandable; restoring the connection "
                      "and the control script", {})

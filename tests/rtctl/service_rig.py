@@ -168,7 +168,12 @@ class ServiceRig:
 
     def describe(self) -> str:
         tail = [f"{e.kind} {e.code}: {e.message}" for e in self.events[-25:]]
-        return "\n".join(tail) + f"\n--- service log ---\n{self.log_text()}"
+        try:
+            sim_events = "\n".join(str(e) for e in json.loads(self.sim.sim("events"))[-12:])
+        except Exception as exc:  # the simulator may be gone
+            sim_events = f"(simulator unreachable: {exc})"
+        return ("\n".join(tail) + f"\n--- simulator events ---\n{sim_events}"
+                + f"\n--- service log ---\n{self.log_text()}")
 
     def go(self, target: str = "FG2", timeout_s: float = TIMEOUT_S) -> None:
         """Select, arm (once the service sees the safety console), go; returns once the arm moves."""
