@@ -40,7 +40,8 @@ class MessageError(ValueError):
 
 
 class Message(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+    # lax for messages built in Python (numpy numbers from the producers); decode() validates strictly
+    model_config = ConfigDict(extra="forbid", strict=False, frozen=True)
 
 
 class CommandMessage(Message):
@@ -146,7 +147,7 @@ def decode(model: type[M], payload: bytes | str) -> M:
     if not isinstance(data, dict):
         raise MessageError("not_object", f"payload must be a JSON object, got {type(data).__name__}")
     try:
-        return model.model_validate(data)
+        return model.model_validate(data, strict=True)
     except ValidationError as err:
         parts = []
         for e in err.errors():

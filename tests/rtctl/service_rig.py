@@ -130,8 +130,8 @@ class ServiceRig:
         self.seq += 1
         self.sf.put(key, encode(SafetyMessage(seq=self.seq, reason=reason, sender=sender)))
 
-    def stop(self, reason: str = "") -> None:
-        self.safety(self.keys.safety_stop, reason)
+    def stop(self, reason: str = "", sender: str = "test-safety") -> None:
+        self.safety(self.keys.safety_stop, reason, sender)
 
     def reset(self) -> None:
         self.safety(self.keys.safety_reset)

@@ -1,0 +1,70 @@
+"""The recorded stop cause is the one that halted the arm, and a stop command during or after
+another stop is recorded as such and halts the arm again (loop + Supervision, scripted fake arm)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from test_loop import FakeArm, FakeClock  # tests/rtctl is on sys.path
+
+from rtctl.config import load_config
+from rtctl.loop import ControlLoop
+from rtctl.pacer import Pacer
+from safety.machine import StopReason
+from safety.supervision import Supervision, attach_to_loop
+
+COMMAND = StopReason("stop_command", "stop from safety_officer 'desk'", "safety_officer")
+
+
+@pytest.fixture
+def rig(tmp_path):
+    cfg = load_config(overrides={"loop": {"realtime_priority": 0, "max_state_age_s": 0.1}})
+    clock = FakeClock()
+    arm = FakeArm(clock)
+    loop = ControlLoop(cfg, arm, clock=clock)
+    loop.pacer = Pacer(loop.period_s, clock=clock, sleep=clock.sleep)
+    sup = Supervision(cfg, None, lambda r: loop.request_stop(r.code, r.message),
+                      stop_flag=lambda r: loop.request_stop(r.code, r.message),
+                      audit_path=str(tmp_path / "audit.jsonl"), clock=clock)
+    attach_to_loop(loop, sup, lambda sel, pose: pose)
+    loop.run_for(0.02)
+    yield loop, arm, clock, sup
+    sup.close()
+
+
+def _stop_records(tmp_path) -> list[dict]:
+    lines = (tmp_path / "audit.jsonl").read_text().splitlines()
+    return [r for r in map(json.loads, lines) if r["kind"] == "stop"]
+
+
+def _run(loop, n):
+    c0 = loop.stats.cycles
+    loop.run(lambda: loop.stats.cycles < c0 + n)
+
+
+def test_a_stop_command_arriving_while_the_loop_halts_on_a_stale_stream(rig, tmp_path):
+    loop, arm, clock, sup = rig
+    # the stop command is latched (with its flag) by a bus thread in the middle of the loop's own halt
+    loop.on_stop.insert(0, lambda rec: sup.latch.request(COMMAND))
+    arm.frozen_time_s = clock()
+    loop.run_until(lambda: loop.halted, timeout_s=1.0)
+    _run(loop, 5)
+    sup.close()
+    stops = _stop_records(tmp_path)
+    assert [s["code"] for s in stops] == ["arm_state_stale", "stop_command"], stops
+    assert "ms old" in stops[0]["message"]
+    assert "already stopped: halt sent again" in stops[1]["message"]
+    assert arm.names().count("servo_stop") >= 2  # the command's own halt was sent too
+
+
+def test_a_stop_command_after_a_stop_halts_the_arm_again(rig, tmp_path):
+    loop, arm, clock, sup = rig
+    arm.frozen_time_s = clock()
+    loop.run_until(lambda: loop.halted, timeout_s=1.0)
+    assert arm.names().count("servo_stop") == 1
+    sup.latch.request(COMMAND)
+    _run(loop, 3)
+    assert arm.names().count("servo_stop") >= 2  # sent again (twice is safe: flag and supervisor)
+    sup.close()
+    assert [s["code"] for s in _stop_records(tmp_path)] == ["arm_state_stale", "stop_command"]
