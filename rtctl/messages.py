@@ -16,15 +16,13 @@ from __future__ import annotations
 
 import json
 import math
-import re
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 MAX_PAYLOAD_BYTES = 64 * 1024  # commands are small; a huge payload is refused before parsing
 # no field of any schema needs more than 19 digits (seq <= 2**63 - 1); far below Python's 4300-digit limit
 MAX_INT_DIGITS = 40
-_LONG_INT = re.compile(rb"[0-9]{%d}" % (MAX_INT_DIGITS + 1))
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
@@ -40,12 +38,15 @@ class MessageError(ValueError):
 
 
 class Message(BaseModel):
+    max_bytes: ClassVar[int] = MAX_PAYLOAD_BYTES  # larger payloads are refused before decoding
     # lax for messages built in Python (numpy numbers from the producers); decode() validates strictly
     model_config = ConfigDict(extra="forbid", strict=False, frozen=True)
 
 
 class CommandMessage(Message):
     """Operator command typed on a console: ``seq`` increases per sender."""
+
+    max_bytes: ClassVar[int] = 2048  # text <= 200 and sender <= 64 characters (6 UTF-8 bytes each at most)
 
     seq: int = Field(ge=0, le=2**63 - 1)
     text: str = Field(min_length=1, max_length=200)
@@ -64,6 +65,8 @@ class VoiceCommandMessage(CommandMessage):
 class SafetyMessage(Message):
     """Stop or reset from the safety officer's console or pedal."""
 
+    max_bytes: ClassVar[int] = 2048
+
     seq: int = Field(ge=0, le=2**63 - 1)
     reason: str = Field("", max_length=200)
     sender: str = Field("safety-console", min_length=1, max_length=64)
@@ -71,6 +74,8 @@ class SafetyMessage(Message):
 
 class RegistrationLiveMessage(Message):
     """Live registration from marker tracking (plan -> robot base)."""
+
+    max_bytes: ClassVar[int] = 4096
 
     time_s: FiniteFloat
     rotation: Annotated[list[Vec3], Field(min_length=3, max_length=3)]
@@ -116,6 +121,16 @@ class EventMessage(Message):
 M = TypeVar("M", bound=Message)
 
 
+def _bounded_int(digits: str) -> int:
+    """json's integer conversion, refusing long digit runs first: int() of one is quadratic in its
+    length and above 4300 digits raises a ValueError of its own (no field needs 40 digits)."""
+    if len(digits.lstrip("-")) > MAX_INT_DIGITS:
+        raise MessageError(
+            "number_too_long", f"an integer of {len(digits.lstrip('-'))} digits (more than {MAX_INT_DIGITS})"
+        )
+    return int(digits)
+
+
 def decode(model: type[M], payload: bytes | str) -> M:
     """Decode a JSON payload into ``model``.
 
@@ -128,21 +143,18 @@ def decode(model: type[M], payload: bytes | str) -> M:
     raw = bytes(payload) if isinstance(payload, (bytes, bytearray, memoryview)) else str(payload).encode(
         "utf-8", "surrogatepass"
     )
-    if len(raw) > MAX_PAYLOAD_BYTES:
-        raise MessageError("too_large", f"payload of {len(raw)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    limit = model.max_bytes
+    if len(raw) > limit:
+        raise MessageError("too_large", f"payload of {len(raw)} bytes exceeds {limit} for {model.__name__}")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise MessageError("not_json", f"payload is not UTF-8: {exc}") from None
-    # before json.loads: its int() of a long digit run is quadratic and above 4300 digits raises a
-    # ValueError that is not a JSONDecodeError (digits inside a string are refused too: no field needs them)
-    if _LONG_INT.search(raw):
-        raise MessageError(
-            "number_too_long", f"payload holds a run of more than {MAX_INT_DIGITS} digits (no field needs one)"
-        )
     try:
-        data = json.loads(text)
-    except (ValueError, RecursionError) as exc:  # JSONDecodeError is a ValueError, as is int-string overflow
+        data = json.loads(text, parse_int=_bounded_int)
+    except MessageError:
+        raise
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError is a ValueError
         raise MessageError("not_json", f"payload is not JSON: {exc}") from None
     if not isinstance(data, dict):
         raise MessageError("not_object", f"payload must be a JSON object, got {type(data).__name__}")

@@ -151,6 +151,13 @@ class CommandIntake:
         each, so that a flood cannot buy the loop's interpreter time.
     clock : callable() -> float
         monotonic seconds.
+    refusal_records_per_s : int
+        refusals recorded one by one per key and reason code in each second; the
+        ones beyond are counted and recorded as one ``refusals_counted`` record
+        (count, window, first message) when the second is over
+        (:meth:`flush_refusal_counts`, or the next refusal of that kind), so a
+        flood of bad input costs the audit writer and seed/events a bounded
+        number of records.
     """
 
     def __init__(
@@ -165,6 +172,7 @@ class CommandIntake:
         max_rate_per_key_hz: float = 50.0,
         burst: float = 100.0,
         clock: Callable[[], float] = time.monotonic,
+        refusal_records_per_s: int = 10,
     ):
         self.keys = keys
         self.language = language
@@ -184,6 +192,10 @@ class CommandIntake:
         self.rate_hz, self.burst = float(max_rate_per_key_hz), float(burst)
         self._buckets: dict[str, list[float]] = {}  # key -> [tokens, last refill s, dropped, last report s]
         self.rate_limited = 0
+        self.refusal_records_per_s = int(refusal_records_per_s)
+        # (key, code) -> [window start s, recorded in window, counted only, first message counted]
+        self._refusal_windows: dict[tuple[str, str], list] = {}
+        self._refusal_lock = threading.Lock()  # its own: _refuse is also called under self._lock
 
     @property
     def keys_listened(self) -> list[str]:
@@ -337,10 +349,47 @@ class CommandIntake:
 
     def _refuse(self, key: str, refusal: Refusal, details: dict[str, Any]) -> Refusal:
         self.refused += 1
-        d = {"key": key}
-        d.update(details)
-        self._record("refusal", refusal.code, refusal.message, d)
+        now_s = self._clock()
+        with self._refusal_lock:
+            w = self._refusal_windows.get((key, refusal.code))
+            if w is None:
+                w = self._refusal_windows[(key, refusal.code)] = [now_s, 0, 0, ""]
+            due = self._due_count(key, refusal.code, w, now_s)
+            record = w[1] < self.refusal_records_per_s
+            if record:
+                w[1] += 1
+            else:
+                w[2] += 1
+                w[3] = w[3] or refusal.message
+        if due is not None:
+            self._record(*due)
+        if record:
+            d = {"key": key}
+            d.update(details)
+            self._record("refusal", refusal.code, refusal.message, d)
         return refusal
+
+    def _due_count(self, key: str, code: str, w: list, now_s: float):
+        """Under the lock: the count record of a finished window (then a new window), else None."""
+        if now_s - w[0] < 1.0:
+            return None
+        out = None
+        if w[2]:
+            out = ("refusal", "refusals_counted",
+                   f"{w[2]} more {code} refusals on {key} in {now_s - w[0]:.1f} s (first: {w[3]})",
+                   {"key": key, "code": code, "count": w[2], "window_s": now_s - w[0]})
+        w[0], w[1], w[2], w[3] = now_s, 0, 0, ""
+        return out
+
+    def flush_refusal_counts(self) -> int:
+        """Record the counts of finished windows (any thread; e.g. once a second); returns how many."""
+        now_s = self._clock()
+        with self._refusal_lock:
+            due = [d for (key, code), w in self._refusal_windows.items()
+                   if (d := self._due_count(key, code, w, now_s)) is not None]
+        for d in due:
+            self._record(*d)
+        return len(due)
 
 
 _RATE_LIMITED = Refusal("rate_limited", "dropped: more messages on this key than the rate limit")

@@ -105,8 +105,10 @@ class SafetySettings(_Section):
     require_safety_console: bool = True
     # bound of the accumulated jog offset from the selected target, per axis
     max_jog_offset_mm: float = Field(10.0, ge=0.0, le=50.0)
-    # command senders remembered for replay detection; a new sender beyond this is refused
+    # command senders remembered per role for replay detection; a new sender beyond is refused (never a stop)
     max_senders: int = Field(256, ge=1, le=100_000)
+    # refusals recorded one by one per key and reason each second; beyond, counted into one record a second
+    refusal_records_per_s: int = Field(10, ge=1, le=100_000)
     # per command key, checked before decoding; beyond is a flood: dropped (a stop never) and counted
     max_commands_per_s: float = Field(50.0, ge=1.0, le=100_000.0)
     command_burst: int = Field(100, ge=1, le=100_000)

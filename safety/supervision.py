@@ -122,6 +122,7 @@ class Supervision:
             max_rate_per_key_hz=config.safety.max_commands_per_s,
             burst=config.safety.command_burst,
             clock=clock,
+            refusal_records_per_s=config.safety.refusal_records_per_s,
         )
         self.dispatcher = CommandDispatcher(
             self.supervisor,
@@ -216,6 +217,7 @@ class Supervision:
                 if time.monotonic() >= next_scan_s:
                     next_scan_s += 1.0
                     zenoh_threads.scan()
+                    self.intake.flush_refusal_counts()  # counted refusals of the last second
                 sel = self.dispatcher.selection
                 if sel.version != selection_version:
                     selection_version = sel.version

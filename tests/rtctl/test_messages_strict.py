@@ -115,7 +115,22 @@ def test_a_huge_integer_is_refused_with_a_reason_not_a_valueerror(digits):
     assert "digits" in str(err.value) or "bytes" in str(err.value)
 
 
-def test_a_huge_integer_in_a_string_payload_is_refused_too():
+@pytest.mark.parametrize("digits", [41, 4301, 20_000])
+def test_a_huge_integer_within_the_size_limit_is_refused_as_too_long(digits):
+    payload = '{"time_s": 1.5, "kind": "info", "code": "c", "message": "m", "details": {"n": -' + "1" * digits + "}}"
     with pytest.raises(m.MessageError) as err:
-        m.decode(m.SafetyMessage, '{"seq": ' + "1" * 5000 + "}")
-    assert err.value.code == "number_too_long"
+        m.decode(m.EventMessage, payload)
+    assert err.value.code == "number_too_long" and f"{digits} digits" in str(err.value)
+
+
+def test_digits_inside_a_string_are_not_a_number():
+    m.decode(m.EventMessage, '{"time_s": 1.5, "kind": "info", "code": "c", "message": "' + "1" * 500 + '"}')
+
+
+@pytest.mark.parametrize("model", [m.CommandMessage, m.VoiceCommandMessage, m.SafetyMessage,
+                                   m.RegistrationLiveMessage])
+def test_a_command_payload_beyond_its_size_is_refused_before_decoding(model):
+    payload = b'{"seq": 1, "text": "' + b"a" * model.max_bytes + b'"}'
+    with pytest.raises(m.MessageError) as err:
+        m.decode(model, payload)
+    assert err.value.code == "too_large" and model.__name__ in str(err.value)

@@ -56,8 +56,13 @@ def test_a_payload_with_a_huge_integer_is_refused_and_recorded(rig, digits):
     n = len(rig.events)
     rig.op.put(rig.keys.console_command, b'{"seq": ' + b"7" * digits + b', "text": "AA3"}')
     ev = rig.wait_event(lambda e: e.kind == "refusal", since=n, what="the refusal of the huge integer")
-    assert ev.code == "payload_number_too_long", ev
+    # beyond the command schema's 2 KB: refused on its size, before any decoding
+    assert ev.code in ("payload_too_large", "payload_number_too_long"), ev
     assert rig.alive()
+    n = len(rig.events)
+    rig.op.put(rig.keys.console_command, b'{"seq": ' + b"7" * 60 + b', "text": "AA3"}')
+    ev = rig.wait_event(lambda e: e.kind == "refusal", since=n, what="the refusal of a 60-digit seq")
+    assert ev.code == "payload_number_too_long", ev
     for seq in ('"123"', "12.0", "true", '" 7 "'):
         n = len(rig.events)
         rig.op.put(rig.keys.console_command, b'{"seq": ' + seq.encode() + b', "text": "AA3"}')
