@@ -184,7 +184,7 @@ class ServiceRig:
             self.say("arm")
             ev = self.wait_event(lambda e: e.code in ("arm",) or e.kind == "refusal", since=n,
                                  what="arm accepted or refused")
-            if ev.code == "arm":
+            if ev.code in ("arm", "arm_in_armed"):  # armed now (after an arrival it stays armed)
                 break
             assert time.monotonic() < deadline, self.describe()
             time.sleep(0.1)  # the liveliness token takes a moment to reach the service (poll, bounded)
