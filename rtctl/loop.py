@@ -127,6 +127,8 @@ class ControlLoop:
         self._waiters: list[tuple[Callable[["ControlLoop"], bool], threading.Event]] = []
         self._clock_offset: float | None = None
         self.state_age_s = 0.0
+        self._stale_deferred = False  # the last stale verdict was left to this cycle (a late wake-up)
+        self.stale_deferrals = 0
 
     # ------------------------------------------------------------------ API for other threads
     def request_stop(self, code: str, reason: str) -> None:
@@ -305,7 +307,7 @@ class ControlLoop:
                     self.request_stop("hook_failed", "a supervisor hook raised; stopping to be safe")
         # 3. built-in reactions
         if state is not None and not self._halted:
-            why = self._arm_fault(state, now)
+            why = self._arm_fault(state, now, t0 - self.pacer.deadline)
             if why:
                 self.request_stop(*why)
         if self.pacer.stats.consecutive_overruns >= self.config.loop.max_consecutive_overruns and not self._halted:
@@ -392,15 +394,25 @@ class ControlLoop:
             self._clock_offset = offset
         return offset - self._clock_offset
 
-    def _arm_fault(self, s: ArmState, now: float) -> tuple[str, str] | None:
+    def _arm_fault(self, s: ArmState, now: float, late_s: float = 0.0) -> tuple[str, str] | None:
         age = self._state_age_s(s, now)
         self.state_age_s = age
         if age > self.config.loop.max_state_age_s:
+            # A cycle that itself woke late (the whole process descheduled: 26-45 ms seen for SCHED_FIFO
+            # threads on this VM, 100 ms at worst) reads the state before ur-rtde's receive thread has
+            # drained the packages that arrived meanwhile: its age is the loop's own stall, not the
+            # stream's.  The verdict is left to the next cycle, once (at most one period later).
+            if late_s > self.period_s and not self._stale_deferred:
+                self._stale_deferred = True
+                self.stale_deferrals += 1
+                return None
+            self._stale_deferred = False
             return (
                 "arm_state_stale",
                 f"arm state is {age * 1000:.0f} ms old (limit {self.config.loop.max_state_age_s * 1000:.0f} ms): "
                 "the controller stream froze or is delayed",
             )
+        self._stale_deferred = False
         if not s.connected:
             return ("arm_disconnected", "the RTDE connection to the arm is lost")
         if s.emergency_stopped:

@@ -68,3 +68,59 @@ def test_a_stop_command_after_a_stop_halts_the_arm_again(rig, tmp_path):
     assert arm.names().count("servo_stop") >= 2  # sent again (twice is safe: flag and supervisor)
     sup.close()
     assert [s["code"] for s in _stop_records(tmp_path)] == ["arm_state_stale", "stop_command"]
+
+
+class _LaggingArm(FakeArm):
+    """After the loop's own stall, the first reading is the one from before it (the receive thread
+    has not drained the packages that arrived meanwhile); ``frozen`` freezes the stream for good."""
+
+    def __init__(self, clock):
+        super().__init__(clock)
+        self.lag_once_time_s: float | None = None
+
+    def read_state(self):
+        if self.lag_once_time_s is not None:
+            self.frozen_time_s, self.lag_once_time_s = self.lag_once_time_s, None
+            st = super().read_state()
+            self.frozen_time_s = None
+            return st
+        return super().read_state()
+
+
+def _stalling_loop(cfg):
+    clock = FakeClock()
+    arm = _LaggingArm(clock)
+    loop = ControlLoop(cfg, arm, clock=clock)
+    stall = {"s": 0.0}
+
+    def sleep(seconds):  # the process is descheduled during one sleep for stall["s"] more
+        if stall["s"] and stall.get("lag", True):
+            arm.lag_once_time_s = clock()  # the next reading is from before the stall
+        clock.sleep(seconds + stall["s"])
+        stall["s"] = 0.0
+
+    loop.pacer = Pacer(loop.period_s, clock=clock, sleep=sleep)
+    return loop, arm, clock, stall
+
+
+def test_the_loops_own_stall_is_not_a_stale_stream():
+    cfg = load_config(overrides={"loop": {"realtime_priority": 0, "max_state_age_s": 0.1}})
+    loop, arm, clock, stall = _stalling_loop(cfg)
+    loop.run_for(0.05)
+    for _ in range(3):  # three 120 ms stalls of the loop itself, the stream is fine
+        stall["s"] = 0.12
+        _run(loop, 20)
+    assert loop.stats.stops == [], loop.stats.stops
+    assert loop.stale_deferrals == 3
+
+
+def test_a_frozen_stream_is_still_stopped_after_a_stall_one_cycle_later():
+    cfg = load_config(overrides={"loop": {"realtime_priority": 0, "max_state_age_s": 0.1}})
+    loop, arm, clock, stall = _stalling_loop(cfg)
+    loop.run_for(0.05)
+    arm.frozen_time_s = clock()
+    stall.update(s=0.12, lag=False)
+    c0 = loop.stats.cycles
+    loop.run_until(lambda: loop.halted, timeout_s=1.0)
+    assert [s.code for s in loop.stats.stops] == ["arm_state_stale"]
+    assert loop.stats.stops[0].cycle - c0 <= 2  # the verdict left to the next cycle, once
