@@ -17,6 +17,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "stop": ("safety.bench_stop", "stop latency: Zenoh stop message -> servoStop at the arm"),
     "deploy": ("safety.bench_deploy", "stop latency across a Zenoh router, the hosts in network namespaces"),
     "command": ("safety.bench_command", "go latency: Zenoh go message -> first servoL towards the goal"),
+    "refusals": ("safety.bench_refusals", "interpreter time per refused hostile message (gateway + audit + events)"),
     "registration": ("perception.bench_registration", "registration accuracy (FRE/TRE) of the methods"),
     "targeting": ("perception.bench_registration", "issue 4's name for `bench registration` (same program)"),
     "images": ("perception.bench_images", "MRI phantom -> meshes, Dice, stereo calibration, triangulation"),

@@ -140,7 +140,8 @@ class CommandIntake:
         who the ACL lets put on each key (``safety.access.roles_by_key``);
         default: the channel's own role.
     max_senders : int
-        senders remembered for replay detection; a new one beyond is refused.
+        senders remembered per role for replay detection; a new one beyond is
+        refused, except for a stop (honoured without being remembered).
     max_queued : int
         admitted commands waiting for the loop; beyond, new ones are refused (flood).
     max_rate_per_key_hz, burst : float
@@ -150,6 +151,13 @@ class CommandIntake:
         each, so that a flood cannot buy the loop's interpreter time.
     clock : callable() -> float
         monotonic seconds.
+    refusal_records_per_s : int
+        refusals recorded one by one per key and reason code in each second; the
+        ones beyond are counted and recorded as one ``refusals_counted`` record
+        (count, window, first message) when the second is over
+        (:meth:`flush_refusal_counts`, or the next refusal of that kind), so a
+        flood of bad input costs the audit writer and seed/events a bounded
+        number of records.
     """
 
     def __init__(
@@ -164,6 +172,7 @@ class CommandIntake:
         max_rate_per_key_hz: float = 50.0,
         burst: float = 100.0,
         clock: Callable[[], float] = time.monotonic,
+        refusal_records_per_s: int = 10,
     ):
         self.keys = keys
         self.language = language
@@ -175,7 +184,7 @@ class CommandIntake:
         self.max_queued = max_queued
         self._clock = clock
         self.inbox: queue.SimpleQueue[Request] = queue.SimpleQueue()
-        self._last_seq: dict[tuple[str, str], int] = {}
+        self._last_seq: dict[Role, dict[tuple[str, str], int]] = {}  # role -> (channel, sender) -> seq
         # held only by Zenoh callback threads (several subscribers may call at once), never by the loop
         self._lock = threading.Lock()
         self.admitted = 0
@@ -183,6 +192,10 @@ class CommandIntake:
         self.rate_hz, self.burst = float(max_rate_per_key_hz), float(burst)
         self._buckets: dict[str, list[float]] = {}  # key -> [tokens, last refill s, dropped, last report s]
         self.rate_limited = 0
+        self.refusal_records_per_s = int(refusal_records_per_s)
+        # (key, code) -> [window start s, recorded in window, counted only, first message counted]
+        self._refusal_windows: dict[tuple[str, str], list] = {}
+        self._refusal_lock = threading.Lock()  # its own: _refuse is also called under self._lock
 
     @property
     def keys_listened(self) -> list[str]:
@@ -230,28 +243,32 @@ class CommandIntake:
         base.update(sender=msg.sender, seq=msg.seq)
         command, event, text, problem = self._interpret(channel, msg)
         base["text"] = text
-        # sequence check: per (channel, sender), strictly increasing
+        is_stop = command is not None and command.kind is CommandKind.STOP
+        # sequence check: per (channel, sender), strictly increasing; each role has its own table of
+        # senders, so one role's senders never evict or block another's, and a stop goes through even
+        # when its sender cannot be remembered (stopping twice is safe; ignoring a stop is not)
         with self._lock:
+            table = self._last_seq.setdefault(role, {})
             ident = (channel.name, msg.sender)
-            last = self._last_seq.get(ident)
-            if last is None and len(self._last_seq) >= self.max_senders:
-                return self._refuse(
-                    key,
-                    Refusal(
-                        "too_many_senders", f"more than {self.max_senders} senders; {msg.sender!r} refused"
-                    ),
-                    base,
+            last = table.get(ident)
+            if last is None and len(table) >= self.max_senders:
+                full = Refusal(
+                    "too_many_senders",
+                    f"more than {self.max_senders} {role.value} senders; {msg.sender!r} refused",
                 )
-            if last is not None and msg.seq <= last:
+                if not is_stop:
+                    return self._refuse(key, full, base)
+                base["seq_problem"] = full.code  # honoured, not remembered
+            elif last is not None and msg.seq <= last:
                 dup = Refusal(
                     "duplicate" if msg.seq == last else "replay",
                     f"seq {msg.seq} from {msg.sender!r} on {channel.name} already seen (last {last})",
                 )
-                if command is None or command.kind is not CommandKind.STOP:
+                if not is_stop:
                     return self._refuse(key, dup, base)
                 base["seq_problem"] = dup.code  # a stop is honoured anyway (see module docstring)
             else:
-                self._last_seq[ident] = msg.seq
+                table[ident] = msg.seq
         if problem is not None:
             return self._refuse(key, problem, base)
         req = Request(role, channel.name, msg.sender, msg.seq, text, command, event, now_s)
@@ -332,10 +349,47 @@ class CommandIntake:
 
     def _refuse(self, key: str, refusal: Refusal, details: dict[str, Any]) -> Refusal:
         self.refused += 1
-        d = {"key": key}
-        d.update(details)
-        self._record("refusal", refusal.code, refusal.message, d)
+        now_s = self._clock()
+        with self._refusal_lock:
+            w = self._refusal_windows.get((key, refusal.code))
+            if w is None:
+                w = self._refusal_windows[(key, refusal.code)] = [now_s, 0, 0, ""]
+            due = self._due_count(key, refusal.code, w, now_s)
+            record = w[1] < self.refusal_records_per_s
+            if record:
+                w[1] += 1
+            else:
+                w[2] += 1
+                w[3] = w[3] or refusal.message
+        if due is not None:
+            self._record(*due)
+        if record:
+            d = {"key": key}
+            d.update(details)
+            self._record("refusal", refusal.code, refusal.message, d)
         return refusal
+
+    def _due_count(self, key: str, code: str, w: list, now_s: float):
+        """Under the lock: the count record of a finished window (then a new window), else None."""
+        if now_s - w[0] < 1.0:
+            return None
+        out = None
+        if w[2]:
+            out = ("refusal", "refusals_counted",
+                   f"{w[2]} more {code} refusals on {key} in {now_s - w[0]:.1f} s (first: {w[3]})",
+                   {"key": key, "code": code, "count": w[2], "window_s": now_s - w[0]})
+        w[0], w[1], w[2], w[3] = now_s, 0, 0, ""
+        return out
+
+    def flush_refusal_counts(self) -> int:
+        """Record the counts of finished windows (any thread; e.g. once a second); returns how many."""
+        now_s = self._clock()
+        with self._refusal_lock:
+            due = [d for (key, code), w in self._refusal_windows.items()
+                   if (d := self._due_count(key, code, w, now_s)) is not None]
+        for d in due:
+            self._record(*d)
+        return len(due)
 
 
 _RATE_LIMITED = Refusal("rate_limited", "dropped: more messages on this key than the rate limit")

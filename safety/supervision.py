@@ -122,6 +122,7 @@ class Supervision:
             max_rate_per_key_hz=config.safety.max_commands_per_s,
             burst=config.safety.command_burst,
             clock=clock,
+            refusal_records_per_s=config.safety.refusal_records_per_s,
         )
         self.dispatcher = CommandDispatcher(
             self.supervisor,
@@ -216,6 +217,7 @@ class Supervision:
                 if time.monotonic() >= next_scan_s:
                     next_scan_s += 1.0
                     zenoh_threads.scan()
+                    self.intake.flush_refusal_counts()  # counted refusals of the last second
                 sel = self.dispatcher.selection
                 if sel.version != selection_version:
                     selection_version = sel.version
@@ -256,12 +258,17 @@ class Supervision:
         return CycleResult(stop, decisions)
 
     def on_loop_stop(self, code: str, message: str) -> None:
-        """The loop halted the arm by itself (its own reactions): bring the supervisor to stopped.
+        """The loop halted the arm: bring the supervisor to stopped, with the cause that halted it.
 
-        A latched stop command is the reason if one is pending (the loop
-        acted on ``stop_flag``).
+        When the loop acted on ``stop_flag`` (code ``stop_command``) the latched command is that
+        cause (with its sender).  Otherwise the loop's own reaction is, and a stop command waiting
+        in the latch stays there: the next cycle records it as a stop while stopped and sends
+        the halt again.
         """
-        reason = self.latch.take() or StopReason(code, message, "loop")
+        reason = None
+        if code == "stop_command":
+            reason = self.latch.take()
+        reason = reason or StopReason(code, message, "loop")
         if self.supervisor.state is not SafetyState.STOPPED:
             self.supervisor.stop(reason)
 
