@@ -23,6 +23,7 @@ import annotated_types
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from perception.settings import PerceptionSettings
+from rtctl.config_file import merge_tables
 from rtctl.config_section import Section
 from safety.settings import BusSettings, SafetySettings
 from speech.settings import SpeechSettings
@@ -231,16 +232,6 @@ def _check_limits_with_ruckig(cfg: "Config") -> None:
     validate_limits(cfg.limits, 1.0 / cfg.loop.rate_hz)
 
 
-def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in override.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = value
-    return out
-
-
 def _allowed_range(loc: tuple) -> str:
     """Describe the constraints of the field at ``loc`` ("0.03 <= value <= 0.2")."""
     model: Any = Config
@@ -295,10 +286,10 @@ def load_config(override: str | Path | None = None, *, overrides: dict[str, Any]
     data: dict[str, Any] = _read_toml(DEFAULT_CONFIG) if DEFAULT_CONFIG.exists() else {}
     sources = [str(DEFAULT_CONFIG)]
     if override is not None:
-        data = _merge(data, _read_toml(Path(override)))
+        data = merge_tables(data, _read_toml(Path(override)))
         sources.append(str(override))
     if overrides:
-        data = _merge(data, overrides)
+        data = merge_tables(data, overrides)
         sources.append("command-line overrides")
     try:
         cfg = Config.model_validate(data)

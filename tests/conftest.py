@@ -1,6 +1,6 @@
 """Fixtures shared by every test package: small and generic.
 
-- :func:`write_toml`: write a config override file (sections of scalars and lists).
+- :func:`write_toml` (from :mod:`rtctl.config_file`): write a config override file.
 - ``sim_override``: the override file the simulator tests use (see :data:`SIM_TEST_OVERRIDE`).
 - ``sim``: a fresh `rtctl sim` child process on its own loopback address (function scope:
   for tests that break it); ``shared_sim``: one per test module (for tests that leave it usable).
@@ -9,11 +9,12 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from rtctl.config_file import write_toml  # noqa: F401 - tests import it from here
 
 # Why these differ from config/default.toml: the tests run on a loaded 2-core machine next to
 # other engineers' jobs, where a process can be descheduled for 100 ms (on this PREEMPT_NONE
@@ -28,41 +29,6 @@ SIM_TEST_OVERRIDE: dict[str, dict] = {
     "arm": {"watchdog_min_frequency_hz": 3.0, "connect_timeout_s": 2.0},
     "simulator": {"unlock_delay_s": 1.5},
 }
-
-
-def _toml_value(value) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        if isinstance(value, float) and not math.isfinite(value):
-            return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
-        return repr(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {value!r} as TOML")
-
-
-def write_toml(path: Path, sections: dict[str, dict]) -> Path:
-    """Write ``{section: {key: value}}`` (nested sections as dotted names) to ``path``."""
-    lines: list[str] = []
-
-    def emit(prefix: str, table: dict) -> None:
-        scalars = {k: v for k, v in table.items() if not isinstance(v, dict)}
-        if scalars or not table:
-            lines.append(f"[{prefix}]")
-            lines.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())
-            lines.append("")
-        for k, v in table.items():
-            if isinstance(v, dict):
-                emit(f"{prefix}.{k}", v)
-
-    for name, table in sections.items():
-        emit(name, table)
-    path = Path(path)
-    path.write_text("\n".join(lines))
-    return path
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,72 @@
+"""`rtctl bench fuzz` in its short form: hostile inputs against the running service change nothing."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import SIM_TEST_OVERRIDE, write_toml  # tests/ is on sys.path (rootdir conftest)
+from rtctl.bench_fuzz import HostileInputs
+from rtctl.bus import Keys
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_hostile_inputs_cover_every_category_and_repeat_from_the_seed():
+    keys = Keys("seed")
+    a, b = HostileInputs(keys, 7, "FG2"), HostileInputs(keys, 7, "FG2")
+    first = [a.next() for _ in range(2000)]
+    assert {i.category for i in first} == {c for c, _ in a.categories}
+    assert [(i.category, i.key, len(i.payload)) for i in first[:50]] == [
+        (i.category, i.key, len(i.payload)) for i in (b.next() for _ in range(50))
+    ]
+    writable = {keys.voice_command, keys.console_command, keys.safety_stop, keys.safety_reset}
+    assert {i.key for i in first} <= writable
+    # nothing a legitimate session sends may be a valid state-changing command
+    for i in first:
+        if i.session in ("operator", "safety") and i.category in ("harmless_valid", "wrong_state"):
+            assert b"disarm" not in i.payload and b'"go"' not in i.payload
+
+
+@pytest.mark.integration
+def test_short_fuzz_of_the_running_service_changes_nothing_and_loses_no_record(tmp_path):
+    # the simulator tests' tolerance for a stalled stream on a loaded machine (conftest)
+    override = write_toml(tmp_path / "loaded.toml", SIM_TEST_OVERRIDE)
+    out = tmp_path / "fuzz.json"
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rtctl.cli",
+            "bench",
+            "fuzz",
+            "--inputs",
+            "1200",
+            "--rate-hz",
+            "300",
+            "--config",
+            str(override),
+            "--json",
+            str(out),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
+    assert out.exists(), run.stdout + run.stderr
+    data = json.loads(out.read_text())
+    assert data["error"] is None, data["error"]
+    assert data["inputs_sent"] == 1200
+    assert data["crashes"] == 0, data["service_output_tail"]
+    assert data["unintended_state_changes"] == 0, data["state_changes"]
+    assert data["audit_verified"], data["audit_verify_message"]
+    assert data["unaccounted_by_key"] == {}, (data["delivered_by_key"], data["audited_by_key"])
+    assert data["service_exit_code"] == 0
+    assert run.returncode == 0, run.stdout
