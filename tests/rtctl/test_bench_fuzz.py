@@ -22,8 +22,9 @@ def test_hostile_inputs_cover_every_category_and_repeat_from_the_seed():
     a, b = HostileInputs(keys, 7, "FG2"), HostileInputs(keys, 7, "FG2")
     first = [a.next() for _ in range(2000)]
     assert {i.category for i in first} == {c for c, _ in a.categories}
-    assert [(i.category, i.key, len(i.payload)) for i in first[:50]] == [
-        (i.category, i.key, len(i.payload)) for i in (b.next() for _ in range(50))
+    # the same categories, sessions and keys (payloads hold the clock: seq bases, audio end times)
+    assert [(i.category, i.session, i.key) for i in first[:200]] == [
+        (i.category, i.session, i.key) for i in (b.next() for _ in range(200))
     ]
     writable = {keys.voice_command, keys.console_command, keys.safety_stop, keys.safety_reset}
     assert {i.key for i in first} <= writable
