@@ -17,6 +17,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "stop": ("safety.bench_stop", "stop latency: Zenoh stop message -> servoStop at the arm"),
     "command": ("safety.bench_command", "go latency: Zenoh go message -> first servoL towards the goal"),
     "fuzz": ("rtctl.bench_fuzz", "hostile payloads on every command key against the running service, arm holding"),
+    "soak": ("rtctl.bench_soak", "random valid procedures with voice, breathing and tracking for N minutes"),
     "registration": ("perception.bench_registration", "registration accuracy (FRE/TRE) of the methods"),
     "targeting": ("perception.bench_registration", "issue 4's name for `bench registration` (same program)"),
     "images": ("perception.bench_images", "MRI phantom -> meshes, Dice, stereo calibration, triangulation"),

@@ -9,6 +9,7 @@ processes; ``close()`` ends them by PID.
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import socket
@@ -45,6 +46,9 @@ class DeskService:
         an engineer's override TOML, merged on the desk settings (a user's ``--config FILE``).
     overrides : dict, optional
         ``{section: {key: value}}`` merged last (e.g. a wider state-age limit for a loaded machine).
+    registration : dict, optional
+        the accepted registration to start with (``Registration.to_dict()``); default: README's, from
+        the example marker files through `rtctl register --from-files`.
     workdir : path, optional
         where credentials, registration, config and audit log go (default: a fresh temporary folder).
     """
@@ -53,8 +57,10 @@ class DeskService:
         self,
         override_file: str | Path | None = None,
         overrides: dict | None = None,
+        registration: dict | None = None,
         workdir: str | Path | None = None,
     ):
+        self.registration = registration
         self._tmp = None if workdir else tempfile.TemporaryDirectory(prefix="rtctl-desk-")
         self.workdir = Path(workdir or self._tmp.name)
         self.workdir.mkdir(parents=True, exist_ok=True)
@@ -101,6 +107,22 @@ class DeskService:
                 raise ConfigError(f"override file {self.override_file}: {exc}") from None
         write_toml(self.override_path, merge_tables(sections, self.overrides))
 
+    def _write_registration(self) -> None:
+        if self.registration is not None:
+            (self.workdir / "reg.json").write_text(json.dumps(self.registration))
+            return
+        reg = self._cli(
+            "register",
+            "--from-files",
+            "config/plans/markers_plan.csv",
+            "config/plans/markers_robot_demo.csv",
+            "--json",
+        )
+        if reg.returncode != 0:
+            self.close()
+            raise ServiceStartError(f"rtctl register failed: {reg.stdout}{reg.stderr}")
+        (self.workdir / "reg.json").write_text(reg.stdout)
+
     def start(self, timeout_s: float = 60.0) -> "DeskService":
         """Start the simulator and the service; raises ConfigError (bad override) or ServiceStartError."""
         from rtctl.config import load_config
@@ -116,17 +138,7 @@ class DeskService:
         except Exception:
             self.close()
             raise
-        reg = self._cli(
-            "register",
-            "--from-files",
-            "config/plans/markers_plan.csv",
-            "config/plans/markers_robot_demo.csv",
-            "--json",
-        )
-        if reg.returncode != 0:
-            self.close()
-            raise ServiceStartError(f"rtctl register failed: {reg.stdout}{reg.stderr}")
-        (self.workdir / "reg.json").write_text(reg.stdout)
+        self._write_registration()
         self.proc = subprocess.Popen(
             [
                 sys.executable,
