@@ -139,6 +139,11 @@ class DeskService:
             self.close()
             raise
         self._write_registration()
+        self._start_service(timeout_s)
+        return self
+
+    def _start_service(self, timeout_s: float) -> None:
+        self._lines = queue.Queue()
         self.proc = subprocess.Popen(
             [
                 sys.executable,
@@ -158,7 +163,9 @@ class DeskService:
             text=True,
             env=dict(os.environ, PYTHONPATH=str(REPO)),
         )
-        threading.Thread(target=self._read_output, name="desk-service-output", daemon=True).start()
+        threading.Thread(
+            target=self._read_output, args=(self.proc, self._lines), name="desk-service-output", daemon=True
+        ).start()
         deadline = time.monotonic() + timeout_s
         while True:
             try:
@@ -170,14 +177,21 @@ class DeskService:
                 self.close()
                 raise ServiceStartError("rtctl run exited at start:\n" + "".join(self.output))
             if "service up" in line:
-                return self
+                return
 
-    def _read_output(self) -> None:
-        assert self.proc is not None and self.proc.stdout is not None
-        for line in self.proc.stdout:
+    def restart_service(self, timeout_s: float = 60.0) -> None:
+        """Start `rtctl run` again (same config, plan, registration and audit log) after it ended."""
+        if self.alive:
+            raise ServiceStartError("the service is still running")
+        self._start_service(timeout_s)
+
+    def _read_output(self, proc: subprocess.Popen, lines: queue.Queue) -> None:
+        """Collect one service process's printed lines; None at its end (each run has its own queue)."""
+        assert proc.stdout is not None
+        for line in proc.stdout:
             self.output.append(line)
-            self._lines.put(line)
-        self._lines.put(None)
+            lines.put(line)
+        lines.put(None)
 
     @property
     def alive(self) -> bool:
