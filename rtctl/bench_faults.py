@@ -494,12 +494,6 @@ FAULTS: dict[str, Fault] = {
 }
 
 
-def _patient_registration(override_file) -> dict:
-    from rtctl.bench_soak import _patient_registration as registration
-
-    return registration(override_file)
-
-
 def run_trial(fault: Fault, override_file, registration: dict, audit_tmpfs: bool) -> dict[str, Any]:
     """Inject ``fault`` while a needle moves; the row of the campaign's table."""
     from safety.audit import read_records, verify_file
@@ -712,8 +706,11 @@ def run(args: argparse.Namespace) -> int:
     from rtctl.config import ConfigError
 
     names = args.only or list(FAULTS)
+    from rtctl.config import load_config
+    from rtctl.service_process import simulated_patient_registration
+
     try:
-        registration = _patient_registration(args.config)
+        registration = simulated_patient_registration(load_config(args.config))
     except ConfigError as exc:
         print(f"rtctl bench faults: {exc}")  # noqa: T201
         return 2

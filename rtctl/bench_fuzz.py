@@ -27,7 +27,6 @@ import argparse
 import json
 import math
 import os
-import queue
 import random
 import threading
 import time
@@ -266,8 +265,8 @@ def measure(n_inputs: int, rate_hz: float, seed: int, override_file: str | None)
     import zenoh
 
     from rtctl.bus import Keys, zenoh_config
+    from rtctl.bus_observer import ServiceObserver
     from rtctl.config import ConfigError
-    from rtctl.messages import RobotStateMessage, SafetyStateMessage, decode
     from rtctl.service_process import DeskService, ServiceStartError
     from safety.access import Credentials, open_session
     from safety.gateway import command_channels
@@ -294,27 +293,8 @@ def measure(n_inputs: int, rate_hz: float, seed: int, override_file: str | None)
         wrong["operator"]["password"] = "not-the-password-" + os.urandom(4).hex()
         sessions["wrong_password"] = open_session(cfg.bus, Role.OPERATOR, Credentials.model_validate(wrong))
 
-        states: queue.Queue = queue.Queue()
-        transitions: list[dict] = []
-        loop_stats: list[tuple[float, float, float]] = []  # (monotonic s, cycles, overruns)
-
-        def on_state(sample):
-            msg = decode(SafetyStateMessage, sample.payload.to_bytes())
-            transitions.append(
-                {"t": time.monotonic(), "state": msg.state, "code": msg.code, "reason": msg.reason}
-            )
-            states.put(msg.state)
-
-        def on_robot(sample):
-            msg = decode(RobotStateMessage, sample.payload.to_bytes())
-            loop_stats.append(
-                (time.monotonic(), msg.loop.get("cycles", math.nan), msg.loop.get("overruns", math.nan))
-            )
-
-        subs = [
-            sessions["operator"].declare_subscriber(keys.safety_state, on_state),
-            sessions["operator"].declare_subscriber(keys.robot_state, on_robot),
-        ]
+        observer = ServiceObserver(sessions["operator"], keys)
+        transitions, loop_stats = observer.transitions, observer.loop_samples
         console = sessions["operator"].declare_publisher(keys.console_command)
         if not _wait_matching(console):
             out["error"] = "the service never became visible to the operator's session"
@@ -324,21 +304,11 @@ def measure(n_inputs: int, rate_hz: float, seed: int, override_file: str | None)
         def put_valid(text: str) -> None:
             console.put(json.dumps(gen._valid(keys.console_command, text, "fuzz-driver")).encode())
 
-        def wait_state(want: str, timeout_s: float) -> bool:
-            deadline = time.monotonic() + timeout_s
-            while (left := deadline - time.monotonic()) > 0:
-                try:
-                    if states.get(timeout=left) == want:
-                        return True
-                except queue.Empty:
-                    break
-            return False
-
         put_valid("FG2")
         armed = False
         for _ in range(20):  # until the service has seen the safety console's token
             put_valid("arm")
-            if wait_state("armed", 1.0):
+            if observer.wait_state({"armed"}, 1.0):
                 armed = True
                 break
         if not armed:
@@ -426,8 +396,7 @@ def measure(n_inputs: int, rate_hz: float, seed: int, override_file: str | None)
                     continue
                 codes[f"{r.get('kind')}:{r.get('code')}"] += 1
                 intake_by_key[key] += 1
-        for s in subs:
-            s.undeclare()
+        observer.close()
         token.undeclare()
         out.update(
             inputs_sent=sum(sent.values()),

@@ -26,7 +26,6 @@ import argparse
 import json
 import math
 import os
-import queue
 import random
 import subprocess
 import sys
@@ -67,57 +66,6 @@ def _rss_mb(pid: int) -> float:
     return math.nan
 
 
-class SoakObserver:
-    """Subscribers of seed/safety/state and seed/robot/state; thread-safe readings for the driver."""
-
-    def __init__(self, session, keys):
-        from rtctl.messages import RobotStateMessage, SafetyStateMessage, decode
-
-        self.states: queue.Queue = queue.Queue()
-        self.transitions: list[dict] = []
-        self.loop_samples: list[tuple[float, float, float]] = []  # (monotonic s, cycles, overruns)
-        self.corrections_mm: list[float] = []
-
-        def on_state(sample):
-            msg = decode(SafetyStateMessage, sample.payload.to_bytes())
-            self.transitions.append(
-                {"t": time.monotonic(), "state": msg.state, "code": msg.code, "reason": msg.reason}
-            )
-            self.states.put(msg.state)
-
-        def on_robot(sample):
-            msg = decode(RobotStateMessage, sample.payload.to_bytes())
-            self.loop_samples.append(
-                (time.monotonic(), msg.loop.get("cycles", math.nan), msg.loop.get("overruns", math.nan))
-            )
-            self.corrections_mm.append(float(np.linalg.norm(msg.correction_mm)))
-
-        self._subs = [
-            session.declare_subscriber(keys.safety_state, on_state),
-            session.declare_subscriber(keys.robot_state, on_robot),
-        ]
-
-    def drain(self) -> None:
-        while not self.states.empty():
-            self.states.get_nowait()
-
-    def wait_state(self, wanted: set[str], timeout_s: float) -> str | None:
-        """The first state in ``wanted`` seen within ``timeout_s`` (None: not seen)."""
-        deadline = time.monotonic() + timeout_s
-        while (left := deadline - time.monotonic()) > 0:
-            try:
-                state = self.states.get(timeout=left)
-            except queue.Empty:
-                return None
-            if state in wanted:
-                return state
-        return None
-
-    def close(self) -> None:
-        for s in self._subs:
-            s.undeclare()
-
-
 def _windows(samples: list[tuple[float, float, float]], t0: float, width_s: float) -> list[dict]:
     """Deadline misses per window of ``width_s`` from (t, cycles, overruns) samples."""
     out = []
@@ -148,10 +96,11 @@ def measure(minutes: float, seed: int, voice_every: int, stop_fraction: float, o
     from perception.stereo import StereoCalibration, synthetic_rig
     from perception.tracking import MarkerTracker, SimulatedMarkers, run_live
     from rtctl.bus import Keys
-    from rtctl.config import ConfigError
+    from rtctl.bus_observer import ServiceObserver
+    from rtctl.config import ConfigError, load_config
     from rtctl.plan import load_plan
     from rtctl.report import summarize
-    from rtctl.service_process import DeskService, ServiceStartError
+    from rtctl.service_process import DeskService, ServiceStartError, simulated_patient_registration
     from safety.access import open_session
     from safety.liveliness import declare_node_token
     from safety.machine import Role
@@ -161,7 +110,7 @@ def measure(minutes: float, seed: int, voice_every: int, stop_fraction: float, o
     desk = DeskService(
         override_file,
         overrides={"safety": {"staleness": {"check_registration": True}}},
-        registration=_patient_registration(override_file),
+        registration=simulated_patient_registration(load_config(override_file)),
     )
     try:
         desk.start()
@@ -179,7 +128,7 @@ def measure(minutes: float, seed: int, voice_every: int, stop_fraction: float, o
         tracking = open_session(cfg.bus, Role.SERVICE, desk.credentials, enforce=False)
         sessions += [operator, safety, tracking]
         token = declare_node_token(safety, keys, Role.SAFETY, "soak-safety-console")
-        observer = SoakObserver(operator, keys)
+        observer = ServiceObserver(operator, keys)
         rig = synthetic_rig(cfg.perception.stereo)
         calib = StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
         tr = cfg.perception.tracking
@@ -393,26 +342,11 @@ def measure(minutes: float, seed: int, voice_every: int, stop_fraction: float, o
     return out
 
 
-def _patient_registration(override_file) -> dict:
-    """The registration a teach-mode touch of the simulated patient's skin markers gives (exact touches).
+def _recover(observer, reset_pub, safety_put, command) -> str:
+    """After an unplanned stop or a refused step: the safety officer resets; returns the state.
 
-    The tracked markers belong to the simulated patient of [perception.tracking]; registering the
-    service to the same patient keeps the live registration's displacement to the breathing alone.
+    ``observer`` is the soak's :class:`rtctl.bus_observer.ServiceObserver`.
     """
-    from perception.registration import register
-    from perception.tracking import rigid
-    from rtctl.config import load_config
-
-    cfg = load_config(override_file)
-    tr = cfg.perception.tracking
-    plan = np.asarray(tr.markers_plan_mm, dtype=float)
-    to_base = rigid(tr.sim_plan_to_base_rotvec_rad, tr.sim_plan_to_base_translation_mm)
-    robot = plan @ to_base[:3, :3].T + to_base[:3, 3]
-    return register(plan, robot, settings=cfg.perception.registration).to_dict()
-
-
-def _recover(observer: SoakObserver, reset_pub, safety_put, command) -> str:
-    """After an unplanned stop or a refused step: the safety officer resets; returns the state."""
     safety_put(reset_pub, "safety_reset")
     got = observer.wait_state({"idle"}, 10.0)
     if got is None:

@@ -221,3 +221,22 @@ class DeskService:
         self.close()
         if self._tmp is not None:
             self._tmp.cleanup()
+
+
+def simulated_patient_registration(config) -> dict:
+    """The registration exact teach-mode touches of the simulated patient's skin markers give.
+
+    The simulated camera tracks the patient of [perception.tracking]; a service registered to the same
+    patient sees a live displacement of the breathing alone (README's example marker files belong to
+    another patient).
+    """
+    import numpy as np
+
+    from perception.registration import register
+    from perception.tracking import rigid
+
+    tr = config.perception.tracking
+    plan = np.asarray(tr.markers_plan_mm, dtype=float)
+    to_base = rigid(tr.sim_plan_to_base_rotvec_rad, tr.sim_plan_to_base_translation_mm)
+    robot = plan @ to_base[:3, :3].T + to_base[:3, 3]
+    return register(plan, robot, settings=config.perception.registration).to_dict()
