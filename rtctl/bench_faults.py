@@ -520,7 +520,9 @@ def run_trial(fault: Fault, override_file, registration: dict, audit_tmpfs: bool
         speed_at_fault = before[2] if before else math.nan
         injected = True
         fault.inject(trial)
-        stopped = trial.observer.wait_state({"stopped"}, STOP_WAIT_S)
+        # a fault that must not stop is watched for as long as the liveliness lease plus a margin
+        wait_s = STOP_WAIT_S if fault.must_stop else trial.desk.config.bus.lease_s + 1.0
+        stopped = trial.observer.wait_state({"stopped"}, wait_s)
         stop = trial.observer.transition_after(t_fault, "stopped")
         rest = None
         deadline = time.monotonic() + (3.0 if stopped else 0.5)
