@@ -13,8 +13,8 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from conftest import SIM_TEST_OVERRIDE, write_toml  # tests/ is on sys.path (rootdir conftest)
+
 from rtctl.bench_faults import FAULTS
 
 REPO = Path(__file__).resolve().parents[2]
