@@ -13,18 +13,21 @@ import importlib
 
 # name -> (module, one-line help)
 BENCHMARKS: dict[str, tuple[str, str]] = {
-    "loop": ("rtctl.bench_loop", "500 Hz servoL loop against the simulator in another process, idle and loaded"),
+    "loop": ("rtctl.bench_loop", "500 Hz servoL loop against the simulator in another process, idle, loaded"),
     "stop": ("safety.bench_stop", "stop latency: Zenoh stop message -> servoStop at the arm"),
     "deploy": ("safety.bench_deploy", "stop latency across a Zenoh router, the hosts in network namespaces"),
     "command": ("safety.bench_command", "go latency: Zenoh go message -> first servoL towards the goal"),
-    "refusals": ("safety.bench_refusals", "interpreter time per refused hostile message (gateway + audit + events)"),
+    "refusals": ("safety.bench_refusals", "interpreter time per refused hostile message (gateway, audit, events)"),
+    "fuzz": ("rtctl.bench_fuzz", "hostile payloads on every command key against the running service"),
+    "soak": ("rtctl.bench_soak", "random valid procedures with voice, breathing and tracking for N minutes"),
+    "faults": ("rtctl.bench_faults", "fault campaign on the running system while a needle moves"),
     "registration": ("perception.bench_registration", "registration accuracy (FRE/TRE) of the methods"),
-    "targeting": ("perception.bench_registration", "issue 4's name for `bench registration` (same program)"),
+    "targeting": ("perception.bench_registration", "the same program as `bench registration`"),
     "images": ("perception.bench_images", "MRI phantom -> meshes, Dice, stereo calibration, triangulation"),
     "ar": ("perception.bench_ar", "published selection -> browser AR view latency"),
-    "speech": ("speech.bench_voice", "voice command accuracy, rejection and latency per SNR, engine, front end"),
+    "speech": ("speech.bench_voice", "voice command accuracy, rejection, latency per SNR, engine, front end"),
     "decode": ("speech.bench_decode", "neural decode time; phrase scoring by the CTC trie against ctc_loss"),
-    "voice": ("speech.bench_voice", "issue 5's `bench speech` under its first name (same program)"),
+    "voice": ("speech.bench_voice", "the same program as `bench speech`"),
     "tracking": ("perception.bench_tracking", "recorded stereo pairs -> markers -> registration -> loop"),
 }
 
