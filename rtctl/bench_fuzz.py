@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from typing import Any
 
 MISS_TARGET_PCT = 0.5  # loop deadline misses allowed during the fuzz
-FLUSH_WAIT_S = 1.2  # longer than the gateway's 1 s rate-limit report window
+FLUSH_WAIT_S = 2.2  # longer than the gateway's 1 s rate-limit and refusal-count windows, and a flush
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -331,7 +331,11 @@ def measure(n_inputs: int, rate_hz: float, seed: int, override_file: str | None)
             if delay > 0:
                 time.sleep(delay)  # pacing the sender to the bounded rate, not synchronisation
             try:
-                sessions[inp.session].put(inp.key, inp.payload)
+                # BLOCK: the local session never drops an input under congestion, so every input an
+                # authenticated session sent reaches the service and must be accounted for there
+                sessions[inp.session].put(
+                    inp.key, inp.payload, congestion_control=zenoh.CongestionControl.BLOCK
+                )
             except zenoh.ZError as exc:  # an oversized put the local session itself refuses
                 sent[f"{inp.category} (refused locally: {type(exc).__name__})"] += 1
                 continue
@@ -349,9 +353,12 @@ def measure(n_inputs: int, rate_hz: float, seed: int, override_file: str | None)
         for key in (keys.voice_command, keys.console_command):
             doc = gen._valid(key, "show path", "fuzz-end")
             markers[key] = doc["seq"]
-            sessions["operator"].put(key, json.dumps(doc).encode())
+            sessions["operator"].put(
+                key, json.dumps(doc).encode(), congestion_control=zenoh.CongestionControl.BLOCK
+            )
         for key in (keys.safety_stop, keys.safety_reset):  # malformed: reported, never a stop
-            sessions["safety"].put(key, b"{}")
+            sessions["safety"].put(key, b"{}", congestion_control=zenoh.CongestionControl.BLOCK)
+            delivered_to[key] += 1
         key_of_channel = {c.name: k for k, c in command_channels(keys).items()}
 
         def record_key(r: dict) -> str | None:
@@ -364,6 +371,9 @@ def measure(n_inputs: int, rate_hz: float, seed: int, override_file: str | None)
             records = _audit_records(desk.audit_path)
             seen = {(record_key(r), r.get("details", {}).get("seq")) for r in records}
             if all((k, s) in seen for k, s in markers.items()) or not desk.alive:
+                # the last refusal counts are recorded when their one-second window closes
+                time.sleep(FLUSH_WAIT_S)
+                records = _audit_records(desk.audit_path)
                 break
             time.sleep(0.2)  # polling a file another process appends to
         alive = desk.alive
@@ -385,6 +395,11 @@ def measure(n_inputs: int, rate_hz: float, seed: int, override_file: str | None)
             if r.get("kind") == "refusal" and r.get("code") == "rate_limited":
                 rate_limited_by_key[key] += int(d.get("dropped", 0))
                 codes["refusal:rate_limited (messages in aggregates)"] += int(d.get("dropped", 0))
+                continue
+            if r.get("kind") == "refusal" and r.get("code") == "refusals_counted":
+                # refusals beyond the per-second record budget, counted into one record per key and reason
+                rate_limited_by_key[key] += int(d.get("count", 0))
+                codes[f"refusal:{d.get('code')} (counted in aggregates)"] += int(d.get("count", 0))
                 continue
             # the gateway's intake records only (admitted, stop latched, refused on arrival): the
             # dispatcher's later decision on an admitted command is a second record of the same input
