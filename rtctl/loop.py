@@ -161,6 +161,17 @@ class ControlLoop:
         self._stop_request = None
         self._repeat_stop = None
 
+    def _uncorrected(self, tcp_pose) -> np.ndarray:
+        """The trajectory-frame pose of the arm standing at ``tcp_pose``: without the breathing correction.
+
+        The trajectory plans in the uncorrected frame and each cycle adds the (ramped) correction on
+        top; an arm at rest stands at trajectory + correction, so a trajectory restarted from the arm's
+        pose must leave the correction out, or the next target jumps by it.
+        """
+        pose = np.array(tcp_pose, dtype=float)
+        pose[:3] -= self.last_correction_m
+        return pose
+
     def move_to(self, goal_pose, max_speed_m_s: float | None = None) -> None:
         """Start (or retarget) a Ruckig motion to ``goal_pose`` (6,) m, rad.  Loop thread only.
 
@@ -170,7 +181,7 @@ class ControlLoop:
         if not self.active:
             if self.state is None:
                 raise ArmError("disconnected", "no arm state yet")
-            self.trajectory.reset(self.state.tcp_pose)
+            self.trajectory.reset(self._uncorrected(self.state.tcp_pose))
             self.last_target = self.state.tcp_pose.copy()
             self.active = True
         self.trajectory.set_goal(goal_pose, max_speed_m_s)
@@ -235,7 +246,9 @@ class ControlLoop:
         dt_us = (self.clock() - t0) * 1e6
         self._halted = True
         self.active = False
-        self.trajectory.reset(self.state.tcp_pose if self.state is not None else self.trajectory.pose)
+        self.trajectory.reset(
+            self._uncorrected(self.state.tcp_pose) if self.state is not None else self.trajectory.pose
+        )
         pose = None if self.state is None else [float(v) for v in self.state.tcp_pose]
         rec = StopRecord(code, reason, t0, self.stats.cycles, pose)
         self.stats.stops.append(rec)

@@ -350,3 +350,28 @@ def test_run_pins_the_calling_thread_and_restores_its_cpus_afterwards(cfg):
     loop.run_for(0.006)
     assert during and all(cpus == {0} for cpus in during)
     assert os.sched_getaffinity(0) == before  # a process started from this thread later is not pinned
+
+
+def test_a_motion_started_under_a_breathing_correction_does_not_jump_by_it(rig, cfg):
+    """After a stop the arm stands where target + correction put it; the next motion starts from there,
+    not one correction further (the soak met 'servo target jumps 3.97 mm in one cycle' at such a go)."""
+    from rtctl.service import CorrectionRamp
+
+    loop, arm, _ = rig
+    correction_m = np.array([0.0, 0.0, 0.004])  # a 4 mm breathing offset, ramped in as the service does
+    ramp = CorrectionRamp(cfg.perception.breathing.max_rate_mm_s / 1000.0)
+    loop.correction_provider = lambda now_s: ramp.update(correction_m, loop.period_s)
+    loop.move_to(offset_pose(HOME, [0.02, 0.0, 0.0]))
+    assert loop.run_until(lambda: not loop.moving, timeout_s=5.0)
+    assert not loop.stats.stops
+    np.testing.assert_allclose(ramp.value_m, correction_m)  # fully ramped in by the end
+    loop.request_stop("stop_command", "the safety officer stops")  # the arm halts where it stands
+    _cycles(loop, 3)
+    loop.clear_halt()  # reset
+    before = len(arm.servo_targets())
+    loop.move_to(offset_pose(HOME, [0.03, 0.0, 0.0]))  # the next go, from rest
+    assert loop.run_until(lambda: not loop.moving, timeout_s=5.0)
+    assert len(loop.stats.stops) == 1, loop.stats.stops[-1].reason
+    targets = np.array(arm.servo_targets()[before - 1 :])[:, :3]
+    assert np.linalg.norm(np.diff(targets, axis=0), axis=1).max() <= cfg.limits.max_step_m
+    np.testing.assert_allclose(targets[-1], offset_pose(HOME, [0.03, 0.0, 0.0])[:3] + correction_m, atol=1e-9)
