@@ -1,7 +1,6 @@
 """Fixtures shared by every test package: small and generic.
 
-- :func:`write_toml` (from :mod:`rtctl.config_file`): write a config override file.
-- ``sim_override``: the override file the simulator tests use (see :data:`SIM_TEST_OVERRIDE`).
+- ``sim_override``: the override file the simulator tests use (``sim_tolerances.SIM_TEST_OVERRIDE``).
 - ``sim``: a fresh `rtctl sim` child process on its own loopback address (function scope:
   for tests that break it); ``shared_sim``: one per test module (for tests that leave it usable).
 - ``config_for``: a helper ``config_for(sim, **sections)``, the config a client of ``sim`` loads.
@@ -13,22 +12,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (this conftest's folder)
 
-from rtctl.config_file import write_toml  # noqa: F401 - tests import it from here
-
-# Why these differ from config/default.toml: the tests run on a loaded 2-core machine next to
-# other engineers' jobs, where a process can be descheduled for 100 ms (on this PREEMPT_NONE
-# kernel even the simulator's SCHED_FIFO threads: README, "The controller simulator").  A larger
-# state-age limit (the loop's, and the supervisor's robot_state staleness, which measures the same
-# age) and a slower watchdog keep such stalls from being mistaken for faults; the injected faults
-# (freeze, latency) are made larger than these.  unlock_delay_s is shortened so that protective
-# stop recovery (5 s on a real controller) does not dominate the run time.
-SIM_TEST_OVERRIDE: dict[str, dict] = {
-    "loop": {"max_state_age_s": 0.3},
-    "safety.staleness": {"robot_state_max_age_s": 0.3},
-    "arm": {"watchdog_min_frequency_hz": 3.0, "connect_timeout_s": 2.0},
-    "simulator": {"unlock_delay_s": 1.5},
-}
+from rtctl.config_file import write_toml
 
 
 @pytest.fixture(scope="session")

@@ -17,25 +17,15 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
 
+from rtctl.config_file import write_toml
 from rtctl.netns_lab import NetnsLab, unavailable_reason
 from safety.access import generate_credentials, load_credentials
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _root_conftest():
-    """tests/conftest.py by path: `from conftest import` finds whichever package's conftest came first."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("rtctl_tests_root_conftest", REPO / "tests" / "conftest.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-_ROOT = _root_conftest()
-SIM_TEST_OVERRIDE, write_toml = _ROOT.SIM_TEST_OVERRIDE, _ROOT.write_toml
 EXAMPLES = REPO / "config" / "examples" / "several-machines"
 NODE = Path(__file__).with_name("bus_node.py")
 TIMEOUT_S = 60.0  # process start-ups (imports, a Zenoh session) on the loaded 2-core machine

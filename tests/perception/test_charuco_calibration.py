@@ -78,9 +78,8 @@ def test_charuco_views_calibrate_the_rig_with_partial_views(pairs):
 
 
 def test_calibrate_command_with_a_charuco_board(pairs, tmp_path, capsys):
-    from conftest import write_toml  # tests/ is on sys.path (rootdir conftest)
-
     from perception.calibrate_cli import run
+    from rtctl.config_file import write_toml
 
     _rig, views = pairs
     for side, k in (("left", 1), ("right", 2)):
@@ -116,10 +115,9 @@ def test_calibrate_command_with_a_charuco_board(pairs, tmp_path, capsys):
 
 
 def test_check_command_with_charuco_views(pairs, tmp_path):
-    from conftest import write_toml  # tests/ is on sys.path (rootdir conftest)
-
     from perception.calibrate_cli import run
     from perception.stereo import StereoCalibration, save_calibration
+    from rtctl.config_file import write_toml
 
     rig, views = pairs
     for side, k in (("left", 1), ("right", 2)):

@@ -6,9 +6,9 @@ import argparse
 import socket
 
 import pytest
-from conftest import write_toml  # tests/ is on sys.path (rootdir conftest)
 
 from perception import tracking
+from rtctl.config_file import write_toml
 
 SMALL_RIG = {
     "perception.stereo": {"image_width_px": 640, "image_height_px": 480, "focal_px": 750.0},

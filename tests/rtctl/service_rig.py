@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import socket
 import subprocess
 import sys
@@ -18,8 +17,10 @@ import threading
 import time
 from pathlib import Path
 
-from conftest import SIM_TEST_OVERRIDE, write_toml  # tests/ is on sys.path (rootdir conftest)
+from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
+
 from rtctl.bus import Keys
+from rtctl.config_file import write_toml
 from rtctl.messages import CommandMessage, EventMessage, SafetyMessage, SafetyStateMessage, decode, encode
 from rtctl.sim.process import SimulatorProcess
 from safety.access import generate_credentials, load_credentials, open_session

@@ -9,10 +9,11 @@ import sys
 from pathlib import Path
 
 import pytest
+from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
 
-from conftest import SIM_TEST_OVERRIDE, write_toml  # tests/ is on sys.path (rootdir conftest)
 from rtctl.bench_fuzz import HostileInputs
 from rtctl.bus import Keys
+from rtctl.config_file import write_toml
 
 REPO = Path(__file__).resolve().parents[2]
 

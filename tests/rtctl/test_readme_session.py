@@ -10,8 +10,8 @@ import time
 from pathlib import Path
 
 import pytest
+from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
 
-from conftest import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
 from rtctl.sim.process import SimulatorProcess
 from safety.access import generate_credentials, load_credentials, open_session
 from safety.liveliness import declare_node_token

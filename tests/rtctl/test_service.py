@@ -17,9 +17,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
 
 from perception.registration import register
 from rtctl.bus import Keys
+from rtctl.config_file import write_toml
 from rtctl.language import CommandLanguage
 from rtctl.messages import (
     CommandMessage,
@@ -37,8 +39,6 @@ from rtctl.targeting import Targeting
 from safety.access import generate_credentials, load_credentials, open_session
 from safety.liveliness import declare_node_token
 from safety.machine import Role
-
-from conftest import SIM_TEST_OVERRIDE, write_toml  # tests/ is on sys.path (rootdir conftest)
 
 REPO = Path(__file__).resolve().parents[2]
 PLANS = REPO / "config" / "plans"

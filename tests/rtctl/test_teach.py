@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import write_toml  # tests/ is on sys.path (rootdir conftest)
+from rtctl.config_file import write_toml
 
 REPO = Path(__file__).resolve().parents[2]
 TRUE_ROTVEC = np.array([0.1, -0.2, 0.3])  # rad: the simulated patient's plan -> base

@@ -54,9 +54,8 @@ def test_same_seed_same_weights_and_they_load(tmp_path, settings, espeak):
     from speech.verifier import Verifier
 
     assert "<garbage>" in Verifier.load(a / "verifier.pt").classes
-    from speech.neural import NeuralDecoder
-
     from rtctl.language import CommandLanguage
+    from speech.neural import NeuralDecoder
 
     assert NeuralDecoder.load(a / "recognizer.pt", CommandLanguage()).classes[-1] == "<garbage>"
     assert NeuralDecoder.load(a / "recognizer_wide.pt", CommandLanguage()).classes[-1] == "<garbage>"
