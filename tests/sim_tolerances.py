@@ -7,16 +7,25 @@ that name finds whichever was imported first.
 
 from __future__ import annotations
 
-# Why these differ from config/default.toml: the tests run on a loaded 2-core machine next to
-# other engineers' jobs, where a process can be descheduled for 100 ms (on this PREEMPT_NONE
-# kernel even the simulator's SCHED_FIFO threads: README, "The controller simulator").  A larger
-# state-age limit (the loop's, and the supervisor's robot_state staleness, which measures the same
-# age) and a slower watchdog keep such stalls from being mistaken for faults; the injected faults
-# (freeze, latency) are made larger than these.  unlock_delay_s is shortened so that protective
-# stop recovery (5 s on a real controller) does not dominate the run time.
-SIM_TEST_OVERRIDE: dict[str, dict] = {
-    "loop": {"max_state_age_s": 0.3},
-    "safety.staleness": {"robot_state_max_age_s": 0.3},
-    "arm": {"watchdog_min_frequency_hz": 3.0, "connect_timeout_s": 2.0},
-    "simulator": {"unlock_delay_s": 1.5},
-}
+import tomllib
+from pathlib import Path
+
+LOADED_MACHINE_TOML = Path(__file__).resolve().parents[1] / "config" / "examples" / "loaded-machine.toml"
+
+
+def _sections(table: dict, prefix: str = "") -> dict[str, dict]:
+    """``{"safety": {"staleness": {...}}}`` -> ``{"safety.staleness": {...}}`` (conftest's write_toml form)."""
+    out: dict[str, dict] = {}
+    scalars = {k: v for k, v in table.items() if not isinstance(v, dict)}
+    if prefix and scalars:
+        out[prefix] = scalars
+    for k, v in table.items():
+        if isinstance(v, dict):
+            out.update(_sections(v, f"{prefix}.{k}" if prefix else k))
+    return out
+
+
+# Why these differ from config/default.toml: the tests run on a loaded 2-core machine next to other
+# engineers' jobs (config/examples/loaded-machine.toml says why per key); the injected faults
+# (freeze, latency) are made larger than these.
+SIM_TEST_OVERRIDE: dict[str, dict] = _sections(tomllib.loads(LOADED_MACHINE_TOML.read_text()))
