@@ -14,7 +14,7 @@ LOADED_MACHINE_TOML = Path(__file__).resolve().parents[1] / "config" / "examples
 
 
 def _sections(table: dict, prefix: str = "") -> dict[str, dict]:
-    """``{"safety": {"staleness": {...}}}`` -> ``{"safety.staleness": {...}}`` (conftest's write_toml form)."""
+    """``{"safety": {"staleness": {...}}}`` -> ``{"safety.staleness": {...}}`` (write_toml's form)."""
     out: dict[str, dict] = {}
     scalars = {k: v for k, v in table.items() if not isinstance(v, dict)}
     if prefix and scalars:
