@@ -165,31 +165,11 @@ class Trial:
 
     def _start_tracking(self) -> None:
         """The tracking node's code (`rtctl track`'s) in a thread: the simulated breathing patient."""
-        from perception.stereo import StereoCalibration, synthetic_rig
-        from perception.tracking import MarkerTracker, SimulatedMarkers, run_live
+        from rtctl.service_process import start_simulated_tracking
 
-        cfg = self.desk.config
-        rig = synthetic_rig(cfg.perception.stereo)
-        calib = StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
-        tr = cfg.perception.tracking
-        camera = SimulatedMarkers(calib, tr)
-        tracker = MarkerTracker(
-            calib, tr.markers_plan_mm, camera.camera_to_base, tr, cfg.perception.registration
+        self._tracking_thread = start_simulated_tracking(
+            self.tracking, self.desk.config, self.stop_tracking, "fault-tracking"
         )
-        self._tracking_thread = threading.Thread(
-            target=run_live,
-            name="fault-tracking",
-            args=(
-                self.tracking,
-                self.keys.registration_live,
-                tracker,
-                camera,
-                tr.camera_rate_hz,
-                self.stop_tracking,
-            ),
-            daemon=True,
-        )
-        self._tracking_thread.start()
 
     def silence_tracking(self) -> None:
         """The tracking node stops publishing (a cut link, a dead camera)."""

@@ -93,14 +93,17 @@ def _windows(samples: list[tuple[float, float, float]], t0: float, width_s: floa
 
 def measure(minutes: float, seed: int, voice_every: int, stop_fraction: float, override_file) -> dict:
     """Run the soak; returns its figures (``error`` set when it could not run)."""
-    from perception.stereo import StereoCalibration, synthetic_rig
-    from perception.tracking import MarkerTracker, SimulatedMarkers, run_live
     from rtctl.bus import Keys
     from rtctl.bus_observer import ServiceObserver
     from rtctl.config import ConfigError, load_config
     from rtctl.plan import load_plan
     from rtctl.report import summarize
-    from rtctl.service_process import DeskService, ServiceStartError, simulated_patient_registration
+    from rtctl.service_process import (
+        DeskService,
+        ServiceStartError,
+        simulated_patient_registration,
+        start_simulated_tracking,
+    )
     from safety.access import open_session
     from safety.liveliness import declare_node_token
     from safety.machine import Role
@@ -129,20 +132,7 @@ def measure(minutes: float, seed: int, voice_every: int, stop_fraction: float, o
         sessions += [operator, safety, tracking]
         token = declare_node_token(safety, keys, Role.SAFETY, "soak-safety-console")
         observer = ServiceObserver(operator, keys)
-        rig = synthetic_rig(cfg.perception.stereo)
-        calib = StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
-        tr = cfg.perception.tracking
-        camera = SimulatedMarkers(calib, tr)
-        tracker = MarkerTracker(
-            calib, tr.markers_plan_mm, camera.camera_to_base, tr, cfg.perception.registration
-        )
-        tracking_thread = threading.Thread(
-            target=run_live,
-            name="soak-tracking",
-            args=(tracking, keys.registration_live, tracker, camera, tr.camera_rate_hz, stop_tracking),
-            daemon=True,
-        )
-        tracking_thread.start()
+        tracking_thread = start_simulated_tracking(tracking, cfg, stop_tracking, "soak-tracking")
         plan = load_plan(REPO / "config" / "plans" / "demo_plan.toml", cfg.template)
         targets = [f"{p.hole.name}{i}" for p in plan.paths.values() for i in range(1, len(p.depths_mm) + 1)]
         console = operator.declare_publisher(keys.console_command)

@@ -240,3 +240,37 @@ def simulated_patient_registration(config) -> dict:
     to_base = rigid(tr.sim_plan_to_base_rotvec_rad, tr.sim_plan_to_base_translation_mm)
     robot = plan @ to_base[:3, :3].T + to_base[:3, 3]
     return register(plan, robot, settings=config.perception.registration).to_dict()
+
+
+def start_simulated_tracking(session, config, stop, name: str = "simulated-tracking") -> threading.Thread:
+    """The tracking node's code (`rtctl track --simulated`) in a thread of this process, until ``stop``.
+
+    It renders the simulated breathing patient's markers, tracks them and publishes
+    seed/registration/live on ``session`` (logged in as the tracking node) at the camera rate.
+    """
+    from perception.stereo import StereoCalibration, synthetic_rig
+    from perception.tracking import MarkerTracker, SimulatedMarkers, run_live
+    from rtctl.bus import Keys
+
+    rig = synthetic_rig(config.perception.stereo)
+    calib = StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
+    tr = config.perception.tracking
+    camera = SimulatedMarkers(calib, tr)
+    tracker = MarkerTracker(
+        calib, tr.markers_plan_mm, camera.camera_to_base, tr, config.perception.registration
+    )
+    thread = threading.Thread(
+        target=run_live,
+        name=name,
+        daemon=True,
+        args=(
+            session,
+            Keys(config.bus.key_prefix).registration_live,
+            tracker,
+            camera,
+            tr.camera_rate_hz,
+            stop,
+        ),
+    )
+    thread.start()
+    return thread

@@ -6,17 +6,12 @@ case on the campaign's JSON, so a failure names the fault.
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
+from bench_runner import run_bench  # a module beside this test
 
 from rtctl.bench_faults import FAULTS
-from rtctl.config_file import write_toml
 
 REPO = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.integration
@@ -24,20 +19,8 @@ pytestmark = pytest.mark.integration
 
 @pytest.fixture(scope="module")
 def campaign(tmp_path_factory) -> dict[str, dict]:
-    tmp = tmp_path_factory.mktemp("faults")
-    # the simulator tests' tolerance for a stalled stream on a loaded machine (conftest)
-    override = write_toml(tmp / "loaded.toml", SIM_TEST_OVERRIDE)
-    out = tmp / "faults.json"
-    run = subprocess.run(
-        [sys.executable, "-m", "rtctl.cli", "bench", "faults", "--config", str(override), "--json", str(out)],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=1500,
-        env=dict(os.environ, PYTHONPATH=str(REPO)),
-    )
-    assert out.exists(), run.stdout + run.stderr
-    return {row["fault"]: row for row in json.loads(out.read_text())["trials"]}
+    data, _ = run_bench("faults", [], tmp_path_factory.mktemp("faults"), timeout_s=1500)
+    return {row["fault"]: row for row in data["trials"]}
 
 
 @pytest.mark.parametrize("name", list(FAULTS))

@@ -2,18 +2,13 @@
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
+from bench_runner import run_bench  # a module beside this test
 
 from rtctl.bench_fuzz import HostileInputs
 from rtctl.bus import Keys
-from rtctl.config_file import write_toml
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -37,33 +32,7 @@ def test_hostile_inputs_cover_every_category_and_repeat_from_the_seed():
 
 @pytest.mark.integration
 def test_short_fuzz_of_the_running_service_changes_nothing_and_loses_no_record(tmp_path):
-    # the simulator tests' tolerance for a stalled stream on a loaded machine (conftest)
-    override = write_toml(tmp_path / "loaded.toml", SIM_TEST_OVERRIDE)
-    out = tmp_path / "fuzz.json"
-    run = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "rtctl.cli",
-            "bench",
-            "fuzz",
-            "--inputs",
-            "1200",
-            "--rate-hz",
-            "300",
-            "--config",
-            str(override),
-            "--json",
-            str(out),
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=240,
-        env=dict(os.environ, PYTHONPATH=str(REPO)),
-    )
-    assert out.exists(), run.stdout + run.stderr
-    data = json.loads(out.read_text())
+    data, run = run_bench("fuzz", ["--inputs", "1200", "--rate-hz", "300"], tmp_path, timeout_s=240)
     assert data["error"] is None, data["error"]
     assert data["inputs_sent"] == 1200
     assert data["crashes"] == 0, data["service_output_tail"]

@@ -2,49 +2,17 @@
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
-
-from rtctl.config_file import write_toml
+from bench_runner import run_bench  # a module beside this test
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.integration
 def test_two_minute_soak_loses_no_command_and_no_audit_record(tmp_path):
-    # the simulator tests' tolerance for a stalled stream on a loaded machine (conftest)
-    override = write_toml(tmp_path / "loaded.toml", SIM_TEST_OVERRIDE)
-    out = tmp_path / "soak.json"
-    run = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "rtctl.cli",
-            "bench",
-            "soak",
-            "--minutes",
-            "2",
-            "--voice-every",
-            "4",
-            "--config",
-            str(override),
-            "--json",
-            str(out),
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env=dict(os.environ, PYTHONPATH=str(REPO)),
-    )
-    assert out.exists(), run.stdout + run.stderr
-    data = json.loads(out.read_text())
+    data, run = run_bench("soak", ["--minutes", "2", "--voice-every", "4"], tmp_path, timeout_s=600)
     assert data["error"] is None, data["error"]
     assert data["service_alive"] and data["service_exit_code"] == 0, data["service_output_tail"]
     assert data["commands_lost"] == 0, data["lost_seqs"]
