@@ -641,9 +641,13 @@ def report(rows: list[dict], json_path: str | None) -> int:
             table.append([r["fault"], "trial failed", "-", "-", "-", "-", "-", r["error"][:80]])
             continue
         moved = r.get("moved_after_fault_mm")
-        within = (
-            "-" if moved is None else ("yes" if moved <= r["allowed_mm"] else f"NO (> {r['allowed_mm']:.1f})")
-        )
+        braking = r.get("braking_mm")
+        if braking is None:
+            within = "-"
+        elif braking <= r["braking_allowed_mm"]:
+            within = f"braking {braking:.2f} ok"
+        else:
+            within = f"braking {braking:.2f} > {r['braking_allowed_mm']:.2f}: NO"
         table.append(
             [
                 r["fault"],
@@ -665,7 +669,7 @@ def report(rows: list[dict], json_path: str | None) -> int:
             "detected by",
             "fault->stop at arm ms",
             "fault->rest ms",
-            "moved after mm (within decel)",
+            "moved after mm (braking within decel)",
             "audit complete",
             "service up",
             "message the user saw",
@@ -679,7 +683,10 @@ def report(rows: list[dict], json_path: str | None) -> int:
     bad = [
         r
         for r in rows
-        if r.get("error") or (r["must_stop"] and not r.get("stopped")) or not r.get("audit_complete")
+        if r.get("error")
+        or (r["must_stop"] and not r.get("stopped"))
+        or not r.get("audit_complete")
+        or r.get("braking_mm", 0.0) > r.get("braking_allowed_mm", math.inf)
     ]
     return 1 if bad else 0
 
