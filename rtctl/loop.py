@@ -128,6 +128,7 @@ class ControlLoop:
         self._clock_offset: float | None = None
         self.state_age_s = 0.0
         self._stale_deferred = False  # the last stale verdict was left to this cycle (a late wake-up)
+        self._last_cycle_start_s: float | None = None  # loop clock, for the gap between cycles
         self.stale_deferrals = 0
 
     # ------------------------------------------------------------------ API for other threads
@@ -207,6 +208,7 @@ class ControlLoop:
         try:
             return work()
         finally:
+
             def resume() -> None:
                 self._arm_io_suspended = False
                 self._clock_offset = None
@@ -270,7 +272,13 @@ class ControlLoop:
         t0 = self.clock()
         st = self.state
         self.repeated_stops += 1
-        if self._halted and not self._arm_io_suspended and st is not None and st.connected and st.program_running:
+        if (
+            self._halted
+            and not self._arm_io_suspended
+            and st is not None
+            and st.connected
+            and st.program_running
+        ):
             try:
                 self.arm.servo_stop(self.config.stop.deceleration_m_s2)
             except ArmError as exc:
@@ -319,11 +327,25 @@ class ControlLoop:
                     log.exception("loop hook failed")
                     self.request_stop("hook_failed", "a supervisor hook raised; stopping to be safe")
         # 3. built-in reactions
+        late_s = t0 - self.pacer.deadline
+        gap_s = 0.0 if self._last_cycle_start_s is None else t0 - self._last_cycle_start_s
+        self._last_cycle_start_s = t0
+        if self.active and not self._halted and gap_s > self.config.loop.max_state_age_s:
+            # the loop itself was held off its CPU (asleep or mid-cycle) longer than any input may be
+            # old: for that long nothing watched the motion, so it does not go on as if nothing happened
+            self.request_stop(
+                "loop_starved",
+                f"the control loop ran {gap_s * 1000:.0f} ms after its previous cycle (limit "
+                f"{self.config.loop.max_state_age_s * 1000:.0f} ms): its CPU was taken by other work",
+            )
         if state is not None and not self._halted:
-            why = self._arm_fault(state, now, t0 - self.pacer.deadline)
+            why = self._arm_fault(state, now, late_s)
             if why:
                 self.request_stop(*why)
-        if self.pacer.stats.consecutive_overruns >= self.config.loop.max_consecutive_overruns and not self._halted:
+        if (
+            self.pacer.stats.consecutive_overruns >= self.config.loop.max_consecutive_overruns
+            and not self._halted
+        ):
             self.request_stop(
                 "overrun_streak",
                 f"{self.pacer.stats.consecutive_overruns} consecutive control cycles missed their deadline",
@@ -355,7 +377,11 @@ class ControlLoop:
                         corr = self.correction_provider(now)
                     except Exception as exc:  # must not end the loop thread: stop instead
                         log.exception("correction provider failed")
-                        corr, code, refusal = None, "correction_failed", f"the breathing correction failed: {exc}"
+                        corr, code, refusal = (
+                            None,
+                            "correction_failed",
+                            f"the breathing correction failed: {exc}",
+                        )
                     if corr is not None:
                         self.last_correction_m = np.asarray(corr, dtype=float)
                         target = target.copy()
@@ -391,7 +417,13 @@ class ControlLoop:
             self._program_was_running = state.program_running
         compute_us = (self.clock() - t0) * 1e6 - call_us
         rec = CycleRecord(
-            self.stats.cycles, t0, compute_us, call_us, tracking_mm, True, target,
+            self.stats.cycles,
+            t0,
+            compute_us,
+            call_us,
+            tracking_mm,
+            True,
+            target,
             None if state is None else state.tcp_pose,
         )
         return rec
@@ -464,7 +496,9 @@ class ControlLoop:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(lc.realtime_priority))
                 log.info("control loop thread at SCHED_FIFO priority %d", lc.realtime_priority)
             except (OSError, AttributeError) as exc:
-                log.warning("no real-time priority for the control loop (%s); running at normal priority", exc)
+                log.warning(
+                    "no real-time priority for the control loop (%s); running at normal priority", exc
+                )
         return pinned
 
     def _restore_scheduling(self) -> None:
@@ -501,6 +535,7 @@ class ControlLoop:
         try:
             latency_request.open()
             self.pacer.start()
+            self._last_cycle_start_s = None  # a new run: no gap to the cycles of an earlier one
             while should_continue():
                 rec = self.cycle()
                 n = self.stats.cycles
@@ -516,7 +551,9 @@ class ControlLoop:
                 s.cycles += 1
                 ps = self.pacer.stats
                 s.overruns, s.skipped, s.max_consecutive_overruns = (
-                    ps.overruns, ps.skipped, ps.max_consecutive_overruns
+                    ps.overruns,
+                    ps.skipped,
+                    ps.max_consecutive_overruns,
                 )
         finally:
             self._running = False

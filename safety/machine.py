@@ -116,6 +116,8 @@ class SupervisorInputs:
         a plan-to-robot registration is loaded and within its error bound.
     fault_active : bool
         any other fault the loop holds (limit violation, Ruckig error).
+    audit_writable : bool
+        the audit writer is running and its last write succeeded (no motion without an audit trail).
     overrun_streak : int
         consecutive missed loop deadlines.
     safety_console_alive : bool
@@ -135,6 +137,7 @@ class SupervisorInputs:
     emergency_stopped: bool = False
     registration_valid: bool = False
     fault_active: bool = False
+    audit_writable: bool = True
     overrun_streak: int = 0
     safety_console_alive: bool = False
     motion_finished: bool = False
@@ -210,6 +213,12 @@ GUARDS: dict[str, Guard] = dict(
         ),
         _g("no_fault", "fault_active", "a fault is active", lambda s, r, i: not i.fault_active),
         _g(
+            "audit_writable",
+            "audit_unwritable",
+            "the audit log cannot be written (disk full or unwritable): no motion without an audit trail",
+            lambda s, r, i: i.audit_writable,
+        ),
+        _g(
             "safety_console_present",
             "no_safety_console",
             "no safety console is on the bus",
@@ -257,7 +266,12 @@ class Row:
 
 S, E = SafetyState, SafetyEvent
 TABLE: tuple[Row, ...] = (
-    Row((S.IDLE,), E.ARM, S.ARMED, _ARM_OK + ("registration_valid", "no_fault", "safety_console_present")),
+    Row(
+        (S.IDLE,),
+        E.ARM,
+        S.ARMED,
+        _ARM_OK + ("registration_valid", "no_fault", "audit_writable", "safety_console_present"),
+    ),
     Row((S.ARMED,), E.DISARM, S.IDLE),
     Row(
         (S.ARMED,),
@@ -265,7 +279,7 @@ TABLE: tuple[Row, ...] = (
         S.MOVING,
         ("target_selected", "target_reachable")
         + _ARM_OK
-        + ("registration_valid", "no_fault", "safety_console_present"),
+        + ("registration_valid", "no_fault", "audit_writable", "safety_console_present"),
     ),
     Row((S.MOVING,), E.ARRIVED, S.ARMED, ("motion_finished",)),
     Row((S.IDLE, S.ARMED, S.MOVING), E.STOP, S.STOPPED),

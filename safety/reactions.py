@@ -153,6 +153,27 @@ class OverrunStreakReaction:
 
 
 @dataclass
+class AuditTrailReaction:
+    """The audit log cannot be written while armed or moving: no motion without an audit trail.
+
+    The halt comes first as for every stop; its own record may then be lost with the disk, so the
+    stop also reaches the consoles on seed/safety/state, which does not go through the log.
+    """
+
+    name: str = "audit_trail"
+    active_in: frozenset[SafetyState] = _COMMANDING
+
+    def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
+        if not inputs.audit_writable:
+            return StopReason(
+                "audit_unwritable",
+                "the audit log cannot be written (disk full or unwritable): no motion without an audit trail",
+                "audit",
+            )
+        return None
+
+
+@dataclass
 class SafetyConsoleReaction:
     """No safety-officer liveliness token while moving: nobody could stop the arm by hand."""
 
@@ -213,6 +234,7 @@ def default_reactions(config: "Config", latch: StopLatch) -> list[StopReaction]:
         ArmSafetyStopReaction(),
         ArmConnectionReaction(),
         OverrunStreakReaction(config.loop.max_consecutive_overruns),
+        AuditTrailReaction(),
     ]
     if s.require_safety_console:
         reactions.append(SafetyConsoleReaction())

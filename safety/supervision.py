@@ -201,8 +201,9 @@ class Supervision:
     def start_publisher(self, rate_hz: float | None = None) -> None:
         """Call ``on_selection`` after each selection change, polled at ``rate_hz`` (default: state rate).
 
-        seed/safety/state needs no thread: it is published from the audit
-        thread for every transition and stop, after the record is on disk.
+        seed/safety/state is published from the audit thread for every transition and
+        stop, after the record is on disk; while the audit log cannot be written this
+        thread publishes it instead (a stop must reach the consoles).
         """
         period_s = 1.0 / (rate_hz or self.config.safety.robot_state_rate_hz)
         # Zenoh starts its rx / tx threads when links come up (a console connecting later): look for new
@@ -213,7 +214,18 @@ class Supervision:
         def run() -> None:
             selection_version = 0
             next_scan_s = time.monotonic() + 1.0
+            unlogged_state = None  # the last state published here while the audit log cannot be written
             while not self._stop_publisher.wait(period_s):
+                if not self.audit.healthy and self.session is not None:
+                    # the audit thread publishes each state change once its record is on disk; with the
+                    # log unwritable that never happens, so the consoles hear the state (a stop) from here
+                    snap = self.supervisor.snapshot
+                    if (snap.state, snap.code, snap.since_s) != unlogged_state:
+                        unlogged_state = (snap.state, snap.code, snap.since_s)
+                        try:
+                            self.session.put(self.keys.safety_state, self._state_payload())
+                        except Exception:  # a closed session at shutdown
+                            log.exception("safety state not published")
                 if time.monotonic() >= next_scan_s:
                     next_scan_s += 1.0
                     zenoh_threads.scan()
@@ -241,6 +253,7 @@ class Supervision:
         i.protective_stopped = bool(arm_state.protective_stopped)
         i.emergency_stopped = bool(arm_state.emergency_stopped)
         i.overrun_streak = int(overrun_streak)
+        i.audit_writable = self.audit.healthy
         i.input_times_s["robot_state"] = now_s - state_age_s
 
     def cycle(self, now_s: float, max_per_cycle: int = 8) -> CycleResult:

@@ -375,3 +375,27 @@ def test_a_motion_started_under_a_breathing_correction_does_not_jump_by_it(rig, 
     targets = np.array(arm.servo_targets()[before - 1 :])[:, :3]
     assert np.linalg.norm(np.diff(targets, axis=0), axis=1).max() <= cfg.limits.max_step_m
     np.testing.assert_allclose(targets[-1], offset_pose(HOME, [0.03, 0.0, 0.0])[:3] + correction_m, atol=1e-9)
+
+
+def test_a_loop_held_off_its_cpu_longer_than_the_state_age_limit_stops_a_motion(rig, cfg):
+    loop, arm, clock = rig
+    loop.move_to(offset_pose(HOME, [0.02, 0.0, 0.0]))
+    _cycles(loop, 5)
+    arm.work_s = cfg.loop.max_state_age_s + 0.05  # the process is descheduled in the middle of a cycle
+    c0 = loop.stats.cycles
+
+    def one_slow_cycle() -> bool:
+        arm.work_s = 0.0 if loop.stats.cycles > c0 else arm.work_s
+        return loop.stats.cycles < c0 + 3
+
+    loop.run(one_slow_cycle)
+    assert [s.code for s in loop.stats.stops] == ["loop_starved"], loop.stats.stops
+    assert "ms after its previous cycle" in loop.stats.stops[0].reason
+
+
+def test_a_late_cycle_while_holding_still_is_not_a_stop(rig, cfg):
+    loop, arm, clock = rig
+    arm.work_s = cfg.loop.max_state_age_s + 0.05
+    c0 = loop.stats.cycles
+    loop.run(lambda: loop.stats.cycles < c0 + 3)
+    assert [s.code for s in loop.stats.stops if s.code == "loop_starved"] == []

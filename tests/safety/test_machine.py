@@ -86,6 +86,7 @@ FAILING = {
     "no_emergency_stop": lambda i: setattr(i, "emergency_stopped", True),
     "registration_valid": lambda i: setattr(i, "registration_valid", False),
     "no_fault": lambda i: setattr(i, "fault_active", True),
+    "audit_writable": lambda i: setattr(i, "audit_writable", False),
     "safety_console_present": lambda i: setattr(i, "safety_console_alive", False),
     "target_selected": lambda i: setattr(i, "target_selected", False),
     "target_reachable": lambda i: setattr(i, "target_reachable", False),

@@ -11,6 +11,7 @@ from safety.machine import SafetyState, StopReason
 from safety.reactions import (
     ArmConnectionReaction,
     ArmSafetyStopReaction,
+    AuditTrailReaction,
     CommandStopReaction,
     OverrunStreakReaction,
     SafetyConsoleReaction,
@@ -84,6 +85,15 @@ def test_overrun_streak(ready):
         OverrunStreakReaction(0)
 
 
+def test_audit_trail_while_armed_or_moving(ready):
+    r, i = AuditTrailReaction(), ready()
+    assert r.evaluate(i, NOW_S) is None
+    i.audit_writable = False
+    reason = r.evaluate(i, NOW_S)
+    assert reason.code == "audit_unwritable" and "no motion without an audit trail" in reason.message
+    assert r.active_in == {SafetyState.ARMED, SafetyState.MOVING}
+
+
 def test_safety_console_only_while_moving(ready):
     r, i = SafetyConsoleReaction(), ready()
     assert r.evaluate(i, NOW_S) is None
@@ -134,6 +144,7 @@ def cycling(make_rig, drive_to):
         (lambda i, latch: setattr(i, "protective_stopped", True), "protective_stop"),
         (lambda i, latch: setattr(i, "arm_connected", False), "arm_disconnected"),
         (lambda i, latch: setattr(i, "overrun_streak", 10), "overrun_streak"),
+        (lambda i, latch: setattr(i, "audit_writable", False), "audit_unwritable"),
         (lambda i, latch: setattr(i, "safety_console_alive", False), "safety_console_lost"),
         (lambda i, latch: i.input_times_s.pop("robot_state"), "stale_robot_state"),
         (lambda i, latch: i.input_times_s.__setitem__("registration", NOW_S - 5.0), "stale_registration"),
