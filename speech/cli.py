@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from speech.engines import ENGINES
-from speech.front_end import FRONT_ENDS
+from speech.choices import ENGINES, FRONT_ENDS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

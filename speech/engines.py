@@ -17,8 +17,7 @@ import dataclasses
 import time
 
 from rtctl.language import CommandKind, CommandLanguage
-
-ENGINES = ("neural", "pocketsphinx", "both")
+from speech.choices import ENGINES  # the names live where a parser imports them cheaply
 
 
 class AgreementRecognizer:

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from speech.choices import FRONT_ENDS  # noqa: F401 - used here and re-exported; parsers import speech.choices
 from speech.settings import SpeechSettings
 from speech.spectral_subtraction import SpectralSubtraction
 
-FRONT_ENDS = ("raw", "spectral", "bp", "fusion", "enhancer")
 WEIGHT_FILES = {"bp": "bp.npz", "fusion": "fusion.npz", "enhancer": "enhancer.npz"}
 DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 

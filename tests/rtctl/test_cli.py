@@ -59,3 +59,9 @@ def test_selected_command_skips_options_and_ignores_unknown_words():
     assert selected_command(["-v", "bench", "loop"]) == "bench"
     assert selected_command(["--help"]) is None
     assert selected_command(["nosuch", "x"]) is None
+
+
+def test_recognize_help_imports_no_signal_processing_or_network():
+    loaded = _modules_after("import rtctl.cli\nrtctl.cli.build_parser('recognize', ['--help'])")
+    heavy = [m for m in loaded if m.split(".")[0] in ("scipy", "torch", "pocketsphinx")]
+    assert heavy == [], f"building `rtctl recognize`'s parser imported {heavy[:10]}"
