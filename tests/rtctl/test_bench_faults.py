@@ -27,8 +27,8 @@ def campaign(tmp_path_factory) -> dict[str, dict]:
 OPEN = {
     "rtde_dropped": "ur-rtde 1.6.5 segfaults in its own reconnect threads after a dropped connection: the "
     "stop happens, then the service process dies (a process boundary around ur-rtde is the fix)",
-    "rtde_delayed": "a steady added delay of the controller's stream (sim latency, twice the state-age "
-    "limit) is not detected as a stale stream; the cause is not found yet",
+    "rtde_delayed": "a stream delayed by twice the state-age limit: the loop halts the arm (servoStop about "
+    "300 ms after the delay starts) but no stopped state reaches the bus within the wait; not found yet",
     "service_killed": "a service restarted after kill -9 comes up idle, not stopped with the reason",
 }
 

@@ -64,7 +64,8 @@ def test_controller_killed_mid_motion_is_a_stop_and_the_service_stays_up(rig):
     # and the service ends cleanly (ur-rtde's dead interfaces are never destroyed)
     rig.service.terminate()
     assert rig.service.wait(30) == 0, rig.log_text()
-    assert rig.audit_records()[-1]["code"] == "service_stop"
+    # the service's last word; a console's liveliness may still be recorded leaving as the bus closes
+    assert "service_stop" in [r["code"] for r in rig.audit_records()[-3:]], rig.audit_records()[-3:]
 
 
 def test_reset_after_the_rtde_watchdog_stopped_the_script_brings_the_arm_back(rig):
@@ -81,7 +82,10 @@ def test_reset_after_the_rtde_watchdog_stopped_the_script_brings_the_arm_back(ri
     finally:
         os.kill(rig.service.pid, signal.SIGCONT)
     stop = rig.wait_event(lambda e: e.kind == "stop", since=n, what="a stop after the watchdog")
-    assert stop.code in ("script_not_running", "arm_state_stale", "overrun_streak", "stale_robot_state"), stop
+    # a paused service's loop stops on its own stall (loop_starved) or on what the pause did to the arm
+    assert stop.code in (
+        "loop_starved", "script_not_running", "arm_state_stale", "overrun_streak", "stale_robot_state"
+    ), stop
     rig.wait_event(lambda e: e.kind == "stop" or e.kind == "transition", since=n)
     n = len(rig.events)
     rig.reset()
