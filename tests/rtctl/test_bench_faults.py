@@ -23,7 +23,7 @@ def campaign(tmp_path_factory) -> dict[str, dict]:
     return {row["fault"]: row for row in data["trials"]}
 
 
-# Known open, named so that none is forgotten (each fails today and must pass once fixed):
+# Known open, named so that none is forgotten (each must pass once fixed):
 OPEN = {
     "rtde_dropped": "ur-rtde 1.6.5 segfaults in its own reconnect threads after a dropped connection: the "
     "stop happens, then the service process dies (a process boundary around ur-rtde is the fix)",
@@ -32,11 +32,16 @@ OPEN = {
     "service_killed": "a service restarted after kill -9 comes up idle, not stopped with the reason",
 }
 
+# the open faults that fail on every run (strict: a pass means it was fixed); the others fail on some
+# runs only (ur-rtde's segfault after a drop came in 2 of 3 runs; the delayed stream's stop state is
+# seen on some runs) and are not strict
+ALWAYS = {"service_killed"}
+
 
 @pytest.mark.parametrize(
     "name",
     [
-        pytest.param(n, marks=pytest.mark.xfail(reason=OPEN[n], strict=True)) if n in OPEN else n
+        pytest.param(n, marks=pytest.mark.xfail(reason=OPEN[n], strict=n in ALWAYS)) if n in OPEN else n
         for n in FAULTS
     ],
 )
