@@ -239,11 +239,9 @@ class Trial:
             self.arm_observer.close()
         if self.observer is not None:
             self.observer.close()
-        for s in self.sessions:
-            try:
-                s.close()
-            except Exception:  # noqa: BLE001 - closing what may already be gone
-                pass
+        from rtctl.service_process import close_sessions
+
+        close_sessions(self.sessions)
         self.exit_code = self.desk.close()
 
 

@@ -433,11 +433,9 @@ def measure(n_inputs: int, rate_hz: float, seed: int, override_file: str | None)
             audited_by_key={k: intake_by_key[k] + rate_limited_by_key[k] for k in delivered_to},
         )
     finally:
-        for s in sessions.values():
-            try:
-                s.close()
-            except Exception:  # noqa: BLE001 - closing what may already be gone
-                pass
+        from rtctl.service_process import close_sessions
+
+        close_sessions(sessions.values())
         code = desk.close()
         out["service_exit_code"] = code
         out["service_output_tail"] = "".join(desk.output[-5:])

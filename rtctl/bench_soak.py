@@ -317,11 +317,9 @@ def measure(minutes: float, seed: int, voice_every: int, stop_fraction: float, o
             tracking_thread.join(5.0)
         if observer is not None:
             observer.close()
-        for s in sessions:
-            try:
-                s.close()
-            except Exception:  # noqa: BLE001 - closing what may already be gone
-                pass
+        from rtctl.service_process import close_sessions
+
+        close_sessions(sessions)
         out["service_exit_code"] = desk.close()
         out["service_output_tail"] = "".join(desk.output[-5:])
     from safety.audit import verify_file

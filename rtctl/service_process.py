@@ -274,3 +274,12 @@ def start_simulated_tracking(session, config, stop, name: str = "simulated-track
     )
     thread.start()
     return thread
+
+
+def close_sessions(sessions) -> None:
+    """Close the Zenoh sessions a benchmark opened; one that is already gone (a fault) is skipped."""
+    for session in sessions:
+        try:
+            session.close()
+        except Exception:  # noqa: BLE001 - closing what may already be gone
+            pass
