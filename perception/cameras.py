@@ -19,7 +19,8 @@ Folders and files play back in real time (``realtime=True``, re-stamped onto the
 clock from a start shared by both cameras) or as fast as they are read.
 
 A recording (``rtctl track --record DIR``) is ``DIR/left`` and ``DIR/right``, each
-with PNG frames and a ``timestamps.csv`` (file, capture_time_s, index).
+with raw frames (PGM grey / PPM colour: nothing to decode at playback, written at disk speed)
+and a ``timestamps.csv`` (file, capture_time_s, index).
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 TIMESTAMPS_FILE = "timestamps.csv"
 _MAX_PENDING_FRAMES = 8  # per camera: older unpaired frames are dropped (a camera far behind the other)
 
@@ -544,7 +545,10 @@ class StereoStream:
 
 # ---------------------------------------------------------------------- recording
 class StereoRecorder:
-    """Save timestamped pairs to ``DIR/left`` and ``DIR/right`` (PNG + timestamps.csv), in a thread.
+    """Save timestamped pairs to ``DIR/left`` and ``DIR/right`` (raw PGM / PPM + timestamps.csv), in a thread.
+
+    Raw frames: a 1.2 MP noisy PNG took ~0.2 s to compress on a loaded machine and its decoding costs
+    the playback ~10 ms per frame; PGM writes and reads at disk speed for about the same size.
 
     A pair that finds the writer queue full is not saved and counted in ``skipped``
     (disk slower than the cameras); tracking never waits for the disk.
@@ -585,10 +589,8 @@ class StereoRecorder:
                 return
             k = self.written
             for frame in item:
-                name = f"{k:06d}.png"
-                cv2.imwrite(
-                    str(self.folder / frame.camera / name), frame.image, [cv2.IMWRITE_PNG_COMPRESSION, 1]
-                )
+                name = f"{k:06d}{'.pgm' if frame.image.ndim == 2 else '.ppm'}"
+                cv2.imwrite(str(self.folder / frame.camera / name), frame.image)
                 self._writers[frame.camera].writerow([name, f"{frame.capture_time_s:.6f}", frame.index])
             self.written += 1
 

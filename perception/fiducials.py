@@ -110,11 +110,14 @@ class ArucoMarkerDetector:
         self.window_px = int(refinement_window_px)
         self._detector = cv2.aruco.ArucoDetector(self.dictionary, params)
 
-    def detect(self, image: np.ndarray, roi=None) -> MarkerDetections:
+    def detect(self, image: np.ndarray, roi=None, scale: float = 1.0) -> MarkerDetections:
         """Markers in ``image``; ``roi`` (x0, y0, x1, y1) px restricts the search to that window.
 
         Detection time grows with the searched area: a tracker passes the window around the
         markers of the previous frame and searches the whole image when one goes missing.
+        ``scale`` < 1 finds the markers on the (window's) image resized by that factor (area
+        averaging) and refines their corners on the full-resolution image: the quadrilateral search
+        costs about ``scale**2`` of the full one, the corners keep their full-resolution accuracy.
         """
         import cv2
 
@@ -131,11 +134,19 @@ class ArucoMarkerDetector:
             x0, y0, x1, y1 = (int(v) for v in roi)
             ox, oy = max(0, x0), max(0, y0)
             search = np.ascontiguousarray(grey[oy : min(h, y1), ox : min(w, x1)])
+        if not 0.0 < scale <= 1.0:
+            raise FiducialError(f"detection scale must be within (0, 1], got {scale}")
+        if scale < 1.0:
+            search = cv2.resize(search, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
         corners, ids, _rejected = self._detector.detectMarkers(search)
         if ids is None or len(ids) == 0:
             return MarkerDetections(np.zeros(0, int), np.zeros((0, 4, 2)))
         ids = ids.ravel().astype(int)
-        pts = np.concatenate([c.reshape(4, 2) for c in corners]).astype(np.float32) + np.float32([ox, oy])
+        pts = np.concatenate([c.reshape(4, 2) for c in corners]).astype(np.float32)
+        if scale < 1.0:
+            # pixel centres: x_full + 0.5 = (x_small + 0.5) / scale (cv2.resize's mapping)
+            pts = (pts + 0.5) / np.float32(scale) - 0.5
+        pts += np.float32([ox, oy])
         # window no larger than a third of the smallest marker side: the refinement must not reach the
         # neighbouring corner of the same square
         sides = np.linalg.norm(pts.reshape(-1, 4, 2) - np.roll(pts.reshape(-1, 4, 2), 1, axis=1), axis=2)

@@ -6,16 +6,15 @@ from typing import Annotated
 
 from pydantic import Field, model_validator
 
-from rtctl.config_section import Section
-
-_Section = Section  # strict keys, validated on assignment (rtctl.config_section)
+from rtctl.protocol.section import Section
 
 
-class RegistrationSettings(_Section):
+class RegistrationSettings(Section):
     """Plan-to-robot marker registration ([perception.registration], perception/registration.py)."""
 
     method: str = Field("robust", pattern=r"^(paper-svd|paper-iterative|kabsch|robust)$")
-    # RMS 3D error of one touched/tracked marker position: the prior behind predicted TRE and outlier rejection
+    # RMS 3D error of one touched/tracked marker position: the prior behind predicted TRE and outlier
+    # rejection
     fle_mm: float = Field(1.0, gt=0.0, le=10.0)
     # a marker whose residual exceeds outlier_k_sigma * fle_mm is an outlier (robust method)
     outlier_k_sigma: float = Field(3.0, ge=1.5, le=10.0)
@@ -26,7 +25,7 @@ class RegistrationSettings(_Section):
     max_accept_fre_mm: float = Field(2.0, gt=0.0, le=20.0)  # teach-mode acquisition refuses acceptance above
 
 
-class BreathingSettings(_Section):
+class BreathingSettings(Section):
     """Breathing correction from live registration ([perception.breathing], perception/breathing.py)."""
 
     # white-noise acceleration spectral density of the constant-velocity model
@@ -43,7 +42,7 @@ class BreathingSettings(_Section):
 Vec3Field = Annotated[list[float], Field(min_length=3, max_length=3)]
 
 
-class ImagingSettings(_Section):
+class ImagingSettings(Section):
     """MRI -> labels -> meshes ([perception.imaging], perception/imaging/)."""
 
     # synthetic pelvic phantom (perception/imaging/phantom.py); 60 slices at 1.5 mm as in the paper
@@ -79,16 +78,17 @@ class ImagingSettings(_Section):
     @model_validator(mode="after")
     def _thresholds(self) -> "ImagingSettings":
         t = self.thresholds_au
-        if t and (len(t) != 5 or t[0] <= 0 or any(b <= a for a, b in zip(t[1:], t[2:]))):
+        if t and (len(t) != 5 or t[0] <= 0 or any(b <= a for a, b in zip(t[1:], t[2:], strict=False))):
             raise ValueError(
-                f"thresholds_au must be empty (automatic) or [body, then 4 ascending class boundaries], got {t}"
+                "thresholds_au must be empty (automatic) or [body, then 4 ascending class boundaries], "
+                f"got {t}"
             )
         if self.median_size_vox % 2 == 0:
             raise ValueError(f"median_size_vox must be odd, got {self.median_size_vox}")
         return self
 
 
-class StereoSettings(_Section):
+class StereoSettings(Section):
     """Checkerboard stereo calibration ([perception.stereo], perception/stereo.py)."""
 
     board_columns: int = Field(9, ge=3, le=40)  # inner corners along a row
@@ -113,7 +113,7 @@ class StereoSettings(_Section):
     check_max_epipolar_px: float = Field(1.0, gt=0.0, le=50.0)  # `calibrate --check` passes below this RMS
 
 
-class TrackingSettings(_Section):
+class TrackingSettings(Section):
     """Skin-marker tracking -> live registration ([perception.tracking], perception/tracking.py)."""
 
     camera_rate_hz: float = Field(30.0, ge=1.0, le=240.0)
@@ -156,6 +156,15 @@ class TrackingSettings(_Section):
     marker_ids: list[int] = Field(default_factory=list, max_length=64)
     marker_size_mm: float = Field(20.0, gt=1.0, le=200.0)  # side of the printed black square
     corner_refinement_window_px: int = Field(5, ge=2, le=30)  # cornerSubPix half window
+    # markers are found on the image resized by this factor, their corners refined at full resolution
+    # (1 = detect at full resolution); a marker side must stay above ~15 px in the resized image
+    detection_scale: float = Field(0.5, ge=0.1, le=1.0)
+    # OpenCV worker threads of the tracking process (cv2.setNumThreads; 0 = OpenCV's default, all CPUs)
+    opencv_threads: int = Field(1, ge=0, le=64)
+    # SCHED_FIFO of the tracking thread, the camera readers it starts and the process's Zenoh threads (needs
+    # CAP_SYS_NICE); 0 = normal.  Off by default: on the service's machine a real-time tracker preempts the
+    # service's normal-priority threads, and one of them holding the interpreter lock stalls its loop
+    realtime_priority: int = Field(0, ge=0, le=99)
     # a live registration above this FRE is not published (a marker knocked off the skin, a bad pair)
     max_live_fre_mm: float = Field(2.0, gt=0.0, le=20.0)
 
@@ -174,7 +183,7 @@ class TrackingSettings(_Section):
         return list(self.marker_ids) if self.marker_ids else list(range(len(self.markers_plan_mm)))
 
 
-class CameraSettings(_Section):
+class CameraSettings(Section):
     """Stereo camera sources ([perception.cameras], perception/cameras.py)."""
 
     width_px: int = Field(0, ge=0, le=8192)  # requested from the device; 0 = the device's default
@@ -187,7 +196,7 @@ class CameraSettings(_Section):
     stale_after_s: float = Field(0.5, gt=0.0, le=10.0)  # a camera silent for this long is a stale input
 
 
-class ArSettings(_Section):
+class ArSettings(Section):
     """AR scene on Zenoh and the browser view ([perception.ar], perception/ar/)."""
 
     host: str = "127.0.0.1"
@@ -208,7 +217,7 @@ class ArSettings(_Section):
     tls_dir: str = "~/.cache/rtctl/ar-tls"
 
 
-class PerceptionSettings(_Section):
+class PerceptionSettings(Section):
     """Perception settings; subsections are added by the modules that use them."""
 
     registration: RegistrationSettings = Field(default_factory=RegistrationSettings)

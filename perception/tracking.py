@@ -12,27 +12,27 @@ epipolar constraint (Hungarian assignment), matched to the plan by distance
 signatures or the previous registration.
 
 Frames come from :mod:`perception.cameras` (devices, video files, image
-folders, recordings; paired by capture time) or, for the simulator and the
-demo, from :class:`SimulatedMarkers`, which renders the markers through the
-calibrated cameras on a breathing (and optionally swaying) patient.
-``rtctl track`` publishes each registration stamped with the pair's capture time.
+folders, recordings; paired by capture time) or from any camera that renders
+a pair on request (:class:`RenderedStereo`; the simulator's and the demo's is
+:class:`perception.synthetic.patient.SimulatedMarkers`).
+``rtctl track`` (:func:`run_stereo`) publishes each registration stamped with the pair's capture time.
 
 Frames: camera = left camera (OpenCV: x right, y down, z forward), mm.
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
 from perception.stereo import StereoCalibration
+from rtctl.protocol.messages import LiveMarker, RegistrationLiveMessage, encode
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +53,75 @@ def rigid(rotvec_rad, translation_mm) -> np.ndarray:
 
 def _apply(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return pts @ m[:3, :3].T + m[:3, 3]
+
+
+def set_opencv_threads(n: int) -> int:
+    """cv2.setNumThreads for a tracking process (0: OpenCV's default); returns the previous count.
+
+    Process-wide: called by `rtctl track` and the tracking benchmark, never by the service.  On a
+    loaded machine one thread is faster than OpenCV's pool per pair (perception/NOTES.md).
+    """
+    import cv2
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(-1 if n == 0 else int(n))  # -1 restores OpenCV's default
+    return before
+
+
+class TrackingPriority:
+    """SCHED_FIFO ``priority`` for the calling (tracking) thread and this process's Zenoh threads.
+
+    Threads the tracking thread starts afterwards (the camera readers of
+    :class:`perception.cameras.StereoStream`) inherit it.  On a loaded machine a
+    pair waits behind other processes' work at normal priority; the service's
+    loop (80), its Zenoh threads (60) and the simulator (65-70) stay above.
+    Best effort: without CAP_SYS_NICE nothing changes.  ``restore()`` puts the
+    calling thread back to normal scheduling.
+    """
+
+    RESCAN_S = 1.0  # Zenoh starts its tx / rx threads when a link comes up: look for new ones this often
+
+    def __init__(self, priority: int):
+        self.priority = int(priority)
+        self.applied = False
+        self._before = None
+        self._promoter = None
+        self._next_scan = 0.0
+
+    def apply(self) -> bool:
+        import os
+
+        from rtctl.rt_threads import ZENOH_THREAD_PREFIXES, NamedThreadPromoter
+
+        if self.priority <= 0:
+            return False
+        try:
+            self._before = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+            self.applied = True
+        except (OSError, AttributeError) as exc:
+            log.info("tracking stays at normal priority: %s", exc)
+            return False
+        self._promoter = NamedThreadPromoter(ZENOH_THREAD_PREFIXES, self.priority, "zenoh")
+        self.rescan()
+        return True
+
+    def rescan(self) -> None:
+        """Promote Zenoh threads started since the last look (at most once per ``RESCAN_S``)."""
+        now = time.monotonic()
+        if self._promoter is not None and now >= self._next_scan:
+            self._next_scan = now + self.RESCAN_S
+            self._promoter.scan()
+
+    def restore(self) -> None:
+        import os
+
+        if self.applied and self._before is not None:
+            try:
+                os.sched_setscheduler(0, self._before[0], self._before[1])
+            except OSError as exc:
+                log.warning("tracking thread keeps SCHED_FIFO: %s", exc)
+            self.applied = False
 
 
 # ------------------------------------------------------------------- detection
@@ -218,6 +287,7 @@ class MarkerTracker:
             if len(ids) != len(self.plan):
                 raise ValueError(f"{len(ids)} marker IDs for {len(self.plan)} plan markers")
             self._plan_index_of_id = {int(i): k for k, i in enumerate(ids)}
+            self._plan_ids = np.asarray(ids, int)
 
     def process(self, left: np.ndarray, right: np.ndarray, time_s: float) -> LiveSample:
         """Detect, pair, triangulate, match and register one stereo frame."""
@@ -251,9 +321,15 @@ class MarkerTracker:
         """Detect in the window around last frame's markers; the whole image when one is missing."""
         rois = self._rois
         roi = rois.get(camera)
-        det = self._detector.detect(image, roi=roi[0]) if roi is not None else None
+        scale = float(getattr(self.settings, "detection_scale", 1.0))
+        det = self._detector.detect(image, roi=roi[0], scale=scale) if roi is not None else None
         if det is None or len(np.intersect1d(det.ids, roi[1])) < len(roi[1]):
-            det = self._detector.detect(image)
+            det = self._detector.detect(image, scale=scale)
+            if scale < 1.0 and len(np.intersect1d(det.ids, self._plan_ids)) < len(self._plan_ids):
+                # a marker missing at the reduced size may be too small there: look at full size
+                full = self._detector.detect(image)
+                if len(full.ids) > len(det.ids):
+                    det = full
         wanted = [i for i in det.ids if int(i) in self._plan_index_of_id]
         if wanted:
             c = det.corners_px[np.isin(det.ids, wanted)].reshape(-1, 2)
@@ -299,147 +375,37 @@ class MarkerTracker:
         )
 
 
-# ------------------------------------------------------------------ simulation
-class SimulatedMarkers:
-    """Skin markers of a breathing patient seen by a stereo camera.
-
-    The plan -> base transform of the simulated patient and the camera -> base
-    extrinsic come from [perception.tracking]; breathing translates the
-    markers along ``breathing_axis`` by ``A sin(2 pi t / T)``.  Each marker is
-    drawn as an anti-aliased disc at its projection (with the distortion of
-    the camera model) displaced by Gaussian pixel noise, or, with
-    ``tracking.fiducial = "aruco"``, as a printed ArUco marker of its ID
-    (:mod:`perception.marker_render`) facing the camera, with grey-level image noise.
-
-    ``sway_deg`` adds a slow roll of the patient about the base x axis through
-    the markers' centroid (``sway_deg * sin(2 pi t / sway_period_s)``): the
-    phantom moves as well as breathes.
-    """
-
-    def __init__(
-        self,
-        calib: StereoCalibration,
-        tracking,
-        seed: int = 0,
-        sway_deg: float = 0.0,
-        sway_period_s: float = 11.0,
-        noise_grey: float = 2.0,
-    ):
-        self.calib = calib
-        self.settings = tracking
-        self.plan = np.asarray(tracking.markers_plan_mm, dtype=float)
-        self.plan_to_base = rigid(
-            tracking.sim_plan_to_base_rotvec_rad, tracking.sim_plan_to_base_translation_mm
-        )
-        self.camera_to_base = rigid(
-            tracking.camera_to_base_rotvec_rad, tracking.camera_to_base_translation_mm
-        )
-        self.base_to_camera = np.linalg.inv(self.camera_to_base)
-        axis = np.asarray(tracking.breathing_axis, float)
-        self.axis = axis / max(np.linalg.norm(axis), 1e-12)
-        self.rng = np.random.default_rng(seed)
-        self.sway_deg, self.sway_period_s, self.noise_grey = float(sway_deg), float(sway_period_s), noise_grey
-        self._printed = None
-        if getattr(tracking, "fiducial", "disc") == "aruco":
-            from perception.marker_render import PrintedMarkerRenderer, facing_frames
-
-            self.marker_ids = tracking.plan_marker_ids()
-            self._printed = [
-                PrintedMarkerRenderer(cam, tracking.aruco_dictionary, tracking.marker_size_mm)
-                for cam in (calib.left, calib.right)
-            ]
-            base = _apply(self.plan_to_base, self.plan)
-            frames_base = facing_frames(base, self.camera_to_base[:3, 3])
-            self.marker_rotation_plan = np.einsum("ji,njk->nik", self.plan_to_base[:3, :3], frames_base)
-
-    def breathing_mm(self, t_s: float) -> np.ndarray:
-        """Breathing displacement (3,) mm in the base frame at time ``t_s``."""
-        s = self.settings
-        return s.breathing_amplitude_mm * math.sin(2 * math.pi * t_s / s.breathing_period_s) * self.axis
-
-    def true_plan_to_base(self, t_s: float) -> np.ndarray:
-        m = self.plan_to_base.copy()
-        if self.sway_deg:
-            from scipy.spatial.transform import Rotation
-
-            ang = math.radians(self.sway_deg) * math.sin(2 * math.pi * t_s / self.sway_period_s)
-            sway = np.eye(4)
-            sway[:3, :3] = Rotation.from_rotvec([ang, 0.0, 0.0]).as_matrix()
-            c = _apply(self.plan_to_base, self.plan).mean(axis=0)
-            sway[:3, 3] = c - sway[:3, :3] @ c
-            m = sway @ m
-        m[:3, 3] += self.breathing_mm(t_s)
-        return m
-
-    def markers_camera_mm(self, t_s: float) -> np.ndarray:
-        """True marker centres (n, 3) in the left-camera frame, mm."""
-        return _apply(self.base_to_camera, _apply(self.true_plan_to_base(t_s), self.plan))
-
-    def project(self, pts_cam: np.ndarray, noise_px: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Noisy distorted pixel positions (n, 2) in the left and right images."""
-        import cv2
-
-        noise = self.settings.pixel_noise_px if noise_px is None else noise_px
-        c = self.calib
-        out = []
-        for cam, rot, t in ((c.left, np.eye(3), np.zeros(3)), (c.right, c.rotation, c.translation_mm)):
-            p, _ = cv2.projectPoints(pts_cam, cv2.Rodrigues(rot)[0], t, cam.matrix, cam.distortion)
-            p = p.reshape(-1, 2)
-            out.append(p + self.rng.normal(0.0, noise, p.shape) if noise > 0 else p)
-        return out[0], out[1]
+class RenderedStereo(Protocol):
+    """A camera that renders a stereo pair on request (:func:`run_live` paces it)."""
 
     def render(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """Grey (h, w) uint8 left and right frames at time ``t_s``."""
-        import cv2
-
-        if self._printed is not None:
-            return self._render_printed(t_s)
-        pts = self.markers_camera_mm(t_s)
-        lp, rp = self.project(pts)
-        frames = []
-        shift = 4  # cv2 sub-pixel drawing: coordinates in 1/16 px
-        for cam, px, z in ((self.calib.left, lp, pts[:, 2]), (self.calib.right, rp, pts[:, 2])):
-            w, h = cam.size
-            img = np.full((h, w), 20, np.uint8)
-            for (u, v), depth in zip(px, z, strict=True):
-                r = 0.5 * self.settings.marker_diameter_mm * cam.matrix[0, 0] / depth
-                cv2.circle(
-                    img,
-                    (int(round(u * 16)), int(round(v * 16))),
-                    int(round(r * 16)),
-                    230,
-                    -1,
-                    cv2.LINE_AA,
-                    shift,
-                )
-            frames.append(img)
-        return frames[0], frames[1]
-
-    def marker_poses_camera(self, t_s: float) -> list[tuple[int, np.ndarray, np.ndarray]]:
-        """(id, R, t_mm) of every printed marker in the left-camera frame at ``t_s``."""
-        to_cam = self.base_to_camera @ self.true_plan_to_base(t_s)
-        centres = self.markers_camera_mm(t_s)
-        return [
-            (mid, to_cam[:3, :3] @ r, c)
-            for mid, r, c in zip(self.marker_ids, self.marker_rotation_plan, centres, strict=True)
-        ]
-
-    def _render_printed(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        poses = self.marker_poses_camera(t_s)
-        c = self.calib
-        right = [(mid, c.rotation @ r, c.rotation @ t + c.translation_mm) for mid, r, t in poses]
-        return (
-            self._printed[0].render(poses, noise_grey=self.noise_grey, rng=self.rng),
-            self._printed[1].render(right, noise_grey=self.noise_grey, rng=self.rng),
-        )
+        """Grey (h, w) uint8 left and right frames at ``t_s`` s since the start of the run."""
+        ...
 
 
 # ------------------------------------------------------------------ publisher
+def live_message(sample: LiveSample):
+    """The seed/registration/live message of one tracked pair: pose, FRE, and each printed marker's ID
+    with its epipolar error (none for disc markers, which carry no identity)."""
+    reg = sample.registration
+    return RegistrationLiveMessage(
+        time_s=sample.time_s,
+        rotation=reg.rotation.tolist(),
+        translation_mm=reg.translation_mm.tolist(),
+        fre_mm=reg.fre_mm,
+        markers_used=reg.n_used,
+        markers=[
+            LiveMarker(id=int(i), epipolar_error_px=float(e))
+            for i, e in zip(sample.marker_ids, sample.epipolar_error_px, strict=True)
+        ],
+    )
+
+
 def run_live(
     session,
     key: str,
     tracker: MarkerTracker,
-    camera: SimulatedMarkers,
+    camera: RenderedStereo,
     rate_hz: float,
     stop: threading.Event,
     max_frames: int | None = None,
@@ -450,8 +416,6 @@ def run_live(
     The pacer keeps ``next += period`` and skips frames it missed instead of
     bursting.  Returns the number of messages published.
     """
-    from rtctl.messages import RegistrationLiveMessage, encode
-
     pub = session.declare_publisher(key)
     period = 1.0 / rate_hz
     t_start = time.monotonic()
@@ -473,47 +437,13 @@ def run_live(
             except Exception as exc:  # a bad frame is skipped and logged, the stream goes on
                 log.warning("frame at %.3f s dropped: %s", t_sim, exc)
                 continue
-            reg = sample.registration
-            msg = RegistrationLiveMessage(
-                time_s=sample.time_s,
-                rotation=reg.rotation.tolist(),
-                translation_mm=reg.translation_mm.tolist(),
-                fre_mm=reg.fre_mm,
-                markers_used=reg.n_used,
-            )
-            pub.put(encode(msg))
+            pub.put(encode(live_message(sample)))
             sent += 1
             if on_sample:
                 on_sample(sample, t_sim)
     finally:
         pub.undeclare()
     return sent
-
-
-def simulated_pairs(camera: SimulatedMarkers, rate_hz: float, stop: threading.Event, start_wall_s=None):
-    """StereoPair items rendered by the simulated camera at ``rate_hz`` (missed frames are skipped).
-
-    Capture time is the wall clock of the render; the simulated patient's time is the time since start.
-    """
-    from perception.cameras import Frame, StereoPair
-
-    period = 1.0 / rate_hz
-    t_start = time.monotonic()
-    wall0 = time.time() if start_wall_s is None else start_wall_s
-    nxt = t_start
-    k = 0
-    while not stop.is_set():
-        now = time.monotonic()
-        if now < nxt and stop.wait(nxt - now):
-            break
-        nxt += period
-        if time.monotonic() > nxt:  # overran: skip the missed frames
-            nxt += period * math.floor((time.monotonic() - nxt) / period + 1)
-        t_sim = time.monotonic() - t_start
-        left, right = camera.render(t_sim)
-        t_cap = wall0 + t_sim
-        yield StereoPair(Frame("left", k, t_cap, left), Frame("right", k, t_cap, right))
-        k += 1
 
 
 @dataclass
@@ -536,23 +466,29 @@ def run_stereo(
     on_sample=None,
     on_event=None,
     recorder=None,
+    realtime_priority: int = 0,
 ) -> TrackingStats:
     """Track every StereoPair of ``events`` and publish RegistrationLiveMessage stamped with its capture time.
 
-    ``events`` is :meth:`perception.cameras.StereoStream.events` or :func:`simulated_pairs`.  A
+    ``events`` is :meth:`perception.cameras.StereoStream.events` or
+    :func:`perception.synthetic.patient.simulated_pairs`.  A
     :class:`perception.cameras.StaleCamera` item publishes nothing (``on_event`` is told): the
     service's staleness check then sees the live registration stop.  A pair that gives no
     registration is counted and skipped.  ``on_sample(sample, pair)`` runs after each publication.
+    ``realtime_priority`` > 0: this thread, the camera readers it starts and the Zenoh threads run at
+    that SCHED_FIFO priority while tracking (:class:`TrackingPriority`).
     """
     from perception.cameras import StaleCamera
-    from rtctl.messages import RegistrationLiveMessage, encode
 
     stats = TrackingStats()
     pub = session.declare_publisher(key)
+    priority = TrackingPriority(realtime_priority)
+    priority.apply()
     try:
         for ev in events:
             if stop.is_set():
                 break
+            priority.rescan()
             if isinstance(ev, StaleCamera):
                 stats.stale.append(ev.message)
                 if on_event:
@@ -570,214 +506,13 @@ def run_stereo(
                 if on_event:
                     on_event(exc)
                 continue
-            reg = sample.registration
-            pub.put(
-                encode(
-                    RegistrationLiveMessage(
-                        time_s=sample.time_s,
-                        rotation=reg.rotation.tolist(),
-                        translation_mm=reg.translation_mm.tolist(),
-                        fre_mm=reg.fre_mm,
-                        markers_used=reg.n_used,
-                    )
-                )
-            )
+            pub.put(encode(live_message(sample)))
             stats.published += 1
             if on_sample:
                 on_sample(sample, ev)
             if max_frames is not None and stats.published >= max_frames:
                 break
     finally:
+        priority.restore()
         pub.undeclare()
     return stats
-
-
-# ------------------------------------------------------------------ `rtctl track`
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.description = (
-        "Stereo marker tracking -> live registration on seed/registration/live.\n\n"
-        "  rtctl track --simulated                                   # rendered phantom (default)\n"
-        "  rtctl track --left 0 --right 1 --calibration calib.json   # two V4L2 cameras\n"
-        "  rtctl track --left l.mp4 --right r.mp4 --calibration calib.json\n"
-        "  rtctl track --simulated --record rec/ --frames 300         # save timestamped pairs\n"
-        "  rtctl track --replay rec/                                  # play back (rec/calibration.json)\n"
-    )
-    parser.add_argument(
-        "--calibration", metavar="FILE", help="stereo calibration JSON (default: the simulated rig)"
-    )
-    parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
-    parser.add_argument(
-        "--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)"
-    )
-    parser.add_argument(
-        "--connect", action="append", metavar="ENDPOINT", help="Zenoh connect endpoint (repeatable)"
-    )
-    parser.add_argument("--frames", type=int, help="stop after this many published frames")
-    parser.add_argument(
-        "--credentials", metavar="FILE", help="role credentials (default [bus.access] credentials_file)"
-    )
-    parser.add_argument("--simulated", action="store_true", help="the rendered phantom camera (the default)")
-    parser.add_argument(
-        "--left", metavar="SRC", help="left camera: device index, /dev/videoN, video file or folder"
-    )
-    parser.add_argument("--right", metavar="SRC", help="right camera, as --left")
-    parser.add_argument("--replay", metavar="DIR", help="play back a folder written by --record")
-    parser.add_argument("--record", metavar="DIR", help="save the timestamped pairs (PNG + timestamps.csv)")
-    parser.add_argument(
-        "--fast", action="store_true", help="play folders and files as fast as tracked, not in real time"
-    )
-
-
-def _status_printer(every_s: float = 2.0):
-    """on_sample callback: a line every ``every_s`` with the markers, their epipolar errors and the FRE."""
-    last = [-math.inf]
-
-    def show(sample, pair) -> None:
-        now = time.monotonic()
-        if now - last[0] < every_s:
-            return
-        last[0] = now
-        ids = sample.marker_ids.tolist() if len(sample.marker_ids) else sample.plan_index.tolist()
-        epi = (
-            f", epipolar max {sample.epipolar_error_px.max():.2f} px" if len(sample.epipolar_error_px) else ""
-        )
-        sys.stdout.write(
-            f"tracking: pair {pair.left.index}: markers {ids}{epi}, FRE {sample.registration.fre_mm:.2f} mm, "
-            f"processed in {sample.process_s * 1000:.0f} ms, skew {pair.skew_s * 1000:.1f} ms\n"
-        )
-
-    return show
-
-
-def _calibration(args, cfg):
-    from pathlib import Path
-
-    from perception.stereo import load_calibration, synthetic_rig
-
-    path = args.calibration
-    if path is None and args.replay and (Path(args.replay) / "calibration.json").is_file():
-        path = str(Path(args.replay) / "calibration.json")
-    if path:
-        return load_calibration(path)
-    if args.left or args.right or args.replay:
-        raise ValueError("real cameras need --calibration FILE (from `rtctl calibrate`)")
-    rig = synthetic_rig(cfg.perception.stereo)
-    return StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))
-
-
-def run(args: argparse.Namespace) -> int:
-    import signal
-
-    from perception.cameras import CameraError, StereoRecorder, StereoStream, open_recording, open_source
-    from perception.fiducials import FiducialError
-    from perception.stereo import CalibrationError, save_calibration
-    from rtctl.bus import Keys
-    from rtctl.config import ConfigError, load_config
-    from safety.access import AccessError, credentials_for, open_session
-    from safety.machine import Role
-
-    real = bool(args.left or args.right or args.replay)
-    if args.simulated and real:
-        sys.stderr.write("rtctl track: --simulated cannot be combined with --left/--right/--replay\n")
-        return 2
-    if (args.left is None) != (args.right is None):
-        sys.stderr.write("rtctl track: give both --left SRC and --right SRC\n")
-        return 2
-    if args.replay and args.left:
-        sys.stderr.write("rtctl track: --replay DIR replaces --left/--right\n")
-        return 2
-    stop = threading.Event()
-    stream = recorder = None
-    try:
-        cfg = load_config(args.config)
-        calib = _calibration(args, cfg)
-        tr, cams = cfg.perception.tracking, cfg.perception.cameras
-        camera_to_base = rigid(tr.camera_to_base_rotvec_rad, tr.camera_to_base_translation_mm)
-        tracker = MarkerTracker(calib, tr.markers_plan_mm, camera_to_base, tr, cfg.perception.registration)
-        if real:
-            if args.replay:
-                left, right = open_recording(args.replay, cams, realtime=not args.fast, stop=stop)
-            else:
-                from perception.cameras import PlaybackClock
-
-                clock = PlaybackClock(realtime=not args.fast, stop=stop)
-                left = open_source(args.left, "left", cams, clock)
-                right = open_source(args.right, "right", cams, clock)
-            for src in (left, right):
-                sys.stdout.write(f"tracking: {src.describe()}\n")
-                if getattr(src, "requested", None):
-                    sys.stdout.write(f"tracking:   requested {src.requested}\n")
-                    for m in src.mismatches():
-                        sys.stdout.write(f"warning: {m}\n")
-            stream = StereoStream(left, right, cams.pair_tolerance_ms / 1000.0, cams.stale_after_s, stop=stop)
-            events = stream.events()
-            rate = f"the cameras' rate (pairs within {cams.pair_tolerance_ms:g} ms)"
-        else:
-            events = simulated_pairs(SimulatedMarkers(calib, tr), tr.camera_rate_hz, stop)
-            rate = f"{tr.camera_rate_hz:g} Hz (simulated {tr.fiducial} markers)"
-        if args.record:
-            recorder = StereoRecorder(args.record)
-            save_calibration(calib, f"{args.record}/calibration.json")
-    except (ConfigError, CalibrationError, CameraError, FiducialError, ValueError, OSError) as exc:
-        sys.stderr.write(f"rtctl track: {exc}\n")
-        if stream is not None:
-            stream.close()
-        return 2
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    try:
-        # the tracking node publishes seed/registration/live, which the ACL grants the service role only
-        creds = credentials_for(cfg, args.credentials)
-    except AccessError as exc:
-        sys.stderr.write(f"rtctl track: {exc}\n")
-        if stream is not None:
-            stream.close()
-        return 2
-    key = Keys(cfg.bus.key_prefix).registration_live
-
-    def on_event(ev):
-        from perception.cameras import StaleCamera
-
-        if isinstance(ev, StaleCamera):
-            sys.stdout.write(f"tracking: {ev.message}\n")
-
-    try:
-        with open_session(
-            cfg.bus, Role.SERVICE, creds, enforce=False, listen=args.listen, connect=args.connect
-        ) as session:
-            sys.stdout.write(f"tracking: publishing {key} at {rate} (Ctrl-C to stop)\n")
-            stats = run_stereo(
-                session,
-                key,
-                tracker,
-                events,
-                stop,
-                args.frames,
-                on_sample=_status_printer(),
-                on_event=on_event,
-                recorder=recorder,
-            )
-    finally:
-        stop.set()
-        if stream is not None:
-            stream.close()
-        if recorder is not None:
-            recorder.close()
-    sys.stdout.write(
-        f"tracking: {stats.published} frames published, {stats.rejected} pairs gave no registration\n"
-    )
-    if stream is not None:
-        st = stream.stats
-        sys.stdout.write(
-            f"tracking: {st.pairs} pairs, {st.dropped_pairs} dropped out of sync "
-            f"(unpaired left {st.unpaired_frames['left']}, right {st.unpaired_frames['right']}), "
-            f"{st.skipped_pairs} skipped behind, stale events {st.stale_events}\n"
-        )
-    for why, n in sorted(stats.reasons.items()):
-        sys.stdout.write(f"tracking:   {n} x {why}\n")
-    if recorder is not None:
-        sys.stdout.write(
-            f"tracking: {recorder.written} pairs recorded to {args.record} ({recorder.skipped} skipped)\n"
-        )
-    return 0

@@ -79,7 +79,8 @@ class ArmState:
     @property
     def healthy(self) -> bool:
         """Connected, control script running, no protective or emergency stop."""
-        return self.connected and self.program_running and not self.protective_stopped and not self.emergency_stopped
+        stopped = self.protective_stopped or self.emergency_stopped
+        return self.connected and self.program_running and not stopped
 
 
 def _probe(host: str, port: int, timeout_s: float) -> None:
@@ -190,8 +191,8 @@ class ArmAdapter:
             # ur-rtde 1.6.5 says "Failed to start control script, before timeout of 5 seconds" when the
             # controller does not run the uploaded script (e.g. powered off): that is script_not_running
             low = msg.lower()
-            code = "script_not_running" if any(w in low for w in ("not running", "program", "control script")) \
-                else "connect_failed"
+            not_running = any(w in low for w in ("not running", "program", "control script"))
+            code = "script_not_running" if not_running else "connect_failed"
             raise ArmError(code, f"RTDE control interface to {host} failed: {msg}") from None
         if not self._control.isProgramRunning():
             self.disconnect()
@@ -328,7 +329,9 @@ class ArmAdapter:
         deadline = time.monotonic() + timeout_s
         # running = a package newer than the upload says so (isProgramRunning can be a stale True)
         while ok and not (
-            float(r.getTimestamp()) > t_sent and int(r.getRuntimeState()) == RUNTIME_PLAYING and c.isProgramRunning()
+            float(r.getTimestamp()) > t_sent
+            and int(r.getRuntimeState()) == RUNTIME_PLAYING
+            and c.isProgramRunning()
         ):
             if time.monotonic() > deadline:
                 ok = False
@@ -445,9 +448,11 @@ class ArmAdapter:
                     break
                 if time.monotonic() > deadline:
                     raise ArmError(
-                        "recovery_failed", f"protective stop on {host} not released within {timeout_s} s ({reply})"
+                        "recovery_failed",
+                        f"protective stop on {host} not released within {timeout_s} s ({reply})",
                     )
-                time.sleep(0.25)  # the controller refuses unlock for 5 s after the stop; poll until it accepts
+                # the controller refuses unlock for 5 s after the stop; poll until it accepts
+                time.sleep(0.25)
             db.closeSafetyPopup()
         finally:
             db.disconnect()

@@ -14,6 +14,8 @@ import time
 
 import numpy as np
 
+from rtctl.protocol.messages import EventMessage, MessageError, RobotStateMessage, SafetyStateMessage, decode
+
 
 class ServiceObserver:
     """Subscribers of seed/safety/state, seed/events and seed/robot/state on ``session``.
@@ -31,8 +33,6 @@ class ServiceObserver:
     """
 
     def __init__(self, session, keys):
-        from rtctl.messages import EventMessage, MessageError, RobotStateMessage, SafetyStateMessage, decode
-
         self.states: queue.Queue[str] = queue.Queue()
         self.transitions: list[dict] = []
         self.events: list[dict] = []

@@ -24,8 +24,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from perception.settings import PerceptionSettings
 from rtctl.config_file import merge_tables
-from rtctl.config_section import Section
-from safety.settings import BusSettings, SafetySettings
+from rtctl.protocol.bus import BusSettings
+from rtctl.protocol.language import LanguageSettings
+from rtctl.protocol.plan import TemplateSettings
+from rtctl.protocol.section import Section
+from safety.settings import SafetySettings
 from speech.settings import SpeechSettings
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
@@ -81,7 +84,9 @@ class SimulatorSettings(Section):
     @model_validator(mode="after")
     def _finite_home(self) -> "SimulatorSettings":
         if not all(math.isfinite(v) and abs(v) <= 2 * math.pi for v in self.home_q_rad):
-            raise ValueError(f"home_q_rad must be 6 finite joint angles in [-2pi, 2pi] rad, got {self.home_q_rad}")
+            raise ValueError(
+                f"home_q_rad must be 6 finite joint angles in [-2pi, 2pi] rad, got {self.home_q_rad}"
+            )
         return self
 
 
@@ -152,59 +157,6 @@ class StopSettings(Section):
     deceleration_m_s2: float = Field(2.0, ge=0.1, le=10.0)
 
 
-class TemplateSettings(Section):
-    """The guide plate (template): a grid of holes named by column and row letters."""
-
-    n_columns: int = Field(13, ge=1, le=26)
-    n_rows: int = Field(13, ge=1, le=26)
-    n_depths: int = Field(9, ge=1, le=20)  # seed targets per needle path, indices 1..n
-    hole_pitch_mm: float = Field(5.0, gt=0.0, le=20.0)
-    # pose of the plate in the plan frame (rtctl/plan.py): hole AA's centre on the entry face, and unit
-    # directions of increasing column, increasing row and of needle insertion (perpendicular to the plate)
-    origin_mm: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0], min_length=3, max_length=3)
-    column_direction: list[float] = Field(default_factory=lambda: [1.0, 0.0, 0.0], min_length=3, max_length=3)
-    row_direction: list[float] = Field(default_factory=lambda: [0.0, 1.0, 0.0], min_length=3, max_length=3)
-    needle_direction: list[float] = Field(default_factory=lambda: [0.0, 0.0, 1.0], min_length=3, max_length=3)
-    thickness_mm: float = Field(20.0, gt=0.0, le=60.0)  # the needle is inside the plate past the entry face
-    max_target_depth_mm: float = Field(250.0, gt=0.0, le=400.0)  # deepest target a plan may name
-    standoff_mm: float = Field(10.0, ge=1.0, le=100.0)  # approach pose this far before the entry face
-    insertion_speed_mm_s: float = Field(5.0, ge=0.5, le=50.0)
-    retraction_speed_mm_s: float = Field(10.0, ge=0.5, le=50.0)
-    lateral_tolerance_mm: float = Field(0.1, ge=0.01, le=2.0)  # off-axis motion refused while inserted
-
-    @model_validator(mode="after")
-    def _plate_pose(self) -> "TemplateSettings":
-        names = ("origin_mm", "column_direction", "row_direction", "needle_direction")
-        for name in names:
-            vec = getattr(self, name)
-            if not all(math.isfinite(v) and abs(v) <= 1e4 for v in vec):
-                raise ValueError(f"{name} must be 3 finite numbers within +-1e4, got {vec}")
-        units = {}
-        for name in names[1:]:
-            vec = getattr(self, name)
-            norm = math.sqrt(sum(v * v for v in vec))
-            if norm < 1e-9:
-                raise ValueError(f"{name} must be a non-zero direction, got {vec}")
-            units[name] = [v / norm for v in vec]
-        pairs = (
-            ("column_direction", "row_direction"),
-            ("column_direction", "needle_direction"),
-            ("row_direction", "needle_direction"),
-        )
-        for a, b in pairs:
-            cos = abs(sum(x * y for x, y in zip(units[a], units[b])))
-            if cos > 1e-3:
-                raise ValueError(f"{a} and {b} must be perpendicular (|cos| = {cos:.4f} > 0.001)")
-        return self
-
-
-class LanguageSettings(Section):
-    """The command language shared by speech, consoles and the gateway."""
-
-    spoken_alphabet: str = Field("nato", pattern=r"^(nato|letters)$")
-    jog_step_mm: float = Field(1.0, gt=0.0, le=10.0)
-
-
 class Config(BaseModel):
     """The whole configuration, one section per room of the service."""
 
@@ -259,7 +211,9 @@ def _format_errors(err: ValidationError, source: str) -> str:
         key = ".".join(str(p) for p in loc) or "(root)"
         value = e.get("input")
         if e["type"] == "extra_forbidden":
-            lines.append(f"  {key}: unknown key (value {value!r}); check the spelling against config/default.toml")
+            lines.append(
+                f"  {key}: unknown key (value {value!r}); check the spelling against config/default.toml"
+            )
         else:
             lines.append(f"  {key} = {value!r}: {e['msg']}{_allowed_range(loc)}")
     return "\n".join(lines)

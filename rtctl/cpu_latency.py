@@ -111,8 +111,8 @@ class CpuLatencyRequest:
             try:  # a run killed while holding the request left its original value here
                 with open(marker) as fh:
                     before = fh.read().strip() or before
-                log.warning("a marker of another run (killed, or still running) holds CPU %d's original wake-up "
-                            "latency %r: restoring that afterwards", cpu, before)
+                log.warning("a marker of another run (killed, or still running) holds CPU %d's original "
+                            "wake-up latency %r: restoring that afterwards", cpu, before)
             except OSError:
                 with open(marker, "w") as fh:
                     fh.write(before)

@@ -23,14 +23,22 @@ import numpy as np
 
 
 class SimulatorStalled(RuntimeError):
-    """The simulated controller was descheduled long enough for the loop to stop on a stale stream.
+    """The machine held the simulated controller (or the service) off its CPU long enough for a stop.
 
-    The loop's stop is right (a real controller that goes silent for 100 ms is a fault); the
-    cause is the machine, not the service: on a kernel without full preemption (PREEMPT_NONE) a
-    long kernel section of another process on the simulator's CPU (page faults of a process that
-    loads torch, for one) holds off even its SCHED_FIFO threads.  `rtctl demo` runs the service
-    part once more on a fresh controller when this happens, and says so.
+    The stop is right (a real controller that goes silent for 100 ms is a fault, so is a live
+    registration that stops coming); the cause is the machine, not the service: a kernel since 6.12
+    runs normal-priority work for up to 50 ms a second above every SCHED_FIFO thread on a CPU where
+    that work has waited (its fair server; safety/NOTES.md), and on a kernel without full preemption a
+    long kernel section of another process holds them off too.  `rtctl demo` runs the service part
+    once more on a fresh controller when this happens, and says so.
     """
+
+
+# stops a stalled machine causes: the stream, the loop, the live registration or the RTDE watchdog late
+MACHINE_STALL_STOPS = frozenset({
+    "arm_state_stale", "loop_starved", "overrun_streak", "stale_robot_state", "stale_registration",
+    "script_not_running",
+})
 
 
 def _stall_of(sim) -> str | None:
@@ -42,19 +50,27 @@ def _stall_of(sim) -> str | None:
 def run_service_demo(cfg, sim, say) -> None:
     """Drive the whole command path once; ``say(text)`` prints a line of the demo."""
     from perception.acquisition import MarkerAcquisition
-    from perception.stereo import StereoCalibration, synthetic_rig
-    from perception.tracking import MarkerTracker, SimulatedMarkers, run_live
+    from perception.stereo import StereoCalibration
+    from perception.synthetic.patient import SimulatedMarkers
+    from perception.synthetic.rig import synthetic_rig
+    from perception.tracking import MarkerTracker, run_live
     from rtctl.arm import ArmAdapter
-    from rtctl.bus import Keys
-    from rtctl.language import CommandLanguage
     from rtctl.loop import ControlLoop
-    from rtctl.messages import CommandMessage, EventMessage, SafetyMessage, SafetyStateMessage, decode, encode
-    from rtctl.plan import load_plan
+    from rtctl.protocol.bus import Keys, Role, open_session
+    from rtctl.protocol.language import CommandLanguage
+    from rtctl.protocol.messages import (
+        CommandMessage,
+        EventMessage,
+        SafetyMessage,
+        SafetyStateMessage,
+        decode,
+        encode,
+    )
+    from rtctl.protocol.plan import load_plan
     from rtctl.service import Service
     from rtctl.targeting import Targeting
-    from safety.access import generate_credentials, load_credentials, open_session
+    from safety.access import generate_credentials, load_credentials, open_service_session
     from safety.liveliness import declare_node_token
-    from safety.machine import Role
 
     tmp = Path(tempfile.mkdtemp(prefix="rtctl-demo-"))
     # the demo's camera runs inside the service's process: rendered disc markers cost ~5 ms of CPU a frame,
@@ -81,9 +97,14 @@ def run_service_demo(cfg, sim, say) -> None:
             goal_m = (true_base[:3, :3] @ v + true_base[:3, 3]) / 1000.0
             reply = sim.sim("guide " + " ".join(f"{c:.6f}" for c in goal_m))
             if not reply.startswith("ok"):
-                raise RuntimeError(f"simulator refused the guided touch: {reply}; controller events: {sim.sim('events')}")
-            if not loop.wait_until(lambda lp: float(np.linalg.norm(lp.state.tcp_speed[:3])) > 0, 5.0) or \
-                    not loop.wait_until(lambda lp: float(np.linalg.norm(lp.state.tcp_speed[:3])) == 0.0, 15.0):
+                raise RuntimeError(
+                    f"simulator refused the guided touch: {reply}; controller events: {sim.sim('events')}"
+                )
+            def speed(lp) -> float:
+                return float(np.linalg.norm(lp.state.tcp_speed[:3]))
+
+            if not loop.wait_until(lambda lp: speed(lp) > 0, 5.0) or \
+                    not loop.wait_until(lambda lp: speed(lp) == 0.0, 15.0):
                 raise RuntimeError(f"marker {k + 1} was not reached in teach mode")
             acq.touch_next(loop.state.tcp_pose[:3])  # "mark"
         reg = acq.compute()
@@ -93,22 +114,23 @@ def run_service_demo(cfg, sim, say) -> None:
     finally:
         loop.shutdown()
         arm.disconnect()
+    tre = reg.predicted_tre_mm
     say(f"registration ({reg.method}): FRE {reg.fre_mm:.2f} mm on {reg.n_used} markers, predicted TRE at the "
-        f"plan's {len(reg.predicted_tre_mm)} targets {reg.predicted_tre_mm.min():.2f}-{reg.predicted_tre_mm.max():.2f} mm"
+        f"plan's {len(tre)} targets {tre.min():.2f}-{tre.max():.2f} mm"
         + (f"; warnings: {'; '.join(reg.warnings)}" if reg.warnings else ""))
     true_err = []
     for t in plan.targets():
         true_pt = true_base[:3, :3] @ t.point_mm + true_base[:3, 3]
         true_err.append(np.linalg.norm(reg.apply(t.point_mm) - true_pt))
-    say(f"true TRE (simulated patient known): median {np.median(true_err):.2f} mm, max {np.max(true_err):.2f} mm "
-        "(paper: about 3 mm)")
+    say(f"true TRE (simulated patient known): median {np.median(true_err):.2f} mm, "
+        f"max {np.max(true_err):.2f} mm (paper: about 3 mm)")
 
     # --- the service on a Zenoh network with passwords and the ACL
     creds_path = generate_credentials(tmp / "credentials.toml")
     creds = load_credentials(creds_path)
     cfg.bus.access.credentials_file = str(creds_path)
     cfg.safety.audit_path = str(tmp / "audit.jsonl")
-    service_session = open_session(cfg.bus, Role.SERVICE, creds)
+    service_session = open_service_session(cfg.bus, creds)
     service = Service(cfg, Targeting(cfg, plan, reg), service_session)
     try:
         service.start()
@@ -117,22 +139,28 @@ def run_service_demo(cfg, sim, say) -> None:
         service_session.close()
         if (stall := _stall_of(sim)) is not None:
             raise SimulatorStalled(f"the service did not start: {exc}; simulator: {stall}") from exc
-        raise RuntimeError(f"the service did not start: {exc}; controller events: {sim.sim('events')}") from exc
+        raise RuntimeError(
+            f"the service did not start: {exc}; controller events: {sim.sim('events')}"
+        ) from exc
     keys = Keys(cfg.bus.key_prefix)
     op = open_session(cfg.bus, Role.OPERATOR, creds)
     sf = open_session(cfg.bus, Role.SAFETY, creds)
     tracking = open_session(cfg.bus, Role.SERVICE, creds, enforce=False)
     token = declare_node_token(sf, keys, Role.SAFETY, "demo-safety-console")
     states: queue.Queue = queue.Queue()
-    sub = op.declare_subscriber(keys.safety_state, lambda s: states.put(decode(SafetyStateMessage, s.payload.to_bytes())))
+    sub = op.declare_subscriber(
+        keys.safety_state, lambda s: states.put(decode(SafetyStateMessage, s.payload.to_bytes()))
+    )
     stop_tracking = threading.Event()
-    tracker = MarkerTracker(calib, tr.markers_plan_mm, patient.camera_to_base, tr, cfg.perception.registration)
+    tracker = MarkerTracker(
+        calib, tr.markers_plan_mm, patient.camera_to_base, tr, cfg.perception.registration
+    )
     cam = threading.Thread(target=run_live, args=(tracking, keys.registration_live, tracker, patient,
                                                    tr.camera_rate_hz, stop_tracking), daemon=True)
     cam.start()
     say(f"service up: Zenoh peer on {cfg.bus.service_endpoints[0]} with passwords and ACL; stereo tracking "
-        f"publishing live registration at {tr.camera_rate_hz:g} Hz (breathing {tr.breathing_amplitude_mm:g} mm, "
-        f"{tr.breathing_period_s:g} s)")
+        f"publishing live registration at {tr.camera_rate_hz:g} Hz "
+        f"(breathing {tr.breathing_amplitude_mm:g} mm, {tr.breathing_period_s:g} s)")
     deadline = time.monotonic() + 20.0
     while not service.breathing.correction(time.time()).fresh:  # the camera's first frames
         if time.monotonic() > deadline:
@@ -165,25 +193,30 @@ def run_service_demo(cfg, sim, say) -> None:
             if m.state == want:
                 return m
             if m.state == "stopped":
-                if m.code == "arm_state_stale" and (stall := _stall_of(sim)) is not None:
-                    raise SimulatorStalled(f"{m.code}: {m.reason} while waiting for {want}; simulator: {stall}")
+                if m.code in MACHINE_STALL_STOPS and (stall := _stall_of(sim)) is not None:
+                    raise SimulatorStalled(
+                        f"{m.code}: {m.reason} while waiting for {want}; simulator: {stall}"
+                    )
                 raise RuntimeError(f"the service stopped ({m.code}: {m.reason}) while waiting for {want}; "
                                    + controller_report())
         raise RuntimeError(f"the service never reached {want} within {timeout_s:g} s; " + controller_report())
 
     events: queue.Queue = queue.Queue()
-    ev_sub = op.declare_subscriber(keys.events, lambda s: events.put(decode(EventMessage, s.payload.to_bytes())))
+    ev_sub = op.declare_subscriber(
+        keys.events, lambda s: events.put(decode(EventMessage, s.payload.to_bytes()))
+    )
 
     def spoken(text: str, canonical: str) -> None:
         """The operator says ``text`` next to the robot: synthesised speech in robot noise -> the speech
         node (`rtctl listen --wav`, its own process, the operator's login) -> seed/voice/command -> the
         service's selection.  Typed instead when there is no espeak-ng or the node did not publish it."""
         from speech.audio import write_wav
-        from speech.corpus import make_clip
-        from speech.synthesis import Voice, espeak_available
+        from speech.training.corpus import make_clip
+        from speech.training.synthesis import Voice, espeak_available
 
         if not espeak_available():
-            say(f"operator: '{text}' (typed as {canonical}: espeak-ng is not installed, so no speech to hear)")
+            say(f"operator: '{text}' (typed as {canonical}: espeak-ng is not installed, "
+                "so no speech to hear)")
             operator(canonical)
             return
         a = cfg.speech.audio
@@ -197,14 +230,15 @@ def run_service_demo(cfg, sim, say) -> None:
             f"service_endpoints = {json.dumps(list(cfg.bus.service_endpoints))}\n"
             f"[bus.access]\ncredentials_file = {json.dumps(str(creds_path))}\n"
         )
-        cmd = [sys.executable, "-c", "import sys; from rtctl.cli import main; sys.exit(main())",
+        cmd = [sys.executable, "-c", "import sys; from rtctl.cli.__main__ import main; sys.exit(main())",
                "listen", "--wav", str(wav), "--config", str(node_cfg)]
         t0 = time.monotonic()
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         line = next((ln for ln in done.stdout.splitlines() if ln.startswith("seq ")), "")
         if done.returncode != 0 or f": {canonical} (" not in line:
-            say(f"operator: '{text}' (spoken in robot noise at 10 dB; the speech node did not publish {canonical}: "
-                f"{(line or done.stdout.strip() or done.stderr.strip())[-200:]!r}; typed instead)")
+            said = (line or done.stdout.strip() or done.stderr.strip())[-200:]
+            say(f"operator: '{text}' (spoken in robot noise at 10 dB; the speech node did not publish "
+                f"{canonical}: {said!r}; typed instead)")
             operator(canonical)
             return
         deadline = time.monotonic() + 10.0
@@ -214,15 +248,19 @@ def run_service_demo(cfg, sim, say) -> None:
             except queue.Empty:
                 continue
             if e.code == "selection" and e.message.startswith(canonical):
-                say(f"operator (spoken: held-out voice en-us+m1, robot noise at 10 dB): '{text}' -> `rtctl listen "
-                    f"--wav` (own process, operator login) published {line.split(': ', 1)[1]} -> service: "
-                    f"{e.message} ({time.monotonic() - t0:.1f} s with the node's start-up; AR shows it, the arm "
-                    "stays)")
+                say(f"operator (spoken: held-out voice en-us+m1, robot noise at 10 dB): '{text}' -> "
+                    f"`rtctl listen --wav` (own process, operator login) published {line.split(': ', 1)[1]} "
+                    f"-> service: {e.message} ({time.monotonic() - t0:.1f} s with the node's start-up; "
+                    "AR shows it, the arm stays)")
                 return
         stop = service.loop.stats.stops[-1] if service.loop.stats.stops else None
-        if stop is not None and stop.code == "arm_state_stale" and (stall := _stall_of(sim)) is not None:
-            raise SimulatorStalled(f"{stop.code}: {stop.reason} while the speech node ran; simulator: {stall}")
-        raise RuntimeError(f"the service did not take the spoken {canonical} within 10 s; " + controller_report())
+        if stop is not None and stop.code in MACHINE_STALL_STOPS and (stall := _stall_of(sim)) is not None:
+            raise SimulatorStalled(
+                f"{stop.code}: {stop.reason} while the speech node ran; simulator: {stall}"
+            )
+        raise RuntimeError(
+            f"the service did not take the spoken {canonical} within 10 s; " + controller_report()
+        )
 
     try:
         spoken("foxtrot golf two", "FG2")
@@ -238,11 +276,14 @@ def run_service_demo(cfg, sim, say) -> None:
         target = plan.resolve(language.parse("FG2"))
         true_base_now = patient.true_plan_to_base(time.monotonic() - 0.0)  # phase unknown here: report both
         planned_m = reg.apply(target.point_mm) / 1000.0
-        say(f"needle sequence done: approach, insert at {cfg.template.insertion_speed_mm_s:g} mm/s, seed deposited "
-            f"(DO{cfg.arm.deposit_digital_output} pulse at controller t = {t_dep:.2f} s), retract -> armed")
+        say(f"needle sequence done: approach, insert at {cfg.template.insertion_speed_mm_s:g} mm/s, "
+            f"seed deposited (DO{cfg.arm.deposit_digital_output} pulse at controller t = {t_dep:.2f} s), "
+            "retract -> armed")
+        correction_mm = np.round(service.loop.last_correction_m * 1000, 2).tolist()
         say(f"tip at deposit {np.round(tip * 1000, 2).tolist()} mm; registered target "
-            f"{np.round(planned_m * 1000, 2).tolist()} mm; difference {np.linalg.norm(tip - planned_m) * 1000:.2f} mm "
-            f"(includes the breathing correction {np.round(service.loop.last_correction_m * 1000, 2).tolist()} mm)")
+            f"{np.round(planned_m * 1000, 2).tolist()} mm; "
+            f"difference {np.linalg.norm(tip - planned_m) * 1000:.2f} mm "
+            f"(includes the breathing correction {correction_mm} mm)")
         del true_base_now
         say("safety officer: stop during the next insertion")
         operator("FG3")

@@ -10,8 +10,8 @@ Each cycle:
 1. stop flag -> servoStop(deceleration) and latch "halted" (until :meth:`clear_halt`);
 2. read the arm state; run posted work (gateway, supervisor) and the hooks;
 3. built-in reactions: arm disconnected, arm state stale (frozen or delayed
-   stream), control script not running, protective / emergency stop, trajectory error, target refused by the limit
-   check, a streak of overruns -> stop with a reason code;
+   stream), control script not running, protective / emergency stop, trajectory error, target refused
+   by the limit check, a streak of overruns -> stop with a reason code;
 4. while active: one Ruckig step + correction (breathing, bounded by its
    provider) -> limit check -> servoL; otherwise kick the RTDE watchdog;
 5. pace to the next period (overruns counted and skipped, never bunched).
@@ -130,6 +130,8 @@ class ControlLoop:
         self._stale_deferred = False  # the last stale verdict was left to this cycle (a late wake-up)
         self._last_cycle_start_s: float | None = None  # loop clock, for the gap between cycles
         self.stale_deferrals = 0
+        self._kick_withheld = False
+        self.kicks_withheld = 0  # cycles on which a late stream held the watchdog kick back
 
     # ------------------------------------------------------------------ API for other threads
     def request_stop(self, code: str, reason: str) -> None:
@@ -309,7 +311,7 @@ class ControlLoop:
                 state = replace(self.state, connected=False, program_running=False)
         self.state = state if state is not None else self.state
         now = self.clock()
-        # posted work and hooks (gateway, supervisor, reactions of issue 3)
+        # posted work and hooks (gateway, supervisor, stop reactions)
         while True:
             try:
                 work = self._inbox.get_nowait()
@@ -410,7 +412,7 @@ class ControlLoop:
                     # the control script (re)started (e.g. ur-rtde reconnected and re-uploaded it): its
                     # watchdog starts disarmed, so arm it again before relying on it
                     self.arm.arm_watchdog()
-                self.arm.kick_watchdog()
+                self._kick_watchdog(state, now)
             except ArmError as exc:
                 log.error("watchdog kick failed: %s", exc)
         if state is not None and not self._arm_io_suspended:
@@ -427,6 +429,30 @@ class ControlLoop:
             None if state is None else state.tcp_pose,
         )
         return rec
+
+    def _kick_watchdog(self, state: ArmState, now: float) -> None:
+        """Keep the controller's RTDE watchdog fed on cycles without servoL; never on a late stream.
+
+        ur-rtde's kickWatchdog first waits, spinning in this thread at its real-time priority, until the
+        state stream shows the control script ready: up to one stream period on a healthy link, and as
+        long as the delay on a late one (seen: the whole CPU for seconds under a 200 ms delay, which
+        starved the bus threads sharing it, so that no stopped state reached the consoles).  So no kick
+        is sent while the stream is older than the state-age limit: the arm is not being moved here,
+        and the controller's watchdog then halts the control script, which a reset restores.
+        """
+        age = self._state_age_s(state, now)
+        self.state_age_s = age
+        if age > self.config.loop.max_state_age_s:
+            if not self._kick_withheld:
+                log.warning(
+                    "arm state is %.0f ms old: watchdog kicks withheld until the stream is fresh "
+                    "(the controller halts the control script meanwhile)", age * 1000.0
+                )
+            self._kick_withheld = True
+            self.kicks_withheld += 1
+            return
+        self._kick_withheld = False
+        self.arm.kick_watchdog()
 
     def _state_age_s(self, s: ArmState, now: float) -> float:
         """How late the arm state is, from the controller timestamp against the loop clock.
@@ -452,10 +478,13 @@ class ControlLoop:
                 self.stale_deferrals += 1
                 return None
             self._stale_deferred = False
+            limit_ms = self.config.loop.max_state_age_s * 1000
+            cause = getattr(self.arm, "stale_cause", None)
+            where = cause() if cause is not None else ""
             return (
                 "arm_state_stale",
-                f"arm state is {age * 1000:.0f} ms old (limit {self.config.loop.max_state_age_s * 1000:.0f} ms): "
-                "the controller stream froze or is delayed",
+                f"arm state is {age * 1000:.0f} ms old (limit {limit_ms:.0f} ms): "
+                "the controller stream froze or is delayed" + (f"; {where}" if where else ""),
             )
         self._stale_deferred = False
         if not s.connected:

@@ -159,7 +159,7 @@ class CartesianTrajectory:
         cur_a = [_snap(a, 1e-9) for a in list(inp.current_acceleration)[:3] + rv_acc]
         cur_p = list(self._pose[:3]) + [0.0, 0.0, 0.0]
         tgt_p = list(goal[:3]) + list(target_rv)
-        tgt_p = [c if abs(t - c) < 1e-9 else t for c, t in zip(cur_p, tgt_p)]
+        tgt_p = [c if abs(t - c) < 1e-9 else t for c, t in zip(cur_p, tgt_p, strict=True)]
         inp.current_position = cur_p
         inp.current_velocity = cur_v
         inp.current_acceleration = cur_a
@@ -231,7 +231,10 @@ def check_servo_target(target, last_target, workspace, max_step_m: float) -> str
     if len(t) != 6 or not all(math.isfinite(v) for v in t):
         return f"servo target is not 6 finite numbers: {target!r}"
     w = workspace
-    if not (w.x_min_m <= t[0] <= w.x_max_m and w.y_min_m <= t[1] <= w.y_max_m and w.z_min_m <= t[2] <= w.z_max_m):
+    inside = (
+        w.x_min_m <= t[0] <= w.x_max_m and w.y_min_m <= t[1] <= w.y_max_m and w.z_min_m <= t[2] <= w.z_max_m
+    )
+    if not inside:
         return (
             f"servo target ({t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}) m is outside the workspace box "
             f"x [{w.x_min_m}, {w.x_max_m}] y [{w.y_min_m}, {w.y_max_m}] z [{w.z_min_m}, {w.z_max_m}] m"

@@ -32,8 +32,8 @@ from typing import Protocol
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from rtctl.config import ArmSettings, TemplateSettings
-from rtctl.plan import SeedTarget
+from rtctl.config import ArmSettings
+from rtctl.protocol.plan import SeedTarget, TemplateSettings
 
 # orientation changes below this are numerical noise, not a swing of the shaft
 ORIENTATION_TOLERANCE_RAD = 1e-4

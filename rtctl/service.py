@@ -1,6 +1,6 @@
-"""`rtctl run`: the control service, one process that owns the arm.
+"""The control service, one process that owns the arm (`rtctl run`).
 
-Wiring (see shared/docs/architecture.md):
+Wiring:
 
 - Zenoh callbacks never touch the arm: the safety side (safety.supervision)
   admits commands into its inbox and raises the loop's stop flag directly for
@@ -20,18 +20,25 @@ Wiring (see shared/docs/architecture.md):
 
 from __future__ import annotations
 
-import argparse
 import logging
-import math
 import os
-import signal
-import sys
 import threading
 import time
 
 import numpy as np
 
+from perception.breathing import BreathingEstimator, live_displacement_mm
+from rtctl.arm import ArmError
+from rtctl.arm_process import ArmProcess
+from rtctl.loop import ControlLoop
+from rtctl.needle import StepKind
+from rtctl.needle_runner import NeedleRunner
+from rtctl.protocol.bus import Keys
+from rtctl.protocol.messages import MessageError, RegistrationLiveMessage, RobotStateMessage, decode, encode
+from rtctl.rt_threads import ZENOH_THREAD_PREFIXES, NamedThreadPromoter, all_cpus
 from rtctl.service_cpu import ServiceCpuPinning
+from safety.machine import SafetyEvent, StopReason
+from safety.supervision import Supervision
 
 log = logging.getLogger(__name__)
 
@@ -67,19 +74,12 @@ class Service:
     """
 
     def __init__(self, config, targeting, session=None, *, audit_path: str | None = None):
-        from perception.breathing import BreathingEstimator
-        from rtctl.arm import ArmAdapter
-        from rtctl.bus import Keys
-        from rtctl.loop import ControlLoop
-        from rtctl.needle_runner import NeedleRunner
-        from safety.supervision import Supervision
-
         self.config = config
         self.targeting = targeting
         self.session = session
         self.keys = Keys(config.bus.key_prefix)
-        self.arm = ArmAdapter(config.arm, config.servo, 1.0 / config.loop.rate_hz,
-                              rt_priority=config.loop.realtime_priority)
+        self.arm = ArmProcess(config.arm, config.servo, 1.0 / config.loop.rate_hz,
+                              rt_priority=config.loop.realtime_priority, loop_cpu=config.loop.cpu_affinity)
         self.loop = ControlLoop(config, self.arm)
         stop = lambda r: self.loop.request_stop(r.code, r.message)  # noqa: E731 - both paths raise the flag
         self.supervision = Supervision(
@@ -102,8 +102,6 @@ class Service:
 
     # ------------------------------------------------------------------ loop thread
     def _hook(self, loop, state, now_s: float) -> None:
-        from safety.machine import SafetyEvent
-
         sup = self.supervision
         sup.update_from_arm(state, now_s, loop.pacer.stats.consecutive_overruns, loop.state_age_s)
         # arming and go need the live registration flowing when the motion depends on it: better
@@ -142,11 +140,6 @@ class Service:
     def _recover_arm(self) -> None:
         """Recovery thread: reconnect / re-upload the control script, then clear the halt; on failure
         back to stopped with a sentence that says what to do."""
-        from rtctl.arm import ArmError
-        from safety.machine import StopReason
-
-        from rtctl.rt_threads import all_cpus
-
         try:  # started from the loop thread: not its real-time priority nor its CPU (ur-rtde threads inherit)
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
             os.sched_setaffinity(0, all_cpus())
@@ -170,8 +163,6 @@ class Service:
         self.loop.post(self.loop.clear_halt)
 
     def _step_started(self, kind) -> None:
-        from rtctl.needle import StepKind
-
         if kind is StepKind.DEPOSIT and self.loop.state is not None:
             self.deposit_tip_m = self.loop.state.tcp_pose[:3].copy()
         self.supervision.audit.submit("info", f"needle_{kind.value}", f"needle step {kind.value} started", {})
@@ -194,8 +185,6 @@ class Service:
 
     def _live_registration(self, msg) -> None:
         """Loop thread: one live registration sample."""
-        from perception.breathing import live_displacement_mm
-
         reg = self.targeting.registration
         if reg is None:
             return
@@ -206,8 +195,6 @@ class Service:
 
     # ------------------------------------------------------------------ bus threads
     def _on_registration_sample(self, sample) -> None:
-        from rtctl.messages import MessageError, RegistrationLiveMessage, decode
-
         try:
             msg = decode(RegistrationLiveMessage, sample.payload.to_bytes())
         except MessageError as exc:
@@ -218,15 +205,11 @@ class Service:
     def _publish_selection(self, selection) -> None:
         if self.session is None:
             return
-        from rtctl.messages import encode
-
         msg = self.targeting.plan_active(selection)
         if msg is not None:
             self.session.put(self.keys.plan_active, encode(msg))
 
     def _telemetry_loop(self) -> None:
-        from rtctl.messages import RobotStateMessage, encode
-
         period = 1.0 / self.config.safety.robot_state_rate_hz
         pub = self.session.declare_publisher(self.keys.robot_state)
         next_t = time.monotonic()
@@ -265,7 +248,12 @@ class Service:
             self._subs.append(
                 self.session.declare_subscriber(self.keys.registration_live, self._on_registration_sample)
             )
-            self.supervision.start_publisher()
+            # Zenoh starts its rx / tx threads when links come up (a console connecting later): give them
+            # real-time priority ([bus] realtime_priority) now and, for new ones, once a second
+            priority = self.config.bus.realtime_priority
+            zenoh_threads = NamedThreadPromoter(ZENOH_THREAD_PREFIXES, priority, "zenoh")
+            zenoh_threads.scan()
+            self.supervision.start_publisher(every_second=zenoh_threads.scan)
             self._telemetry = threading.Thread(target=self._telemetry_loop, name="telemetry", daemon=True)
             self._telemetry.start()
 
@@ -284,53 +272,3 @@ class Service:
         self.arm.disconnect()
         if self._pinning is not None:
             self._pinning.restore()
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", metavar="FILE", help="override file merged on config/default.toml")
-    parser.add_argument("--plan", metavar="FILE", help="implant plan TOML (default [service] plan_file)")
-    parser.add_argument("--registration", metavar="FILE",
-                        help="accepted registration JSON from `rtctl register --json`")
-    parser.add_argument("--credentials", metavar="FILE", help="role credentials (default [bus.access])")
-    parser.add_argument("--seconds", type=float, default=math.inf, help="run this long, then stop (default: until Ctrl-C)")
-
-
-def run(args: argparse.Namespace) -> int:
-    from rtctl.arm import ArmError, abandoned_interfaces
-    from rtctl.config import ConfigError, load_config
-    from rtctl.targeting import Targeting
-    from safety.access import AccessError, credentials_for, open_session
-    from safety.machine import Role
-
-    try:
-        cfg = load_config(args.config)
-        targeting = Targeting.from_files(cfg, args.plan, args.registration)
-        creds = credentials_for(cfg, args.credentials)
-    except (ConfigError, ValueError, AccessError, OSError) as exc:
-        print(f"rtctl run: {exc}", file=sys.stderr)
-        return 2
-    session = open_session(cfg.bus, Role.SERVICE, creds)
-    service = Service(cfg, targeting, session)
-    try:
-        service.start()
-    except ArmError as exc:
-        print(f"rtctl run: {exc}", file=sys.stderr)
-        service.supervision.close()
-        session.close()
-        return 1
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    signal.signal(signal.SIGINT, lambda *_: done.set())
-    print(f"rtctl run: service up on {cfg.bus.service_endpoints}, arm {cfg.arm.host}; "
-          f"plan {'loaded' if targeting.plan else 'none'}, registration "
-          f"{'accepted' if targeting.registration else 'none'}", flush=True)
-    done.wait(None if math.isinf(args.seconds) else args.seconds)
-    service.close()
-    session.close()
-    if abandoned_interfaces():
-        # ur-rtde aborts in the destructor of an interface whose controller vanished: end without them
-        logging.shutdown()
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(0)
-    return 0

@@ -27,7 +27,8 @@ log = logging.getLogger(__name__)
 
 
 class ServiceCpuPinning:
-    """Pin on :meth:`apply`, give every thread its mask back on :meth:`restore` (in-process services, tests)."""
+    """Pin on :meth:`apply`, give every thread its mask back on :meth:`restore` (in-process services,
+    tests)."""
 
     def __init__(self, loop_settings, exclude_thread_ids: set[int]):
         self.cpu = int(loop_settings.cpu_affinity)

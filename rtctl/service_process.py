@@ -248,9 +248,11 @@ def start_simulated_tracking(session, config, stop, name: str = "simulated-track
     It renders the simulated breathing patient's markers, tracks them and publishes
     seed/registration/live on ``session`` (logged in as the tracking node) at the camera rate.
     """
-    from perception.stereo import StereoCalibration, synthetic_rig
-    from perception.tracking import MarkerTracker, SimulatedMarkers, run_live
-    from rtctl.bus import Keys
+    from perception.stereo import StereoCalibration
+    from perception.synthetic.patient import SimulatedMarkers
+    from perception.synthetic.rig import synthetic_rig
+    from perception.tracking import MarkerTracker, run_live
+    from rtctl.protocol.bus import Keys
 
     rig = synthetic_rig(config.perception.stereo)
     calib = StereoCalibration(rig.left, rig.right, rig.rotation, rig.translation_mm, float("nan"))

@@ -1,6 +1,6 @@
 """Targeting: the operator's selection -> plan target -> robot-frame needle sequence.
 
-Joins the plan (rtctl.plan), the accepted registration (perception.registration)
+Joins the plan (rtctl.protocol.plan), the accepted registration (perception.registration)
 and the needle sequence (rtctl.needle) for the service: what a ``go`` moves
 to, whether it can (the supervisor's target check), and what AR shows on
 seed/plan/active.
@@ -16,9 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from rtctl.language import Command, CommandKind
 from rtctl.needle import NeedleError, NeedleSequence, plan_sequence
-from rtctl.plan import Plan, PlanError, load_plan
+from rtctl.protocol.language import Command, CommandKind
+from rtctl.protocol.messages import PlanActiveMessage
+from rtctl.protocol.plan import Plan, PlanError, load_plan
 
 log = logging.getLogger(__name__)
 
@@ -29,7 +30,7 @@ class Targeting:
     Parameters
     ----------
     config : rtctl.config.Config
-    plan : rtctl.plan.Plan or None
+    plan : rtctl.protocol.plan.Plan or None
     registration : perception.registration.Registration or None
         plan -> robot base (mm).  Without it nothing can be targeted (arm is refused).
     """
@@ -42,7 +43,8 @@ class Targeting:
 
     @classmethod
     def from_files(cls, config, plan_path: str | None, registration_path: str | None) -> "Targeting":
-        """Load a plan TOML and a registration JSON (``rtctl register --json`` output); errors name the file."""
+        """Load a plan TOML and a registration JSON (``rtctl register --json`` output); errors name
+        the file."""
         from perception.registration import Registration
 
         plan = load_plan(plan_path, config.template) if plan_path else None
@@ -97,8 +99,8 @@ class Targeting:
                 if not ws.contains(point):
                     raise PlanError(
                         "outside_workspace",
-                        f"{target.name}: {step.kind.value} passes ({', '.join(f'{v:.3f}' for v in point)}) m, "
-                        "outside the workspace box",
+                        f"{target.name}: {step.kind.value} passes "
+                        f"({', '.join(f'{v:.3f}' for v in point)}) m, outside the workspace box",
                     )
         return seq
 
@@ -112,8 +114,6 @@ class Targeting:
 
     def plan_active(self, selection):
         """The seed/plan/active message of ``selection`` (None when nothing resolvable is selected)."""
-        from rtctl.messages import PlanActiveMessage
-
         if selection is None or selection.target is None or self.plan is None:
             return None
         try:

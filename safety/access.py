@@ -54,15 +54,22 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ValidationError
 
-from rtctl.bus import Keys
-from safety.machine import Role
+from rtctl.protocol.bus import (
+    AccessError,
+    AccessSettings,
+    BusSettings,
+    Credentials,
+    Keys,
+    Role,
+    open_session,
+    private_dictionary_file,
+    zenoh_config,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     import zenoh
-
-    from safety.settings import AccessSettings, BusSettings
 
 _REPO = Path(__file__).resolve().parent.parent
 
@@ -78,48 +85,6 @@ ALL_MESSAGES = (
     "declare_liveliness_subscriber",
     "liveliness_query",
 )
-
-
-class AccessError(ValueError):
-    """Credentials that cannot be read or do not validate."""
-
-
-class UserCredential(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    # ':' separates user and password in Zenoh's dictionary file, so neither may contain it
-    user: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-\.]+$")
-    # repr=False: a logged or printed credential (or a validation error's context) never shows the password
-    password: str = Field(min_length=12, max_length=256, pattern=r"^[^:\s]+$", repr=False)
-
-
-class Credentials(BaseModel):
-    """One user per role (``[operator]``, ``[safety]``, ``[service]`` tables).
-
-    ``[headset]`` (optional): the AR bridge's user; it may serve the AR scene
-    and read everything, nothing else.
-    """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    operator: UserCredential
-    safety: UserCredential
-    service: UserCredential
-    headset: UserCredential | None = None
-
-    def of(self, role: Role) -> UserCredential:
-        return getattr(self, role.value)
-
-    def users(self) -> list[UserCredential]:
-        return [self.of(r) for r in Role] + ([self.headset] if self.headset is not None else [])
-
-    def dictionary(self) -> str:
-        """Zenoh usrpwd dictionary (``user:password`` lines)."""
-        return "".join(f"{u.user}:{u.password}\n" for u in self.users())
-
-    def secrets(self) -> list[str]:
-        """Every password (what must never appear in a log, the audit log or an event)."""
-        return [u.password for u in self.users()]
 
 
 def resolve_path(path: str | Path) -> Path:
@@ -207,7 +172,7 @@ def generate_credentials(path: str | Path, force: bool = False) -> Path:
     return p
 
 
-def _role_puts(access: "AccessSettings") -> dict[Role, list[str]]:
+def _role_puts(access: AccessSettings) -> dict[Role, list[str]]:
     return {
         Role.OPERATOR: access.operator_put,
         Role.SAFETY: access.safety_put,
@@ -215,7 +180,7 @@ def _role_puts(access: "AccessSettings") -> dict[Role, list[str]]:
     }
 
 
-def roles_by_key(keys: Keys, access: "AccessSettings") -> dict[str, frozenset[Role]]:
+def roles_by_key(keys: Keys, access: AccessSettings) -> dict[str, frozenset[Role]]:
     """Which roles may put on each exact (wildcard-free) key: what the gateway checks against."""
     out: dict[str, set[Role]] = {}
     for role, suffixes in _role_puts(access).items():
@@ -225,7 +190,7 @@ def roles_by_key(keys: Keys, access: "AccessSettings") -> dict[str, frozenset[Ro
     return {k: frozenset(v) for k, v in out.items()}
 
 
-def acl_config(keys: Keys, access: "AccessSettings", credentials: Credentials) -> dict[str, Any]:
+def acl_config(keys: Keys, access: AccessSettings, credentials: Credentials) -> dict[str, Any]:
     """The ``access_control`` section of the service's Zenoh config (default deny)."""
     everything = [f"{keys.prefix}/**"]
     rules: list[dict[str, Any]] = [
@@ -323,13 +288,13 @@ def acl_config(keys: Keys, access: "AccessSettings", credentials: Credentials) -
     }
 
 
-def relayed_puts(keys: Keys, bus: "BusSettings") -> list[str]:
+def relayed_puts(keys: Keys, bus: BusSettings) -> list[str]:
     """Keys that may arrive at the service over its link to the router (puts of other hosts' nodes)."""
     suffixes = [*bus.access.operator_put, *bus.access.safety_put, *bus.router.relayed_service_put]
     return [f"{keys.prefix}/{s}" for s in suffixes]
 
 
-def service_acl_via_router(keys: Keys, bus: "BusSettings", credentials: Credentials) -> dict[str, Any]:
+def service_acl_via_router(keys: Keys, bus: BusSettings, credentials: Credentials) -> dict[str, Any]:
     """The service's ACL when it sits behind a router: the desk ACL plus a policy for the router's link.
 
     The router authenticated each node and applied the per-user ACL
@@ -369,112 +334,34 @@ def service_acl_via_router(keys: Keys, bus: "BusSettings", credentials: Credenti
     return acl
 
 
-def node_token_key(keys: Keys, role: Role, node: str) -> str:
-    """Liveliness key of a node of ``role``: ``<prefix>/alive/<role>/<node>``."""
-    if not node or "/" in node or "*" in node:
-        raise ValueError(f"node name must be a single key chunk without '*', got {node!r}")
-    return keys.alive(f"{role.value}/{node}")
-
-
-def session_json5(
-    bus: "BusSettings",
-    role: Role,
-    credentials: Credentials | None,
-    dictionary_file: str | None = None,
-) -> dict[str, Any]:
-    """The keys this module adds to ``rtctl.bus.zenoh_config`` for a node of ``role``."""
+def service_access_control(bus: BusSettings, credentials: Credentials) -> dict[str, Any]:
+    """The service session's ACL: :func:`acl_config`, behind a router :func:`service_acl_via_router`."""
     keys = Keys(bus.key_prefix)
-    extra: dict[str, Any] = {
-        "scouting/gossip/enabled": bool(bus.gossip_scouting),
-        "transport/link/tx/lease": int(round(bus.lease_s * 1000)),
-    }
-    if bus.access.enabled:
-        if credentials is None:
-            raise AccessError("access control is on ([bus.access] enabled) but no credentials were given")
-        auth: dict[str, Any] = {"user": credentials.of(role).user, "password": credentials.of(role).password}
-        if role is Role.SERVICE and dictionary_file is not None:
-            auth["dictionary_file"] = dictionary_file
-            extra["access_control"] = acl_config(keys, bus.access, credentials)
-        extra["transport/auth/usrpwd"] = auth
-    return extra
+    if bus.router.endpoints:
+        return service_acl_via_router(keys, bus, credentials)
+    return acl_config(keys, bus.access, credentials)
 
 
-def _private_dictionary(tmp: str, credentials: Credentials) -> str:
-    path = os.path.join(tmp, "users.txt")
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(credentials.dictionary())
-    return path
-
-
-def open_session(
-    bus: "BusSettings",
-    role: Role,
+def open_service_session(
+    bus: BusSettings,
     credentials: Credentials | None = None,
     *,
-    enforce: bool | None = None,
     listen: list[str] | None = None,
     connect: list[str] | None = None,
-    user: UserCredential | None = None,
 ) -> "zenoh.Session":
-    """Open a Zenoh session for a node of ``role``.
+    """Open the service's enforcing session: peers' passwords checked, :func:`service_access_control` applied.
 
-    Parameters
-    ----------
-    bus : BusSettings
-    role : Role
-    credentials : Credentials, optional
-        needed when ``bus.access.enabled``; default: read ``bus.access.credentials_file``.
-    enforce : bool, optional
-        this session checks peers' passwords and applies the ACL (default:
-        ``role is Role.SERVICE``; only the service's session enforces).
-    listen, connect : list of str, optional
-        endpoints; default: ``bus.listen``/``bus.connect`` if set; else with
-        ``[bus.router] endpoints`` every node (the service too) connects to
-        the router and listens on nothing; else the enforcing node listens on
-        ``bus.service_endpoints`` and others connect there.
-    user : UserCredential, optional
-        log in as this user instead of ``role``'s (the AR bridge's ``headset``).
+    ``credentials`` default: read ``[bus.access] credentials_file`` (when access control is on).
     """
-    import zenoh
-
-    from rtctl.bus import zenoh_config
-
-    if enforce is None:
-        enforce = role is Role.SERVICE
     if bus.access.enabled and credentials is None:
         credentials = load_credentials(bus.access.credentials_file)
-    routed = bool(bus.router.endpoints)
-    if listen is None:
-        listen = list(bus.listen) or ([] if routed or not enforce else list(bus.service_endpoints))
-    if connect is None:
-        connect = list(bus.connect) or (
-            list(bus.router.endpoints) if routed else ([] if enforce else list(bus.service_endpoints))
-        )
-    extra = session_json5(bus, role, credentials)
-    if routed and not enforce:
-        # a node behind the router is its Zenoh client (checked with eclipse-zenoh 1.10.2: a peer-mode
-        # console behind the ACL-enforcing router never saw the service's subscribers)
-        extra["mode"] = "client"
-    if user is not None and "transport/auth/usrpwd" in extra:
-        extra["transport/auth/usrpwd"] = {"user": user.user, "password": user.password}
-    if not (enforce and bus.access.enabled):
-        return zenoh.open(zenoh_config(bus, listen=listen, connect=connect, extra_json5=extra))
-    assert credentials is not None
-    keys = Keys(bus.key_prefix)
-    if routed:
-        extra["access_control"] = service_acl_via_router(keys, bus, credentials)
-    else:
-        extra["access_control"] = acl_config(keys, bus.access, credentials)
-    if not listen:  # nobody connects to this session: no dictionary to check them against
-        return zenoh.open(zenoh_config(bus, listen=listen, connect=connect, extra_json5=extra))
-    # the dictionary exists on disk (0600, private directory) only while the session opens
-    with tempfile.TemporaryDirectory(prefix="rtctl-zenoh-") as tmp:
-        extra["transport/auth/usrpwd"]["dictionary_file"] = _private_dictionary(tmp, credentials)
-        return zenoh.open(zenoh_config(bus, listen=listen, connect=connect, extra_json5=extra))
+    acl = service_access_control(bus, credentials) if credentials is not None and bus.access.enabled else None
+    return open_session(
+        bus, Role.SERVICE, credentials, enforce=True, listen=listen, connect=connect, access_control=acl
+    )
 
 
-def router_listen(bus: "BusSettings") -> list[str]:
+def router_listen(bus: BusSettings) -> list[str]:
     """Where the router listens: ``[bus.router] listen``, else the port of each endpoint on every address."""
     if bus.router.listen:
         return list(bus.router.listen)
@@ -486,7 +373,7 @@ def router_listen(bus: "BusSettings") -> list[str]:
 
 
 def open_router(
-    bus: "BusSettings", credentials: Credentials | None, *, listen: list[str] | None = None
+    bus: BusSettings, credentials: Credentials | None, *, listen: list[str] | None = None
 ) -> "zenoh.Session":
     """Open the Zenoh router of a several-machine deployment (``rtctl router``).
 
@@ -496,8 +383,6 @@ def open_router(
     the per-user ACL of :func:`acl_config` on every link.
     """
     import zenoh
-
-    from rtctl.bus import zenoh_config
 
     listen = router_listen(bus) if listen is None else listen
     if not listen:
@@ -514,7 +399,7 @@ def open_router(
         credentials = load_credentials(bus.access.credentials_file)
     extra["access_control"] = acl_config(Keys(bus.key_prefix), bus.access, credentials)
     with tempfile.TemporaryDirectory(prefix="rtctl-zenoh-router-") as tmp:
-        extra["transport/auth/usrpwd"] = {"dictionary_file": _private_dictionary(tmp, credentials)}
+        extra["transport/auth/usrpwd"] = {"dictionary_file": private_dictionary_file(tmp, credentials)}
         return zenoh.open(zenoh_config(bus, listen=listen, connect=[], extra_json5=extra))
 
 

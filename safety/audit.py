@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from rtctl.protocol.messages import EventMessage
+
 log = logging.getLogger(__name__)
 
 GENESIS = "0" * 64
@@ -76,6 +78,77 @@ def _last_line(path: Path) -> tuple[bytes | None, int]:
                 return line, start + complete_end + 1
 
 
+# the lifecycle records the service writes first and last in each run
+RUN_START_CODE = "service_start"
+RUN_END_CODE = "service_stop"
+# a clean end writes RUN_END_CODE among its very last records: this much of the tail is searched for it
+_PREVIOUS_RUN_TAIL_BYTES = 256 * 1024
+
+
+@dataclass(frozen=True)
+class PreviousRun:
+    """How the run that wrote the end of a continued log ended.
+
+    ``clean`` is True when the newest lifecycle record in the log's tail is
+    ``service_stop``: the run before this one shut down.  False when it is a
+    ``service_start`` (the run was killed, crashed or lost power), or when no
+    lifecycle record is in the tail (a run too long to find its start there,
+    and no end), or when a torn line had to be trimmed.
+    """
+
+    clean: bool
+    last_seq: int
+    last_time_s: float
+    last_code: str
+    torn_bytes: int
+
+    def sentence(self) -> str:
+        """What happened, for the stop reason and the operator."""
+        when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(self.last_time_s))
+        torn = f"; a torn record of {self.torn_bytes} bytes was trimmed" if self.torn_bytes else ""
+        return (
+            f"the previous run of the service ended without shutting down (its last audit record is "
+            f"seq {self.last_seq} at {when}, {self.last_code!r}{torn}): check the arm and the patient, "
+            "then the safety officer resets"
+        )
+
+
+def _previous_run(path: Path, good_len: int, torn_bytes: int) -> PreviousRun | None:
+    """Read the tail of a continued log (``good_len`` bytes are complete lines) for how its last run ended."""
+    start = max(0, good_len - _PREVIOUS_RUN_TAIL_BYTES)
+    with open(path, "rb") as fh:
+        fh.seek(start)
+        lines = fh.read(good_len - start).split(b"\n")
+    if start > 0:
+        lines = lines[1:]  # the first one may be the end of a line cut by the window
+    records = []
+    for line in lines:
+        if not line:
+            continue
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue  # ``rtctl audit verify`` reports it; here only the lifecycle matters
+        if isinstance(rec, dict):
+            records.append(rec)
+    if not records:
+        return None
+    last = records[-1]
+    codes = (r.get("code") for r in reversed(records))
+    lifecycle = next((c for c in codes if c in (RUN_START_CODE, RUN_END_CODE)), None)
+    try:
+        last_seq, last_time_s = int(last.get("seq", -1)), float(last.get("time_s", 0.0))
+    except (TypeError, ValueError):
+        last_seq, last_time_s = -1, 0.0  # a record of another shape: the chain check names it
+    return PreviousRun(
+        clean=lifecycle == RUN_END_CODE and torn_bytes == 0,
+        last_seq=last_seq,
+        last_time_s=last_time_s,
+        last_code=str(last.get("code", "")),
+        torn_bytes=torn_bytes,
+    )
+
+
 class AuditLog:
     """Synchronous append-only writer of one audit file.
 
@@ -99,6 +172,7 @@ class AuditLog:
         self.trimmed_bytes = 0
         self.next_seq = 0
         self._prev = GENESIS
+        self.previous_run: PreviousRun | None = None  # None: a new (or empty) log
         if not created:
             last, good_len = _last_line(self.path)
             size = self.path.stat().st_size
@@ -119,6 +193,7 @@ class AuditLog:
                         "run `rtctl audit verify` on it and start a new file"
                     ) from None
                 self._prev = _digest(last)
+                self.previous_run = _previous_run(self.path, good_len, self.trimmed_bytes)
         self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o640)
         if created:
             # make the new directory entry durable too
@@ -358,8 +433,6 @@ def event_of(record: dict[str, Any]):
     ``details`` carries the record's details plus ``audit_seq``; a command's
     outcome has the sender's ``sender`` and ``seq`` in its details.
     """
-    from rtctl.messages import EventMessage
-
     details = dict(record.get("details") or {})
     details["audit_seq"] = record["seq"]
     return EventMessage(

@@ -3,7 +3,7 @@
 Two stages, split by thread:
 
 1. :class:`CommandIntake` runs on Zenoh callback threads.  It decodes the
-   payload strictly (:func:`rtctl.messages.decode`), authorizes it by role
+   payload strictly (:func:`rtctl.protocol.messages.decode`), authorizes it by role
    and key, parses the text with the one :class:`CommandLanguage`, and drops
    duplicates and replays (sequence number per sender).  Every message is
    recorded, admitted or refused with its reason.  A stop is latched at once
@@ -34,18 +34,10 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from rtctl.bus import Keys
-from rtctl.language import Command, CommandError, CommandKind, CommandLanguage
-from rtctl.messages import CommandMessage, MessageError, SafetyMessage, VoiceCommandMessage, decode
-from safety.machine import (
-    Recorder,
-    Role,
-    SafetyEvent,
-    SafetyState,
-    SafetySupervisor,
-    StopReason,
-    SupervisorInputs,
-)
+from rtctl.protocol.bus import Keys, Role
+from rtctl.protocol.language import Command, CommandError, CommandKind, CommandLanguage
+from rtctl.protocol.messages import CommandMessage, MessageError, SafetyMessage, VoiceCommandMessage, decode
+from safety.machine import Recorder, SafetyEvent, SafetyState, SafetySupervisor, StopReason, SupervisorInputs
 from safety.reactions import StopLatch
 from safety.selection import ActiveSelection, SelectionError
 
@@ -306,18 +298,21 @@ class CommandIntake:
                 if not ok:
                     b[2] += 1
                     self.rate_limited += 1
-            report = b[2] > 0 and now_s - b[3] >= 1.0
-            if report:
-                dropped, since_s = int(b[2]), now_s - b[3]
-                b[2], b[3] = 0, now_s
-        if report:
-            self._record(
-                "refusal",
-                "rate_limited",
-                f"{dropped} messages on {key} dropped in {since_s:.1f} s (limit {self.rate_hz:g}/s)",
-                {"key": key, "dropped": dropped, "window_s": since_s},
-            )
+            due = self._due_drops(key, b, now_s)
+        if due is not None:
+            self._record(*due)
         return ok
+
+    def _due_drops(self, key: str, b: list, now_s: float, final: bool = False):
+        """Under the lock: the record of a bucket's drops once its window is a second old (any age
+        when ``final``), then a new window; else None."""
+        if not b[2] or (now_s - b[3] < 1.0 and not final):
+            return None
+        dropped, since_s = int(b[2]), now_s - b[3]
+        b[2], b[3] = 0, now_s
+        return ("refusal", "rate_limited",
+                f"{dropped} messages on {key} dropped in {since_s:.1f} s (limit {self.rate_hz:g}/s)",
+                {"key": key, "dropped": dropped, "window_s": since_s})
 
     def _interpret(
         self, channel: Channel, msg
@@ -369,9 +364,10 @@ class CommandIntake:
             self._record("refusal", refusal.code, refusal.message, d)
         return refusal
 
-    def _due_count(self, key: str, code: str, w: list, now_s: float):
-        """Under the lock: the count record of a finished window (then a new window), else None."""
-        if now_s - w[0] < 1.0:
+    def _due_count(self, key: str, code: str, w: list, now_s: float, final: bool = False):
+        """Under the lock: the count record of a finished window (any window when ``final``), then a
+        new window; else None."""
+        if now_s - w[0] < 1.0 and not final:
             return None
         out = None
         if w[2]:
@@ -381,12 +377,17 @@ class CommandIntake:
         w[0], w[1], w[2], w[3] = now_s, 0, 0, ""
         return out
 
-    def flush_refusal_counts(self) -> int:
-        """Record the counts of finished windows (any thread; e.g. once a second); returns how many."""
+    def flush_refusal_counts(self, final: bool = False) -> int:
+        """Record the counted refusals and rate-limit drops of finished windows (any thread; once a
+        second), or of every window that holds a count when ``final`` (the service shutting down: no
+        count is left unrecorded); returns how many records were written."""
         now_s = self._clock()
+        with self._lock:
+            due = [d for key, b in self._buckets.items()
+                   if (d := self._due_drops(key, b, now_s, final)) is not None]
         with self._refusal_lock:
-            due = [d for (key, code), w in self._refusal_windows.items()
-                   if (d := self._due_count(key, code, w, now_s)) is not None]
+            due += [d for (key, code), w in self._refusal_windows.items()
+                    if (d := self._due_count(key, code, w, now_s, final)) is not None]
         for d in due:
             self._record(*d)
         return len(due)

@@ -15,8 +15,7 @@ import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from rtctl.bus import Keys
-from safety.machine import Role
+from rtctl.protocol.bus import Keys, Role, node_token_key
 
 if TYPE_CHECKING:  # pragma: no cover
     import zenoh
@@ -93,6 +92,4 @@ def watch(session: "zenoh.Session", keys: Keys, tracker: PresenceTracker):
 
 def declare_node_token(session: "zenoh.Session", keys: Keys, role: Role, node: str):
     """Declare this node's token; keep the returned object alive as long as the node is."""
-    from safety.access import node_token_key
-
     return session.liveliness().declare_token(node_token_key(keys, role, node))

@@ -57,6 +57,8 @@ from typing import TYPE_CHECKING, Any
 
 from transitions import Machine
 
+from rtctl.protocol.bus import Role
+
 if TYPE_CHECKING:  # pragma: no cover
     from safety.reactions import StopReaction
     from safety.settings import SafetySettings
@@ -78,14 +80,6 @@ class SafetyEvent(str, enum.Enum):
     ARRIVED = "arrived"
     STOP = "stop"
     RESET = "reset"
-
-
-class Role(str, enum.Enum):
-    """Who asked: fixed by the Zenoh key the request arrived on (the ACL decides who may put there)."""
-
-    OPERATOR = "operator"
-    SAFETY = "safety"
-    SERVICE = "service"
 
 
 @dataclass(frozen=True, slots=True)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-from rtctl.language import Command, CommandKind, JogDirection
+from rtctl.protocol.language import Command, CommandKind, JogDirection
 
 # jog directions in the template plane of the plan frame: x along the columns (A, B, ...), y along the rows
 JOG_AXES_MM: dict[JogDirection, tuple[float, float, float]] = {

@@ -29,14 +29,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from rtctl.bus import Keys
-from rtctl.language import CommandLanguage
-from rtctl.rt_threads import ZENOH_THREAD_PREFIXES, NamedThreadPromoter
+from rtctl.protocol.bus import Keys, Role
+from rtctl.protocol.language import CommandLanguage
+from rtctl.protocol.messages import SafetyStateMessage, encode
 from safety.access import roles_by_key
-from safety.audit import AuditLog, AuditWriter, event_of
+from safety.audit import RUN_END_CODE, RUN_START_CODE, AuditLog, AuditWriter, event_of
 from safety.gateway import CommandDispatcher, CommandIntake, Decision, TargetCheck
 from safety.liveliness import PresenceTracker, declare_node_token, watch
-from safety.machine import Role, SafetyEvent, SafetyState, SafetySupervisor, StopReason, SupervisorInputs
+from safety.machine import SafetyEvent, SafetyState, SafetySupervisor, StopReason, SupervisorInputs
 from safety.reactions import StopLatch, default_reactions
 from safety.selection import ActiveSelection
 
@@ -46,6 +46,9 @@ if TYPE_CHECKING:  # pragma: no cover
     from rtctl.config import Config
 
 log = logging.getLogger(__name__)
+
+# the stop a service comes up in when the run before it did not shut down (kill -9, crash, power loss)
+UNCLEAN_RESTART = "unclean_restart"
 
 
 @dataclass
@@ -63,7 +66,7 @@ class Supervision:
     ----------
     config : rtctl.config.Config
     session : zenoh.Session or None
-        the service's session (``safety.access.open_session(cfg.bus, Role.SERVICE)``);
+        the service's session (``safety.access.open_service_session(cfg.bus)``);
         None = no bus (tests of the loop side; feed ``intake.admit`` directly).
     halt : callable(StopReason) -> None
         stops the arm; called on the loop thread on entering stopped (e.g.
@@ -103,9 +106,8 @@ class Supervision:
         self._clock = clock
         self.keys = Keys(config.bus.key_prefix)
         self.on_selection = on_selection
-        self.audit = AuditWriter(
-            AuditLog(audit_path or config.safety.audit_path), on_durable=self._publish_event
-        )
+        audit_log = AuditLog(audit_path or config.safety.audit_path)
+        self.audit = AuditWriter(audit_log, on_durable=self._publish_event)
         record = self.audit.submit
         self.latch = StopLatch(on_request=stop_flag)
         self.supervisor = SafetySupervisor(
@@ -138,16 +140,22 @@ class Supervision:
         self._bus_objects: list[Any] = []
         self._publisher: threading.Thread | None = None
         self._stop_publisher = threading.Event()
+        previous = audit_log.previous_run
         record(
             "info",
-            "service_start",
+            RUN_START_CODE,
             "safety supervision started",
             {
                 "state": self.supervisor.state.value,
                 "require_confirmation": config.safety.require_confirmation,
                 "require_safety_console": config.safety.require_safety_console,
+                "previous_run_clean": None if previous is None else previous.clean,
             },
         )
+        if previous is not None and not previous.clean:
+            # the arm was left by a run that never shut down (its watchdog or its operator stopped
+            # it, or not): nothing may move before the safety officer has looked and reset
+            self.supervisor.stop(StopReason(UNCLEAN_RESTART, previous.sentence(), Role.SERVICE.value))
         if session is not None:
             self._declare(session, node_name)
 
@@ -163,8 +171,6 @@ class Supervision:
         query.reply(self.keys.safety_state, self._state_payload())
 
     def _state_payload(self) -> bytes:
-        from rtctl.messages import SafetyStateMessage, encode
-
         snap = self.supervisor.snapshot
         since_wall_s = time.time() - (self._clock() - snap.since_s)  # other processes compare wall clocks
         return encode(
@@ -177,8 +183,6 @@ class Supervision:
         """Audit thread, after fsync: seed/events, and seed/safety/state for every state change, in order."""
         if self.session is None:
             return
-        from rtctl.messages import SafetyStateMessage, encode
-
         try:
             self.session.put(self.keys.events, encode(event_of(record)))
             to = (record.get("details") or {}).get("to")
@@ -198,18 +202,17 @@ class Supervision:
             {"role": role.value, "node": node},
         )
 
-    def start_publisher(self, rate_hz: float | None = None) -> None:
+    def start_publisher(
+        self, rate_hz: float | None = None, every_second: Callable[[], object] | None = None
+    ) -> None:
         """Call ``on_selection`` after each selection change, polled at ``rate_hz`` (default: state rate).
 
         seed/safety/state is published from the audit thread for every transition and
         stop, after the record is on disk; while the audit log cannot be written this
-        thread publishes it instead (a stop must reach the consoles).
+        thread publishes it instead (a stop must reach the consoles).  ``every_second``
+        runs on this thread once a second (the service promotes Zenoh threads started since).
         """
         period_s = 1.0 / (rate_hz or self.config.safety.robot_state_rate_hz)
-        # Zenoh starts its rx / tx threads when links come up (a console connecting later): look for new
-        # ones once a second and give them real-time priority ([bus] realtime_priority)
-        zenoh_threads = NamedThreadPromoter(ZENOH_THREAD_PREFIXES, self.config.bus.realtime_priority, "zenoh")
-        zenoh_threads.scan()
 
         def run() -> None:
             selection_version = 0
@@ -228,7 +231,8 @@ class Supervision:
                             log.exception("safety state not published")
                 if time.monotonic() >= next_scan_s:
                     next_scan_s += 1.0
-                    zenoh_threads.scan()
+                    if every_second is not None:
+                        every_second()
                     self.intake.flush_refusal_counts()  # counted refusals of the last second
                 sel = self.dispatcher.selection
                 if sel.version != selection_version:
@@ -304,8 +308,9 @@ class Supervision:
             except Exception:  # the session may be closed already
                 pass
         self._bus_objects.clear()
+        self.intake.flush_refusal_counts(final=True)  # the last second's counts: none left unrecorded
         self.audit.submit(
-            "info", "service_stop", "safety supervision stopped", {"state": self.supervisor.state.value}
+            "info", RUN_END_CODE, "safety supervision stopped", {"state": self.supervisor.state.value}
         )
         self.audit.close()
 

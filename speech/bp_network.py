@@ -13,7 +13,7 @@ hidden neurons (tanh; the paper's H1..H10 with bias 1), one sigmoid output.
   local SNRs of the subtracted spectrum, removes the musical noise; the gain
   multiplies the subtracted STFT.  Target: clip(|S| / |Y_ss|, 0, 1).
 
-Training (:mod:`speech.train`) uses the paper's parameters: gradient
+Training (:mod:`speech.training.train`) uses the paper's parameters: gradient
 descent with momentum 0.8, learning rate 0.002, up to 600 epochs, error goal
 MSE 0.001.  (The paper names MATLAB's "trainglm" training function; with
 momentum and learning rate given that is gradient descent with momentum,

@@ -5,4 +5,4 @@ Kept apart from the modules that implement them so that building a parser (``rtc
 """
 
 FRONT_ENDS = ("raw", "spectral", "bp", "fusion", "enhancer")
-ENGINES = ("neural", "pocketsphinx", "both")
+ENGINES = ("neural", "pocketsphinx", "both", "embedding")

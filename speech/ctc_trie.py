@@ -1,6 +1,6 @@
 """CTC log-likelihoods of every phrase of a grammar at once, sharing the work of common prefixes.
 
-Why not ``torch.nn.functional.ctc_loss`` over all phrases (what speech/neural.py did up to round 5):
+Why not ``torch.nn.functional.ctc_loss`` over all phrases (the baseline of rtctl/bench/decode.py):
 the language has 1535 phrases of at most 3 words and ctc_loss runs the forward pass of each one from
 scratch in the log domain: 9-10 ms per network on one core for a 2 s utterance, the larger part of the
 decode time of a three-network ensemble (measured, speech/NOTES.md "Round 6").  Here the phrases form
@@ -55,7 +55,8 @@ class PhraseTrie:
         self._first_word = self.parents == 0
         self._first_word[0] = False
         # CTC needs a blank between two equal words ("alpha alpha"): no direct word-to-word step
-        self._word_step = ((self.labels[self.parents] != self.labels) | (self.parents == 0)).astype(np.float64)
+        new_word = (self.labels[self.parents] != self.labels) | (self.parents == 0)
+        self._word_step = new_word.astype(np.float64)
         self._word_step[0] = 0.0
 
     def __len__(self) -> int:
@@ -71,7 +72,9 @@ class PhraseTrie:
         words than frames) or underflowed (see the module docstring)."""
         lp = np.asarray(log_probs, dtype=np.float64)
         if lp.ndim != 2 or lp.shape[0] == 0 or lp.shape[1] <= int(self.labels.max()):
-            raise ValueError(f"log_probs must be (frames >= 1, classes > {int(self.labels.max())}), got {lp.shape}")
+            raise ValueError(
+                f"log_probs must be (frames >= 1, classes > {int(self.labels.max())}), got {lp.shape}"
+            )
         p = np.exp(lp)
         p_word, p_blank = p[:, self.labels], p[:, self.blank]
         par, step = self.parents, self._word_step

@@ -5,6 +5,8 @@ Every engine has ``recognize(samples, raw=None) -> Recognition`` and ``language`
 - ``neural``: :class:`speech.neural.NeuralRecognizer` (in-domain CTC network, grammar-constrained
   decoding, posterior confidence).
 - ``pocketsphinx``: :class:`speech.recognizer.GrammarRecognizer` (JSGF grammar + word verifier).
+- ``embedding``: :class:`speech.embedding.EmbeddingRecognizer` (a classifier on Google's speech
+  embedding, trained on real speakers; coordinates through pocketsphinx's grammar decode).
 - ``both``: :class:`AgreementRecognizer`: the neural engine decides; a command other than stop is
   accepted only when pocketsphinx decodes the same command; stop is accepted when either engine
   accepts it (a missed stop is worse than a false one).  pocketsphinx runs only when its opinion
@@ -16,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import time
 
-from rtctl.language import CommandKind, CommandLanguage
+from rtctl.protocol.language import CommandKind, CommandLanguage
 from speech.choices import ENGINES  # the names live where a parser imports them cheaply
 
 
@@ -73,7 +75,11 @@ def build_recognizer(engine: str, language: CommandLanguage, settings, shared: d
 
     def get(name):
         if name not in cache:
-            if name == "neural":
+            if name == "embedding":
+                from speech.embedding import EmbeddingRecognizer
+
+                cache[name] = EmbeddingRecognizer(language, settings.recognizer, rate)
+            elif name == "neural":
                 from speech.neural import NeuralRecognizer
 
                 cache[name] = NeuralRecognizer(language, settings.recognizer, rate)

@@ -13,8 +13,8 @@ classes ``<blank>``, every vocabulary word of :class:`CommandLanguage`, and
 
 Decoding is constrained by the grammar: every spoken phrase of the language
 (all targets and every control phrase, enumerated from the language) is
-scored by its CTC log-likelihood in one pass over a trie of the phrases (speech/ctc_trie.py; until
-round 5 one batched ``ctc_loss`` call: the same scores to 1e-9 nats, 8x slower).  The
+scored by its CTC log-likelihood in one pass over a trie of the phrases (speech/ctc_trie.py; one
+batched ``ctc_loss`` call gives the same scores to 1e-9 nats, 8x slower).  The
 alternatives that are *not* commands are the free word-loop best path (greedy
 CTC decoding: garbage, partial commands such as "india alpha") and the
 blank-only path (noise).  The confidence of a command is its posterior
@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtctl.language import CONTROL_WORDS, Command, CommandError, CommandKind, CommandLanguage
+from rtctl.protocol.language import CONTROL_WORDS, Command, CommandError, CommandKind, CommandLanguage
 from speech.ctc_trie import FLOOR_NATS, PhraseTrie
 from speech.enhancer import band_matrix
 
@@ -54,7 +54,8 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "recognizer.pt"
 
 
 def features(x, rate_hz: int = 16000):
-    """(batch, n) or (n,) float audio (numpy or torch) -> (batch, frames, N_MELS) normalised log-mel (torch)."""
+    """(batch, n) or (n,) float audio (numpy or torch) -> (batch, frames, N_MELS) normalised log-mel
+    (torch)."""
     import torch
 
     x = torch.as_tensor(np.asarray(x, np.float32) if not isinstance(x, torch.Tensor) else x)
@@ -408,7 +409,8 @@ class NeuralDecoder:
 
 
 class NeuralRecognizer:
-    """The neural engine behind :class:`speech.pipeline.VoicePipeline` (same interface as GrammarRecognizer)."""
+    """The neural engine behind :class:`speech.pipeline.VoicePipeline` (same interface as
+    GrammarRecognizer)."""
 
     def __init__(
         self, language: CommandLanguage, settings, sample_rate_hz: int = 16000, weights=None, decoder=None
@@ -493,7 +495,7 @@ class NeuralRecognizer:
 
 def threshold_class(command: Command) -> str:
     """Which of the neural engine's thresholds ``command`` takes: stop, motion (go, jogs), target or
-    control (the other control words); speech.sweep decides offline with the same classes."""
+    control (the other control words); speech.training.sweep decides offline with the same classes."""
     if command.kind is CommandKind.STOP:
         return "stop"
     if command.moves_arm:

@@ -3,7 +3,7 @@
 ``main(conf, ...)`` follows the zenoh-python node shape: it opens the
 session (`rtctl listen`: the operator's login), declares the node's liveliness token
 (``seed/alive/operator/speech`` under the ACL) and a
-publisher, and publishes one :class:`rtctl.messages.VoiceCommandMessage`
+publisher, and publishes one :class:`rtctl.protocol.messages.VoiceCommandMessage`
 per accepted utterance.  Rejected utterances publish nothing (logged).
 
 Sequence numbers start at the wall-clock time in milliseconds and count up,
@@ -21,9 +21,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from rtctl.bus import Keys
-from rtctl.language import CommandKind
-from rtctl.messages import VoiceCommandMessage, encode
+from rtctl.protocol.bus import Keys
+from rtctl.protocol.language import CommandKind
+from rtctl.protocol.messages import VoiceCommandMessage, encode
 from speech.endpointing import Endpointer
 from speech.pipeline import PipelineResult, VoicePipeline
 
@@ -204,7 +204,7 @@ def main(
     wait_for_service_s: float = 0.0,
 ) -> list[Published]:
     """Publish commands heard in ``blocks`` on ``session`` (an open Zenoh session, closed here; e.g.
-    :func:`safety.access.open_session` with the operator's login) or on a session opened from ``conf``;
+    :func:`rtctl.protocol.bus.open_session` with the operator's login) or on a session opened from ``conf``;
     return what was done.
 
     ``token_key``: the node's liveliness token (default ``<prefix>/alive/<node_name>``; under the ACL an
@@ -230,7 +230,8 @@ def main(
 
 
 def _service_seen(session, keys: Keys, timeout_s: float) -> bool:
-    """True once a service's liveliness token (``<prefix>/alive/service/**``) is seen, within ``timeout_s``."""
+    """True once a service's liveliness token (``<prefix>/alive/service/**``) is seen, within
+    ``timeout_s``."""
     import zenoh
 
     seen = threading.Event()

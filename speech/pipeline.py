@@ -1,4 +1,5 @@
-"""One utterance through the speech chain: denoise (chosen front end) -> recognise (chosen engine) -> decision.
+"""One utterance through the speech chain: denoise (chosen front end) -> recognise (chosen engine) ->
+decision.
 
 The same object serves `rtctl recognize`, the `rtctl listen` node and the
 benchmark, so what is measured is what runs.
@@ -11,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtctl.language import CommandLanguage
+from rtctl.protocol.language import CommandLanguage
 from speech.engines import build_recognizer
 from speech.front_end import build_front_end
 from speech.recognizer import Recognition

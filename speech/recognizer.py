@@ -1,6 +1,6 @@
 """Offline grammar recognition with pocketsphinx 5, and the rejection step.
 
-The grammar is :meth:`rtctl.language.CommandLanguage.jsgf` (the one language
+The grammar is :meth:`rtctl.protocol.language.CommandLanguage.jsgf` (the one language
 definition) over a lexicon restricted to its words (:mod:`speech.lexicon`);
 hypotheses are parsed with :meth:`CommandLanguage.parse`, so a partial
 grammar path ("india alpha") fails to parse and is rejected.
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtctl.language import Command, CommandError, CommandKind, CommandLanguage
+from rtctl.protocol.language import Command, CommandError, CommandKind, CommandLanguage
 from speech.audio import to_pcm16
 from speech.lexicon import write_dictionary
 from speech.settings import RecognizerSettings

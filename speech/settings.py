@@ -10,12 +10,10 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from rtctl.config_section import Section
-
-_Section = Section  # strict keys, validated on assignment (rtctl.config_section)
+from rtctl.protocol.section import Section
 
 
-class AudioSettings(_Section):
+class AudioSettings(Section):
     """Audio input: everything is converted to ``sample_rate_hz`` mono before processing."""
 
     sample_rate_hz: int = Field(16000, ge=8000, le=48000)  # the acoustic model is 16 kHz
@@ -39,7 +37,7 @@ class AudioSettings(_Section):
         return self
 
 
-class EndpointSettings(_Section):
+class EndpointSettings(Section):
     """Energy endpointer that cuts utterances out of continuous audio."""
 
     frame_ms: float = Field(10.0, ge=5.0, le=50.0)
@@ -60,7 +58,7 @@ class EndpointSettings(_Section):
     join_min_confidence: float = Field(0.0, ge=0.0, le=1.0)
 
 
-class SpectralSubtractionSettings(_Section):
+class SpectralSubtractionSettings(Section):
     """The paper's spectral subtraction (Eq 13-16) plus noise tracking during non-speech."""
 
     frame_ms: float = Field(32.0, ge=8.0, le=128.0)
@@ -84,7 +82,7 @@ class SpectralSubtractionSettings(_Section):
         return self
 
 
-class DenoiseSettings(_Section):
+class DenoiseSettings(Section):
     """Which front end runs before the recognizer, and where the learned weights are."""
 
     # raw | spectral | bp | fusion | enhancer
@@ -93,37 +91,34 @@ class DenoiseSettings(_Section):
     spectral: SpectralSubtractionSettings = Field(default_factory=SpectralSubtractionSettings)
 
 
-class NeuralRecognizerSettings(_Section):
+class NeuralRecognizerSettings(Section):
     """The neural recognizer (speech/neural.py): weights and its asymmetric acceptance thresholds.
 
     confidence = posterior of the best command among every command of the grammar, the free word-loop
     path and the blank (noise) path; thresholds chosen on the tuning voices (speech/NOTES.md).
     """
 
-    weights: str = ""  # "" = speech/weights/recognizer.pt (written by `rtctl train-denoiser --only recognizer`)
-    # round 4, chosen on the validation voices (never trained on; 200 commands + 100 out-of-grammar per
-    # SNR): the most exact commands with <= 1 % false at every SNR and <= 2 % out-of-grammar accepts
-    # (`python -m speech.sweep --search`); stop lowest; motion also waits for the read-back confirm.
-    # Round 7 (five networks, the confusable-twin rule): a larger validation run (seed 2043, 600 commands
-    # + 160 out-of-grammar per SNR) with the most exact at 0 dB under <= 0.67 % false at every SNR and
-    # <= 1.5 % out-of-grammar accepts pooled, motion >= targets >= stop (speech/NOTES.md "Round 7").
-    # Round 8 (six networks): the same rule on two validation samples (seeds 2043 and 2044, 1200
-    # commands + 320 out-of-grammar per SNR), where the -5 dB false commands are mostly control words
+    # "" = speech/weights/recognizer.pt (written by `rtctl train-denoiser --only recognizer`)
+    weights: str = ""
+    # chosen on the validation voices (never trained on; seeds 2043 and 2044, 1200 commands + 320
+    # out-of-grammar per SNR, `python -m speech.training.sweep --search`): the most exact at 0 dB under
+    # <= 0.67 % false at every SNR and <= 1.5 % out-of-grammar accepts pooled, motion >= targets >= stop;
+    # motion also waits for the read-back confirm (the runs behind it: speech/NOTES.md)
     min_confidence: float = Field(0.6, ge=0.0, le=1.0)  # targets (guide-plate holes and depths)
-    # arm, disarm, confirm, cancel, next, show / hide path; unset = min_confidence (as before round 7)
+    # arm, disarm, confirm, cancel, next, show / hide path; unset = min_confidence
     min_confidence_control: float | None = Field(0.75, ge=0.0, le=1.0)
     min_confidence_motion: float = Field(0.75, ge=0.0, le=1.0)  # go / jogs (also need read-back confirm)
     min_confidence_stop: float = Field(0.6, ge=0.0, le=1.0)  # a missed stop is worse than a false one
     # also score every proper prefix of a target and every lone non-command word ("show", "alpha bravo")
-    # as "no command" (speech.neural.partial_phrases; round 4, speech/NOTES.md)
+    # as "no command" (speech.neural.partial_phrases; speech/NOTES.md)
     partial_alternatives: bool = False
     # an ensemble: these networks (file names in speech/weights, or paths; the classes of `weights`) also
-    # score every alternative and the log-likelihoods are averaged (round 6: recognizer_wide.pt,
-    # recognizer_wide_s6.pt, `rtctl train-denoiser --only recognizer_wide [--seed 6]`, and the low-SNR
-    # recognizer_wide_s7.pt, `--seed 7 --config config/examples/train-wide-low-snr.toml`; round 7: the
-    # confusable-word recognizer_wide_s8.pt, `--seed 8 --config config/examples/train-wide-confusable.toml`;
-    # round 8: the control-word recognizer_wide_s9.pt, `--seed 9 --config
-    # config/examples/train-wide-controls.toml`); [] = one network
+    # score every alternative and the log-likelihoods are averaged (recognizer_wide.pt and
+    # recognizer_wide_s6.pt: `rtctl train-denoiser --only recognizer_wide [--seed 6]`; the low-SNR
+    # recognizer_wide_s7.pt: `--seed 7 --config config/examples/train-wide-low-snr.toml`; the
+    # confusable-word recognizer_wide_s8.pt: `--seed 8 --config config/examples/train-wide-confusable.toml`;
+    # the control-word recognizer_wide_s9.pt: `--seed 9 --config config/examples/train-wide-controls.toml`);
+    # [] = one network
     ensemble_weights: list[str] = Field(
         default_factory=lambda: [
             "recognizer_wide.pt",
@@ -136,17 +131,17 @@ class NeuralRecognizerSettings(_Section):
     )
     # test-time frame phases: every network also scores the log-mel frames shifted by 1 .. phases-1
     # 10-ms frames (its first convolution has stride 3, so a shift is another 30-ms framing of the
-    # same audio) and the log-likelihoods of all of them are averaged; 1 = off (round 6, NOTES: 3 phases
+    # same audio) and the log-likelihoods of all of them are averaged; 1 = off (NOTES: 3 phases
     # gave 3 more exact clips of 1000 on validation for 1.6x the decode time)
     frame_phases: int = Field(1, ge=1, le=3)
-    # threads the ensemble's networks run on (the same scores as one after another; round 8, NOTES):
+    # threads the ensemble's networks run on (the same scores as one after another; NOTES):
     # the speech node may take the second core, the control loop and simulator run at real-time
     # priority above it (SCHED_FIFO, [bus] realtime_priority and the loop's own)
     decode_threads: int = Field(2, ge=1, le=8)
     # a command other than stop is also rejected when one network of the ensemble, on its own, gives it
-    # less posterior than this (reason "networks_disagree"); 0 = off (round 6, NOTES)
+    # less posterior than this (reason "networks_disagree"); 0 = off (NOTES)
     min_member_agreement: float = Field(0.0, ge=0.0, le=1.0)
-    # confusable twins (round 7, NOTES): a command whose phrase holds the first word of a pair is
+    # confusable twins (NOTES): a command whose phrase holds the first word of a pair is
     # rejected (reason "confusable_twin") when the command with that word replaced by the second one
     # has at least max_twin_ratio of its posterior.  In loud noise a depth "nine" loses its nasals and
     # is heard as "five" with confidence 0.75-0.97 (never the other way round on validation), while a
@@ -155,14 +150,14 @@ class NeuralRecognizerSettings(_Section):
     max_twin_ratio: float = Field(0.1, gt=0.0, le=1.0)
 
 
-class PhoneLoopSettings(_Section):
+class PhoneLoopSettings(Section):
     """pocketsphinx's rejection by a free phone loop (``[speech.recognizer] rejection = "phone_loop"``).
 
     Every hypothesised word's acoustic score is compared with the best free phone sequence over the
     same frames (pocketsphinx's allphone search with en-us-phone.lm.bin): the ratio is in nats per
     10 ms frame, <= 0 in practice, near 0 when the grammar word fits the audio as well as any phones
     do.  A command is accepted when its worst word's ratio reaches the threshold of its class
-    (asymmetric: stop lowest).  The defaults are python -m speech.real_sweep's choice on the real
+    (asymmetric: stop lowest).  The defaults are python -m speech.training.real_sweep's choice on the real
     validation speakers at 3 % false / 5 % OOG / 5 % noise (at 1 % / 2 % / 0.5 % it kept 1.5 % of
     the commands: the ratio does not separate right from wrong words on real voices; speech/NOTES.md).
     """
@@ -174,17 +169,40 @@ class PhoneLoopSettings(_Section):
     min_word_ms: float = Field(0.0, ge=0.0, le=1000.0)  # a shorter word (not stop) is rejected; 0 = off
 
 
-class RecognizerSettings(_Section):
-    """Recognition engine and the rejection policy (asymmetric: stop is easier to accept).
+class EmbeddingRecognizerSettings(Section):
+    """The embedding engine (speech/embedding.py): a classifier on Google's speech embedding.
 
-    ``engine``: ``neural`` (speech/neural.py), ``pocketsphinx`` (grammar decoding + word verifier), or
-    ``both`` (neural first; pocketsphinx must decode the same command, except for stop, which either
-    engine may accept alone).  The min_confidence* keys below are pocketsphinx's verifier thresholds;
-    the neural engine's are in [speech.recognizer.neural].
+    Thresholds on the classifier's posterior of the command (go + confirm add up); stop is accepted at
+    its threshold whatever else the classifier prefers (a missed stop is worse than a false one).
+    Chosen on the validation speakers of the real set (speech/NOTES.md "Embedding engine").
     """
 
-    engine: str = Field("neural", pattern=r"^(neural|pocketsphinx|both)$")
+    weights: str = ""  # "" = speech/weights/embedding_classifier.pt (train-denoiser --only embedding)
+    # chosen on the validation speakers (python -m speech.training.embedding_sweep, clean and 10 dB room
+    # noise): the most exact commands with <= 1 % false commands, <= 2 % out-of-grammar and <= 0.5 % noise
+    # accepts at both conditions; of the sets within 1 % of the best, the one with stop strictly lowest
+    min_confidence_control: float = Field(0.4, ge=0.0, le=1.0)  # arm, disarm, cancel, next, back, show / hide
+    min_confidence_motion: float = Field(0.8, ge=0.0, le=1.0)  # go / confirm, jogs
+    min_confidence_target: float = Field(0.4, ge=0.0, le=1.0)  # P(coordinate) before pocketsphinx's decode
+    # a coordinate: the word verifier's smallest posterior of the decoded words at their places
+    min_word_agreement: float = Field(0.1, ge=0.0, le=1.0)
+    min_confidence_stop: float = Field(0.3, ge=0.0, le=1.0)  # accepted whatever else the classifier prefers
+
+
+class RecognizerSettings(Section):
+    """Recognition engine and the rejection policy (asymmetric: stop is easier to accept).
+
+    ``engine``: ``embedding`` (the default; speech/embedding.py: a classifier on Google's speech
+    embedding trained on real speakers, thresholds in [speech.recognizer.embedding]), ``neural``
+    (speech/neural.py: CTC networks trained on espeak-ng voices), ``pocketsphinx`` (grammar decoding +
+    word verifier), or ``both`` (neural first; pocketsphinx must decode the same command, except for
+    stop, which either engine may accept alone).  The min_confidence* keys below are pocketsphinx's
+    verifier thresholds; the other engines' are in their own sections.
+    """
+
+    engine: str = Field("embedding", pattern=r"^(neural|pocketsphinx|both|embedding)$")
     neural: NeuralRecognizerSettings = Field(default_factory=NeuralRecognizerSettings)
+    embedding: EmbeddingRecognizerSettings = Field(default_factory=EmbeddingRecognizerSettings)
 
     # confidence: the word verifier's smallest posterior of the hypothesised words (speech/verifier.py)
     # chosen on the tuning voices (bench voice --tuning, raw front end): 0.15 was the lowest threshold
@@ -205,20 +223,22 @@ class RecognizerSettings(_Section):
     phone_loop: PhoneLoopSettings = Field(default_factory=PhoneLoopSettings)
 
 
-class WideRecognizerTraining(_Section):
+class WideRecognizerTraining(Section):
     """The second ensemble member (`rtctl train-denoiser --only recognizer_wide`, writes
     recognizer_wide.pt): the recognizer's training with these values in place of the ``recognizer_*``
-    ones of [speech.training] (round 4, speech/NOTES.md); everything else as for recognizer.pt."""
+    ones of [speech.training] (speech/NOTES.md); everything else as for recognizer.pt."""
 
     utterances: int = Field(10000, ge=1, le=1_000_000)
     steps: int = Field(10000, ge=1, le=10_000_000)
-    hidden: int = Field(128, ge=4, le=1024)  # GRU units per direction: 580 k parameters (round 2: 229 k)
+    hidden: int = Field(128, ge=4, le=1024)  # GRU units per direction: 580 k parameters
     channels: int = Field(128, ge=4, le=1024)
-    espeak_variants: bool = True  # the 420 dialect x variant voices of speech.synthesis.variant_voices
-    # the range of the training mix's SNR (uniform, dB); round 6's low-SNR member: -10..15
+    # the 420 dialect x variant voices of speech.training.synthesis.variant_voices
+    espeak_variants: bool = True
+    # the range of the training mix's SNR (uniform, dB); the low-SNR ensemble member's: -10..15
     snr_min_db: float = Field(-8.0, ge=-30.0, le=60.0)
     snr_max_db: float = Field(25.0, ge=-30.0, le=60.0)
-    # confusable-word emphasis (round 7's fifth member): see [speech.training] recognizer_emphasis_*
+    # confusable-word emphasis (the ensemble's confusable-word member): see [speech.training]
+    # recognizer_emphasis_*
     emphasis_words: list[str] = Field(default_factory=list, max_length=64)
     emphasis_fraction: float = Field(0.0, ge=0.0, le=1.0)
 
@@ -231,9 +251,9 @@ class WideRecognizerTraining(_Section):
         return self
 
 
-class RealTraining(_Section):
+class RealTraining(Section):
     """Fine-tuning on real people (`rtctl train-denoiser --only recognizer_real --real-data DIR`,
-    speech/real_train.py, writes recognizer_real.pt): the mixture of each batch and its schedule."""
+    speech/training/real_train.py, writes recognizer_real.pt): the mixture of each batch and its schedule."""
 
     start_from: str = "recognizer.pt"  # a network in speech/weights (or a path) to start from
     steps: int = Field(1500, ge=1, le=1_000_000)
@@ -256,7 +276,7 @@ class RealTraining(_Section):
         return self
 
 
-class TrainingSettings(_Section):
+class TrainingSettings(Section):
     """`rtctl train-denoiser`: data building and the paper's BP training parameters."""
 
     seed: int = Field(5, ge=0, le=2**31 - 1)
@@ -271,7 +291,8 @@ class TrainingSettings(_Section):
     enhancer_epochs: int = Field(60, ge=1, le=10000)
     verifier_utterances: int = Field(600, ge=4, le=100000)
     verifier_epochs: int = Field(25, ge=1, le=1000)
-    # the neural recognizer (speech/neural_train.py): clean utterances synthesised once, mixed on the fly
+    # the neural recognizer (speech/training/neural_train.py): clean utterances synthesised once, mixed on
+    # the fly
     recognizer_utterances: int = Field(6000, ge=4, le=1_000_000)
     recognizer_steps: int = Field(8500, ge=1, le=10_000_000)  # optimiser steps (one batch each)
     recognizer_batch: int = Field(32, ge=1, le=4096)
@@ -287,17 +308,17 @@ class TrainingSettings(_Section):
     # "nine", "up" / "arm"); none (the default) gives the shipped networks' draws exactly
     recognizer_emphasis_words: list[str] = Field(default_factory=list, max_length=64)
     recognizer_emphasis_fraction: float = Field(0.0, ge=0.0, le=1.0)
-    # synthesisers whose voices make the training pool (speech.synthesis.voices_of): espeak-ng's tuning
-    # voices, flite's and festival's voices (Debian packages; training only, never the benchmark)
-    # (the shipped round 2 weights: espeak-ng only; round 3's pool with flite and festival validated worse)
+    # synthesisers whose voices make the training pool (speech.training.synthesis.voices_of): espeak-ng's
+    # tuning voices, flite's and festival's voices (Debian packages; training only, never the benchmark)
+    # (the shipped recognizer.pt: espeak-ng only; a pool with flite and festival validated worse)
     recognizer_synthesisers: list[Literal["espeak-ng", "flite", "festival"]] = Field(
         default_factory=lambda: ["espeak-ng"], min_length=1
     )
     # 5 % near misses of the control words ("shop", "top" for stop) as <garbage>; false with only
-    # espeak-ng above gives round 2's data exactly (the shipped weights)
+    # espeak-ng above gives the shipped recognizer.pt's data exactly
     recognizer_near_misses: bool = False
-    # espeak-ng's pool also has every training dialect x variant (speech.synthesis.variant_voices, 420
-    # voices; never a held-out or validation variant or dialect): round 4, speech/NOTES.md
+    # espeak-ng's pool also has every training dialect x variant (speech.training.synthesis.variant_voices,
+    # 420 voices; never a held-out or validation variant or dialect): speech/NOTES.md
     recognizer_espeak_variants: bool = False
     wide_recognizer: WideRecognizerTraining = Field(default_factory=WideRecognizerTraining)
     real: RealTraining = Field(default_factory=RealTraining)
@@ -312,7 +333,7 @@ class TrainingSettings(_Section):
         return self
 
 
-class NodeSettings(_Section):
+class NodeSettings(Section):
     """The speech node on Zenoh."""
 
     node_name: str = Field("speech", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
@@ -320,7 +341,7 @@ class NodeSettings(_Section):
     wait_for_service_s: float = Field(10.0, ge=0.0, le=600.0)
 
 
-class SpeechSettings(_Section):
+class SpeechSettings(Section):
     """Speech node settings ([speech] and its sub-tables)."""
 
     audio: AudioSettings = Field(default_factory=AudioSettings)

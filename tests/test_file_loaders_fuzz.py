@@ -121,7 +121,7 @@ def test_config_file_of_any_bytes_is_loaded_or_refused_with_config_error(data):
 @given(mutation=mutations)
 def test_plan_file_mutated_is_loaded_or_refused_with_plan_error(mutation):
     from rtctl.config import load_config
-    from rtctl.plan import Plan, PlanError, Template
+    from rtctl.protocol.plan import Plan, PlanError, Template
 
     template = Template(load_config().template)
     valid = (REPO / "config" / "plans" / "demo_plan.toml").read_bytes()
@@ -141,7 +141,7 @@ def test_plan_with_any_path_entries_is_loaded_or_refused_with_plan_error(paths):
     import tomllib
 
     from rtctl.config import load_config
-    from rtctl.plan import Plan, PlanError, Template
+    from rtctl.protocol.plan import Plan, PlanError, Template
 
     template = Template(load_config().template)
     # TOML cannot hold None, NaN keys or every value: write what tomllib round-trips via a JSON-free path
@@ -188,7 +188,8 @@ def _toml_value(v) -> str | None:
 @FUZZ
 @given(data=st.binary(max_size=300) | st.text(max_size=300).map(str.encode))
 def test_credentials_file_of_any_bytes_is_loaded_or_refused_with_access_error(data):
-    from safety.access import AccessError, load_credentials
+    from rtctl.protocol.bus import AccessError
+    from safety.access import load_credentials
 
     path = _write(data, ".toml")
     path.chmod(0o600)
@@ -219,7 +220,7 @@ def test_audit_log_of_any_lines_verifies_or_reports_errors(lines):
     | st.text(alphabet="0123456789.,-+eEnaifNI \n\t#x", max_size=200).map(str.encode)
 )
 def test_points_csv_of_any_bytes_is_read_or_refused_with_points_file_error(data):
-    from perception.register_cli import PointsFileError, read_points_csv
+    from rtctl.cli.register import PointsFileError, read_points_csv
 
     path = _write(data, ".csv")
     try:

@@ -30,6 +30,15 @@ from collections.abc import Callable
 from http import HTTPStatus
 from pathlib import Path
 
+from rtctl.protocol.messages import (
+    MessageError,
+    PlanActiveMessage,
+    RegistrationLiveMessage,
+    RobotStateMessage,
+    SafetyStateMessage,
+    decode,
+)
+
 log = logging.getLogger(__name__)
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
@@ -37,13 +46,6 @@ SCENE_QUERY_TIMEOUT_S = 15.0  # a ~1 MB reply on a loaded machine
 
 
 def _topics(keys):
-    from rtctl.messages import (
-        PlanActiveMessage,
-        RegistrationLiveMessage,
-        RobotStateMessage,
-        SafetyStateMessage,
-    )
-
     return {
         "plan_active": (keys.plan_active, PlanActiveMessage),
         "robot_state": (keys.robot_state, RobotStateMessage),
@@ -58,7 +60,7 @@ class ArBridge:
     Parameters
     ----------
     session : zenoh.Session
-    keys : rtctl.bus.Keys
+    keys : rtctl.protocol.bus.Keys
     host, port : where to serve (port 0 = any free port; :attr:`port` tells which)
     robot_state_forward_hz : float
     on_ack : called with each ack dict a browser sends (bench, tests)
@@ -216,8 +218,6 @@ class ArBridge:
 
     # ----------------------------------------------------------------- Zenoh side
     def _make_callback(self, topic: str, model):
-        from rtctl.messages import MessageError, decode
-
         def callback(sample) -> None:
             try:
                 msg = decode(model, bytes(sample.payload.to_bytes()))

@@ -22,6 +22,8 @@ import numpy as np
 
 from perception.imaging import COLOURS, STRUCTURES
 from perception.imaging.surfaces import OrganSurface
+from rtctl.protocol.messages import MessageError, RegistrationLiveMessage, decode
+from rtctl.protocol.plan import Plan, Template
 
 log = logging.getLogger(__name__)
 
@@ -119,8 +121,8 @@ def build_scene(
     Parameters
     ----------
     surfaces : organ surfaces in the image frame (mm)
-    template : rtctl.plan.Template or None
-    plan : rtctl.plan.Plan or None
+    template : rtctl.protocol.plan.Template or None
+    plan : rtctl.protocol.plan.Plan or None
     image_to_plan_mm : (4, 4) transform applied to the mesh vertices (default identity)
     registration : {"rotation": 3x3, "translation_mm": 3, ...} plan -> robot base, or None
     xr_max_faces : a lighter copy of each mesh above this many faces (``xr_vertices_b64`` /
@@ -193,8 +195,6 @@ def build_scene(
 
 def scene_from_config(cfg) -> dict:
     """The scene of a configuration: organs ([perception.ar] scene_dir, else the phantom), template, plan."""
-    from rtctl.plan import Plan, Template
-
     ar = cfg.perception.ar
     surfaces = surfaces_from_dir(ar.scene_dir) if ar.scene_dir else phantom_surfaces(cfg.perception.imaging)
     template = Template(cfg.template)
@@ -213,7 +213,7 @@ class ScenePublisher:
     Parameters
     ----------
     session : zenoh.Session
-    keys : rtctl.bus.Keys
+    keys : rtctl.protocol.bus.Keys
     scene : dict from :func:`build_scene`
     """
 
@@ -235,8 +235,6 @@ class ScenePublisher:
         query.reply(query.key_expr, payload)
 
     def _on_registration(self, sample) -> None:
-        from rtctl.messages import MessageError, RegistrationLiveMessage, decode
-
         try:
             msg = decode(RegistrationLiveMessage, bytes(sample.payload.to_bytes()))
         except MessageError as exc:

@@ -8,10 +8,15 @@ snakes) follow its internal zonal edges and shrink; they are kept as
 options and measured by ``rtctl bench images --real`` against the shape model.
 So the methods are:
 
-* ``box`` (default for the prostate): the user's box, axis-aligned in the
-  patient frame, holds the gland; the gland is modelled as the ellipsoid
-  inscribed in it.  No intensity is used: nothing to tune on a study, and it
-  is what a planner's "draw a box around the gland" means.
+* ``box-edge`` (default with a box): the ellipsoid inscribed in the user's
+  box (axis-aligned in the patient frame) is the shape prior; on each slice
+  its cross-section is refined to the strongest smooth edge between 0.6 and
+  1.1 times its radius (dynamic programming over rays, gradient magnitude at
+  a 2 mm scale), and the contours' radii are smoothed across slices (3 mm
+  slices: the gland changes little from one to the next).  The capsule's
+  edge is weak but it is the strongest one near the prior, and the prior
+  keeps the contour from following the zonal edges inside the gland.
+* ``box``: the inscribed ellipsoid itself.  No intensity is used.
 * ``box-snake``: that ellipsoid refined per slice by a morphological geodesic
   active contour (scikit-image) on the median-filtered slice, kept between
   half and 1.1 times the ellipsoid.
@@ -50,7 +55,7 @@ from perception.imaging.structures import VALUE_OF, canonical_structure
 
 log = logging.getLogger(__name__)
 
-METHODS = ("box", "box-snake", "grow", "seed")
+METHODS = ("box", "box-edge", "box-snake", "grow", "seed")
 # typical adult semi-axes (left-right, antero-posterior, cranio-caudal), mm, when only a seed is given:
 # a ~30 mL gland (4.5 x 3 x 3.5 cm); the bladder half full
 TYPICAL_SEMI_AXES_MM: dict[str, tuple[float, float, float]] = {
@@ -58,6 +63,14 @@ TYPICAL_SEMI_AXES_MM: dict[str, tuple[float, float, float]] = {
     "bladder": (35.0, 28.0, 25.0),
     "rectum": (15.0, 15.0, 30.0),
 }
+# box-edge: per-slice contour at the strongest smooth edge near the box's ellipse
+EDGE_RADII = (0.6, 1.1)  # the contour may lie between these fractions of the ellipse's radius
+EDGE_RADIUS_STEPS = 26  # samples along each ray (0.02 of the radius apart)
+EDGE_ANGLES = 90  # rays per slice (4 degrees apart)
+EDGE_SIGMA_MM = 2.0  # scale of the gradient: the capsule is a blurred 1-2 mm line on 0.5 mm pixels
+EDGE_STEP_COST = 0.02  # cost of a one-sample radius change between neighbouring rays (edge strength 0..1)
+EDGE_SLICE_SIGMA = 1.0  # smoothing of the contours' radii across slices, in slices (3-D consistency)
+EDGE_ANGLE_SMOOTH = 5  # running mean of the radii over this many rays
 SNAKE_ITERATIONS = 15  # each moves the contour by at most one pixel: 7.5 mm at 0.5 mm pixels
 SNAKE_BAND = (0.5, 1.1)  # the snake may move between these fractions of the ellipsoid's radius
 GROW_MULTIPLIER = 2.5  # confidence connected: mean +- 2.5 sd of the region grown so far
@@ -76,12 +89,12 @@ class Prompt:
     structure: str
     box_mm: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     seed_mm: tuple[float, float, float] | None = None
-    method: str = ""  # "" = box if a box is given, else seed
+    method: str = ""  # "" = box-edge if a box is given, else seed
     max_radius_mm: float = MAX_RADIUS_MM
 
     @property
     def chosen_method(self) -> str:
-        return self.method or ("box" if self.box_mm is not None else "seed")
+        return self.method or ("box-edge" if self.box_mm is not None else "seed")
 
 
 @dataclass(frozen=True)
@@ -130,7 +143,7 @@ def make_prompt(
             )
         box = (tuple(lo.tolist()), tuple(hi.tolist()))
     seed = _vec3(seed_mm, f"{name} seed_mm") if seed_mm is not None else None
-    if method in ("box", "box-snake") and box is None:
+    if method in ("box", "box-edge", "box-snake") and box is None:
         raise PromptError(f"{name}: method {method!r} needs box_mm")
     if method == "grow" and seed is None:
         raise PromptError(f"{name}: method 'grow' needs seed_mm")
@@ -283,9 +296,118 @@ def _grow(volume: Volume, seed_mm, max_radius_mm: float) -> np.ndarray:
     return keep
 
 
+def _slice_ellipses(volume: Volume, centre, semi) -> list:
+    """Per slice, the cross-section of the ellipsoid ``(centre, semi)`` with the slice plane, in pixels.
+
+    On slice k the normalised ellipsoid coordinate is affine in the pixel
+    (i, j): q = a_k + B (i, j), so |q|^2 = (x - x0)^T M (x - x0) + r0^2 with
+    M = B^T B.  Returns per slice ``None`` (plane misses the ellipsoid) or
+    ``(x0, L, scale)`` with M = L L^T and scale = sqrt(1 - r0^2): a pixel's
+    in-plane radius is |L^T (x - x0)| / scale (1 on the cross-section).
+    """
+    d = np.asarray(volume.direction, float) * np.asarray(volume.spacing_mm)[None, :]
+    c, s = np.asarray(centre, float), np.asarray(semi, float)
+    b = d[:, :2] / s[:, None]
+    m = b.T @ b
+    chol = np.linalg.cholesky(m)
+    out = []
+    for k in range(volume.array.shape[0]):
+        a = (np.asarray(volume.origin_mm) + d[:, 2] * k - c) / s
+        x0 = -np.linalg.solve(m, b.T @ a)
+        r0_sq = float(np.sum((a + b @ x0) ** 2))
+        out.append(None if r0_sq >= 1.0 else (x0, chol, np.sqrt(1.0 - r0_sq)))
+    return out
+
+
+def _edge_contours(volume: Volume, centre, semi) -> np.ndarray:
+    """The box-edge mask: per slice, the closed contour along the strongest smooth edge near the ellipse.
+
+    Each slice's ellipse cross-section is sampled on ``EDGE_ANGLES`` rays at
+    radii ``EDGE_RADII``; the gradient magnitude (Gaussian, ``EDGE_SIGMA_MM``)
+    on the rays is normalised per slice, and dynamic programming picks one
+    radius per ray maximising the edge strength minus ``EDGE_STEP_COST`` per
+    radius step between neighbouring rays (at most one step: a smooth
+    contour).  The radii are then smoothed across slices (3 mm slices: the
+    gland changes little from one to the next) and around each contour.
+    """
+    from scipy import ndimage
+
+    sp = np.asarray(volume.spacing_mm, float)
+    ellipses = _slice_ellipses(volume, centre, semi)
+    rs = np.linspace(EDGE_RADII[0], EDGE_RADII[1], EDGE_RADIUS_STEPS)
+    th = np.linspace(0.0, 2.0 * np.pi, EDGE_ANGLES, endpoint=False)
+    unit = np.stack([np.cos(th), np.sin(th)])  # (2, A)
+    nz = volume.array.shape[0]
+    radii = np.ones((nz, EDGE_ANGLES))
+    valid = np.array([e is not None for e in ellipses])
+    steps = (-1, 0, 1)
+    for k in np.flatnonzero(valid):
+        x0, chol, scale = ellipses[k]
+        # pixel offsets of (radius, angle): L^T dx = scale * rho * unit
+        offs = np.linalg.solve(chol.T, unit) * scale  # (2, A), pixels (i, j) at rho = 1
+        pts = x0[:, None, None] + offs[:, :, None] * rs[None, None, :]  # (2, A, R)
+        lo_ij = np.floor(pts.reshape(2, -1).min(axis=1)).astype(int) - 8
+        hi_ij = np.ceil(pts.reshape(2, -1).max(axis=1)).astype(int) + 9
+        ny, nx = volume.array.shape[1:]
+        i0, j0 = max(0, lo_ij[0]), max(0, lo_ij[1])
+        i1, j1 = min(nx, hi_ij[0]), min(ny, hi_ij[1])
+        if i1 - i0 < 3 or j1 - j0 < 3:
+            valid[k] = False
+            continue
+        sub = np.asarray(volume.array[k, j0:j1, i0:i1], np.float32)
+        gm = ndimage.gaussian_gradient_magnitude(sub, EDGE_SIGMA_MM / sp[:2][::-1])
+        vals = ndimage.map_coordinates(gm, [pts[1] - j0, pts[0] - i0], order=1, mode="nearest")  # (A, R)
+        vals = vals / max(float(vals.max()), 1e-9)
+        cost = -vals
+        acc = cost[0].copy()
+        back = np.zeros((EDGE_ANGLES, len(rs)), int)
+        idx = np.arange(len(rs))
+        for a in range(1, EDGE_ANGLES):
+            best = np.full(len(rs), np.inf)
+            arg = np.zeros(len(rs), int)
+            for step in steps:
+                src = idx - step
+                ok = (src >= 0) & (src < len(rs))
+                cand = np.full(len(rs), np.inf)
+                cand[ok] = acc[src[ok]] + EDGE_STEP_COST * abs(step)
+                better = cand < best
+                best[better], arg[better] = cand[better], src[better]
+            acc = best + cost[a]
+            back[a] = arg
+        path = np.empty(EDGE_ANGLES, int)
+        path[-1] = int(np.argmin(acc))
+        for a in range(EDGE_ANGLES - 1, 0, -1):
+            path[a - 1] = back[a, path[a]]
+        radii[k] = rs[path]
+    # 3-D consistency: the radii of neighbouring slices pull each other (the ends see the ellipse's 1.0)
+    radii = ndimage.gaussian_filter1d(radii, EDGE_SLICE_SIGMA, axis=0, mode="nearest")
+    radii = ndimage.uniform_filter1d(radii, EDGE_ANGLE_SMOOTH, axis=1, mode="wrap")
+    mask = np.zeros(volume.array.shape, bool)
+    ny, nx = volume.array.shape[1:]
+    for k in np.flatnonzero(valid):
+        x0, chol, scale = ellipses[k]
+        reach = np.linalg.solve(chol.T, np.eye(2)) * scale * EDGE_RADII[1]
+        half = np.abs(reach).sum(axis=1) + 2
+        i0, i1 = max(0, int(x0[0] - half[0])), min(nx, int(x0[0] + half[0]) + 2)
+        j0, j1 = max(0, int(x0[1] - half[1])), min(ny, int(x0[1] + half[1]) + 2)
+        if i1 <= i0 or j1 <= j0:
+            continue
+        jj, ii = np.mgrid[j0:j1, i0:i1]
+        u = chol.T @ np.stack([ii.ravel() - x0[0], jj.ravel() - x0[1]])
+        rho = np.hypot(u[0], u[1]) / scale
+        ang = np.mod(np.arctan2(u[1], u[0]), 2.0 * np.pi)
+        ray = np.rint(ang / (2.0 * np.pi) * EDGE_ANGLES).astype(int) % EDGE_ANGLES
+        mask[k, j0:j1, i0:i1] = (rho <= radii[k][ray]).reshape(jj.shape)
+    return mask
+
+
 def segment_structure(volume: Volume, prompt: Prompt) -> np.ndarray:
     """One structure's mask (nz, ny, nx) on ``volume``'s grid from its prompt."""
     method = prompt.chosen_method
+    if method == "box-edge":
+        lo, hi = np.asarray(prompt.box_mm[0]), np.asarray(prompt.box_mm[1])
+        _index_box(volume, lo, hi)  # a box outside the image is named as such
+        return _edge_contours(volume, 0.5 * (lo + hi), 0.5 * (hi - lo))
     if method in ("box", "box-snake"):
         lo, hi = np.asarray(prompt.box_mm[0]), np.asarray(prompt.box_mm[1])
         box = _index_box(volume, lo, hi)

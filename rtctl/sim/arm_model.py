@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import enum
 import math
+import time
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -137,6 +138,9 @@ class ArmModel:
         self._speed_target = np.zeros(6)
         self._speed_accel = 0.5
         self._stop_decel = 1.0
+        # one entry per braking to rest: where and how fast it began, where it ended (`sim braking`), so a
+        # benchmark measures the stopping distance without polling the arm
+        self.braking_log: deque = deque(maxlen=1000)
         self._move: LinearMove | None = None
         self._ik_phase = 0
         self._teach_goal: np.ndarray | None = None
@@ -201,6 +205,14 @@ class ArmModel:
         if self.halted or self.mode in (Mode.IDLE, Mode.TEACH):
             return
         self._stop_decel = max(float(decel_m_s2), 1e-3)
+        if self.mode is not Mode.STOPPING:
+            self.braking_log.append({
+                "t_monotonic_s": time.monotonic(),
+                "start_m": [float(v) for v in self.pos],
+                "speed_m_s": float(np.linalg.norm(self.vel)),
+                "decel_m_s2": self._stop_decel,
+                "rest_m": None,
+            })
         self.mode = Mode.STOPPING
 
     def protective_stop(self, reason: str) -> None:
@@ -293,6 +305,8 @@ class ArmModel:
             self.vel, self.angvel = vel, angvel
             if new_speed == 0.0 and new_w == 0.0:
                 self.mode = Mode.IDLE
+                if self.braking_log and self.braking_log[-1]["rest_m"] is None:
+                    self.braking_log[-1]["rest_m"] = [float(v) for v in self.pos]
         elif mode is Mode.TEACH and self._teach_goal is not None:
             d = self._teach_goal - self.pos
             n = float(np.linalg.norm(d))
@@ -341,13 +355,15 @@ class ArmModel:
         if mode is not Mode.STOPPING:
             self.peak_accel_m_s2 = max(self.peak_accel_m_s2, self.accel_window_m_s2)
         if self.speed_window_m_s > self.max_tcp_speed_m_s:
-            reason = f"TCP speed {self.speed_window_m_s:.3f} m/s above the controller limit {self.max_tcp_speed_m_s} m/s"
+            reason = (f"TCP speed {self.speed_window_m_s:.3f} m/s above the controller limit "
+                      f"{self.max_tcp_speed_m_s} m/s")
             self.protective_stop(reason)
             return reason
         if mode is not Mode.STOPPING and self.accel_window_m_s2 > self.max_tcp_accel_m_s2:
             reason = (
                 f"TCP acceleration {self.accel_window_m_s2:.2f} m/s^2 above the controller limit "
-                f"{self.max_tcp_accel_m_s2} m/s^2 (arm {mode.name}, windows {[round(t, 4) for t in (t2, t1, t0)]} s, "
+                f"{self.max_tcp_accel_m_s2} m/s^2 (arm {mode.name}, "
+                f"windows {[round(t, 4) for t in (t2, t1, t0)]} s, "
                 f"speeds {np.round(v_b, 4).tolist()} -> {np.round(v_a, 4).tolist()} m/s)"
             )
             self.protective_stop(reason)

@@ -102,7 +102,9 @@ class SimulatorProcess:
         deadline = time.monotonic() + timeout_s
         while not ready.exists():  # the child writes this file atomically once its servers listen
             if self.proc.poll() is not None:
-                raise RuntimeError(f"simulator exited with {self.proc.returncode}: {self.log_path.read_text()}")
+                raise RuntimeError(
+                    f"simulator exited with {self.proc.returncode}: {self.log_path.read_text()}"
+                )
             if time.monotonic() > deadline:
                 self.stop()
                 raise TimeoutError(f"simulator not listening within {timeout_s} s")

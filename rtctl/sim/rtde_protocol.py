@@ -22,6 +22,11 @@ CONTROL_PACKAGE_SETUP_INPUTS = 73  # 'I'
 CONTROL_PACKAGE_START = 83  # 'S'
 CONTROL_PACKAGE_PAUSE = 80  # 'P'
 
+# values of the runtime_state, safety_mode and robot_mode outputs
+STOPPING, STOPPED, PLAYING, PAUSING, PAUSED = 0, 1, 2, 3, 4
+SAFETY_NORMAL, SAFETY_PROTECTIVE, SAFETY_ROBOT_ESTOP = 1, 3, 7
+ROBOT_MODE_POWER_OFF, ROBOT_MODE_IDLE, ROBOT_MODE_RUNNING = 3, 5, 7
+
 STRUCT_CODES = {
     "DOUBLE": "d",
     "UINT64": "Q",
@@ -106,7 +111,7 @@ def pack(ptype: int, payload: bytes = b"") -> bytes:
 def flatten(values: list, types: list[str]) -> list:
     """Flatten vector values for struct packing (VECTOR6D -> 6 floats)."""
     out: list = []
-    for v, t in zip(values, types):
+    for v, t in zip(values, types, strict=False):
         if t.startswith("VECTOR"):
             out.extend(v)
         else:

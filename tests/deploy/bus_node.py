@@ -17,11 +17,10 @@ import threading
 
 def main() -> None:
     spec = json.loads(sys.argv[1])
-    from rtctl.bus import Keys
     from rtctl.config import load_config
-    from safety.access import UserCredential, load_credentials, open_session
+    from rtctl.protocol.bus import Keys, Role, UserCredential, open_session
+    from safety.access import load_credentials, service_access_control
     from safety.liveliness import declare_node_token
-    from safety.machine import Role
 
     cfg = load_config(spec["config"])
     role = Role(spec["role"])
@@ -38,8 +37,12 @@ def main() -> None:
             sys.stdout.write(json.dumps(kw) + "\n")
             sys.stdout.flush()
 
+    enforce = bool(spec.get("enforce"))
+    acl = service_access_control(cfg.bus, creds) if enforce and cfg.bus.access.enabled else None
     try:
-        session = open_session(cfg.bus, role, creds, enforce=bool(spec.get("enforce")), user=user)
+        session = open_session(
+            cfg.bus, role, creds, enforce=enforce, user=user, access_control=acl
+        )
     except Exception as exc:  # a refused login may fail the open itself
         say(error=f"open: {exc}")
         return

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from rtctl.cli import main
+from rtctl.cli.__main__ import main
 
 pytestmark = pytest.mark.integration
 

@@ -17,9 +17,12 @@ zenoh = pytest.importorskip("zenoh")
 
 from perception.ar.bridge import ArBridge  # noqa: E402
 from perception.ar.scene import ScenePublisher  # noqa: E402
-from rtctl.bus import Keys, zenoh_config  # noqa: E402
-from rtctl.messages import PlanActiveMessage, RobotStateMessage, SafetyStateMessage, encode  # noqa: E402
-from safety.settings import BusSettings  # noqa: E402
+from rtctl.protocol.bus import (  # noqa: E402
+    BusSettings,  # noqa: E402
+    Keys,
+    zenoh_config,
+)
+from rtctl.protocol.messages import PlanActiveMessage, RobotStateMessage, SafetyStateMessage, encode  # noqa: E402
 
 RECV_TIMEOUT_S = 10.0
 SCENE = {"version": 1, "frame": "plan", "units": "mm", "meshes": [], "paths": [], "registration": None}

@@ -20,17 +20,20 @@ from perception.ar.scene import ScenePublisher, build_scene, image_to_plan  # no
 from perception.imaging.phantom import make_phantom  # noqa: E402
 from perception.imaging.pipeline import process_volume  # noqa: E402
 from perception.settings import ArSettings, ImagingSettings  # noqa: E402
-from rtctl.bus import Keys, zenoh_config  # noqa: E402
-from rtctl.config import CONFIG_DIR, TemplateSettings  # noqa: E402
-from rtctl.messages import (  # noqa: E402
+from rtctl.config import CONFIG_DIR  # noqa: E402
+from rtctl.protocol.bus import (  # noqa: E402
+    BusSettings,  # noqa: E402
+    Keys,
+    zenoh_config,
+)
+from rtctl.protocol.messages import (  # noqa: E402
     PlanActiveMessage,
     RegistrationLiveMessage,
     RobotStateMessage,
     SafetyStateMessage,
     encode,
 )
-from rtctl.plan import Plan, Template  # noqa: E402
-from safety.settings import BusSettings  # noqa: E402
+from rtctl.protocol.plan import Plan, Template, TemplateSettings  # noqa: E402
 
 PAGE_TIMEOUT_S = 60.0  # chromium start and software WebGL on a loaded 2-core machine
 TCP_ATOL_MM = 0.01

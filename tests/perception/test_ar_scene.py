@@ -22,8 +22,8 @@ from perception.imaging.phantom import make_phantom
 from perception.imaging.pipeline import process_volume
 from perception.imaging.surfaces import write_surfaces
 from perception.settings import ArSettings, ImagingSettings
-from rtctl.config import CONFIG_DIR, TemplateSettings
-from rtctl.plan import Plan, Template
+from rtctl.config import CONFIG_DIR
+from rtctl.protocol.plan import Plan, Template, TemplateSettings
 
 VERTEX_ATOL_MM = 1e-3  # float32 transport of mm coordinates
 
@@ -99,9 +99,8 @@ def _free_port() -> int:
 def test_scene_queryable_serves_the_scene_and_follows_live_registration(surfaces, template_and_plan):
     import zenoh
 
-    from rtctl.bus import Keys, zenoh_config
-    from rtctl.messages import RegistrationLiveMessage, encode
-    from safety.settings import BusSettings
+    from rtctl.protocol.bus import BusSettings, Keys, zenoh_config
+    from rtctl.protocol.messages import RegistrationLiveMessage, encode
 
     template, plan = template_and_plan
     doc = build_scene(surfaces, template, plan, max_faces=1500)

@@ -17,8 +17,11 @@ zenoh = pytest.importorskip("zenoh")
 
 from perception.ar.bridge import ArBridge  # noqa: E402
 from perception.ar.scene import ScenePublisher  # noqa: E402
-from rtctl.bus import Keys, zenoh_config  # noqa: E402
-from safety.settings import BusSettings  # noqa: E402
+from rtctl.protocol.bus import (  # noqa: E402
+    BusSettings,  # noqa: E402
+    Keys,
+    zenoh_config,
+)
 
 
 def test_self_signed_certificate_is_made_once_and_covers_the_names(tmp_path):
@@ -74,8 +77,8 @@ def test_page_and_websocket_over_tls(tmp_path):
 
 
 def test_rtctl_ar_tls_settings(tmp_path, capsys):
-    from perception.ar.cli import _tls
     from perception.settings import ArSettings
+    from rtctl.cli.ar import _tls
 
     assert _tls(ArSettings()) is None  # http by default
     ctx = _tls(ArSettings(https=True, tls_dir=str(tmp_path)))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from rtctl.cli import main
+from rtctl.cli.__main__ import main
 
 
 def test_bench_registration_small_run_writes_json(tmp_path, capsys):
@@ -12,9 +12,10 @@ def test_bench_registration_small_run_writes_json(tmp_path, capsys):
     rc = main(["bench", "registration", "--trials", "10", "--breathing-s", "8", "--json", str(out)])
     assert rc == 0
     data = json.loads(out.read_text())
-    assert {"accuracy", "paper_table1", "paper_accuracy_experiment", "timing_us", "breathing", "targets"} <= set(data)
+    expected = {"accuracy", "paper_table1", "paper_accuracy_experiment", "timing_us", "breathing", "targets"}
+    assert expected <= set(data)
     methods = {r["method"] for r in data["accuracy"]}
     assert methods == {"paper-svd", "paper-iterative", "kabsch", "robust"}
     # guarded methods never reflect, whatever the trial count
     assert all(r["reflection_rate"] == 0.0 for r in data["accuracy"] if r["method"] in ("kabsch", "robust"))
-    assert "Issue 4 targets" in capsys.readouterr().out
+    assert "registration targets" in capsys.readouterr().out

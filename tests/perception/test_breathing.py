@@ -199,3 +199,32 @@ def test_live_displacement():
     target = np.array([0.0, 0.0, 90.0])
     d = live_displacement_mm(r_ref, t_ref, small, t_ref, at_mm=target)
     np.testing.assert_allclose(d, small @ target - r_ref @ target, atol=1e-12)
+
+
+def test_capture_time_stamps_compensate_the_pipeline_latency():
+    """Samples reach the loop 150 ms (+ up to 10 ms jitter) after their capture, as on a loaded machine.
+    Stamped with the capture time, the filter predicts across the whole delay: the residual stays within
+    the 25 % target (0.18 measured); stamped on arrival (the delay ignored) the correction lags the
+    breathing by the delay and misses it (0.28)."""
+    latency_s = 0.15
+    settings = BreathingSettings()
+    rng = np.random.default_rng(3)
+    captures = np.arange(0.0, 12.0, 1.0 / 30.0)
+    arrivals = captures + latency_s + rng.uniform(0.0, 0.010, len(captures))
+    samples = [breathing_mm(t) + rng.normal(0.0, 0.1, 3) for t in captures]
+    residual = {}
+    for stamp in ("capture", "arrival"):
+        est = BreathingEstimator(settings)
+        k, errs, truth = 0, [], []
+        for t in np.arange(0.0, 12.0, 1.0 / LOOP_HZ):
+            while k < len(arrivals) and arrivals[k] <= t:
+                est.update(captures[k] if stamp == "capture" else arrivals[k], samples[k])
+                k += 1
+            corr = est.correction(t)
+            if t > 2.0:
+                assert corr.status is CorrectionStatus.OK  # the delay is below stale_after_s
+                want = breathing_mm(t + settings.latency_s)
+                errs.append(np.linalg.norm(want - corr.offset_mm))
+                truth.append(np.linalg.norm(want))
+        residual[stamp] = float(np.sqrt(np.mean(np.square(errs))) / np.sqrt(np.mean(np.square(truth))))
+    assert residual["capture"] <= 0.25 < residual["arrival"]

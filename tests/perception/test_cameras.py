@@ -117,6 +117,21 @@ def test_recording_plays_back_with_its_timestamps(tmp_path):
         StereoRecorder(tmp_path / "rec")
 
 
+def test_recorded_frames_are_raw_and_come_back_bit_exact_grey_and_colour(tmp_path):
+    rng = np.random.default_rng(0)
+    grey = rng.integers(0, 256, (30, 40), dtype=np.uint8)
+    colour = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
+    rec = StereoRecorder(tmp_path / "rec")
+    rec.write(Frame("left", 0, 1.0, grey), Frame("right", 0, 1.0, colour))
+    rec.close()
+    assert [p.name for p in sorted((tmp_path / "rec" / "left").glob("0*"))] == ["000000.pgm"]
+    assert [p.name for p in sorted((tmp_path / "rec" / "right").glob("0*"))] == ["000000.ppm"]
+    left, right = open_recording(tmp_path / "rec", CameraSettings(), realtime=False)
+    (pair,) = list(StereoStream(left, right, TOL_S, 1.0).events())
+    np.testing.assert_array_equal(pair.left.image, grey)  # lossless: the recording is what was tracked
+    np.testing.assert_array_equal(pair.right.image, colour)
+
+
 def test_bad_sources_are_refused_with_the_camera_named(tmp_path):
     clock = PlaybackClock(realtime=False)
     with pytest.raises(CameraError, match="left camera: 'nowhere' is no device"):

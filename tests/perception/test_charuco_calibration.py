@@ -8,11 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
-from perception.calibrate_cli import board_views
 from perception.fiducials import charuco_board
-from perception.marker_render import PrintedMarkerRenderer
 from perception.settings import StereoSettings
-from perception.stereo import synthetic_rig
+from perception.synthetic.markers import PrintedMarkerRenderer
+from perception.synthetic.rig import synthetic_rig
+from rtctl.cli.calibrate import board_views
 
 ST = StereoSettings(
     board="charuco",
@@ -78,7 +78,7 @@ def test_charuco_views_calibrate_the_rig_with_partial_views(pairs):
 
 
 def test_calibrate_command_with_a_charuco_board(pairs, tmp_path, capsys):
-    from perception.calibrate_cli import run
+    from rtctl.cli.calibrate import run
     from rtctl.config_file import write_toml
 
     _rig, views = pairs
@@ -115,8 +115,8 @@ def test_calibrate_command_with_a_charuco_board(pairs, tmp_path, capsys):
 
 
 def test_check_command_with_charuco_views(pairs, tmp_path):
-    from perception.calibrate_cli import run
     from perception.stereo import StereoCalibration, save_calibration
+    from rtctl.cli.calibrate import run
     from rtctl.config_file import write_toml
 
     rig, views = pairs

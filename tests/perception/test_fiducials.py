@@ -19,10 +19,11 @@ from perception.fiducials import (
     locate_markers,
     read_detector_parameters,
 )
-from perception.marker_render import PrintedMarkerRenderer, marker_corners_plane_mm
 from perception.settings import StereoSettings, TrackingSettings
-from perception.stereo import StereoCalibration, synthetic_rig
-from perception.tracking import SimulatedMarkers
+from perception.stereo import StereoCalibration
+from perception.synthetic.markers import PrintedMarkerRenderer, marker_corners_plane_mm
+from perception.synthetic.patient import SimulatedMarkers
+from perception.synthetic.rig import synthetic_rig
 
 REAL = Path("/work/shared/data/realimaging/fiducial_aruco_opencv")
 CORNER_RMS_MAX_PX = 0.25  # rendered 60 px markers with grey noise 2, with cornerSubPix's inward pull

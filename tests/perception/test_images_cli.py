@@ -9,7 +9,7 @@ import pytest
 import SimpleITK as sitk
 
 from perception.imaging.io import read_volume
-from rtctl.cli import main
+from rtctl.cli.__main__ import main
 
 SMALL = (
     "[perception.imaging]\nphantom_rows = 96\nphantom_columns = 96\nphantom_slices = 24\n"
@@ -66,7 +66,7 @@ def test_semiautomatic_path_from_a_box(phantom_files, tmp_path, capsys):
     args = [str(d / "t2.nii.gz"), "--prompt", box, "--truth", str(d / "truth.nii.gz")]
     rc, out, err = _run([*args, "--out", str(tmp_path / "o"), "--config", str(cfg)], capsys)
     assert rc == 0, err
-    assert "semi-automatic path (prostate by box)" in out
+    assert "semi-automatic path (prostate by box-edge)" in out
     m = json.loads((tmp_path / "o" / "manifest.json").read_text())
     assert m["path"] == "semi-automatic" and set(m["structures"]) == {"prostate"}
     assert m["structures"]["prostate"]["dice"] > 0.85  # 3.3 mm voxels

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from rtctl.cli import main
+from rtctl.cli.__main__ import main
 
 
 def test_bench_images_writes_measured_figures(tmp_path, capsys):
@@ -58,6 +58,12 @@ def test_bench_images_real_part_on_a_small_synthetic_study(tmp_path, capsys):
     mutual = 2 * (gland & other).sum() / (gland.sum() + other.sum())
     assert abs(st["reference_mutual_dice"] - mutual) < 1e-9
     assert st["import"]["surface_distance_mm"]["max"] <= 3.0
-    assert st["semi_automatic"]["tight box"]["dice"]["A"] > 0.9
-    assert st["semi_automatic"]["box +-3 mm"]["draws"] == 3
+    semi = st["semi_automatic"]
+    assert semi["tight box, ellipsoid"]["dice"]["A"] > 0.9
+    assert semi["tight box, edge"]["dice"]["A"] > 0.9
+    for method in ("edge", "ellipsoid"):
+        jittered = semi[f"box +-3 mm, {method}"]
+        assert jittered["draws"] == 3
+        q = jittered["dice_mean_of_refs"]
+        assert q["min"] <= q["p5"] <= q["median"] <= 1.0
     assert "semi-automatic prostate on case-1" in capsys.readouterr().out

@@ -45,14 +45,31 @@ def _dice(a, b) -> float:
 
 def test_box_prompt_recovers_an_ellipsoidal_gland_and_reports_its_volume():
     vol, gland, _bladder, (c, s), _ = _scene()
-    res = segment_semiauto(vol, [make_prompt("Prostate", box_mm=(c - s, c + s))])
+    res = segment_semiauto(vol, [make_prompt("Prostate", box_mm=(c - s, c + s), method="box")])
     mask = res.labels.array == PROSTATE
     assert _dice(mask, gland) >= 0.97
     assert res.volumes_ml["prostate"] == pytest.approx(gland.sum() * vol.voxel_ml, rel=0.03)
     assert res.methods == {"prostate": "box"}
     # a box that is off by 5 mm on every side still overlaps, but measurably worse
-    off = segment_semiauto(vol, [make_prompt("prostate", box_mm=(c - s + 5.0, c + s + 5.0))])
+    off = segment_semiauto(vol, [make_prompt("prostate", box_mm=(c - s + 5.0, c + s + 5.0), method="box")])
     assert 0.5 < _dice(off.labels.array == PROSTATE, gland) < 0.9
+
+
+def test_box_edge_is_the_default_and_finds_the_gland_in_a_box_drawn_too_large():
+    """The gland's edge, not the box, sets the contour in plane: a box 4 mm too wide on each side."""
+    vol, gland, _bladder, (c, s), _ = _scene()
+    big = (c - s - [4.0, 4.0, 0.0], c + s + [4.0, 4.0, 0.0])
+    edge = segment_semiauto(vol, [make_prompt("prostate", box_mm=big)])
+    ellipsoid = segment_semiauto(vol, [make_prompt("prostate", box_mm=big, method="box")])
+    assert edge.methods == {"prostate": "box-edge"}
+    d_edge = _dice(edge.labels.array == PROSTATE, gland)
+    d_ell = _dice(ellipsoid.labels.array == PROSTATE, gland)
+    assert d_edge >= 0.9
+    assert d_edge > d_ell + 0.05
+    assert edge.volumes_ml["prostate"] == pytest.approx(gland.sum() * vol.voxel_ml, rel=0.12)
+    # the tight box: the edge stays on the gland
+    tight = segment_semiauto(vol, [make_prompt("prostate", box_mm=(c - s, c + s))])
+    assert _dice(tight.labels.array == PROSTATE, gland) >= 0.93
 
 
 def test_seed_grows_the_homogeneous_bladder_and_the_first_prompt_keeps_shared_voxels():
@@ -64,7 +81,7 @@ def test_seed_grows_the_homogeneous_bladder_and_the_first_prompt_keeps_shared_vo
             make_prompt("bladder", seed_mm=bladder_c, method="grow"),
         ],
     )
-    assert res.methods == {"prostate": "box", "bladder": "grow"}
+    assert res.methods == {"prostate": "box-edge", "bladder": "grow"}
     assert _dice(res.labels.array == BLADDER, bladder) >= 0.9
     assert not ((res.labels.array == BLADDER) & (res.labels.array == PROSTATE)).any()
 
@@ -81,7 +98,7 @@ def test_seed_only_gives_the_typical_gland_at_the_seed():
 
 def test_prompt_text_and_file(tmp_path):
     p = parse_prompt("prostate:box=-20,-15,-21,20,15,11")
-    assert p.box_mm == ((-20.0, -15.0, -21.0), (20.0, 15.0, 11.0)) and p.chosen_method == "box"
+    assert p.box_mm == ((-20.0, -15.0, -21.0), (20.0, 15.0, 11.0)) and p.chosen_method == "box-edge"
     assert parse_prompt("bladder:seed=0,-6,22:grow").chosen_method == "grow"
     f = tmp_path / "prompts.toml"
     f.write_text(

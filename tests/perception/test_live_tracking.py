@@ -16,10 +16,12 @@ import numpy as np
 import pytest
 
 from perception.cameras import StaleCamera, StereoPair, StereoStream, open_recording
-from perception.phantom_sequence import SequenceSpec, load_truth, write_sequence
 from perception.settings import BreathingSettings, CameraSettings, PerceptionSettings, StereoSettings
-from perception.stereo import StereoCalibration, load_calibration, synthetic_rig
-from perception.tracking import MarkerTracker, SimulatedMarkers, TrackingError, rigid, run_stereo
+from perception.stereo import StereoCalibration, load_calibration
+from perception.synthetic.patient import SimulatedMarkers
+from perception.synthetic.rig import synthetic_rig
+from perception.synthetic.sequence import SequenceSpec, load_truth, write_sequence
+from perception.tracking import MarkerTracker, TrackingError, rigid, run_stereo
 
 # JPEG 95 as an MJPEG camera delivers: marker error 0.074 mm against 0.073 mm for PNG, written 2-3x faster
 SPEC = SequenceSpec(
@@ -117,8 +119,7 @@ def _free_port() -> int:
 def _sessions():
     import zenoh
 
-    from rtctl.bus import Keys, zenoh_config
-    from safety.settings import BusSettings
+    from rtctl.protocol.bus import BusSettings, Keys, zenoh_config
 
     bus = BusSettings()
     ep = f"tcp/127.0.0.1:{_free_port()}"
@@ -139,7 +140,7 @@ def test_whole_path_over_zenoh_to_the_bounded_loop_correction(recording):
     """Recorded frames tracked and published on one Zenoh peer, received on another and run through the
     service's filter and ramp at the loop rate; the loop's clock is virtual (the recording's), so the
     correction quality does not depend on the load of the machine running the test."""
-    from perception.loop_probe import LoopProbe, rms
+    from rtctl.bench.loop_probe import LoopProbe, rms
 
     st = PerceptionSettings()
     truth = load_truth(recording)
@@ -192,7 +193,7 @@ def test_whole_path_over_zenoh_to_the_bounded_loop_correction(recording):
 
 @pytest.mark.integration
 def test_real_time_replay_names_the_lost_camera_and_never_registers_faulty_pairs(small_recording):
-    from perception.loop_probe import LoopProbe
+    from rtctl.bench.loop_probe import LoopProbe
 
     st = PerceptionSettings()
     truth = load_truth(small_recording)

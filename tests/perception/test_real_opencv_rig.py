@@ -16,9 +16,9 @@ import cv2
 import numpy as np
 import pytest
 
-from perception.calibrate_cli import board_views
 from perception.settings import CameraSettings, PerceptionSettings
 from perception.stereo import Board, calibrate_stereo, save_calibration
+from rtctl.cli.calibrate import board_views
 
 DATA = Path("/work/shared/data/realimaging/opencv_stereo_checkerboard")
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="real OpenCV stereo pairs not available")
@@ -83,7 +83,7 @@ def _recording(tmp_path, names, fps=15.0):
 
 
 def test_check_command_on_held_out_real_pairs(tmp_path, capsys):
-    from perception.calibrate_cli import run
+    from rtctl.cli.calibrate import run
     from rtctl.config import load_config  # noqa: F401  (the command loads the default config)
 
     calib = _calibrate(TRAIN)

@@ -9,9 +9,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from perception.acquisition import AcquisitionError, AcquisitionState, MarkerAcquisition
-from perception.register_cli import PointsFileError, read_points_csv
 from perception.settings import RegistrationSettings
-from rtctl.cli import main
+from rtctl.cli.__main__ import main
+from rtctl.cli.register import PointsFileError, read_points_csv
 from rtctl.config import CONFIG_DIR
 
 PLANS = CONFIG_DIR / "plans"
@@ -57,7 +57,7 @@ def test_json_output_on_demo_files(capsys):
     assert 0.2 < result["fre_mm"] < 1.0
     # targets in the base frame, metres: within 1 mm of where the true transform puts them
     from rtctl.config import load_config
-    from rtctl.plan import load_plan
+    from rtctl.protocol.plan import load_plan
 
     plan = load_plan(PLANS / "demo_plan.toml", load_config().template)
     truth_m = (plan.target_points_mm() @ ROT.T + TRANS_MM) / 1000.0
@@ -135,7 +135,7 @@ def _scripted_touches(rng, plan_mm, noise_mm):
 
 
 def _plan_markers():
-    from perception.register_cli import read_points_csv as read
+    from rtctl.cli.register import read_points_csv as read
 
     return np.asarray(read(PLANS / "markers_plan.csv"))
 

@@ -20,9 +20,9 @@ from perception.stereo import (
     load_calibration,
     rectify_maps,
     save_calibration,
-    synthetic_pairs,
-    synthetic_rig,
 )
+from perception.synthetic.board import synthetic_pairs
+from perception.synthetic.rig import synthetic_rig
 
 FOCAL_RTOL = 0.005  # 0.5 % of the focal length
 PRINCIPAL_ATOL_PX = 5.0

@@ -11,10 +11,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from perception.settings import PerceptionSettings, StereoSettings, TrackingSettings
-from perception.stereo import StereoCalibration, synthetic_rig
+from perception.stereo import StereoCalibration
+from perception.synthetic.patient import SimulatedMarkers
+from perception.synthetic.rig import synthetic_rig
 from perception.tracking import (
     MarkerTracker,
-    SimulatedMarkers,
     TrackingError,
     detect_markers,
     pair_and_triangulate,
@@ -116,9 +117,8 @@ def _free_port() -> int:
 def test_registration_live_is_published_on_zenoh(calib):
     import zenoh
 
-    from rtctl.bus import Keys, zenoh_config
-    from rtctl.messages import RegistrationLiveMessage, decode
-    from safety.settings import BusSettings
+    from rtctl.protocol.bus import BusSettings, Keys, zenoh_config
+    from rtctl.protocol.messages import RegistrationLiveMessage, decode
 
     bus = BusSettings()
     ep = f"tcp/127.0.0.1:{_free_port()}"
@@ -180,3 +180,33 @@ def test_printed_ids_other_than_the_plans_are_ignored(calib):
     other = MarkerTracker(calib, tr.markers_plan_mm, cam.camera_to_base, TrackingSettings())
     with pytest.raises(TrackingError, match="0 of 6 markers tracked"):
         other.process(*cam.render(0.5), time_s=0.5)
+
+
+def test_tracking_priority_is_inherited_by_the_threads_it_starts_and_restored():
+    """The camera readers StereoStream starts from the tracking thread inherit its SCHED_FIFO priority."""
+    import os
+    import threading
+
+    from perception.tracking import TrackingPriority
+
+    seen = {}
+
+    def tracking_thread():
+        prio = TrackingPriority(5)
+        if not prio.apply():
+            seen["skipped"] = True  # no CAP_SYS_NICE here
+            return
+        seen["tracker"] = os.sched_getscheduler(0)
+        reader = threading.Thread(target=lambda: seen.__setitem__("reader", os.sched_getscheduler(0)))
+        reader.start()
+        reader.join()
+        prio.restore()
+        seen["after"] = os.sched_getscheduler(0)
+
+    th = threading.Thread(target=tracking_thread)
+    th.start()
+    th.join()
+    if seen.get("skipped"):
+        pytest.skip("SCHED_FIFO not permitted for this user")
+    assert seen["tracker"] == os.SCHED_FIFO and seen["reader"] == os.SCHED_FIFO
+    assert seen["after"] == os.SCHED_OTHER

@@ -108,7 +108,9 @@ def run(scenario: str, config: str, host: str, out: dict) -> None:
         jump[0] += 0.05  # 50 mm in one servoL
         control.servoL(jump, 0.0, 0.0, 0.002, 0.03, 300.0)
         out["state"] = poll(sim.state, lambda s: s["safety_mode"] == 3, what="protective stop after the jump")
-        out["rtde_protective_stopped"] = poll(receive.isProtectiveStopped, bool, what="protective stop over RTDE")
+        out["rtde_protective_stopped"] = poll(
+            receive.isProtectiveStopped, bool, what="protective stop over RTDE"
+        )
         out["safetystatus"] = sim.command("safetystatus")
         out["rest"] = poll(sim.state, _halted_at_rest, what="arm halted")
         out["start_pose"] = list(pose)

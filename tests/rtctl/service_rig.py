@@ -19,13 +19,19 @@ from pathlib import Path
 
 from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
 
-from rtctl.bus import Keys
 from rtctl.config_file import write_toml
-from rtctl.messages import CommandMessage, EventMessage, SafetyMessage, SafetyStateMessage, decode, encode
+from rtctl.protocol.bus import Keys, Role, open_session
+from rtctl.protocol.messages import (
+    CommandMessage,
+    EventMessage,
+    SafetyMessage,
+    SafetyStateMessage,
+    decode,
+    encode,
+)
 from rtctl.sim.process import SimulatorProcess
-from safety.access import generate_credentials, load_credentials, open_session
+from safety.access import generate_credentials, load_credentials
 from safety.liveliness import declare_node_token
-from safety.machine import Role
 
 REPO = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 30.0
@@ -38,8 +44,8 @@ def _free_port() -> int:
 
 
 def _cli(*args, timeout=60):
-    return subprocess.run([sys.executable, "-m", "rtctl.cli", *args], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout, env=dict(os.environ, PYTHONPATH=str(REPO)))
+    return subprocess.run([sys.executable, "-m", "rtctl.cli", *args], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout, env=dict(os.environ, PYTHONPATH=str(REPO)))
 
 
 class ServiceRig:
@@ -97,12 +103,26 @@ class ServiceRig:
             cwd=REPO, stdout=self._log_file, stderr=subprocess.STDOUT,
             env=dict(os.environ, PYTHONPATH=str(REPO), PYTHONFAULTHANDLER="1"))
 
+    def restart(self, kill: bool) -> None:
+        """End the service (SIGKILL when ``kill``, else SIGTERM: a clean shutdown) and start it again on
+        the same config, plan, registration and audit log; returns once it answers again."""
+        assert self.service is not None
+        if kill:
+            self.service.kill()
+        else:
+            self.service.terminate()
+        self.service.wait(timeout=30)
+        self._start_process()
+        self._wait_up()
+
     def _wait_up(self) -> None:
         deadline = time.monotonic() + TIMEOUT_S
         # up once its queryable answers both sessions (it prints "service up" before it listens)
         while self.query_state(1.0) is None or self.query_state(1.0, self.op) is None:
             assert self.alive(), self.log_text()
-            assert time.monotonic() < deadline, "the service never answered on seed/safety/state\n" + self.log_text()
+            assert time.monotonic() < deadline, (
+                "the service never answered on seed/safety/state\n" + self.log_text()
+            )
 
     def log_text(self) -> str:
         return self.service_log.read_text(errors="replace")[-4000:]

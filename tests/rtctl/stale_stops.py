@@ -42,8 +42,10 @@ def main() -> int:
                 details.append(f"{i}: go failed: {str(exc)[:300]}")
                 continue
             t_moving = time.monotonic()
-            ev = rig.wait_event(lambda e: e.kind == "stop" or (e.kind == "transition" and e.code == "arrived"),
-                                since=since, timeout_s=60)
+            ev = rig.wait_event(
+                lambda e: e.kind == "stop" or (e.kind == "transition" and e.code == "arrived"),
+                since=since, timeout_s=60,
+            )
             if ev.kind == "stop":
                 outcomes[ev.code] += 1
                 details.append(f"{i}: {ev.code}: {ev.message} ({time.monotonic() - t_moving:.2f} s after the "

@@ -11,10 +11,12 @@ from pathlib import Path
 import pytest
 from bench_runner import run_bench  # a module beside this test
 
-from rtctl.bench_faults import FAULTS
+from rtctl.bench.faults import FAULTS
 
 REPO = Path(__file__).resolve().parents[2]
-pytestmark = pytest.mark.integration
+# the first case runs the whole campaign (the module fixture): about 4 min alone on the 2-core machine,
+# more under load; the bench process itself is bounded by run_bench's timeout_s
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(1600)]
 
 
 @pytest.fixture(scope="module")
@@ -23,19 +25,10 @@ def campaign(tmp_path_factory) -> dict[str, dict]:
     return {row["fault"]: row for row in data["trials"]}
 
 
-# Known open, named so that none is forgotten (each must pass once fixed):
-OPEN = {
-    "rtde_dropped": "ur-rtde 1.6.5 segfaults in its own reconnect threads after a dropped connection: the "
-    "stop happens, then the service process dies (a process boundary around ur-rtde is the fix)",
-    "rtde_delayed": "a stream delayed by twice the state-age limit: the loop halts the arm (servoStop about "
-    "300 ms after the delay starts) but no stopped state reaches the bus within the wait; not found yet",
-    "service_killed": "a service restarted after kill -9 comes up idle, not stopped with the reason",
-}
-
-# the open faults that fail on every run (strict: a pass means it was fixed); the others fail on some
-# runs only (ur-rtde's segfault after a drop came in 2 of 3 runs; the delayed stream's stop state is
-# seen on some runs) and are not strict
-ALWAYS = {"service_killed"}
+# Known open, named so that none is forgotten (each must pass once fixed; strict when it fails on every
+# run, so that a pass says it was fixed)
+OPEN: dict[str, str] = {}
+ALWAYS: set[str] = set()
 
 
 @pytest.mark.parametrize(

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 from bench_runner import run_bench  # a module beside this test
 
-from rtctl.bench_fuzz import HostileInputs
-from rtctl.bus import Keys
+from rtctl.bench.fuzz import HostileInputs
+from rtctl.protocol.bus import Keys
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -30,6 +30,17 @@ def test_hostile_inputs_cover_every_category_and_repeat_from_the_seed():
             assert b"disarm" not in i.payload and b'"go"' not in i.payload
 
 
+def test_replayed_inputs_never_take_the_drivers_sender():
+    # the driver's own records (its arm and selection) are left out of the audit count: a fuzz input
+    # under its name would be delivered and never counted
+    import json
+
+    gen = HostileInputs(Keys("seed"), 3, "FG2")
+    gen._valid(gen.keys.console_command, "arm", "fuzz-driver")
+    replays = [gen._replayed_seq("replayed_seq") for _ in range(300)]
+    assert {json.loads(i.payload)["sender"] for i in replays} <= set(gen.senders)
+
+
 @pytest.mark.integration
 def test_short_fuzz_of_the_running_service_changes_nothing_and_loses_no_record(tmp_path):
     data, run = run_bench("fuzz", ["--inputs", "1200", "--rate-hz", "300"], tmp_path, timeout_s=240)
@@ -39,7 +50,6 @@ def test_short_fuzz_of_the_running_service_changes_nothing_and_loses_no_record(t
     assert data["unintended_state_changes"] == 0, data["state_changes"]
     assert data["audit_verified"], data["audit_verify_message"]
     assert data["service_exit_code"] == 0
-    # every delivered input is accounted for in the audit log, to within 1 % (the bench reports the exact
-    # count: a few console inputs per thousand are not found yet, see safety/NOTES.md)
-    delivered = sum(data["delivered_by_key"].values())
-    assert sum(data["unaccounted_by_key"].values()) <= 0.01 * delivered, data["unaccounted_by_key"]
+    # every delivered input is accounted for in the audit log: one record, or a count in an aggregate
+    assert sum(data["delivered_by_key"].values()) > 0
+    assert sum(data["unaccounted_by_key"].values()) == 0, data["unaccounted_by_key"]

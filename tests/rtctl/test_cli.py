@@ -9,8 +9,9 @@ import sys
 import pytest
 
 from rtctl.bench import BENCHMARKS
-from rtctl.cli import COMMANDS, build_parser, selected_command
+from rtctl.cli.__main__ import COMMANDS, build_parser, selected_command
 
+PARSER = "from rtctl.cli.__main__ import build_parser\n"
 HEAVY_PREFIXES = ("scipy", "torch", "SimpleITK", "zenoh", "cv2", "rtde_control", "speech", "perception")
 
 
@@ -27,13 +28,13 @@ def _modules_after(code: str) -> list[str]:
 
 
 def test_top_level_help_imports_no_command_module():
-    loaded = _modules_after("import rtctl.cli\nrtctl.cli.build_parser()")
+    loaded = _modules_after(PARSER + "build_parser()")
     heavy = [m for m in loaded if m.split(".")[0] in HEAVY_PREFIXES]
     assert heavy == [], f"building the top-level parser imported {heavy[:10]}"
 
 
 def test_bench_help_imports_no_benchmark_module():
-    loaded = _modules_after("import rtctl.cli\nrtctl.cli.build_parser('bench', ['--help'])")
+    loaded = _modules_after(PARSER + "build_parser('bench', ['--help'])")
     benchmarks = sorted({module for module, _ in BENCHMARKS.values()} & set(loaded))
     assert benchmarks == []
 
@@ -62,6 +63,6 @@ def test_selected_command_skips_options_and_ignores_unknown_words():
 
 
 def test_recognize_help_imports_no_signal_processing_or_network():
-    loaded = _modules_after("import rtctl.cli\nrtctl.cli.build_parser('recognize', ['--help'])")
+    loaded = _modules_after(PARSER + "build_parser('recognize', ['--help'])")
     heavy = [m for m in loaded if m.split(".")[0] in ("scipy", "torch", "pocketsphinx")]
     assert heavy == [], f"building `rtctl recognize`'s parser imported {heavy[:10]}"

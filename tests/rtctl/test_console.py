@@ -11,9 +11,10 @@ import threading
 import pytest
 from test_send import REPO, TIMEOUT_S, ServiceRig  # noqa: E402
 
-from rtctl.console import describe_event, describe_state
-from rtctl.messages import EventMessage, SafetyStateMessage, encode
-from safety.machine import Role, SafetyState
+from rtctl.cli.console import describe_event, describe_state
+from rtctl.protocol.bus import Role
+from rtctl.protocol.messages import EventMessage, SafetyStateMessage, encode
+from safety.machine import SafetyState
 from safety.supervision import Supervision  # noqa: F401  (the service side the console talks to)
 
 

@@ -123,6 +123,24 @@ def test_idle_loop_reads_and_kicks_the_watchdog_every_cycle(rig):
     assert "servo_l" not in names and not loop.stats.stops
 
 
+def test_no_watchdog_kick_while_the_arm_stream_is_late_and_kicks_again_once_fresh(rig, cfg):
+    # ur-rtde's kickWatchdog spins until the (late) stream shows the script ready: never sent then
+    loop, arm, clock = rig
+    arm.frozen_time_s = clock()
+    mark = len(arm.calls)
+    _cycles(loop, 500)  # 1 s of a frozen stream while idle
+    late = arm.names()[mark:]
+    limit_cycles = cfg.loop.max_state_age_s / loop.period_s
+    # kicks only while the stream was younger than the limit
+    assert late.count("kick_watchdog") <= limit_cycles + 1
+    assert loop.kicks_withheld >= 500 - limit_cycles - 1
+    assert [st.code for st in loop.stats.stops] == ["arm_state_stale"]  # the halt, as before
+    arm.frozen_time_s = None
+    mark = len(arm.calls)
+    _cycles(loop, 50)
+    assert "kick_watchdog" in arm.names()[mark:]  # halted, and fed again
+
+
 def test_move_streams_one_servo_per_cycle_and_arrives(rig, cfg):
     loop, arm, _ = rig
     goal = offset_pose(HOME, [0.02, 0.0, 0.0])
@@ -162,7 +180,7 @@ def test_after_a_stop_nothing_moves_until_cleared(rig):
     _cycles(loop, 100)
     assert len(arm.servo_targets()) == n
     assert len(loop.stats.stops) == 1
-    assert arm.names()[-1] == "kick_watchdog"  # still alive for the watchdog
+    assert "kick_watchdog" in arm.names()[-100:]  # still alive for the watchdog
     loop.clear_halt()
     goal = offset_pose(arm.pose, [0.0, 0.005, 0.0])
     loop.move_to(goal)

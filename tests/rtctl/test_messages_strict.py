@@ -9,7 +9,7 @@ import typing
 
 import pytest
 
-from rtctl import messages as m
+from rtctl.protocol import messages as m
 
 ROT = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
 VALID: dict[type, dict] = {
@@ -18,7 +18,10 @@ VALID: dict[type, dict] = {
                             "confidence": 0.9, "audio_end_time_s": 1766016000.5},
     m.SafetyMessage: {"seq": 7, "reason": "pedal", "sender": "safety-console"},
     m.RegistrationLiveMessage: {"time_s": 1766016000.5, "rotation": ROT, "translation_mm": [1.0, 2.0, 3.0],
-                                "fre_mm": 0.3, "markers_used": 6},
+                                "fre_mm": 0.3, "markers_used": 3,
+                                "markers": [{"id": 0, "epipolar_error_px": 0.12},
+                                            {"id": 7, "epipolar_error_px": 0},
+                                            {"id": 23, "epipolar_error_px": 0.3}]},
     m.RobotStateMessage: {"time_s": 1.5, "tcp_pose": [0.1] * 6, "target_pose": [0.1] * 6,
                           "correction_mm": [0.0, 0.0, 0.0], "safety_state": "idle", "loop": {"cycles": 3.0}},
     m.SafetyStateMessage: {"state": "idle", "reason": "r", "code": "c", "since_s": 1.5},
@@ -57,40 +60,89 @@ def _scalar_kind(annotation) -> type | None:
     return annotation if annotation in (int, float, str, bool) else None
 
 
+def _nested_model(annotation):
+    """The model of a ``list[Model]`` field (through Annotated), else None."""
+    if typing.get_origin(annotation) is typing.Annotated:
+        return _nested_model(typing.get_args(annotation)[0])
+    if typing.get_origin(annotation) is list:
+        (inner,) = typing.get_args(annotation)
+        if isinstance(inner, type) and issubclass(inner, m.BaseModel):
+            return inner
+    return None
+
+
+def _with(data: dict, path: tuple, value) -> dict:
+    """A copy of ``data`` with the field at ``path`` (names and list indices) replaced by ``value``."""
+    out = json.loads(json.dumps(data))
+    node = out
+    for p in path[:-1]:
+        node = node[p]
+    node[path[-1]] = value
+    return out
+
+
+def _fields(model, data: dict, prefix: tuple = ()):
+    """(path, field) of every scalar field, walking into the first element of list-of-model fields."""
+    for name, field in model.model_fields.items():
+        inner = _nested_model(field.annotation)
+        if inner is not None:
+            assert data.get(name), f"{model.__name__}.{name}: the VALID example needs an element to walk"
+            yield from _fields(inner, data[name][0], prefix + (name, 0))
+        else:
+            yield prefix + (name,), field
+
+
 def _cases():
-    for model in VALID:
-        for name, field in model.model_fields.items():
+    for model, data in VALID.items():
+        for path, field in _fields(model, data):
             kind = _scalar_kind(field.annotation)
             if kind is typing.Literal or kind is None:
                 continue
             for bad in WRONG[kind]:
                 if bad is None and not field.is_required() and field.default is None:
                     continue
-                yield pytest.param(model, name, bad, id=f"{model.__name__}.{name}={bad!r}")
+                dotted = ".".join(str(p) for p in path)
+                yield pytest.param(model, path, bad, id=f"{model.__name__}.{dotted}={bad!r}")
 
 
 CASES = list(_cases())
 
 
 def test_cases_cover_the_integer_fields():
-    names = {(c.values[0].__name__, c.values[1]) for c in CASES}
+    names = {(c.values[0].__name__, ".".join(str(p) for p in c.values[1])) for c in CASES}
     for want in [("CommandMessage", "seq"), ("SafetyMessage", "seq"), ("VoiceCommandMessage", "seq"),
                  ("RegistrationLiveMessage", "markers_used"), ("PlanActiveMessage", "depth_index"),
-                 ("PlanActiveMessage", "active"), ("VoiceCommandMessage", "confidence")]:
+                 ("PlanActiveMessage", "active"), ("VoiceCommandMessage", "confidence"),
+                 ("RegistrationLiveMessage", "markers.0.id"),
+                 ("RegistrationLiveMessage", "markers.0.epipolar_error_px")]:
         assert want in names
 
 
-@pytest.mark.parametrize("model,name,bad", CASES)
-def test_a_scalar_field_of_the_wrong_json_type_is_refused_with_its_name(model, name, bad):
-    data = dict(VALID[model], **{name: bad})
+@pytest.mark.parametrize("model,path,bad", CASES)
+def test_a_scalar_field_of_the_wrong_json_type_is_refused_with_its_name(model, path, bad):
     with pytest.raises(m.MessageError) as err:
-        m.decode(model, json.dumps(data).encode())
+        m.decode(model, json.dumps(_with(VALID[model], path, bad)).encode())
     assert err.value.code == "invalid"
-    assert name in str(err.value)
+    assert ".".join(str(p) for p in path) in str(err.value)  # the error names the field, nested ones by path
+
+
+def test_live_markers_refuse_repeated_ids_negative_errors_and_more_used_than_listed():
+    base = VALID[m.RegistrationLiveMessage]
+    for bad, words in [
+        (_with(base, ("markers", 1, "id"), 0), "distinct"),
+        (_with(base, ("markers", 0, "epipolar_error_px"), -0.1), "epipolar_error_px"),
+        (_with(base, ("markers_used",), 4), "markers_used 4 exceeds"),
+        (_with(base, ("markers", 0, "colour"), "red"), "colour"),
+    ]:
+        with pytest.raises(m.MessageError) as err:
+            m.decode(m.RegistrationLiveMessage, json.dumps(bad))
+        assert words in str(err.value)
+    # a disc-marker rig names no markers: the list may be left out
+    m.decode(m.RegistrationLiveMessage, json.dumps({k: v for k, v in base.items() if k != "markers"}))
 
 
 @pytest.mark.parametrize("model,name", [(mod, n) for mod, d in VALID.items() for n, v in d.items()
-                                        if isinstance(v, list)])
+                                        if isinstance(v, list) and not isinstance(v[0], dict)])
 def test_a_list_field_refuses_strings_and_booleans_inside(model, name):
     value = VALID[model][name]
     inner = ["1.0"] * len(value) if not isinstance(value[0], list) else [["1.0"] * 3] * 3
@@ -117,7 +169,11 @@ def test_a_huge_integer_is_refused_with_a_reason_not_a_valueerror(digits):
 
 @pytest.mark.parametrize("digits", [41, 4301, 20_000])
 def test_a_huge_integer_within_the_size_limit_is_refused_as_too_long(digits):
-    payload = '{"time_s": 1.5, "kind": "info", "code": "c", "message": "m", "details": {"n": -' + "1" * digits + "}}"
+    payload = (
+        '{"time_s": 1.5, "kind": "info", "code": "c", "message": "m", "details": {"n": -'
+        + "1" * digits
+        + "}}"
+    )
     with pytest.raises(m.MessageError) as err:
         m.decode(m.EventMessage, payload)
     assert err.value.code == "number_too_long" and f"{digits} digits" in str(err.value)

@@ -9,9 +9,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from perception.registration import register
-from rtctl.config import ArmSettings, TemplateSettings
+from rtctl.config import ArmSettings
 from rtctl.needle import NeedleCorridor, NeedleError, StepKind, check_sequence, needle_rotvec, plan_sequence
-from rtctl.plan import Plan, Template
+from rtctl.protocol.plan import Plan, Template, TemplateSettings
 
 POS_ATOL_M = 1e-9  # pure geometry, m
 TEMPLATE = TemplateSettings(standoff_mm=12.0, insertion_speed_mm_s=4.0, retraction_speed_mm_s=8.0)

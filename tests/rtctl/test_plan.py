@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rtctl.config import CONFIG_DIR, TemplateSettings, load_config
-from rtctl.language import Command, CommandKind, CommandLanguage
-from rtctl.plan import Plan, PlanError, Template, load_plan
+from rtctl.config import CONFIG_DIR, load_config
+from rtctl.protocol.language import Command, CommandKind, CommandLanguage
+from rtctl.protocol.plan import Plan, PlanError, Template, TemplateSettings, load_plan
 
 DEMO_PLAN = CONFIG_DIR / "plans" / "demo_plan.toml"
 GEOM_ATOL_MM = 1e-9

@@ -1,4 +1,5 @@
-"""README's three-terminal session, as processes: `rtctl sim`, `rtctl run`, `rtctl send` (operator + safety)."""
+"""README's three-terminal session, as processes: `rtctl sim`, `rtctl run`, `rtctl send` (operator and
+safety)."""
 
 from __future__ import annotations
 
@@ -12,17 +13,17 @@ from pathlib import Path
 import pytest
 from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
 
+from rtctl.protocol.bus import Role, open_session
 from rtctl.sim.process import SimulatorProcess
-from safety.access import generate_credentials, load_credentials, open_session
+from safety.access import generate_credentials, load_credentials
 from safety.liveliness import declare_node_token
-from safety.machine import Role
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 def _cli(*args, timeout=60):
-    return subprocess.run([sys.executable, "-m", "rtctl.cli", *args], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout, env=dict(os.environ, PYTHONPATH=str(REPO)))
+    return subprocess.run([sys.executable, "-m", "rtctl.cli", *args], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout, env=dict(os.environ, PYTHONPATH=str(REPO)))
 
 
 @pytest.mark.integration
@@ -49,7 +50,9 @@ def test_desk_session_select_arm_go_stop_reset(tmp_path):
         robot_state_age_s = SIM_TEST_OVERRIDE["safety.staleness"]["robot_state_max_age_s"]
         desk = (REPO / "config/examples/desk.toml").read_text().replace("127.0.0.2", sim.host)
         assert "[safety.staleness]\n" in desk and "[loop]" not in desk
-        desk = desk.replace("[safety.staleness]\n", f"[safety.staleness]\nrobot_state_max_age_s = {robot_state_age_s}\n")
+        desk = desk.replace(
+            "[safety.staleness]\n", f"[safety.staleness]\nrobot_state_max_age_s = {robot_state_age_s}\n"
+        )
         override.write_text(desk + f"\n[loop]\nmax_state_age_s = {state_age_s}\n"
                             + f'\n[bus]\nservice_endpoints = ["tcp/127.0.0.1:{port}"]\n'
                             f'[bus.access]\ncredentials_file = "{creds}"\n'
@@ -66,8 +69,8 @@ def test_desk_session_select_arm_go_stop_reset(tmp_path):
         try:
             assert "service up" in service.stdout.readline()
             # the safety officer's console is present (arming needs it)
-            from rtctl.bus import Keys
             from rtctl.config import load_config
+            from rtctl.protocol.bus import Keys
 
             cfg = load_config(override)
             sf = open_session(cfg.bus, Role.SAFETY, load_credentials(creds))

@@ -1,10 +1,10 @@
-"""rtctl.report: the interval benchmarks print beside their rates."""
+"""rtctl.bench.report: the interval benchmarks print beside their rates."""
 
 import math
 
 import pytest
 
-from rtctl.report import rate_ci95_pct
+from rtctl.bench.report import rate_ci95_pct
 
 
 def test_wilson_interval_matches_the_closed_form():

@@ -12,14 +12,14 @@ from pathlib import Path
 
 import pytest
 
-from rtctl.bus import Keys
+from rtctl.cli.console import CommandComposer, ConsoleError
+from rtctl.cli.send import outcome_of
 from rtctl.config import load_config
-from rtctl.console import CommandComposer, ConsoleError
-from rtctl.language import CommandLanguage
-from rtctl.messages import CommandMessage, SafetyMessage, decode
-from rtctl.send import outcome_of
-from safety.access import generate_credentials, load_credentials, open_session
-from safety.machine import Role, SafetyState
+from rtctl.protocol.bus import Keys
+from rtctl.protocol.language import CommandLanguage
+from rtctl.protocol.messages import CommandMessage, SafetyMessage, decode
+from safety.access import generate_credentials, load_credentials, open_service_session
+from safety.machine import SafetyState
 from safety.supervision import Supervision
 
 REPO = Path(__file__).resolve().parents[2]
@@ -51,7 +51,7 @@ def test_default_seq_survives_restarts():
 
 
 def test_outcome_matching():
-    from rtctl.messages import EventMessage
+    from rtctl.protocol.messages import EventMessage
 
     ev = EventMessage(
         time_s=1.0, kind="refusal", code="go_in_idle", message="go refused", details={"sender": "s", "seq": 5}
@@ -76,7 +76,7 @@ class ServiceRig:
             f'[bus.access]\ncredentials_file = "{self.creds_path}"\n'
         )
         self.cfg = load_config(self.override, overrides={"safety": safety} if safety else None)
-        self.session = open_session(self.cfg.bus, Role.SERVICE, load_credentials(self.creds_path))
+        self.session = open_service_session(self.cfg.bus, load_credentials(self.creds_path))
         self.halts = []
         self.sup = Supervision(
             self.cfg, self.session, self.halts.append, audit_path=str(tmp_path / "audit.jsonl")

@@ -20,10 +20,11 @@ import pytest
 from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
 
 from perception.registration import register
-from rtctl.bus import Keys
 from rtctl.config_file import write_toml
-from rtctl.language import CommandLanguage
-from rtctl.messages import (
+from rtctl.demo_service import MACHINE_STALL_STOPS
+from rtctl.protocol.bus import Keys, Role, open_session
+from rtctl.protocol.language import CommandLanguage
+from rtctl.protocol.messages import (
     CommandMessage,
     PlanActiveMessage,
     RegistrationLiveMessage,
@@ -32,13 +33,12 @@ from rtctl.messages import (
     decode,
     encode,
 )
-from rtctl.plan import load_plan
+from rtctl.protocol.plan import load_plan
 from rtctl.service import CorrectionRamp, Service
 from rtctl.sim.process import SimulatorProcess
 from rtctl.targeting import Targeting
-from safety.access import generate_credentials, load_credentials, open_session
+from safety.access import generate_credentials, load_credentials, open_service_session
 from safety.liveliness import declare_node_token
-from safety.machine import Role
 
 REPO = Path(__file__).resolve().parents[2]
 PLANS = REPO / "config" / "plans"
@@ -80,28 +80,35 @@ class Rig:
 
         self.cfg = load_config(self.override, overrides={"arm": {"host": self.sim.host}})
         plan = load_plan(PLANS / "demo_plan.toml", self.cfg.template)
-        self.registration = register(_points(PLANS / "markers_plan.csv"), _points(PLANS / "markers_robot_demo.csv"),
-                                     method="kabsch")
+        self.registration = register(
+            _points(PLANS / "markers_plan.csv"), _points(PLANS / "markers_robot_demo.csv"), method="kabsch"
+        )
         self.creds = load_credentials(creds)
-        self.service_session = open_session(self.cfg.bus, Role.SERVICE, self.creds)
+        self.service_session = open_service_session(self.cfg.bus, self.creds)
         self.service = Service(self.cfg, Targeting(self.cfg, plan, self.registration), self.service_session)
         self.service.start()
         self.keys = Keys(self.cfg.bus.key_prefix)
         self.op = open_session(self.cfg.bus, Role.OPERATOR, self.creds)
         self.sf = open_session(self.cfg.bus, Role.SAFETY, self.creds)
-        # the tracking node publishes as a service-role peer (the ACL lets only services put registration/live)
+        # the tracking node publishes as a service-role peer (the ACL lets only services put
+        # registration/live)
         self.tracking = open_session(self.cfg.bus, Role.SERVICE, self.creds, enforce=False)
         self.token = declare_node_token(self.sf, self.keys, Role.SAFETY, "test-console")
         self.states: queue.Queue = queue.Queue()
         self.selections: queue.Queue = queue.Queue()
         self._subs = [
-            self.op.declare_subscriber(self.keys.safety_state,
-                                       lambda s: self.states.put(decode(SafetyStateMessage, s.payload.to_bytes()))),
-            self.op.declare_subscriber(self.keys.plan_active,
-                                       lambda s: self.selections.put(decode(PlanActiveMessage, s.payload.to_bytes()))),
+            self.op.declare_subscriber(
+                self.keys.safety_state,
+                lambda s: self.states.put(decode(SafetyStateMessage, s.payload.to_bytes())),
+            ),
+            self.op.declare_subscriber(
+                self.keys.plan_active,
+                lambda s: self.selections.put(decode(PlanActiveMessage, s.payload.to_bytes())),
+            ),
         ]
         self.seq = 0
         self._live_stop = threading.Event()
+        self.live_gaps_s: list[float] = []
         self._live = threading.Thread(target=self._publish_live, daemon=True)
         self._live.start()
         # arming needs the live registration flowing (the service refuses it otherwise)
@@ -114,7 +121,11 @@ class Rig:
         """Stereo tracking stand-in: the accepted registration plus breathing along base z, 30 Hz."""
         pub = self.tracking.declare_publisher(self.keys.registration_live)
         t0 = time.time()
+        last = time.monotonic()
         while not self._live_stop.wait(1 / 30):
+            now = time.monotonic()
+            self.live_gaps_s.append(now - last)  # this stand-in's own stalls (the test machine's)
+            last = now
             t = time.time()
             tr = self.registration.translation_mm + np.array(
                 [0, 0, self.breathing_mm * np.sin(2 * np.pi * 0.25 * (t - t0))]
@@ -125,23 +136,65 @@ class Rig:
 
     def say(self, text: str):
         self.seq += 1
-        self.op.put(self.keys.console_command, encode(CommandMessage(seq=self.seq, text=text, sender="test-op")))
+        self.op.put(
+            self.keys.console_command, encode(CommandMessage(seq=self.seq, text=text, sender="test-op"))
+        )
 
     def safety(self, key: str, reason: str = ""):
         self.seq += 1
         self.sf.put(key, encode(SafetyMessage(seq=self.seq, reason=reason, sender="test-safety")))
 
     def wait_state(self, want: str, timeout_s: float = TIMEOUT_S) -> SafetyStateMessage:
+        return self.wait_states((want,), timeout_s)
+
+    def wait_states(self, wants: tuple[str, ...], timeout_s: float = TIMEOUT_S) -> SafetyStateMessage:
         deadline = time.monotonic() + timeout_s
         while True:
             left = deadline - time.monotonic()
-            assert left > 0, f"safety state never became {want}"
+            assert left > 0, f"safety state never became one of {wants}\n{self.describe()}"
             try:
                 msg = self.states.get(timeout=left)
             except queue.Empty:
                 continue
-            if msg.state == want:
+            if msg.state in wants:
                 return msg
+
+    def _sim_stalls(self) -> int:
+        return sum("physics ran" in text for _, text in json.loads(self.sim.sim("events")))
+
+    def motion(self, timeout_s: float = 60.0) -> None:
+        """go, moving, arrived (armed again).  A stop the machine caused before any seed was released (a
+        stall the simulator logged, the arm connection process descheduled, or this test's own live
+        registration publisher held off for about the registration age limit) is reset by the safety
+        officer and the motion run once more, as an operator would; any other stop fails the test."""
+        limit_s = self.cfg.safety.staleness.registration_max_age_s
+        for attempt in (1, 2):
+            stalls_before, gaps_before = self._sim_stalls(), len(self.live_gaps_s)
+            self.say("go")
+            self.wait_state("moving")
+            end = self.wait_states(("armed", "stopped"), timeout_s)
+            if end.state == "armed":
+                return
+            publisher_stalled = max(self.live_gaps_s[gaps_before:], default=0.0) >= 0.9 * limit_s
+            by_machine = end.code in MACHINE_STALL_STOPS and (
+                self._sim_stalls() > stalls_before or "descheduled" in end.reason
+                or (end.code == "stale_registration" and publisher_stalled))
+            assert attempt == 1 and by_machine and self.service.runner.deposits == 0, (
+                f"the motion stopped: {end.code}: {end.reason}\n{self.describe()}")
+            print(f"the machine stalled the motion ({end.code}: {end.reason}); reset and once more")
+            self.safety(self.keys.safety_reset, "machine stall")
+            self.wait_state("idle")
+            self.say("arm")
+            self.wait_state("armed")
+
+    def describe(self) -> str:
+        """The loop's stops and the simulator's last events (why a motion did not end as expected)."""
+        stops = [f"{r.code}: {r.reason}" for r in self.service.loop.stats.stops]
+        try:
+            sim_events = "\n".join(str(e) for e in json.loads(self.sim.sim("events"))[-12:])
+        except Exception as exc:  # the simulator may be gone
+            sim_events = f"(simulator unreachable: {exc})"
+        return "stops:\n" + "\n".join(stops) + f"\n--- simulator events ---\n{sim_events}"
 
     def close(self):
         self._live_stop.set()
@@ -173,9 +226,7 @@ def test_breathing_correction_follows_live_registration_within_its_bound(tmp_pat
         sel = r.selections.get(timeout=TIMEOUT_S)
         r.say("arm")
         r.wait_state("armed")
-        r.say("go")
-        r.wait_state("moving")
-        r.wait_state("armed", timeout_s=60.0)
+        r.motion()
         tip_m = np.array(r.service.deposit_tip_m)
         d_mm = (tip_m - np.array(sel.target_pose_base[:3])) * 1000
         bound = r.cfg.perception.breathing.max_correction_mm
@@ -202,9 +253,7 @@ def test_voice_path_to_deposit_and_safety_stop(rig):
     rig.say("go")
     rig.say("arm")
     rig.wait_state("armed")
-    rig.say("go")
-    rig.wait_state("moving")
-    rig.wait_state("armed", timeout_s=60.0)  # approach, insert, deposit, retract, arrived
+    rig.motion()  # approach, insert, deposit, retract, arrived
     log = json.loads(rig.sim.sim("io-log"))
     assert [entry[2] for entry in log[-2:]] == [True, False], log  # DO pulse: high then low
     # breathing off: the needle tip (measured TCP) when the seed was released is at the target

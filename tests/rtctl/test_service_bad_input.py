@@ -22,7 +22,9 @@ def test_a_full_sender_table_never_refuses_a_stop(rig):
     n = len(rig.events)
     for i in range(MAX_SENDERS + 4):
         rig.say("FG2", sender=f"op-{i}")
-    refused = rig.wait_event(lambda e: e.code == "too_many_senders", since=n, what="an operator sender refused")
+    refused = rig.wait_event(
+        lambda e: e.code == "too_many_senders", since=n, what="an operator sender refused"
+    )
     assert "operator senders" in refused.message
     # the safety officer's stop goes through: its own table
     n = len(rig.events)
@@ -38,7 +40,9 @@ def test_a_full_sender_table_never_refuses_a_stop(rig):
     assert rig.query_state().state == "idle", rig.describe()  # the first resets were accepted
     n = len(rig.events)
     rig.stop("second pedal", sender="safety-new")
-    latched = rig.wait_event(lambda e: e.code == "stop", since=n, what="the unremembered sender's stop latched")
+    latched = rig.wait_event(
+        lambda e: e.code == "stop", since=n, what="the unremembered sender's stop latched"
+    )
     assert latched.details.get("seq_problem") == "too_many_senders", latched
     rig.wait_event(lambda e: e.kind == "stop" and "safety-new" in e.message, since=n, what="its stop record")
     assert rig.query_state().state == "stopped"

@@ -14,16 +14,16 @@ import socket
 import pytest
 
 from rtctl.config import load_config
-from rtctl.sim.controller import (
+from rtctl.sim.controller import ControllerSimulator
+from rtctl.sim.process import free_loopback_host
+from rtctl.sim.rtde_protocol import (
     PAUSED,
     PLAYING,
     SAFETY_NORMAL,
     SAFETY_PROTECTIVE,
     SAFETY_ROBOT_ESTOP,
     STOPPED,
-    ControllerSimulator,
 )
-from rtctl.sim.process import free_loopback_host
 
 
 def _sim(**settings) -> ControllerSimulator:
@@ -190,7 +190,7 @@ def test_a_stalled_physics_thread_is_written_to_the_event_log():
     settings = load_config(overrides={"simulator": {"host": host, "realtime_priority": 0}}).simulator
     with ControllerSimulator(settings) as sim:
         assert not any("physics ran" in text for _, text in sim.events)
-        with sim._lock:  # the physics thread waits for this lock: a stall of 0.15 s, far above 20 ms
+        with sim.lock:  # the physics thread waits for this lock: a stall of 0.15 s, far above 20 ms
             threading.Event().wait(0.15)
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline and not any("physics ran" in t for _, t in sim.events):

@@ -127,10 +127,10 @@ def test_unknown_input_is_not_found_and_an_owned_input_is_in_use(controller):
         # a's inputs arrive in the controller's registers
         a.send(rp.DATA_PACKAGE, bytes([1]) + struct.pack(">id", 1234, -2.5))
         deadline = time.monotonic() + TIMEOUT_S
-        while controller._in_regs.get("input_int_register_40") != 1234 and time.monotonic() < deadline:
+        while controller.in_regs.get("input_int_register_40") != 1234 and time.monotonic() < deadline:
             time.sleep(0.005)
-        assert controller._in_regs.get("input_int_register_40") == 1234
-        assert controller._in_regs.get("input_double_register_40") == -2.5
+        assert controller.in_regs.get("input_int_register_40") == 1234
+        assert controller.in_regs.get("input_double_register_40") == -2.5
         # once a is gone its inputs are free again
         a.close()
         deadline = time.monotonic() + TIMEOUT_S
@@ -151,6 +151,6 @@ def test_malformed_input_package_is_ignored(client, controller):
     client.send(rp.DATA_PACKAGE, bytes([rid]) + b"\x00\x01")  # 2 bytes where a double needs 8
     client.send(rp.DATA_PACKAGE, bytes([rid]) + struct.pack(">d", 7.25))  # then a good one
     deadline = time.monotonic() + TIMEOUT_S
-    while controller._in_regs.get("input_double_register_45") != 7.25 and time.monotonic() < deadline:
+    while controller.in_regs.get("input_double_register_45") != 7.25 and time.monotonic() < deadline:
         time.sleep(0.005)
-    assert controller._in_regs.get("input_double_register_45") == 7.25  # the connection survived
+    assert controller.in_regs.get("input_double_register_45") == 7.25  # the connection survived

@@ -28,8 +28,13 @@ def test_teach_mode_registration_recovers_the_true_transform(sim, sim_override, 
     markers = np.array([[-40, -30, 0], [45, -35, 5], [-35, 40, 10], [40, 45, -5], [0, 0, 25.0]])
     plan_csv = tmp_path / "markers.csv"
     np.savetxt(plan_csv, markers, delimiter=",", header="x_mm,y_mm,z_mm", comments="")
-    cfg_path = write_toml(tmp_path / "teach.toml", {**load_config(sim_override).model_dump(include={"loop"}),
-                                                    "arm": {"host": sim.host, "watchdog_min_frequency_hz": 3.0}})
+    cfg_path = write_toml(
+        tmp_path / "teach.toml",
+        {
+            **load_config(sim_override).model_dump(include={"loop"}),
+            "arm": {"host": sim.host, "watchdog_min_frequency_hz": 3.0},
+        },
+    )
     out = tmp_path / "reg.json"
     proc = subprocess.Popen(
         [sys.executable, "-m", "rtctl.cli", "register", "--teach", "--markers", str(plan_csv),

@@ -47,7 +47,8 @@ def make_rig(**settings) -> Rig:
 
 def drive_to(rig: Rig, state: SafetyState) -> None:
     """Bring a fresh supervisor into ``state`` along the table, then forget the records."""
-    from safety.machine import Role, StopReason
+    from rtctl.protocol.bus import Role
+    from safety.machine import StopReason
 
     s, i = rig.supervisor, ready_inputs()
     if state in (SafetyState.ARMED, SafetyState.MOVING):

@@ -13,22 +13,19 @@ from pathlib import Path
 
 import pytest
 
-from rtctl.bus import Keys
-from rtctl.language import CommandLanguage
+from rtctl.protocol.bus import AccessError, AccessSettings, BusSettings, Credentials, Keys, Role, open_session
+from rtctl.protocol.language import CommandLanguage
 from safety.access import (
-    AccessError,
-    Credentials,
     acl_config,
     generate_credentials,
     load_credentials,
-    open_session,
+    open_service_session,
     roles_by_key,
 )
 from safety.gateway import CommandIntake
 from safety.liveliness import PresenceTracker, declare_node_token, watch
-from safety.machine import Role, SafetyState
+from safety.machine import SafetyState
 from safety.reactions import SafetyConsoleReaction, StopLatch
-from safety.settings import AccessSettings, BusSettings
 
 REPO = Path(__file__).resolve().parents[2]
 KEYS = Keys()
@@ -131,7 +128,7 @@ def bus_rig(tmp_path):
     """A service session (enforcing auth + ACL) on a free loopback port: (bus, creds, service, peer)."""
     creds = load_credentials(generate_credentials(tmp_path / "credentials.toml"))
     bus = BusSettings(service_endpoints=[f"tcp/127.0.0.1:{free_port()}"])
-    service = open_session(bus, Role.SERVICE, creds)
+    service = open_service_session(bus, creds)
     opened = []
 
     def peer(role, credentials=creds):
@@ -254,11 +251,9 @@ def test_wrong_password_delivers_nothing(bus_rig):
 
 TOKEN_HOLDER = r"""
 import sys, threading
-from safety.access import load_credentials, open_session
+from rtctl.protocol.bus import BusSettings, Keys, Role, open_session
+from safety.access import load_credentials
 from safety.liveliness import declare_node_token
-from safety.machine import Role
-from safety.settings import BusSettings
-from rtctl.bus import Keys
 bus = BusSettings(service_endpoints=[sys.argv[1]])
 s = open_session(bus, Role.SAFETY, load_credentials(sys.argv[2]))
 tok = declare_node_token(s, Keys(), Role.SAFETY, "console-under-test")

@@ -12,7 +12,15 @@ from pathlib import Path
 
 import pytest
 
-from safety.audit import AuditError, AuditLog, AuditWriter, read_records, verify_file
+from safety.audit import (
+    RUN_END_CODE,
+    RUN_START_CODE,
+    AuditError,
+    AuditLog,
+    AuditWriter,
+    read_records,
+    verify_file,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -56,6 +64,53 @@ def test_torn_tail_reported_then_trimmed_on_reopen(tmp_path):
     log.close()
     report = verify_file(path)
     assert report.ok and report.records == 4 and report.torn_tail_bytes == 0
+
+
+def _run(path, *, clean: bool, records_after_start: int = 2, after_end: int = 0):
+    log = AuditLog(path)
+    log.append("info", RUN_START_CODE, "started")
+    log.append_batch([(1.0, "command", f"c{i}", "a command", {}) for i in range(records_after_start)])
+    if clean:
+        log.append("info", RUN_END_CODE, "stopped")
+        for _ in range(after_end):
+            log.append("info", "node_left", "a console leaves during the shutdown")
+    log.close()
+
+
+def test_a_new_log_has_no_previous_run(tmp_path):
+    log = AuditLog(tmp_path / "audit.jsonl")
+    assert log.previous_run is None
+    log.close()
+
+
+@pytest.mark.parametrize(("clean", "after_end"), [(True, 0), (True, 3), (False, 0)])
+def test_previous_run_is_clean_only_when_its_last_lifecycle_record_is_the_stop(tmp_path, clean, after_end):
+    path = tmp_path / "audit.jsonl"
+    _run(path, clean=True)
+    _run(path, clean=clean, after_end=after_end)
+    prev = AuditLog(path).previous_run
+    assert prev is not None and prev.clean is clean
+    records = list(read_records(path))
+    assert prev.last_seq == records[-1]["seq"] and prev.last_code == records[-1]["code"]
+    if not clean:
+        assert "without shutting down" in prev.sentence() and f"seq {prev.last_seq}" in prev.sentence()
+
+
+def test_a_torn_last_line_is_an_unclean_end_even_after_a_stop_record(tmp_path):
+    path = tmp_path / "audit.jsonl"
+    _run(path, clean=True)
+    with open(path, "ab") as fh:
+        fh.write(b'{"seq": 9, "ti')
+    prev = AuditLog(path).previous_run
+    assert prev is not None and not prev.clean and prev.torn_bytes > 0
+    assert "torn record" in prev.sentence()
+
+
+def test_a_run_longer_than_the_searched_tail_without_an_end_is_unclean(tmp_path):
+    path = tmp_path / "audit.jsonl"
+    _run(path, clean=True)
+    _run(path, clean=False, records_after_start=4000)  # about 600 KB after its start record
+    assert AuditLog(path).previous_run.clean is False
 
 
 @pytest.mark.parametrize(
@@ -169,7 +224,7 @@ def test_kill_9_loses_no_acknowledged_record(tmp_path):
 
 
 def test_audit_cli_verify(tmp_path, capsys):
-    from rtctl.cli import main
+    from rtctl.cli.__main__ import main
 
     path = tmp_path / "audit.jsonl"
     _write(path, 3)

@@ -52,3 +52,19 @@ def test_bench_command_measures_go_to_the_first_servol_the_simulator_saw(tmp_pat
     assert _finite_positive(data["latency_ms"])
     returned = sorted(data["other"]["go_ms"])  # the servoL call returned in the loop
     assert len(returned) == 5 and all(v > 0 for v in returned)
+
+
+def test_a_run_that_meets_a_stop_ends_with_a_sentence_and_exit_1(monkeypatch, capsys):
+    import argparse
+
+    from rtctl.bench import command, stop
+
+    def stopped(*_a, **_k):
+        raise RuntimeError("the service never armed (safety token not seen?); refusals {}")
+
+    monkeypatch.setattr(stop, "measure", stopped)
+    args = argparse.Namespace(trials=1, config=None, flood_s=0.0, in_process=False, json=None)
+    assert stop.run(args) == 1 and command.run(args) == 1
+    out = capsys.readouterr().out
+    assert "rtctl bench stop: stopped, no figures: the service never armed" in out
+    assert "rtctl bench command: stopped, no figures:" in out

@@ -9,13 +9,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rtctl.bus import Keys
-from rtctl.language import CommandLanguage
+from rtctl.protocol.bus import AccessSettings, Keys, Role
+from rtctl.protocol.language import CommandLanguage
 from safety.access import roles_by_key
 from safety.gateway import CommandDispatcher, CommandIntake, Refusal, Request
-from safety.machine import Role, SafetyState
+from safety.machine import SafetyState
 from safety.reactions import CommandStopReaction, StopLatch
-from safety.settings import AccessSettings
 
 KEYS = Keys()
 LANG = CommandLanguage()

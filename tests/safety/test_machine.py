@@ -6,15 +6,8 @@ import itertools
 
 import pytest
 
-from safety.machine import (
-    GUARDS,
-    TABLE,
-    Role,
-    SafetyEvent,
-    SafetyState,
-    StopReason,
-    allowed_pairs,
-)
+from rtctl.protocol.bus import Role
+from safety.machine import GUARDS, TABLE, SafetyEvent, SafetyState, StopReason, allowed_pairs
 
 PAIRS = list(itertools.product(SafetyState, SafetyEvent))
 ALLOWED = allowed_pairs()

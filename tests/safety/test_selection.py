@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from rtctl.language import CommandLanguage
+from rtctl.protocol.language import CommandLanguage
 from safety.selection import ActiveSelection, SelectionError
 
 LANG = CommandLanguage()

@@ -4,11 +4,12 @@ the supervisor is stopped with that reason; reset brings it back (real ur-rtde a
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
 
-from rtctl.bus import Keys
+from rtctl.protocol.bus import Keys
 
 KEYS = Keys()
 RUN_TIMEOUT_S = 10.0
@@ -64,10 +65,18 @@ def rig(tmp_path_factory):
         attach_to_loop(loop, sup, goal_of)
         state = {"registration_fresh": True, "seq": 0}
 
-        def inputs_hook(lp, st, now):
+        def refresh_registration(now):
+            # the stand-in for a live registration that keeps coming (until a case stops it)
             sup.inputs.registration_valid = True
             if state["registration_fresh"]:
                 sup.inputs.input_times_s["registration"] = now
+
+        def inputs_hook(lp, st, now):
+            refresh_registration(now)
+
+        # also at each command: the loop does not run (nor refresh) between the test's run_until calls,
+        # and a command's dispatch in the next cycle comes before the hooks
+        state["refresh"] = lambda: refresh_registration(loop.clock())
 
         loop.hooks.insert(0, inputs_hook)
         sup.tracker.update(KEYS.alive("safety/test-console"), True)
@@ -81,9 +90,29 @@ def rig(tmp_path_factory):
 
 
 def _send(sup, state, key, **fields):
+    state["refresh"]()
     state["seq"] += 1
     out = sup.intake.admit(key, json.dumps({"seq": state["seq"], **fields}))
     assert not hasattr(out, "code") or out.__class__.__name__ == "Request", out
+
+
+def _really_moving(sim, sup, every_s: float = 0.05):
+    """A run_until predicate: the state left moving, or the simulator's arm moves (its speed asked
+    over the dashboard at most every ``every_s``, not every cycle: each asking takes milliseconds)."""
+    from safety.machine import SafetyState
+
+    last = [0.0]
+
+    def pred() -> bool:
+        if sup.supervisor.state is not SafetyState.MOVING:
+            return True
+        now = time.monotonic()
+        if now - last[0] < every_s:
+            return False
+        last[0] = now
+        return sim.state()["tcp_speed_m_s"] > 0.001
+
+    return pred
 
 
 def _start_moving(rig, attempts: int = 3):
@@ -106,9 +135,8 @@ def _start_moving(rig, attempts: int = 3):
         for text in ("arm", "AA3", "go"):
             _send(sup, state, KEYS.console_command, text=text)
         moving = loop.run_until(lambda: sup.supervisor.state is SafetyState.MOVING, RUN_TIMEOUT_S)
-        if moving:
-            loop.run_for(0.1)  # really moving
-            if sup.supervisor.state is SafetyState.MOVING and sim.state()["tcp_speed_m_s"] > 0.001:
+        if moving and loop.run_until(_really_moving(sim, sup), RUN_TIMEOUT_S):
+            if sup.supervisor.state is SafetyState.MOVING:
                 return
         last = sup.supervisor.last_stop
         assert last is not None and last.code == "script_not_running", (

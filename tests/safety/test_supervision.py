@@ -9,12 +9,12 @@ import threading
 
 import pytest
 
-from rtctl.bus import Keys
 from rtctl.config import load_config
-from rtctl.messages import EventMessage, SafetyStateMessage, decode
-from safety.access import generate_credentials, load_credentials, open_session
+from rtctl.protocol.bus import Keys, Role, open_session
+from rtctl.protocol.messages import EventMessage, SafetyStateMessage, decode
+from safety.access import generate_credentials, load_credentials, open_service_session
 from safety.audit import verify_file
-from safety.machine import Role, SafetyEvent, SafetyState
+from safety.machine import SafetyEvent, SafetyState
 from safety.supervision import Supervision
 
 KEYS = Keys()
@@ -73,7 +73,7 @@ def test_commands_over_zenoh_and_events_back(tmp_path):
         }
     )
     creds = load_credentials(generate_credentials(tmp_path / "credentials.toml"))
-    service = open_session(cfg.bus, Role.SERVICE, creds)
+    service = open_service_session(cfg.bus, creds)
     sup = Supervision(cfg, service, lambda r: None, audit_path=str(tmp_path / "audit.jsonl"))
     sup.start_publisher(rate_hz=200.0)
     _ready(sup)

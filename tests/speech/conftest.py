@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from rtctl.config import load_config
-from rtctl.language import CommandLanguage
-from speech.synthesis import Voice, espeak_available, synthesize
+from rtctl.protocol.language import CommandLanguage
+from speech.training.synthesis import Voice, espeak_available, synthesize
 
 RATE_HZ = 16000
 

@@ -11,11 +11,11 @@ pytestmark = pytest.mark.integration
 def test_speech_is_the_benchmark_name_and_voice_its_alias():
     from rtctl.bench import BENCHMARKS
 
-    assert BENCHMARKS["speech"][0] == BENCHMARKS["voice"][0] == "speech.bench_voice"
+    assert BENCHMARKS["speech"][0] == BENCHMARKS["voice"][0] == "rtctl.bench.voice"
 
 
 def test_tiny_held_out_run_writes_every_measure(tmp_path, espeak, capsys):
-    from speech import bench_voice
+    from rtctl.bench import voice as bench_voice
 
     out = tmp_path / "speech.json"
     args = argparse.Namespace(
@@ -39,8 +39,8 @@ def test_tiny_held_out_run_writes_every_measure(tmp_path, espeak, capsys):
 
 
 def test_validation_voices_are_neither_tuning_nor_held_out(tmp_path, espeak):
-    from speech import bench_voice
-    from speech.synthesis import HELD_OUT_VOICES, VALIDATION_VOICES
+    from rtctl.bench import voice as bench_voice
+    from speech.training.synthesis import HELD_OUT_VOICES, VALIDATION_VOICES
 
     out = tmp_path / "val.json"
     args = argparse.Namespace(
@@ -55,7 +55,7 @@ def test_validation_voices_are_neither_tuning_nor_held_out(tmp_path, espeak):
 
 
 def test_decode_benchmark_compares_the_trie_with_ctc_loss(tmp_path, capsys):
-    from speech import bench_decode
+    from rtctl.bench import decode as bench_decode
 
     out = tmp_path / "decode.json"
     assert bench_decode.run(argparse.Namespace(repeats=1, config=None, json=str(out))) == 0
@@ -70,7 +70,7 @@ def test_decode_benchmark_compares_the_trie_with_ctc_loss(tmp_path, capsys):
 
 
 def test_bench_refuses_a_bad_config_or_missing_weights_with_a_sentence(tmp_path, capsys):
-    from rtctl.cli import main
+    from rtctl.cli.__main__ import main
 
     bad = tmp_path / "bad.toml"
     bad.write_text("[speech.recognizer.neural]\nmin_member_agreement = 1.5\n")

@@ -1,6 +1,6 @@
 import pytest
 
-from rtctl.language import CommandLanguage
+from rtctl.protocol.language import CommandLanguage
 from speech.lexicon import pronunciations
 
 

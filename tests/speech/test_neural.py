@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from rtctl.config import ConfigError, load_config
-from rtctl.language import CONTROL_WORDS, CommandLanguage
+from rtctl.protocol.language import CONTROL_WORDS, CommandError, CommandLanguage
 from speech import neural
 from speech.settings import SpeechSettings
 
@@ -53,7 +53,7 @@ def test_out_of_grammar_speech_is_rejected(engine, say, text):
 
 
 def test_noise_only_is_rejected(engine, settings):
-    from speech.robot_noise import robot_noise
+    from speech.training.robot_noise import robot_noise
 
     for seed in range(3):
         x = 0.05 * robot_noise(32000, 16000, np.random.default_rng(seed))
@@ -86,7 +86,7 @@ def test_config_validation_names_the_key(tmp_path):
         path.write_text(body)
         with pytest.raises(ConfigError, match=key):
             load_config(path)
-    assert SpeechSettings().recognizer.engine in ("neural", "pocketsphinx", "both")
+    assert SpeechSettings().recognizer.engine in ("embedding", "neural", "pocketsphinx", "both")
 
 
 def test_corrupt_or_missing_weights_are_clear_errors(tmp_path, language):
@@ -113,7 +113,7 @@ def test_engine_choice(settings, language):
 def test_tiny_training_is_deterministic(settings, language, espeak):
     import torch
 
-    from speech.neural_train import train_recognizer
+    from speech.training.neural_train import train_recognizer
 
     s = settings.model_copy(deep=True)
     s.training.recognizer_utterances = 6
@@ -132,8 +132,8 @@ def test_tiny_training_is_deterministic(settings, language, espeak):
 
 
 def test_training_mix_snr_follows_the_configured_range(monkeypatch):
-    from speech import neural_train, robot_noise
-    from speech.train import wide_settings
+    from speech.training import neural_train, robot_noise
+    from speech.training.train import wide_settings
 
     drawn = []
 
@@ -146,20 +146,26 @@ def test_training_mix_snr_follows_the_configured_range(monkeypatch):
     noises = [np.zeros(32000, np.float32)]
     for snr_range in ((-8.0, 25.0), (-10.0, 15.0)):
         drawn.clear()
-        neural_train.make_batch(items, list(range(64)), noises, np.random.default_rng(3), 16000, 1e-4, snr_range)
+        neural_train.make_batch(
+            items, list(range(64)), noises, np.random.default_rng(3), 16000, 1e-4, snr_range
+        )
         assert drawn and min(drawn) >= snr_range[0] and max(drawn) <= snr_range[1]
         assert max(drawn) - min(drawn) > 0.6 * (snr_range[1] - snr_range[0])  # spread over the range
     # the default range takes the same draws as before the setting existed: the shipped batches
     a = neural_train.make_batch(items, list(range(8)), noises, np.random.default_rng(4), 16000, 1e-4)
-    b = neural_train.make_batch(items, list(range(8)), noises, np.random.default_rng(4), 16000, 1e-4, (-8.0, 25.0))
+    b = neural_train.make_batch(
+        items, list(range(8)), noises, np.random.default_rng(4), 16000, 1e-4, (-8.0, 25.0)
+    )
     assert np.array_equal(a[0], b[0])
-    wide = wide_settings(SpeechSettings.model_validate({"training": {"wide_recognizer": {"snr_min_db": -10}}}))
+    wide = wide_settings(
+        SpeechSettings.model_validate({"training": {"wide_recognizer": {"snr_min_db": -10}}})
+    )
     assert (wide.training.recognizer_snr_min_db, wide.training.recognizer_snr_max_db) == (-10.0, 25.0)
 
 
 def _planned_texts(monkeypatch, language, training: dict, n: int = 2000) -> list[str]:
     """The texts synthesize_items draws (synthesis replaced by silence: only the draws matter)."""
-    from speech import neural_train, synthesis
+    from speech.training import neural_train, synthesis
 
     monkeypatch.setattr(synthesis, "missing_synthesisers", lambda engines: [])
     s = SpeechSettings.model_validate({"training": training})
@@ -175,8 +181,8 @@ def _planned_texts(monkeypatch, language, training: dict, n: int = 2000) -> list
 
 
 def test_confusable_word_emphasis_draws_more_of_those_commands(monkeypatch, language):
-    from speech import neural_train
-    from speech.train import wide_settings
+    from speech.training import neural_train
+    from speech.training.train import wide_settings
 
     plain = _planned_texts(monkeypatch, language, {})
     # words without a fraction take exactly the default draws (the shipped networks' data)
@@ -213,7 +219,7 @@ def test_confusable_word_emphasis_draws_more_of_those_commands(monkeypatch, lang
 def test_training_negatives_and_masking(language):
     import torch
 
-    from speech import neural_train
+    from speech.training import neural_train
 
     rng = np.random.default_rng(0)
     vocab = set(language.vocabulary())
@@ -228,7 +234,8 @@ def test_training_negatives_and_masking(language):
 
 
 def test_near_misses_are_garbage_and_never_a_benchmark_item(language):
-    from speech import corpus, neural, neural_train
+    from speech import neural
+    from speech.training import corpus, neural_train
 
     vocab = set(language.vocabulary())
     assert not set(neural_train.NEAR_MISS_WORDS) & vocab  # look-alikes, never a command word
@@ -249,7 +256,7 @@ def test_near_misses_are_garbage_and_never_a_benchmark_item(language):
 
 
 def test_tract_perturbation():
-    from speech import neural_train
+    from speech.training import neural_train
 
     rng = np.random.default_rng(0)
     ds = [neural_train.tract_factor(rng) for _ in range(400)]
@@ -261,7 +268,7 @@ def test_tract_perturbation():
 
 @pytest.mark.integration
 def test_near_misses_switch_changes_only_the_mix(settings, language, espeak):
-    from speech import neural_train
+    from speech.training import neural_train
 
     s = settings.model_copy(deep=True)
     s.training.recognizer_synthesisers = ["espeak-ng"]  # CI has espeak-ng only
@@ -309,7 +316,7 @@ def test_partial_phrases_are_no_commands_and_cover_prefixes_and_lone_words():
     commands = {p for p, _ in neural.phrases(lang)}
     assert not commands & set(partials) and "stop" not in partials and len(set(partials)) == len(partials)
     for p in partials:
-        with pytest.raises(Exception):
+        with pytest.raises(CommandError):
             lang.parse(p)
 
 
@@ -549,7 +556,9 @@ def test_decode_threads_give_the_same_scores_as_one_after_another(engine, langua
     t = np.arange(24000) / 16000.0
     audio = (0.1 * np.sin(2 * np.pi * 220 * t) + 0.03 * rng.standard_normal(t.size)).astype(np.float32)
     others = tuple(engine.decoder.networks[1:])
-    serial = neural.NeuralDecoder(engine.decoder.network, engine.decoder.classes, language, extra_networks=others)
+    serial = neural.NeuralDecoder(
+        engine.decoder.network, engine.decoder.classes, language, extra_networks=others
+    )
     threaded = neural.NeuralDecoder(
         engine.decoder.network,
         engine.decoder.classes,

@@ -19,8 +19,8 @@ def _free_port() -> int:
 def test_node_publishes_voice_command_from_wav(tmp_path, config, language, say):
     import zenoh
 
-    from rtctl.bus import Keys, zenoh_config
-    from rtctl.messages import VoiceCommandMessage, decode
+    from rtctl.protocol.bus import Keys, zenoh_config
+    from rtctl.protocol.messages import VoiceCommandMessage, decode
     from speech.audio import read_wav, write_wav
     from speech.node import main, wav_blocks
     from speech.pipeline import VoicePipeline
@@ -87,19 +87,20 @@ def test_rtctl_listen_logs_in_as_operator_and_reaches_an_acl_enforcing_service(t
     """`rtctl listen --wav` against the service's session with passwords and the ACL (as `rtctl run`)."""
     import argparse
 
-    from rtctl.bus import Keys
+    from rtctl.cli import listen as cli
     from rtctl.config import load_config
-    from rtctl.messages import VoiceCommandMessage, decode
-    from safety.access import generate_credentials, load_credentials, open_session
+    from rtctl.protocol.bus import Keys, Role
+    from rtctl.protocol.messages import VoiceCommandMessage, decode
+    from safety.access import generate_credentials, load_credentials, open_service_session
     from safety.liveliness import declare_node_token
-    from safety.machine import Role
-    from speech import cli
     from speech.audio import write_wav
 
     creds_path = generate_credentials(tmp_path / "credentials.toml")
     ep = f"tcp/127.0.0.1:{_free_port()}"
     override = tmp_path / "bus.toml"
-    override.write_text(f'[bus]\nservice_endpoints = ["{ep}"]\n[bus.access]\ncredentials_file = "{creds_path}"\n')
+    override.write_text(
+        f'[bus]\nservice_endpoints = ["{ep}"]\n[bus.access]\ncredentials_file = "{creds_path}"\n'
+    )
     cfg = load_config(override)
     keys = Keys(cfg.bus.key_prefix)
     wav = tmp_path / "cmd.wav"
@@ -110,7 +111,7 @@ def test_rtctl_listen_logs_in_as_operator_and_reaches_an_acl_enforcing_service(t
         got.append(decode(VoiceCommandMessage, bytes(sample.payload.to_bytes())))
         arrived.set()
 
-    service = open_session(cfg.bus, Role.SERVICE, load_credentials(creds_path))  # enforces passwords + ACL
+    service = open_service_session(cfg.bus, load_credentials(creds_path))  # enforces passwords + ACL
     try:
         sub = service.declare_subscriber(keys.voice_command, on_command)
         token = declare_node_token(service, keys, Role.SERVICE, "test-service")

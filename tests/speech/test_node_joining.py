@@ -154,5 +154,6 @@ def test_a_joined_decode_can_be_held_to_a_higher_confidence(settings, language):
     strict = settings.model_copy(
         update={"endpoint": settings.endpoint.model_copy(update={"join_min_confidence": 1.0})}
     )
-    pipe, done = _run(strict, language, audio)  # the stand-in's 0.99 is below 1.0: the joined command is refused
+    # the stand-in's 0.99 is below 1.0: the joined command is refused
+    pipe, done = _run(strict, language, audio)
     assert [d.message for d in done] == [None, None] and pipe.decoded == [1, 2, 1]

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from speech import real_sweep
+from speech.training import real_sweep
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +121,7 @@ def test_real_speech_example_config_builds_and_recognizes(say):
     from pathlib import Path
 
     from rtctl.config import load_config
-    from rtctl.language import CommandLanguage
+    from rtctl.protocol.language import CommandLanguage
     from speech.pipeline import VoicePipeline
 
     path = Path(__file__).resolve().parents[2] / "config" / "examples" / "real-speech.toml"

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from speech import real_corpus
+from speech.training import real_corpus
 
 WORDS = ["stop", "go", "left", "yes", "no", "three", "seven", "alpha", "bravo", "mike", "zero"]
 
@@ -18,7 +18,7 @@ def folder(tmp_path_factory, settings, espeak):
     import soundfile
 
     from speech.audio import write_wav
-    from speech.synthesis import Voice, synthesize
+    from speech.training.synthesis import Voice, synthesize
 
     root = tmp_path_factory.mktemp("real")
     (root / "flac").mkdir()
@@ -88,7 +88,7 @@ def test_room_noise_is_the_quiet_part_of_the_recordings():
 
 
 def test_conditions_are_parsed_and_bad_ones_named():
-    from speech.bench_real import conditions
+    from rtctl.bench.voice_real import conditions
 
     assert conditions("clean,10,-5") == [None, 10.0, -5.0]
     with pytest.raises(ValueError, match="'loud'"):
@@ -108,7 +108,7 @@ def _args(folder, out, **kw):
 
 @pytest.mark.integration
 def test_real_benchmark_reports_every_kind_with_intervals(folder, tmp_path, capsys):
-    from speech import bench_voice
+    from rtctl.bench import voice as bench_voice
 
     out = tmp_path / "real.json"
     assert bench_voice.run(_args(folder, out)) == 0
@@ -127,7 +127,7 @@ def test_real_benchmark_reports_every_kind_with_intervals(folder, tmp_path, caps
 
 
 def test_real_benchmark_bad_folder_is_a_sentence(tmp_path, capsys):
-    from speech import bench_voice
+    from rtctl.bench import voice as bench_voice
 
     assert bench_voice.run(_args(tmp_path / "nowhere", tmp_path / "x.json")) == 2
     assert "no manifest.csv" in capsys.readouterr().out
@@ -163,8 +163,8 @@ def test_one_prolific_speaker_is_capped(folder, language, settings):
 def test_fine_tuning_runs_on_a_manifest_folder_and_checkpoints(tmp_path, settings, language, espeak):
     import soundfile
 
-    from speech import real_train
-    from speech.synthesis import Voice, synthesize
+    from speech.training import real_train
+    from speech.training.synthesis import Voice, synthesize
 
     speaker = next(f"speaker-{k}" for k in range(100) if real_corpus.split_of(f"speaker-{k}") == "train")
     held = next(f"speaker-{k}" for k in range(100) if real_corpus.split_of(f"speaker-{k}") == "test")

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from speech import recognize_cli
+from rtctl.cli import recognize as recognize_cli
 
 
 def _args(path, **kw):
@@ -24,11 +24,11 @@ def test_recognize_prints_one_json_object(tmp_path, capsys, say):
     out = json.loads(capsys.readouterr().out)
     assert out["command"] == "CM9" and out["text"] == "charlie mike nine"
     assert 0.0 < out["confidence"] <= 1.0 and out["latency_ms"] > 0.0
-    assert out["front_end"] == "raw" and out["engine"] == "neural"
+    assert out["front_end"] == "raw" and out["engine"] == "embedding"  # the default engine
 
 
 @pytest.mark.integration
-@pytest.mark.parametrize("engine", ["pocketsphinx", "both"])
+@pytest.mark.parametrize("engine", ["neural", "pocketsphinx", "both"])
 def test_engine_choice_reaches_the_result(tmp_path, capsys, say, engine):
     from speech.audio import write_wav
 

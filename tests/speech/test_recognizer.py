@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rtctl.language import Command, CommandKind
+from rtctl.protocol.language import Command, CommandKind
 
 pytestmark = pytest.mark.integration
 

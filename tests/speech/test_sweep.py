@@ -1,8 +1,8 @@
-"""speech.sweep: thresholds decided offline from a benchmark's per-clip records."""
+"""speech.training.sweep: thresholds decided offline from a benchmark's per-clip records."""
 
 import json
 
-from speech import sweep
+from speech.training import sweep
 
 
 def _rec(snr, truth, text, heard, confidence):

@@ -5,8 +5,8 @@ import shutil
 import numpy as np
 import pytest
 
-from speech import synthesis
-from speech.synthesis import SynthesisError, Voice
+from speech.training import synthesis
+from speech.training.synthesis import SynthesisError, Voice
 
 
 def test_voice_names_pick_the_synthesiser():
@@ -43,7 +43,9 @@ def test_the_variant_pool_has_no_held_out_or_validation_variant_or_dialect():
     assert twice == {"en-us+m3", "en-us+f5", "en-us+klatt", "en-us+f1"} and len(set(wide)) == len(wide) - 4
     benchmark = synthesis.HELD_OUT_VOICES + synthesis.VALIDATION_VOICES
     benchmark_variants = {_parts(v)[1] for v in benchmark} - {""}
-    assert benchmark_variants == {"m1", "f2", "klatt3", "m6", "f4", "m2", "m4", "f3", "klatt2", "m7", "m5", "klatt4"}
+    assert benchmark_variants == {
+        "m1", "f2", "klatt3", "m6", "f4", "m2", "m4", "f3", "klatt2", "m7", "m5", "klatt4"
+    }
     assert not benchmark_variants & set(synthesis.TRAINING_VARIANTS)
     # the held-out voices' own dialects (en-us-nyc, en-gb-x-gbclan) are never spoken in training
     assert not {"en-us-nyc", "en-gb-x-gbclan"} & set(synthesis.TRAINING_DIALECTS)

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from speech import train
+from rtctl.cli import train
 
 pytestmark = pytest.mark.integration
 
@@ -54,7 +54,7 @@ def test_same_seed_same_weights_and_they_load(tmp_path, settings, espeak):
     from speech.verifier import Verifier
 
     assert "<garbage>" in Verifier.load(a / "verifier.pt").classes
-    from rtctl.language import CommandLanguage
+    from rtctl.protocol.language import CommandLanguage
     from speech.neural import NeuralDecoder
 
     assert NeuralDecoder.load(a / "recognizer.pt", CommandLanguage()).classes[-1] == "<garbage>"

@@ -225,7 +225,10 @@ function showSafety(s) {
 function onEnvelope(env) {
   const receivedS = wallNow();
   handle(env);
-  if (pendingAck) pendingAck.received_s = receivedS;  // the bench splits transport from drawing
+  if (pendingAck) {  // hop stamps for the bench: bridge's Zenoh callback, this handler
+    pendingAck.bridge_s = env.bridge_time_s;
+    pendingAck.received_s = receivedS;
+  }
   if (xrActive) {  // the headset's frame loop draws it, and acknowledges after the frame that did
     if (pendingAck) { app.queueXrAck(pendingAck); pendingAck = null; }
     return;

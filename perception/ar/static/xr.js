@@ -171,6 +171,7 @@ export function initXr(app) {
 
   function onFrame(time, frame) {
     if (!frame) return;
+    const frameStartS = wallNow();
     const acks = queuedAcks.splice(0);  // selections handled before this frame began
     const viewer = frame.getViewerPose(refSpace);
     if (viewer) {
@@ -245,7 +246,9 @@ export function initXr(app) {
       gl.readPixels(px, py, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, onePixel);
       frameRecord.targetPixel = Array.from(onePixel);
       const t = wallNow();
-      for (const ack of acks) app.sendAck({ ...ack, mode: 'xr', shown_s: t, frame_s: t, xr_frame: xr.frames });
+      for (const ack of acks) {
+        app.sendAck({ ...ack, mode: 'xr', frame_start_s: frameStartS, shown_s: t, frame_s: t, xr_frame: xr.frames });
+      }
     }
     xr.lastFrame = frameRecord;
   }
@@ -285,6 +288,13 @@ export function initXr(app) {
     renderer.autoClear = false;  // two passes a frame: scene, then the live objects over it
     renderer.info.autoReset = false;  // count both passes
     renderer.xr.setReferenceSpaceType('local');
+    // software WebGL pays per pixel: the XR framebuffer at the desktop view's half resolution there.
+    // ?xrscale=F overrides (benchmarks compare).  A headset honours the factor; IWER ignores it and
+    // sizes its canvas to the window, so in the emulator the canvas is resized after the session starts.
+    const scaleParam = parseFloat(new URLSearchParams(location.search).get('xrscale'));
+    const fbScale = scaleParam > 0 && scaleParam <= 1 ? scaleParam : (state.software ? 0.5 : 1.0);
+    renderer.xr.setFramebufferScaleFactor(fbScale);
+    xr.framebufferScale = fbScale;
     const overlay = document.getElementById('hud');
     session = await navigator.xr.requestSession('immersive-ar', {
       requiredFeatures: ['local'],
@@ -294,6 +304,12 @@ export function initXr(app) {
     session.addEventListener('end', onEnd);
     session.addEventListener('select', onSelect);
     await renderer.xr.setSession(session);
+    if (state.xrEmulated && fbScale < 1) {
+      const c = renderer.domElement;
+      c.width = Math.max(1, Math.round(window.innerWidth * fbScale));
+      c.height = Math.max(1, Math.round(window.innerHeight * fbScale));
+    }
+    xr.framebuffer = [renderer.getContext().drawingBufferWidth, renderer.getContext().drawingBufferHeight];
     refSpace = renderer.xr.getReferenceSpace();
     viewerSpace = await session.requestReferenceSpace('viewer');
     try {

@@ -1,0 +1,207 @@
+"""Choosing the embedding engine's thresholds offline from a `bench speech --real` run's records.
+
+Run the benchmark with the embedding engine at thresholds that decide nothing away (every posterior
+and the word verifier's agreement land in the per-trial records; config/examples/embedding-sweep.toml),
+then::
+
+    python -m speech.training.embedding_sweep V.json [--max-false 1 --max-oog 2 --max-noise 0.5]
+
+replays the engine's decision (speech/embedding.py) for every threshold combination on the grid and
+prints the ones that keep, at every condition of the run, false commands <= --max-false % of the
+command trials, out-of-grammar accepts <= --max-oog % and noise accepts <= --max-noise %, best first
+(most exact commands over all conditions).  Stop's threshold is never above the others' (the
+asymmetric policy).  Choose on validation speakers only; measure the choice on the test part once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+
+from rtctl.protocol.language import CONTROL_WORDS, CommandError, CommandKind, CommandLanguage
+
+GRID = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 0.97, 0.99)
+WORD_GRID = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+
+
+def _best(p: dict, by_cmd: dict, language) -> str:
+    """The winning class with the phrases of one command added up (the engine's rule): a control
+    phrase (the first of its command), or coordinate / garbage / noise."""
+    scores = {c: q for c, q in p.items() if c not in CONTROL_WORDS}
+    first = {}
+    for c in sorted(CONTROL_WORDS):
+        first.setdefault(language.parse(c).canonical, c)
+    scores.update({first[k]: q for k, q in by_cmd.items()})
+    return max(scores, key=scores.__getitem__)
+
+
+def decide(rec: dict, t: dict, language: CommandLanguage) -> str | None:
+    """The canonical command the engine would accept for one record at thresholds ``t`` (stop, motion,
+    control, target, word), or None."""
+    from speech.embedding import COORDINATE, classes, threshold_kind
+
+    p = {c: float(rec.get(f"p_{c}", 0.0)) for c in classes()}
+    by_cmd: dict[str, float] = {}
+    for c in CONTROL_WORDS:
+        k = language.parse(c).canonical
+        by_cmd[k] = by_cmd.get(k, 0.0) + p[c]
+    stop = language.parse("stop").canonical
+    if by_cmd[stop] >= t["stop"]:
+        return stop
+    best = _best(p, by_cmd, language)
+    if best in CONTROL_WORDS:
+        cmd = language.parse(best)
+        return cmd.canonical if by_cmd[cmd.canonical] >= t[threshold_kind(cmd)] else None
+    if best == COORDINATE and p[COORDINATE] >= t["target"]:
+        try:
+            cmd = language.parse(rec.get("heard") or "")
+        except CommandError:
+            return None
+        if cmd.kind is CommandKind.TARGET and float(rec.get("word_agreement", 0.0)) >= t["word"]:
+            return cmd.canonical
+    return None
+
+
+def tally(records: list[dict], t: dict, language) -> dict:
+    """Per condition: exact / false of command trials, accepts of out-of-grammar and noise (counts, n)."""
+    out: dict = {}
+    for r in records:
+        c = out.setdefault(r["condition"], {"control": [0, 0, 0], "coordinate": [0, 0, 0],
+                                            "out_of_grammar": [0, 0], "noise": [0, 0]})
+        got = decide(r, t, language)
+        row = c[r["kind"]]
+        if r["kind"] in ("control", "coordinate"):
+            row[0] += got == r["truth"]
+            row[1] += got is not None and got != r["truth"]
+            row[2] += 1
+        else:
+            row[0] += got is not None
+            row[1] += 1
+    return out
+
+
+def _columns(records: list[dict], language) -> dict:
+    """Per record, what the decision needs (numpy arrays): the vectorised form of :func:`decide`."""
+    import numpy as np
+
+    from speech.embedding import COORDINATE, classes, threshold_kind
+
+    stop = language.parse("stop").canonical
+    kinds = {"motion": 0, "control": 1, "stop": 2}
+    col = {k: [] for k in ("p_stop", "best_kind", "best_conf", "best_cmd", "coord_ok", "p_coord", "word",
+                           "coord_cmd", "cond", "kind", "truth")}
+    for r in records:
+        p = {c: float(r.get(f"p_{c}", 0.0)) for c in classes()}
+        by_cmd: dict[str, float] = {}
+        for c in CONTROL_WORDS:
+            k = language.parse(c).canonical
+            by_cmd[k] = by_cmd.get(k, 0.0) + p[c]
+        best = _best(p, by_cmd, language)
+        col["p_stop"].append(by_cmd[stop])
+        if best in CONTROL_WORDS:
+            cmd = language.parse(best)
+            col["best_kind"].append(kinds[threshold_kind(cmd)])
+            col["best_conf"].append(by_cmd[cmd.canonical])
+            col["best_cmd"].append(cmd.canonical)
+        else:
+            col["best_kind"].append(-1)
+            col["best_conf"].append(0.0)
+            col["best_cmd"].append(None)
+        target = None
+        if best == COORDINATE:
+            try:
+                cmd = language.parse(r.get("heard") or "")
+                target = cmd.canonical if cmd.kind is CommandKind.TARGET else None
+            except CommandError:
+                target = None
+        col["coord_ok"].append(target is not None)
+        col["coord_cmd"].append(target)
+        col["p_coord"].append(p[COORDINATE])
+        col["word"].append(float(r.get("word_agreement", 0.0)))
+        col["cond"].append(r["condition"])
+        col["kind"].append(r["kind"])
+        col["truth"].append(r["truth"])
+    text = ("best_cmd", "coord_cmd", "truth", "cond", "kind")
+    out = {k: np.asarray(v, dtype=object if k in text else float) for k, v in col.items()}
+    out["stop"] = stop
+    return out
+
+
+def tally_fast(cols: dict, t: dict) -> dict:
+    """:func:`tally` on the columns of :func:`_columns`."""
+    import numpy as np
+
+    stop_hit = cols["p_stop"] >= t["stop"]
+    thr = np.select([cols["best_kind"] == 0, cols["best_kind"] == 1, cols["best_kind"] == 2],
+                    [t["motion"], t["control"], t["stop"]], 2.0)
+    ctrl_hit = ~stop_hit & (cols["best_kind"] >= 0) & (cols["best_conf"] >= thr)
+    coord_hit = (~stop_hit & cols["coord_ok"].astype(bool) & (cols["p_coord"] >= t["target"])
+                 & (cols["word"] >= t["word"]))
+    got = np.where(stop_hit, cols["stop"], np.where(ctrl_hit, cols["best_cmd"],
+                                                    np.where(coord_hit, cols["coord_cmd"], None)))
+    accepted = stop_hit | ctrl_hit | coord_hit
+    right = accepted & (got == cols["truth"])
+    out = {}
+    for cond in sorted(set(cols["cond"])):
+        m = cols["cond"] == cond
+        c = {}
+        for kind in ("control", "coordinate"):
+            k = m & (cols["kind"] == kind)
+            c[kind] = [int(right[k].sum()), int((accepted & ~right)[k].sum()), int(k.sum())]
+        for kind in ("out_of_grammar", "noise"):
+            k = m & (cols["kind"] == kind)
+            c[kind] = [int(accepted[k].sum()), int(k.sum())]
+        out[cond] = c
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("runs", nargs="+", help="bench speech --real --json files (embedding engine records)")
+    ap.add_argument("--system", default="embedding/raw")
+    ap.add_argument("--max-false", type=float, default=1.0, help="%% of command trials, every condition")
+    ap.add_argument("--max-oog", type=float, default=2.0)
+    ap.add_argument("--max-noise", type=float, default=0.5)
+    ap.add_argument("--top", type=int, default=10)
+    args = ap.parse_args(argv)
+    language = CommandLanguage()
+    records = []
+    for path in args.runs:
+        with open(path) as fh:
+            records += [r for r in json.load(fh)["clips"] if r["system"] == args.system]
+    if not records or "p_stop" not in records[0]:
+        print(f"no embedding records of {args.system} in {', '.join(args.runs)}")  # noqa: T201
+        return 2
+    cols = _columns(records, language)
+    found = []
+    for stop, motion, control, target, word in itertools.product(GRID, GRID, GRID, GRID, WORD_GRID):
+        if stop > min(motion, control):
+            continue
+        t = {"stop": stop, "motion": motion, "control": control, "target": target, "word": word}
+        per = tally_fast(cols, t)
+        ok, exact = True, 0
+        for c in per.values():
+            n_cmd = c["control"][2] + c["coordinate"][2]
+            false = c["control"][1] + c["coordinate"][1]
+            ok &= 100.0 * false / max(1, n_cmd) <= args.max_false
+            ok &= 100.0 * c["out_of_grammar"][0] / max(1, c["out_of_grammar"][1]) <= args.max_oog
+            ok &= 100.0 * c["noise"][0] / max(1, c["noise"][1]) <= args.max_noise
+            exact += c["control"][0] + c["coordinate"][0]
+        if ok:
+            found.append((exact, -stop, t, per))
+    found.sort(key=lambda f: (f[0], f[1]), reverse=True)
+    print(f"{len(records)} records; {len(found)} threshold sets within the limits")  # noqa: T201
+    for exact, _, t, per in found[: args.top]:
+        cells = "; ".join(
+            f"{cond}: control {c['control'][0]}/{c['control'][2]} ({c['control'][1]} false), coordinate "
+            f"{c['coordinate'][0]}/{c['coordinate'][2]} ({c['coordinate'][1]} false), OOG "
+            f"{c['out_of_grammar'][0]}/{c['out_of_grammar'][1]}, noise {c['noise'][0]}/{c['noise'][1]}"
+            for cond, c in sorted(per.items())
+        )
+        print(f"exact {exact}: " + " ".join(f"{k}={v:g}" for k, v in t.items()) + f" | {cells}")  # noqa: T201
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,231 @@
+"""The embedding engine (speech/embedding.py): decision rules with a stand-in classifier, the shipped
+classifier on espeak-ng speech, and (when the shared recordings are there) on real held-out speakers."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from speech import embedding
+
+REAL = Path(__file__).resolve().parents[3] / "shared" / "data" / "realspeech"
+if not REAL.is_dir():
+    REAL = Path("/work/shared/data/realspeech")
+
+
+def test_classes_and_labels(language):
+    names = embedding.classes()
+    assert names[-3:] == [embedding.COORDINATE, embedding.GARBAGE, embedding.NOISE]
+    assert "stop" in names and "show path" in names and len(names) == 17
+    assert embedding.label_of(language, "left") == "left"
+    assert embedding.label_of(language, "alpha bravo three") == embedding.COORDINATE
+    for text in ("alpha bravo", "yes", "", "show", "stop stop", "alpha bravo three three"):
+        assert embedding.label_of(language, text) == embedding.GARBAGE, text
+
+
+class _FixedNet:
+    """Stands in for the classifier: the posteriors given (the rest of the mass on garbage)."""
+
+    def __init__(self, probs: dict[str, float]):
+        names = embedding.classes()
+        p = np.zeros(len(names))
+        for k, v in probs.items():
+            p[names.index(k)] = v
+        p[names.index(embedding.GARBAGE)] += 1.0 - p.sum()
+        self.logits = np.log(np.maximum(p, 1e-9))
+
+    def __call__(self, emb, mask):
+        import torch
+
+        return torch.tensor(self.logits, dtype=torch.float32)[None]
+
+
+class _Decoder:
+    def __init__(self, text):
+        self.text = text
+
+    def decode(self, samples):
+        return self.text, [(w, 0, 10) for w in self.text.split()], 100
+
+
+def _engine(language, settings, probs, decoded="alpha bravo three"):
+    eng = object.__new__(embedding.EmbeddingRecognizer)
+    eng.language, eng.settings = language, settings.recognizer
+    eng.net, eng.classes, eng.words = _FixedNet(probs), embedding.classes(), None
+    eng.embed = lambda x: np.zeros((5, embedding.EMBED_DIM), np.float32)
+    eng._coordinates, eng._rate = _Decoder(decoded), 16000
+    return eng
+
+
+def test_stop_wins_at_its_lower_threshold(language, settings):
+    x = np.zeros(16000, np.float32)
+    e = settings.recognizer.embedding
+    assert e.min_confidence_stop < min(e.min_confidence_motion, e.min_confidence_control)
+    r = _engine(language, settings, {"stop": e.min_confidence_stop + 0.01}).recognize(x)
+    # garbage held the larger share, stop its threshold
+    assert r.canonical == language.parse("stop").canonical and r.reason == "accepted"
+    r = _engine(language, settings, {"left": e.min_confidence_motion - 0.01}).recognize(x)
+    assert r.command is None and r.reason == "low_confidence"
+    r = _engine(language, settings, {"left": e.min_confidence_motion + 0.01}).recognize(x)
+    assert r.canonical == language.parse("left").canonical
+    # go and confirm are one command: their posteriors add up
+    half = e.min_confidence_motion / 2 + 0.01
+    r = _engine(language, settings, {"go": half, "confirm": half}).recognize(x)
+    assert r.canonical == language.parse("go").canonical
+    assert dict(r.evidence)["p_go"] == pytest.approx(half, abs=1e-4)
+
+
+def test_coordinates_come_from_the_decoder_and_must_be_targets(language, settings):
+    x = np.zeros(16000, np.float32)
+    high = {embedding.COORDINATE: 0.99}
+    ab3 = language.parse("alpha bravo three").canonical
+    assert _engine(language, settings, high).recognize(x).canonical == ab3
+    r = _engine(language, settings, high, decoded="stop").recognize(x)
+    assert r.command is None and r.reason == "not_a_target"
+    r = _engine(language, settings, high, decoded="alpha bravo").recognize(x)
+    assert r.command is None and r.reason == "incomplete_target"
+    r = _engine(language, settings, {embedding.COORDINATE: 0.4}).recognize(x)  # not the best class
+    assert r.command is None and r.reason == "no_command"
+    r = _engine(language, settings, {embedding.NOISE: 0.99}).recognize(x)
+    assert r.command is None and r.reason == "noise"
+
+
+def test_missing_package_is_named(monkeypatch):
+    monkeypatch.setattr(embedding.importlib.util, "find_spec", lambda name: None)
+    with pytest.raises(ValueError, match="openwakeword==0.4.0"):
+        embedding.model_dir()
+
+
+def test_corrupt_weights_are_named(tmp_path):
+    bad = tmp_path / "embedding_classifier.pt"
+    bad.write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="cannot load embedding classifier"):
+        embedding.load_classifier(bad)
+    with pytest.raises(ValueError, match="missing"):
+        embedding.load_classifier(tmp_path / "absent.pt")
+
+
+@pytest.fixture(scope="module")
+def engine(language, settings):
+    return embedding.EmbeddingRecognizer(language, settings.recognizer, settings.audio.sample_rate_hz,
+                                         coordinates=_Decoder(""))
+
+
+def test_embedding_shape_and_models_come_from_the_package():
+    d = embedding.model_dir()
+    assert d.parts[-3:] == ("openwakeword", "resources", "models")
+    e = embedding.SpeechEmbedding()
+    out = e(np.random.default_rng(0).standard_normal(32000).astype(np.float32) * 0.01)
+    # 2 s: 198 log-mel frames, 76-frame windows every 8 frames
+    assert out.shape[1] == embedding.EMBED_DIM and 14 <= out.shape[0] <= 16
+    assert np.all(np.isfinite(out))
+    assert e(np.zeros(100, np.float32)).shape[0] >= 1  # short input padded, not an error
+    # only the two ONNX files are read: openWakeWord's own code (its model downloader) never runs
+    assert "openwakeword" not in sys.modules
+
+
+def test_shipped_classifier_on_espeak_speech(engine, say, language):
+    """The shipped weights hear clear synthetic control words and reject noise and a sentence."""
+    heard = {w: engine.recognize(say(w)).canonical for w in ("stop", "left", "cancel", "disarm")}
+    assert heard["stop"] == language.parse("stop").canonical, heard
+    right = sum(heard[w] == language.parse(w).canonical for w in heard)
+    assert right >= 3, heard
+    assert engine.recognize(say("the weather is nice today")).command is None
+    floor = (np.random.default_rng(3).standard_normal(24000) * 3e-3).astype(np.float32)
+    assert engine.recognize(floor).command is None
+
+
+def test_shipped_engine_on_committed_fixtures(language, settings):
+    """End to end through pocketsphinx for the coordinate: a clean target and a confirm are accepted,
+    noise only and a sentence are rejected (committed espeak-ng fixtures, no shared data)."""
+    from speech.audio import read_wav
+
+    fixtures = Path(__file__).resolve().parent / "fixtures"
+    eng = embedding.EmbeddingRecognizer(language, settings.recognizer, settings.audio.sample_rate_hz)
+
+    def heard(name):
+        return eng.recognize(read_wav(fixtures / name, settings.audio)).canonical
+
+    assert heard("cm9_clean.wav") == language.parse("charlie mike nine").canonical
+    assert heard("confirm_20db.wav") == language.parse("confirm").canonical
+    assert heard("noise_only.wav") is None
+    assert heard("oog_clean.wav") is None
+
+
+@pytest.mark.skipif(not (REAL / "manifest.csv").is_file(), reason="shared real recordings not here")
+def test_shipped_classifier_on_held_out_real_speakers(engine, settings, language):
+    """Test-part speakers (never trained on), up to 10 clips a word: most control words right, few false
+    (measured on the test part: 71 % exact, 0.6 % false, speech/NOTES.md)."""
+    from speech.training.real_corpus import kind_of, place, read_audio_file, read_manifest, split_of
+
+    per_word: dict[str, list] = {}
+    for r in read_manifest(REAL):
+        if split_of(r.speaker) == "test" and kind_of(language, r.transcript) == "control":
+            per_word.setdefault(r.transcript, []).append(r)
+    recs = [r for rs in per_word.values() for r in rs[::max(1, len(rs) // 10)][:10]]
+    assert len(recs) >= 30
+    exact = false = 0
+    for r in recs:
+        x = place(read_audio_file(r.path, settings.audio), 16000)
+        got = engine.recognize(x).canonical
+        exact += got == language.parse(r.transcript).canonical
+        false += got is not None and got != language.parse(r.transcript).canonical
+    assert exact >= 0.5 * len(recs) and false <= 0.05 * len(recs), (exact, false, len(recs))
+
+
+def test_offline_sweep_replays_the_engine(language, settings):
+    """speech.training.embedding_sweep decides every record as the engine would (scalar and vectorised
+    forms)."""
+    from speech.training import embedding_sweep
+
+    x = np.zeros(16000, np.float32)
+    cases = [({"stop": 0.35}, "", "control", "stop"), ({"left": 0.8}, "", "control", "left"),
+             ({"go": 0.3, "confirm": 0.3}, "", "control", "go"), ({embedding.NOISE: 0.9}, "", "noise", None),
+             ({embedding.COORDINATE: 0.95}, "alpha bravo three", "coordinate", "alpha bravo three"),
+             ({embedding.COORDINATE: 0.95}, "alpha charlie three", "coordinate", "alpha bravo three"),
+             ({embedding.COORDINATE: 0.95}, "alpha bravo", "coordinate", "alpha bravo three")]
+    records = []
+    for probs, decoded, kind, truth in cases:
+        r = _engine(language, settings, probs, decoded=decoded or "stop").recognize(x)
+        rec = {"condition": "clean", "kind": kind, "heard": r.text,
+               "truth": language.parse(truth).canonical if truth else None, **dict(r.evidence)}
+        records.append(rec)
+    t = {"stop": 0.3, "motion": 0.55, "control": 0.7, "target": 0.5, "word": 0.5}
+    got = [embedding_sweep.decide(r, t, language) for r in records]
+    assert got[:3] == [language.parse(w).canonical for w in ("stop", "left", "go")]
+    assert got[3] is None and got[4] == language.parse("alpha bravo three").canonical and got[6] is None
+    slow = embedding_sweep.tally(records, t, language)
+    fast = embedding_sweep.tally_fast(embedding_sweep._columns(records, language), t)
+    assert slow == fast
+    assert fast["clean"]["coordinate"] == [1, 1, 3] and fast["clean"]["control"] == [3, 0, 3]
+
+
+def test_classifier_fit_learns_and_is_deterministic():
+    """The recipe's fit on stand-in embeddings (a class = a direction in the 96-d space, variable lengths):
+    it separates held-back examples, and the same seed gives the same weights."""
+    import torch
+
+    from speech.training.embedding_train import fit, fit_words
+
+    rng = np.random.default_rng(0)
+    n_cls = len(embedding.classes())
+    centres = rng.standard_normal((n_cls, embedding.EMBED_DIM)).astype(np.float32)
+    labels = rng.integers(0, n_cls, 600)
+    feats = [(centres[k] + 0.8 * rng.standard_normal((int(rng.integers(6, 20)), embedding.EMBED_DIM)))
+             .astype(np.float32) for k in labels]
+    quiet = lambda *_: None  # noqa: E731
+    net, report = fit(feats[:500], labels[:500], seed=3, epochs=3, progress=quiet, batch=32)
+    held = zip(feats[500:], labels[500:], strict=True)
+    right = sum(int(np.argmax(embedding.posteriors(net, f))) == k for f, k in held)
+    assert right >= 90, right  # of 100; chance is 6
+    again, _ = fit(feats[:500], labels[:500], seed=3, epochs=3, progress=quiet, batch=32)
+    for a, b in zip(net.state_dict().values(), again.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    words = np.stack([embedding.word_window(f, 40.0) for f in feats]).astype(np.float32)
+    wnet, wrep = fit_words(words[:500], labels[:500] % 5, 5, seed=3, epochs=4, progress=quiet)
+    with torch.no_grad():
+        pred = wnet(torch.from_numpy(words[500:])).argmax(1).numpy()
+    assert (pred == labels[500:] % 5).mean() >= 0.8
