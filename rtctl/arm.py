@@ -251,6 +251,11 @@ class ArmAdapter:
                 setattr(self, name, None)
 
     # ------------------------------------------------------------------ state
+    def stale_cause(self) -> str:
+        """Which side held a late state back, for a stop's sentence: nothing to add here (ur-rtde's
+        receive thread runs in this process; :class:`rtctl.arm_process.ArmProcess` can tell more)."""
+        return ""
+
     def read_state(self) -> ArmState:
         """Read the latest state the controller streamed (no round trip)."""
         r, c = self._receive, self._control  # locals: a recovery thread may replace them meanwhile

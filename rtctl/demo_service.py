@@ -36,7 +36,7 @@ class SimulatorStalled(RuntimeError):
 
 # stops a stalled machine causes: the stream, the loop, the live registration or the RTDE watchdog late
 MACHINE_STALL_STOPS = frozenset({
-    "arm_state_stale", "loop_starved", "overrun_streak", "stale_robot_state", "stale_registration",
+    "arm_state_stale", "loop_starved", "overrun_streak", "stale_registration",
     "script_not_running",
 })
 
@@ -71,6 +71,7 @@ def run_service_demo(cfg, sim, say) -> None:
     from rtctl.targeting import Targeting
     from safety.access import generate_credentials, load_credentials, open_service_session
     from safety.liveliness import declare_node_token
+    from safety.reactions import ArmReactions
 
     tmp = Path(tempfile.mkdtemp(prefix="rtctl-demo-"))
     # the demo's camera runs inside the service's process: rendered disc markers cost ~5 ms of CPU a frame,
@@ -86,7 +87,8 @@ def run_service_demo(cfg, sim, say) -> None:
     say("teach mode: the operator guides the needle tip to each skin marker and says 'mark'")
     arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
     arm.connect()
-    loop = ControlLoop(cfg, arm)  # keeps the RTDE watchdog kicked while the hand guides the arm
+    # keeps the RTDE watchdog kicked while the hand guides the arm
+    loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop, arm.stale_cause))
     loop.start()
     try:
         loop.call(lambda: arm.teach_mode(True), timeout_s=10.0)  # every arm command from the loop thread

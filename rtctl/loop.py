@@ -8,12 +8,11 @@ with the configured deceleration).
 
 Each cycle:
 1. stop flag -> servoStop(deceleration) and latch "halted" (until :meth:`clear_halt`);
-2. read the arm state; run posted work (gateway, supervisor) and the hooks;
-3. built-in reactions: arm disconnected, arm state stale (frozen or delayed
-   stream), control script not running, protective / emergency stop, trajectory error, target refused
-   by the limit check, a streak of overruns -> stop with a reason code;
-4. while active: one Ruckig step + correction (breathing, bounded by its
-   provider) -> limit check -> servoL; otherwise kick the RTDE watchdog;
+2. read the arm state (a failed read halts) and measure the cycle (state age, lateness, gap);
+3. run posted work, then the stop reactions (``reactions``: every stop condition, from
+   ``safety/reactions.py``), then the other hooks; a stop asked for halts now;
+4. while active: one Ruckig step + correction (breathing, bounded by its provider) -> limit check ->
+   servoL (a trajectory error or a refused target halts); otherwise kick the RTDE watchdog;
 5. pace to the next period (overruns counted and skipped, never bunched).
 """
 
@@ -36,6 +35,7 @@ from .arm import ArmError, ArmState
 from .cpu_latency import CpuLatencyRequest
 from .motion import CartesianTrajectory, StepStatus, check_servo_target, validate_limits
 from .pacer import Pacer
+from .protocol.codes import StopCode, stop_message
 
 log = logging.getLogger(__name__)
 
@@ -84,14 +84,28 @@ class ControlLoop:
     ----------
     config : rtctl.config.Config
     arm : ArmAdapter (or anything with read_state/servo_l/servo_stop/kick_watchdog/set_digital_out)
+    reactions : callable(loop, arm_state, now_s)
+        evaluates every stop condition once per cycle and asks for a stop with :meth:`request_stop`:
+        the safety supervisor's cycle (``rtctl.service``), or ``safety.reactions.ArmReactions`` for a
+        loop without one.  The loop itself halts only for what concerns its own write.
     clock : monotonic clock (s); injectable for tests.
     record_cycles : int
         how many :class:`CycleRecord` to keep (0: none; benchmarks keep all).
     """
 
-    def __init__(self, config, arm, *, clock: Callable[[], float] = time.monotonic, record_cycles: int = 0):
+    def __init__(
+        self,
+        config,
+        arm,
+        *,
+        reactions: Callable[["ControlLoop", ArmState, float], None],
+        clock: Callable[[], float] = time.monotonic,
+        record_cycles: int = 0,
+    ):
         self.config = config
         self.arm = arm
+        # the stop reactions, run every cycle before the other hooks: there is no loop without them
+        self.reactions = reactions
         self.period_s = 1.0 / config.loop.rate_hz
         validate_limits(config.limits, self.period_s)
         self.clock = clock
@@ -126,10 +140,10 @@ class ControlLoop:
         self._shutdown = threading.Event()
         self._waiters: list[tuple[Callable[["ControlLoop"], bool], threading.Event]] = []
         self._clock_offset: float | None = None
-        self.state_age_s = 0.0
-        self._stale_deferred = False  # the last stale verdict was left to this cycle (a late wake-up)
+        self.state_age_s = 0.0  # how late the arm state is (controller timestamp against the loop clock)
+        self.cycle_late_s = 0.0  # how late this cycle started against its deadline
+        self.cycle_gap_s = 0.0  # time since the previous cycle started
         self._last_cycle_start_s: float | None = None  # loop clock, for the gap between cycles
-        self.stale_deferrals = 0
         self._kick_withheld = False
         self.kicks_withheld = 0  # cycles on which a late stream held the watchdog kick back
 
@@ -238,7 +252,7 @@ class ControlLoop:
         t0 = self.clock()
         try:
             st = self.state
-            if code == "arm_disconnected" or (st is not None and not st.connected):
+            if code == StopCode.ARM_DISCONNECTED or (st is not None and not st.connected):
                 # no command on a dead link: ur-rtde would block this thread in its automatic reconnect;
                 # the controller halts the arm by itself when the RTDE watchdog stops being kicked
                 log.error("stop %s: the link to the arm is down; the controller's watchdog halts it", code)
@@ -304,14 +318,24 @@ class ControlLoop:
         except ArmError as exc:
             state = None
             if not self._halted:
-                call_us += self._halt("arm_disconnected", f"reading the arm state failed: {exc}")
+                call_us += self._halt(
+                    StopCode.ARM_DISCONNECTED.value,
+                    stop_message(StopCode.ARM_DISCONNECTED, f"reading the arm state failed: {exc}"),
+                )
             if self.state is not None:
                 # the last reading, marked disconnected: the hooks (supervisor, commands, a reset) keep
                 # running while the adapter has no link (between an abandoned and a new connection)
                 state = replace(self.state, connected=False, program_running=False)
         self.state = state if state is not None else self.state
         now = self.clock()
-        # posted work and hooks (gateway, supervisor, stop reactions)
+        # the loop's own measurements of this cycle, read by the stop reactions
+        self.cycle_late_s = t0 - self.pacer.deadline
+        self.cycle_gap_s = 0.0 if self._last_cycle_start_s is None else t0 - self._last_cycle_start_s
+        self._last_cycle_start_s = t0
+        if state is not None:
+            self.state_age_s = self._state_age_s(state, now)
+        # posted work, then the stop reactions (with a supervisor: its cycle, commands after the
+        # reactions), then the other hooks
         while True:
             try:
                 work = self._inbox.get_nowait()
@@ -322,36 +346,13 @@ class ControlLoop:
             except Exception:
                 log.exception("posted work failed")
         if state is not None:
-            for hook in self.hooks:
+            for hook in (self.reactions, *self.hooks):
                 try:
                     hook(self, state, now)
                 except Exception:
                     log.exception("loop hook failed")
-                    self.request_stop("hook_failed", "a supervisor hook raised; stopping to be safe")
-        # 3. built-in reactions
-        late_s = t0 - self.pacer.deadline
-        gap_s = 0.0 if self._last_cycle_start_s is None else t0 - self._last_cycle_start_s
-        self._last_cycle_start_s = t0
-        if self.active and not self._halted and gap_s > self.config.loop.max_state_age_s:
-            # the loop itself was held off its CPU (asleep or mid-cycle) longer than any input may be
-            # old: for that long nothing watched the motion, so it does not go on as if nothing happened
-            self.request_stop(
-                "loop_starved",
-                f"the control loop ran {gap_s * 1000:.0f} ms after its previous cycle (limit "
-                f"{self.config.loop.max_state_age_s * 1000:.0f} ms): its CPU was taken by other work",
-            )
-        if state is not None and not self._halted:
-            why = self._arm_fault(state, now, late_s)
-            if why:
-                self.request_stop(*why)
-        if (
-            self.pacer.stats.consecutive_overruns >= self.config.loop.max_consecutive_overruns
-            and not self._halted
-        ):
-            self.request_stop(
-                "overrun_streak",
-                f"{self.pacer.stats.consecutive_overruns} consecutive control cycles missed their deadline",
-            )
+                    self.request_stop(StopCode.HOOK_FAILED.value, stop_message(StopCode.HOOK_FAILED))
+        # 3. a stop a reaction asked for halts in this cycle, before the write
         req = self._stop_request
         if req is not None and not self._halted:
             call_us += self._halt(*req)
@@ -370,20 +371,18 @@ class ControlLoop:
         if self.active and not self._halted and state is not None:
             step = self.trajectory.step()
             if step.status is StepStatus.ERROR:
-                call_us += self._halt("trajectory_error", step.detail)
+                call_us += self._halt(
+                    StopCode.TRAJECTORY_ERROR.value, stop_message(StopCode.TRAJECTORY_ERROR, step.detail)
+                )
             else:
                 target = step.pose
-                code, refusal = "limit_violation", None
+                code, refusal = StopCode.LIMIT_VIOLATION, None
                 if self.correction_provider is not None:
                     try:
                         corr = self.correction_provider(now)
                     except Exception as exc:  # must not end the loop thread: stop instead
                         log.exception("correction provider failed")
-                        corr, code, refusal = (
-                            None,
-                            "correction_failed",
-                            f"the breathing correction failed: {exc}",
-                        )
+                        corr, code, refusal = None, StopCode.CORRECTION_FAILED, str(exc)
                     if corr is not None:
                         self.last_correction_m = np.asarray(corr, dtype=float)
                         target = target.copy()
@@ -392,7 +391,7 @@ class ControlLoop:
                     target, self.last_target, self.config.workspace, self.config.limits.max_step_m
                 )
                 if refusal:
-                    call_us += self._halt(code, refusal)
+                    call_us += self._halt(code.value, stop_message(code, refusal))
                     target = None
                 else:
                     t1 = self.clock()
@@ -400,7 +399,9 @@ class ControlLoop:
                         self.arm.servo_l(target)
                         self.stats.servo_commands += 1
                     except ArmError as exc:
-                        call_us += self._halt("arm_disconnected", str(exc))
+                        call_us += self._halt(
+                            StopCode.ARM_DISCONNECTED.value, stop_message(StopCode.ARM_DISCONNECTED, str(exc))
+                        )
                     call_us += (self.clock() - t1) * 1e6
                     self.last_target = target
                     tracking_mm = float(np.linalg.norm(target[:3] - state.tcp_pose[:3]) * 1000.0)
@@ -440,8 +441,7 @@ class ControlLoop:
         is sent while the stream is older than the state-age limit: the arm is not being moved here,
         and the controller's watchdog then halts the control script, which a reset restores.
         """
-        age = self._state_age_s(state, now)
-        self.state_age_s = age
+        age = self.state_age_s
         if age > self.config.loop.max_state_age_s:
             if not self._kick_withheld:
                 log.warning(
@@ -464,38 +464,6 @@ class ControlLoop:
         if self._clock_offset is None or offset < self._clock_offset:
             self._clock_offset = offset
         return offset - self._clock_offset
-
-    def _arm_fault(self, s: ArmState, now: float, late_s: float = 0.0) -> tuple[str, str] | None:
-        age = self._state_age_s(s, now)
-        self.state_age_s = age
-        if age > self.config.loop.max_state_age_s:
-            # A cycle that itself woke late (the whole process descheduled: 26-45 ms seen for SCHED_FIFO
-            # threads on this VM, 100 ms at worst) reads the state before ur-rtde's receive thread has
-            # drained the packages that arrived meanwhile: its age is the loop's own stall, not the
-            # stream's.  The verdict is left to the next cycle, once (at most one period later).
-            if late_s > self.period_s and not self._stale_deferred:
-                self._stale_deferred = True
-                self.stale_deferrals += 1
-                return None
-            self._stale_deferred = False
-            limit_ms = self.config.loop.max_state_age_s * 1000
-            cause = getattr(self.arm, "stale_cause", None)
-            where = cause() if cause is not None else ""
-            return (
-                "arm_state_stale",
-                f"arm state is {age * 1000:.0f} ms old (limit {limit_ms:.0f} ms): "
-                "the controller stream froze or is delayed" + (f"; {where}" if where else ""),
-            )
-        self._stale_deferred = False
-        if not s.connected:
-            return ("arm_disconnected", "the RTDE connection to the arm is lost")
-        if s.emergency_stopped:
-            return ("emergency_stop", "the arm reports an emergency stop")
-        if s.protective_stopped:
-            return ("protective_stop", "the arm reports a protective stop")
-        if not s.program_running:
-            return ("script_not_running", "the RTDE control script stopped running on the controller")
-        return None
 
     # ------------------------------------------------------------------ running
     def _apply_scheduling(self) -> int | None:

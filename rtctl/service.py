@@ -34,6 +34,7 @@ from rtctl.loop import ControlLoop
 from rtctl.needle import StepKind
 from rtctl.needle_runner import NeedleRunner
 from rtctl.protocol.bus import Keys
+from rtctl.protocol.codes import StopCode, stop_message
 from rtctl.protocol.messages import MessageError, RegistrationLiveMessage, RobotStateMessage, decode, encode
 from rtctl.rt_threads import ZENOH_THREAD_PREFIXES, NamedThreadPromoter, all_cpus
 from rtctl.service_cpu import ServiceCpuPinning
@@ -80,11 +81,12 @@ class Service:
         self.keys = Keys(config.bus.key_prefix)
         self.arm = ArmProcess(config.arm, config.servo, 1.0 / config.loop.rate_hz,
                               rt_priority=config.loop.realtime_priority, loop_cpu=config.loop.cpu_affinity)
-        self.loop = ControlLoop(config, self.arm)
+        # the supervisor's cycle is the loop's stop reactions (every stop condition), commands after them
+        self.loop = ControlLoop(config, self.arm, reactions=self._hook)
         stop = lambda r: self.loop.request_stop(r.code, r.message)  # noqa: E731 - both paths raise the flag
         self.supervision = Supervision(
             config, session, halt=stop, stop_flag=stop, target_check=targeting.check,
-            on_selection=self._publish_selection, audit_path=audit_path,
+            on_selection=self._publish_selection, audit_path=audit_path, arm_stale_cause=self.arm.stale_cause,
         )
         self.runner = NeedleRunner(self.loop, on_done=self._arrived, on_step=self._step_started)
         self.deposit_tip_m: np.ndarray | None = None  # TCP position when the last seed was released
@@ -95,7 +97,6 @@ class Service:
         self._pinning: ServiceCpuPinning | None = None
         self._closing = threading.Event()
         self._recovery: threading.Thread | None = None
-        self.loop.hooks.append(self._hook)
         self.loop.on_stop.append(self._loop_stopped)
         self.loop.motion_finished = self.runner.on_motion_finished
         self.loop.correction_provider = self._correction
@@ -103,7 +104,7 @@ class Service:
     # ------------------------------------------------------------------ loop thread
     def _hook(self, loop, state, now_s: float) -> None:
         sup = self.supervision
-        sup.update_from_arm(state, now_s, loop.pacer.stats.consecutive_overruns, loop.state_age_s)
+        sup.update_from_arm(state, loop)
         # arming and go need the live registration flowing when the motion depends on it: better
         # a refusal now than a start followed by a stale-input stop
         live_ok = True
@@ -119,7 +120,9 @@ class Service:
                     seq = self.targeting.sequence_for(d.start_motion, state.tcp_pose)
                     self.runner.start(seq)
                 except Exception as exc:  # planning was checked on go; a failure here is a fault
-                    loop.request_stop("planning_failed", f"could not start the needle sequence: {exc}")
+                    loop.request_stop(
+                        StopCode.PLANNING_FAILED.value, stop_message(StopCode.PLANNING_FAILED, str(exc))
+                    )
             elif d.accepted and d.event is SafetyEvent.RESET:
                 self.runner.abort()
                 self._reset_accepted(loop, state)
@@ -153,8 +156,8 @@ class Service:
         except (ArmError, TimeoutError) as exc:
             code = getattr(exc, "code", "timeout")
             why = StopReason(
-                "arm_not_ready",
-                f"the arm is not ready after the reset ({code}): {exc}; reset again once that is fixed",
+                StopCode.ARM_NOT_READY.value,
+                stop_message(StopCode.ARM_NOT_READY, f"{code}: {exc}; reset again once that is fixed"),
                 "arm",
             )
             self.loop.post(lambda: self.supervision.supervisor.stop(why))
@@ -261,7 +264,7 @@ class Service:
         """Stop the arm if it moves, end the threads, close the audit log and the arm connection."""
         self._closing.set()
         if self.loop.moving:
-            self.loop.request_stop("service_shutdown", "the service is shutting down")
+            self.loop.request_stop(StopCode.SERVICE_SHUTDOWN.value, stop_message(StopCode.SERVICE_SHUTDOWN))
             self.loop.wait_until(lambda lp: lp.halted, 1.0)
         for s in self._subs:
             s.undeclare()

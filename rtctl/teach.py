@@ -33,6 +33,7 @@ def acquire_registration(
     from perception.acquisition import AcquisitionError, MarkerAcquisition
     from rtctl.arm import ArmAdapter
     from rtctl.loop import ControlLoop
+    from safety.reactions import ArmReactions
 
     acq = MarkerAcquisition(plan_markers_mm, config.perception.registration, targets_mm=targets_mm)
     # ur-rtde's receive threads at the loop's priority, as in the service: a SCHED_FIFO loop must not
@@ -40,7 +41,7 @@ def acquire_registration(
     arm = ArmAdapter(config.arm, config.servo, 1.0 / config.loop.rate_hz,
                      rt_priority=config.loop.realtime_priority)
     arm.connect()
-    loop = ControlLoop(config, arm)
+    loop = ControlLoop(config, arm, reactions=ArmReactions.for_loop(config.loop, arm.stale_cause))
     loop.start()
     try:
         if not loop.call(lambda: arm.teach_mode(True), timeout_s=10.0):

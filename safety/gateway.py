@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from rtctl.protocol.bus import Keys, Role
+from rtctl.protocol.codes import StopCode
 from rtctl.protocol.language import Command, CommandError, CommandKind, CommandLanguage
 from rtctl.protocol.messages import CommandMessage, MessageError, SafetyMessage, VoiceCommandMessage, decode
 from safety.machine import Recorder, SafetyEvent, SafetyState, SafetySupervisor, StopReason, SupervisorInputs
@@ -268,7 +269,7 @@ class CommandIntake:
             source = {"voice": "voice", "console": "operator_console"}.get(channel.name, "safety_officer")
             detail = f": {msg.reason}" if getattr(msg, "reason", "") else ""
             self.latch.request(
-                StopReason("stop_command", f"stop from {source} {msg.sender!r}{detail}", source)
+                StopReason(StopCode.STOP_COMMAND.value, f"stop from {source} {msg.sender!r}{detail}", source)
             )
             self._admitted("stop", f"stop from {msg.sender!r} latched", base)
             return req
@@ -480,7 +481,8 @@ class CommandDispatcher:
             return self._refuse("no_command", "request carries no command", details)
         kind = cmd.kind
         if kind is CommandKind.STOP:
-            out = self.supervisor.stop(StopReason("stop_command", f"stop from {req.sender!r}", req.channel))
+            why = StopReason(StopCode.STOP_COMMAND.value, f"stop from {req.sender!r}", req.channel)
+            out = self.supervisor.stop(why)
             return Decision(True, out.code, out.message, None, SafetyEvent.STOP)
         if state is SafetyState.MOVING:
             return self._refuse(

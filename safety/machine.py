@@ -58,6 +58,7 @@ from typing import TYPE_CHECKING, Any
 from transitions import Machine
 
 from rtctl.protocol.bus import Role
+from rtctl.protocol.codes import StopCode, stop_message
 
 if TYPE_CHECKING:  # pragma: no cover
     from safety.reactions import StopReaction
@@ -114,6 +115,12 @@ class SupervisorInputs:
         the audit writer is running and its last write succeeded (no motion without an audit trail).
     overrun_streak : int
         consecutive missed loop deadlines.
+    state_age_s : float
+        how late the arm state is (controller timestamp against the loop clock), s.
+    cycle_late_s, cycle_gap_s : float
+        how late this cycle started against its deadline, and the time since the previous cycle, s.
+    streaming : bool
+        the loop streams servo targets (moving, or holding after a motion).
     safety_console_alive : bool
         at least one safety-officer liveliness token is present.
     motion_finished : bool
@@ -122,7 +129,7 @@ class SupervisorInputs:
         filled by the command dispatcher just before it asks for ``go``.
     input_times_s : dict[str, float]
         monotonic time each motion input was last received
-        (``"robot_state"``, ``"registration"``); a missing name = never received.
+        (``"registration"``); a missing name = never received.
     """
 
     arm_connected: bool = False
@@ -133,6 +140,10 @@ class SupervisorInputs:
     fault_active: bool = False
     audit_writable: bool = True
     overrun_streak: int = 0
+    state_age_s: float = 0.0
+    cycle_late_s: float = 0.0
+    cycle_gap_s: float = 0.0
+    streaming: bool = False
     safety_console_alive: bool = False
     motion_finished: bool = False
     target_selected: bool = False
@@ -302,6 +313,11 @@ def allowed_pairs() -> dict[tuple[SafetyState, SafetyEvent], Row]:
     return {(src, row.event): row for row in TABLE for src in row.sources}
 
 
+def _requested(source: str) -> StopReason:
+    """A stop event given to the machine directly (not through a reaction or the latch)."""
+    return StopReason(StopCode.STOP_REQUESTED.value, stop_message(StopCode.STOP_REQUESTED), source)
+
+
 class _StateHolder:
     """The model object of the ``transitions`` machine (it gets ``state`` and the trigger methods)."""
 
@@ -413,7 +429,7 @@ class SafetySupervisor:
             is recorded (kind ``"refusal"``).
         """
         if event is SafetyEvent.STOP:
-            return self.stop(StopReason("stop_requested", "stop requested", role.value))
+            return self.stop(_requested(role.value))
         source = self.state
         detail = dict(detail or {})
         if (source, event) not in self._pairs:
@@ -468,7 +484,7 @@ class SafetySupervisor:
 
     # ------------------------------------------------------------------ callbacks
     def _on_enter_stopped(self, event_data) -> None:
-        reason = self._pending_stop or StopReason("stop_requested", "stop requested", "service")
+        reason = self._pending_stop or _requested("service")
         self._do_halt(reason)  # FIRST: nothing before this can fail
         self.last_stop = reason
         source = SafetyState[event_data.transition.source].value  # transitions names states by enum name
@@ -481,7 +497,7 @@ class SafetySupervisor:
         )
 
     def _on_repeated_stop(self, event_data) -> None:
-        reason = self._pending_stop or StopReason("stop_requested", "stop requested", "service")
+        reason = self._pending_stop or _requested("service")
         self._do_halt(reason)
         self._record(
             "stop",

@@ -1,10 +1,15 @@
-"""Stop reactions: small objects evaluated every loop cycle, each testable alone.
+"""Every stop condition of the service: small objects evaluated once per loop cycle, each testable alone.
 
-Each reaction has ``active_in`` (the states it watches) and
-``evaluate(inputs, now_s) -> StopReason | None``; the supervisor
-(:meth:`safety.machine.SafetySupervisor.cycle`) runs them in order and stops
-on the first that fires.  They read the loop's :class:`SupervisorInputs` and
-allocate nothing unless they fire, so they cost a few attribute reads per
+Each reaction has ``active_in`` (the states it watches, from the stop-code table
+:data:`rtctl.protocol.codes.STOP_CODES`) and ``evaluate(inputs, now_s) -> StopReason | None``.  With a
+safety supervisor, :meth:`safety.machine.SafetySupervisor.cycle` runs :func:`default_reactions` in
+order and stops on the first that fires; a loop without one (teach mode, the scripted demo, the loop
+benchmark) is given :class:`ArmReactions`, the arm's and the loop's own conditions.  The control loop
+itself keeps only the halts that concern the write it is about to make (a failed read, a trajectory
+error, a refused target, a raising hook).
+
+They read :class:`SupervisorInputs` (filled from the arm reading and the loop's measurements by
+:func:`read_arm_inputs`) and allocate nothing unless they fire, so they cost a few attribute reads per
 cycle.
 
 The stop commands (safety officer, operator console, voice) arrive on Zenoh
@@ -21,6 +26,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
+from rtctl.protocol.codes import STOP_CODES, StopCode, stop_message
 from safety.machine import SafetyState, StopReason, SupervisorInputs
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -28,20 +34,32 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = [
     "ArmConnectionReaction",
+    "ArmReactions",
     "ArmSafetyStopReaction",
+    "ArmScriptReaction",
+    "ArmStateAgeReaction",
+    "AuditTrailReaction",
     "CommandStopReaction",
+    "LoopStarvedReaction",
     "OverrunStreakReaction",
     "SafetyConsoleReaction",
     "StaleInputReaction",
     "StopLatch",
     "StopReaction",
     "StopReason",
+    "arm_reactions",
     "default_reactions",
+    "read_arm_inputs",
 ]
 
-_ACTIVE = frozenset({SafetyState.IDLE, SafetyState.ARMED, SafetyState.MOVING})
-_COMMANDING = frozenset({SafetyState.ARMED, SafetyState.MOVING})
-_MOVING = frozenset({SafetyState.MOVING})
+
+def _states(code: StopCode) -> frozenset[SafetyState]:
+    """The safety states the reaction of ``code`` is checked in, from the stop-code table."""
+    return frozenset(SafetyState(s) for s in STOP_CODES[code].checked_in)
+
+
+def _reason(code: StopCode, detail: str = "") -> StopReason:
+    return StopReason(code.value, stop_message(code, detail), STOP_CODES[code].source)
 
 
 class StopReaction(Protocol):
@@ -96,10 +114,82 @@ class CommandStopReaction:
 
     latch: StopLatch
     name: str = "command_stop"
-    active_in: frozenset[SafetyState] = frozenset(SafetyState)
+    active_in: frozenset[SafetyState] = field(default_factory=lambda: _states(StopCode.STOP_COMMAND))
 
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
         return self.latch.take()
+
+
+@dataclass
+class LoopStarvedReaction:
+    """The loop was held off its CPU (asleep or mid-cycle) for longer than any input may be old while it
+    streamed servo targets: for that long nothing watched the motion, so it does not go on as if nothing
+    happened."""
+
+    max_gap_s: float
+    name: str = "loop_starved"
+    active_in: frozenset[SafetyState] = field(default_factory=lambda: _states(StopCode.LOOP_STARVED))
+
+    def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
+        if inputs.streaming and inputs.cycle_gap_s > self.max_gap_s:
+            return _reason(
+                StopCode.LOOP_STARVED,
+                f"it ran {inputs.cycle_gap_s * 1000:.0f} ms after its previous cycle "
+                f"(limit {self.max_gap_s * 1000:.0f} ms)",
+            )
+        return None
+
+
+@dataclass
+class ArmStateAgeReaction:
+    """The arm state is older than ``max_age_s`` (a frozen or delayed controller stream).
+
+    A cycle that itself woke late (the whole process descheduled: 26-45 ms seen for SCHED_FIFO threads
+    on the shared VM, 100 ms at worst) reads the state before the receive side has drained the packages
+    that arrived meanwhile: its age is the loop's own stall, not the stream's.  The verdict is then left
+    to the next cycle, once (at most one period later).  ``stale_cause`` (optional, the arm's) names the
+    step that was late in the sentence.
+    """
+
+    max_age_s: float
+    period_s: float
+    stale_cause: Callable[[], str] | None = None
+    name: str = "arm_state_age"
+    active_in: frozenset[SafetyState] = field(default_factory=lambda: _states(StopCode.ARM_STATE_STALE))
+    # stale verdicts left to the next cycle because the cycle itself was late
+    deferrals: int = field(default=0, init=False)
+    _deferred: bool = field(default=False, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not self.max_age_s > 0.0:
+            raise ValueError(f"max_age_s must be > 0 s, got {self.max_age_s}")
+
+    def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
+        age_s = inputs.state_age_s
+        if age_s <= self.max_age_s:
+            self._deferred = False
+            return None
+        if inputs.cycle_late_s > self.period_s and not self._deferred:
+            self._deferred = True
+            self.deferrals += 1
+            return None
+        self._deferred = False
+        where = self.stale_cause() if self.stale_cause is not None else ""
+        detail = f"arm state is {age_s * 1000:.0f} ms old (limit {self.max_age_s * 1000:.0f} ms)"
+        return _reason(StopCode.ARM_STATE_STALE, detail + (f"; {where}" if where else ""))
+
+
+@dataclass
+class ArmConnectionReaction:
+    """Lost RTDE connection to the controller."""
+
+    name: str = "arm_connection"
+    active_in: frozenset[SafetyState] = field(default_factory=lambda: _states(StopCode.ARM_DISCONNECTED))
+
+    def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
+        if not inputs.arm_connected:
+            return _reason(StopCode.ARM_DISCONNECTED)
+        return None
 
 
 @dataclass
@@ -107,36 +197,41 @@ class ArmSafetyStopReaction:
     """Protective or emergency stop reported by the controller (it has halted the arm itself)."""
 
     name: str = "arm_safety_stop"
-    active_in: frozenset[SafetyState] = _ACTIVE
+    active_in: frozenset[SafetyState] = field(default_factory=lambda: _states(StopCode.PROTECTIVE_STOP))
+
+    def __post_init__(self) -> None:
+        # one reaction for both: the table must not give them different policies
+        if _states(StopCode.EMERGENCY_STOP) != self.active_in:
+            raise ValueError("emergency_stop and protective_stop must be checked in the same states")
 
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
         if inputs.emergency_stopped:
-            return StopReason("emergency_stop", "the controller reports an emergency stop", "arm")
+            return _reason(StopCode.EMERGENCY_STOP)
         if inputs.protective_stopped:
-            return StopReason("protective_stop", "the controller reports a protective stop", "arm")
+            return _reason(StopCode.PROTECTIVE_STOP)
         return None
 
 
 @dataclass
-class ArmConnectionReaction:
-    """Lost RTDE connection while armed or moving (idle needs none: arming checks it)."""
+class ArmScriptReaction:
+    """The RTDE control script is not running on a connected controller (servo commands go nowhere)."""
 
-    name: str = "arm_connection"
-    active_in: frozenset[SafetyState] = _COMMANDING
+    name: str = "arm_script"
+    active_in: frozenset[SafetyState] = field(default_factory=lambda: _states(StopCode.SCRIPT_NOT_RUNNING))
 
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
-        if not inputs.arm_connected:
-            return StopReason("arm_disconnected", "the connection to the arm controller was lost", "arm")
+        if not inputs.arm_running:
+            return _reason(StopCode.SCRIPT_NOT_RUNNING)
         return None
 
 
 @dataclass
 class OverrunStreakReaction:
-    """``max_consecutive`` missed loop deadlines in a row while armed or moving."""
+    """``max_consecutive`` missed loop deadlines in a row."""
 
     max_consecutive: int
     name: str = "overrun_streak"
-    active_in: frozenset[SafetyState] = _COMMANDING
+    active_in: frozenset[SafetyState] = field(default_factory=lambda: _states(StopCode.OVERRUN_STREAK))
 
     def __post_init__(self) -> None:
         if self.max_consecutive < 1:
@@ -144,10 +239,8 @@ class OverrunStreakReaction:
 
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
         if inputs.overrun_streak >= self.max_consecutive:
-            return StopReason(
-                "overrun_streak",
-                f"{inputs.overrun_streak} consecutive loop deadlines missed (limit {self.max_consecutive})",
-                "loop",
+            return _reason(
+                StopCode.OVERRUN_STREAK, f"{inputs.overrun_streak} in a row (limit {self.max_consecutive})"
             )
         return None
 
@@ -161,15 +254,11 @@ class AuditTrailReaction:
     """
 
     name: str = "audit_trail"
-    active_in: frozenset[SafetyState] = _COMMANDING
+    active_in: frozenset[SafetyState] = field(default_factory=lambda: _states(StopCode.AUDIT_UNWRITABLE))
 
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
         if not inputs.audit_writable:
-            return StopReason(
-                "audit_unwritable",
-                "the audit log cannot be written (disk full or unwritable): no motion without an audit trail",
-                "audit",
-            )
+            return _reason(StopCode.AUDIT_UNWRITABLE)
         return None
 
 
@@ -178,13 +267,11 @@ class SafetyConsoleReaction:
     """No safety-officer liveliness token while moving: nobody could stop the arm by hand."""
 
     name: str = "safety_console"
-    active_in: frozenset[SafetyState] = _MOVING
+    active_in: frozenset[SafetyState] = field(default_factory=lambda: _states(StopCode.SAFETY_CONSOLE_LOST))
 
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
         if not inputs.safety_console_alive:
-            return StopReason(
-                "safety_console_lost", "the safety console left the bus while moving", "liveliness"
-            )
+            return _reason(StopCode.SAFETY_CONSOLE_LOST)
         return None
 
 
@@ -192,56 +279,136 @@ class SafetyConsoleReaction:
 class StaleInputReaction:
     """An input the motion depends on is older than ``max_age_s`` (or never came) while moving.
 
-    ``input_name`` is a key of ``SupervisorInputs.input_times_s``
-    (monotonic seconds of the last arrival).
+    ``input_name`` is a key of ``SupervisorInputs.input_times_s`` (monotonic seconds of the last
+    arrival); ``code`` is its stop code.
     """
 
     input_name: str
     max_age_s: float
+    code: StopCode = StopCode.STALE_REGISTRATION
     name: str = field(default="")
-    active_in: frozenset[SafetyState] = _MOVING
+    active_in: frozenset[SafetyState] = field(default_factory=frozenset)
 
     def __post_init__(self) -> None:
         if not self.max_age_s > 0.0:
             raise ValueError(f"max_age_s must be > 0 s, got {self.max_age_s}")
         self.name = self.name or f"stale_{self.input_name}"
+        self.active_in = self.active_in or _states(self.code)
 
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
         t = inputs.input_times_s.get(self.input_name)
         if t is None:
-            return StopReason(
-                f"stale_{self.input_name}", f"{self.input_name} was never received", "staleness"
-            )
+            return _reason(self.code, f"{self.input_name} was never received")
         age_s = now_s - t
         if age_s > self.max_age_s:
-            return StopReason(
-                f"stale_{self.input_name}",
+            return _reason(
+                self.code,
                 f"{self.input_name} is {age_s * 1000:.1f} ms old (limit {self.max_age_s * 1000:.1f} ms)",
-                "staleness",
             )
         return None
 
 
-def default_reactions(config: "Config", latch: StopLatch) -> list[StopReaction]:
+def read_arm_inputs(inputs: SupervisorInputs, arm_state, loop) -> None:
+    """Copy one arm reading and the loop's own measurements into ``inputs`` (loop thread, in place).
+
+    ``arm_state`` is an ``rtctl.arm.ArmState``; ``loop`` a ``rtctl.loop.ControlLoop`` (its
+    ``state_age_s``, ``cycle_late_s``, ``cycle_gap_s``, ``active`` and overrun streak, measured this
+    cycle before the hooks run).
+    """
+    inputs.arm_connected = bool(arm_state.connected)
+    inputs.arm_running = bool(arm_state.program_running)
+    inputs.protective_stopped = bool(arm_state.protective_stopped)
+    inputs.emergency_stopped = bool(arm_state.emergency_stopped)
+    inputs.overrun_streak = int(loop.pacer.stats.consecutive_overruns)
+    inputs.state_age_s = float(loop.state_age_s)
+    inputs.cycle_late_s = float(loop.cycle_late_s)
+    inputs.cycle_gap_s = float(loop.cycle_gap_s)
+    inputs.streaming = bool(loop.active)
+
+
+def arm_reactions(
+    max_state_age_s: float,
+    max_consecutive_overruns: int,
+    period_s: float,
+    stale_cause: Callable[[], str] | None = None,
+) -> list[StopReaction]:
+    """The arm's and the loop's stop conditions, in evaluation order.
+
+    ``max_state_age_s`` is ``[loop] max_state_age_s`` (the one arm-state age limit, also the longest
+    gap between two cycles while streaming); ``period_s`` the loop period.
+    """
+    return [
+        LoopStarvedReaction(max_state_age_s),
+        ArmStateAgeReaction(max_state_age_s, period_s, stale_cause),
+        ArmConnectionReaction(),
+        ArmSafetyStopReaction(),
+        ArmScriptReaction(),
+        OverrunStreakReaction(max_consecutive_overruns),
+    ]
+
+
+def default_reactions(
+    config: "Config", latch: StopLatch, stale_cause: Callable[[], str] | None = None
+) -> list[StopReaction]:
     """The stop reactions of the service, in evaluation order (the stop commands first).
 
-    ``config.loop.max_consecutive_overruns``, ``config.safety.staleness`` and
+    ``config.loop`` (state age, overrun streak, rate), ``config.safety.staleness`` and
     ``config.safety.require_safety_console`` decide which are built.
     """
-    s = config.safety
-    reactions: list[StopReaction] = [
-        CommandStopReaction(latch),
-        ArmSafetyStopReaction(),
-        ArmConnectionReaction(),
-        OverrunStreakReaction(config.loop.max_consecutive_overruns),
-        AuditTrailReaction(),
-    ]
+    s, lp = config.safety, config.loop
+    reactions: list[StopReaction] = [CommandStopReaction(latch)]
+    reactions += arm_reactions(lp.max_state_age_s, lp.max_consecutive_overruns, 1.0 / lp.rate_hz, stale_cause)
+    reactions.append(AuditTrailReaction())
     if s.require_safety_console:
         reactions.append(SafetyConsoleReaction())
-    reactions.append(StaleInputReaction("robot_state", s.staleness.robot_state_max_age_s))
     if s.staleness.check_registration:
         reactions.append(StaleInputReaction("registration", s.staleness.registration_max_age_s))
     return reactions
+
+
+def first_stop(
+    reactions: Iterable[StopReaction], state: SafetyState, inputs: SupervisorInputs, now_s: float
+) -> StopReason | None:
+    """Evaluate the reactions watching ``state``, in order; the first stop reason, or None."""
+    for reaction in reactions:
+        if state in reaction.active_in:
+            reason = reaction.evaluate(inputs, now_s)
+            if reason is not None:
+                return reason
+    return None
+
+
+class ArmReactions:
+    """The arm's stop reactions as a loop hook, for a loop that runs without a safety supervisor
+    (teach mode, the scripted demo, the loop benchmark): a stop halts the loop in the same cycle.
+
+    Checked as moving while the loop streams servo targets, as idle otherwise.
+    """
+
+    def __init__(self, reactions: list[StopReaction]) -> None:
+        self.reactions = reactions
+        self.inputs = SupervisorInputs()
+
+    @classmethod
+    def for_loop(cls, loop_settings, stale_cause: Callable[[], str] | None = None) -> "ArmReactions":
+        """From ``[loop]`` (``max_state_age_s``, ``max_consecutive_overruns``, ``rate_hz``)."""
+        return cls(
+            arm_reactions(
+                loop_settings.max_state_age_s,
+                loop_settings.max_consecutive_overruns,
+                1.0 / loop_settings.rate_hz,
+                stale_cause,
+            )
+        )
+
+    def __call__(self, loop, arm_state, now_s: float) -> None:
+        if loop.halted:
+            return
+        read_arm_inputs(self.inputs, arm_state, loop)
+        state = SafetyState.MOVING if loop.active else SafetyState.IDLE
+        reason = first_stop(self.reactions, state, self.inputs, now_s)
+        if reason is not None:
+            loop.request_stop(reason.code, reason.message)
 
 
 def reaction_names(reactions: Iterable[StopReaction]) -> list[str]:

@@ -13,11 +13,10 @@ from rtctl.protocol.section import Section
 
 
 class StalenessSettings(Section):
-    """Inputs the motion depends on: older than this while moving is a stop."""
+    """Inputs the motion depends on besides the arm state: older than this while moving is a stop.
 
-    # RTDE output arrives every 2 ms at 500 Hz; 0.1 s like [loop] max_state_age_s (50 ms stopped
-    # needle insertions on the loaded shared machine)
-    robot_state_max_age_s: float = Field(0.1, gt=0.0, le=5.0)
+    (The arm state's age limit is ``[loop] max_state_age_s``.)"""
+
     check_registration: bool = True  # live registration feeds the breathing correction
     registration_max_age_s: float = Field(0.5, gt=0.0, le=30.0)  # stereo tracking runs at ~30 Hz
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from rtctl.protocol.bus import Keys, Role
+from rtctl.protocol.codes import StopCode
 from rtctl.protocol.language import CommandLanguage
 from rtctl.protocol.messages import SafetyStateMessage, encode
 from safety.access import roles_by_key
@@ -37,7 +38,7 @@ from safety.audit import RUN_END_CODE, RUN_START_CODE, AuditLog, AuditWriter, ev
 from safety.gateway import CommandDispatcher, CommandIntake, Decision, TargetCheck
 from safety.liveliness import PresenceTracker, declare_node_token, watch
 from safety.machine import SafetyEvent, SafetyState, SafetySupervisor, StopReason, SupervisorInputs
-from safety.reactions import StopLatch, default_reactions
+from safety.reactions import StopLatch, default_reactions, read_arm_inputs
 from safety.selection import ActiveSelection
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -48,7 +49,7 @@ if TYPE_CHECKING:  # pragma: no cover
 log = logging.getLogger(__name__)
 
 # the stop a service comes up in when the run before it did not shut down (kill -9, crash, power loss)
-UNCLEAN_RESTART = "unclean_restart"
+UNCLEAN_RESTART = StopCode.UNCLEAN_RESTART.value
 
 
 @dataclass
@@ -100,6 +101,7 @@ class Supervision:
         audit_path: str | None = None,
         node_name: str = "rtctl",
         clock: Callable[[], float] = time.monotonic,
+        arm_stale_cause: Callable[[], str] | None = None,
     ):
         self.config = config
         self.session = session
@@ -111,7 +113,8 @@ class Supervision:
         record = self.audit.submit
         self.latch = StopLatch(on_request=stop_flag)
         self.supervisor = SafetySupervisor(
-            config.safety, halt, record=record, reactions=default_reactions(config, self.latch), clock=clock
+            config.safety, halt, record=record, clock=clock,
+            reactions=default_reactions(config, self.latch, arm_stale_cause),
         )
         language = CommandLanguage.from_config(config)
         self.intake = CommandIntake(
@@ -247,18 +250,11 @@ class Supervision:
         self._publisher.start()
 
     # ------------------------------------------------------------------ loop side
-    def update_from_arm(
-        self, arm_state, now_s: float, overrun_streak: int = 0, state_age_s: float = 0.0
-    ) -> None:
-        """Copy one arm reading (``rtctl.arm.ArmState``) into :attr:`inputs` (loop thread)."""
-        i = self.inputs
-        i.arm_connected = bool(arm_state.connected)
-        i.arm_running = bool(arm_state.program_running)
-        i.protective_stopped = bool(arm_state.protective_stopped)
-        i.emergency_stopped = bool(arm_state.emergency_stopped)
-        i.overrun_streak = int(overrun_streak)
-        i.audit_writable = self.audit.healthy
-        i.input_times_s["robot_state"] = now_s - state_age_s
+    def update_from_arm(self, arm_state, loop) -> None:
+        """Copy one arm reading (``rtctl.arm.ArmState``) and the loop's measurements of this cycle into
+        :attr:`inputs` (loop thread)."""
+        read_arm_inputs(self.inputs, arm_state, loop)
+        self.inputs.audit_writable = self.audit.healthy
 
     def cycle(self, now_s: float, max_per_cycle: int = 8) -> CycleResult:
         """Once per loop cycle, after :meth:`update_from_arm`: stop reactions first, then commands.
@@ -283,7 +279,7 @@ class Supervision:
         the halt again.
         """
         reason = None
-        if code == "stop_command":
+        if code == StopCode.STOP_COMMAND:
             reason = self.latch.take()
         reason = reason or StopReason(code, message, "loop")
         if self.supervisor.state is not SafetyState.STOPPED:
@@ -326,7 +322,7 @@ def attach_to_loop(loop, supervision: Supervision, goal_of) -> None:
     """
 
     def hook(lp, state, now_s: float) -> None:
-        supervision.update_from_arm(state, now_s, lp.pacer.stats.consecutive_overruns, lp.state_age_s)
+        supervision.update_from_arm(state, lp)
         result = supervision.cycle(now_s)
         for d in result.decisions:
             if d.start_motion is not None:
@@ -334,6 +330,6 @@ def attach_to_loop(loop, supervision: Supervision, goal_of) -> None:
             elif d.accepted and d.event is SafetyEvent.RESET:
                 lp.clear_halt()
 
-    loop.hooks.append(hook)
+    loop.reactions = hook  # the supervisor's cycle: every stop reaction, then the commands
     loop.on_stop.append(lambda rec: supervision.on_loop_stop(rec.code, rec.reason))
     loop.motion_finished = supervision.arrived

@@ -208,6 +208,7 @@ def _measure(kind: str, cfg, args) -> dict:
     from rtctl.arm import ArmAdapter
     from rtctl.arm_process import ArmProcess
     from rtctl.loop import ControlLoop
+    from safety.reactions import ArmReactions
 
     # the CPU-bound process is started before the loop runs and only waits: spawning it between the
     # phases took longer than the RTDE watchdog's 100 ms on a busy machine (the loop is not kicking then)
@@ -226,7 +227,9 @@ def _measure(kind: str, cfg, args) -> dict:
                              rt_priority=cfg.loop.realtime_priority)
         arm.connect()
         try:
-            loop = ControlLoop(cfg, arm, record_cycles=int(cfg.loop.rate_hz * args.seconds * 1.2) + 10)
+            reactions = ArmReactions.for_loop(cfg.loop, arm.stale_cause)
+            keep = int(cfg.loop.rate_hz * args.seconds * 1.2) + 10
+            loop = ControlLoop(cfg, arm, reactions=reactions, record_cycles=keep)
             loop.start()
             try:
                 loop.wait_until(lambda lp: lp.stats.cycles >= 100, timeout_s=10.0)  # settled

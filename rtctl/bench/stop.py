@@ -257,6 +257,7 @@ def measure(
     from rtctl.sim.process import SimulatorProcess, dashboard
     from safety.access import generate_credentials, load_credentials, open_service_session
     from safety.machine import SafetyState
+    from safety.reactions import ArmReactions
     from safety.supervision import Supervision, attach_to_loop
 
     cfg = load_config(config)
@@ -287,7 +288,8 @@ def measure(
                              rt_priority=cfg.loop.realtime_priority, loop_cpu=cfg.loop.cpu_affinity)
         session = open_service_session(cfg.bus, creds)
         try:
-            loop = ControlLoop(cfg, arm)
+            # attach_to_loop below puts the supervisor's cycle in place of these
+            loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop))
             awaiting = [False]
             real_stop, real_servo = arm.servo_stop, arm.servo_l
 

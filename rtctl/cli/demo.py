@@ -66,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from rtctl.config import ConfigError, load_config
     from rtctl.loop import ControlLoop
     from rtctl.sim.process import SimulatorProcess
+    from safety.reactions import ArmReactions
 
     try:
         cfg = load_config(args.config)
@@ -88,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
             return 1
         out.say(f"connected in {time.monotonic() - t0:.2f} s; control script uploaded and running; "
                 f"RTDE watchdog {cfg.arm.watchdog_min_frequency_hz:g} Hz")
-        loop = ControlLoop(cfg, arm)
+        loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop, arm.stale_cause))
         loop.start()  # the loop runs all the time: the RTDE watchdog halts the arm if it pauses
         try:
             loop.wait_until(lambda lp: lp.state is not None, 2.0)

@@ -419,7 +419,7 @@ def test_procedure_across_hosts_and_a_cut_safety_link(lab, tmp_path):
         # the controller's RTDE watchdog at 1 Hz: on this loaded 2-core machine the service's start-up once
         # stalled past 3 Hz's 333 ms and the script stopped before the first cycle (a stop no reset clears)
         arm={**SIM_TEST_OVERRIDE["arm"], "watchdog_min_frequency_hz": 1.0},
-        safety={"audit_path": str(audit), "staleness": {"robot_state_max_age_s": 0.5}},
+        safety={"audit_path": str(audit)},
     )
     mic_cfg = _cfg(tmp_path, "microphone-pc", creds_path)
     sf_cfg = _cfg(tmp_path, "safety-console", creds_path)

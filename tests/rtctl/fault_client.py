@@ -91,6 +91,7 @@ def run(scenario: str, config: str, host: str, out: dict) -> None:
     from rtctl.config import load_config
     from rtctl.loop import ControlLoop
     from rtctl.sim.process import SimulatorProcess
+    from safety.reactions import ArmReactions
 
     sim = SimulatorProcess(host=host)  # only its dashboard helpers: the test owns the process
     cfg = load_config(config, overrides={"arm": {"host": host}, "limits": {"max_speed_m_s": 0.05}})
@@ -120,7 +121,7 @@ def run(scenario: str, config: str, host: str, out: dict) -> None:
         return
 
     arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
-    loop = ControlLoop(cfg, arm)
+    loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop))
     arm.connect()
     loop.start()
     try:
@@ -180,7 +181,7 @@ def run(scenario: str, config: str, host: str, out: dict) -> None:
                 # ControlLoop thread would not get its real-time priority again)
                 loop.shutdown()
                 arm.recover_protective_stop(timeout_s)
-                loop = ControlLoop(cfg, arm)
+                loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop))
                 loop.start()
                 loop.wait_until(lambda lp: lp.state is not None, TIMEOUT_S)
             out["recover_s"] = time.monotonic() - t

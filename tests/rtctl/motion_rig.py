@@ -20,9 +20,11 @@ def connected_loop(cfg, *, record_cycles: int = 0) -> Iterator:
     yield (arm, loop); shut the loop down and disconnect afterwards."""
     from rtctl.arm import ArmAdapter
     from rtctl.loop import ControlLoop
+    from safety.reactions import ArmReactions
 
     arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
-    loop = ControlLoop(cfg, arm, record_cycles=record_cycles)  # built before connect: no gap after it
+    # built before connect: no gap after it
+    loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop), record_cycles=record_cycles)
     arm.connect()
     loop.start()
     try:

@@ -28,7 +28,7 @@ def main() -> int:
         return 2
     n, out = int(sys.argv[1]), Path(sys.argv[2])
     rig = ServiceRig(Path(tempfile.mkdtemp(prefix="stale-stops-")),
-                     loop={"max_state_age_s": 0.1}, safety__staleness={"robot_state_max_age_s": 0.1},
+                     loop={"max_state_age_s": 0.1},
                      template={"insertion_speed_mm_s": 40.0, "retraction_speed_mm_s": 50.0})
     outcomes: collections.Counter = collections.Counter()
     details: list[str] = []

@@ -15,6 +15,7 @@ from rtctl.config import load_config
 from rtctl.loop import ControlLoop
 from rtctl.motion import offset_pose
 from rtctl.pacer import Pacer
+from safety.reactions import ArmReactions
 
 HOME = np.array([-0.4919, -0.1333, 0.4879, 2.2214, 2.2214, 0.0])
 
@@ -105,7 +106,7 @@ def cfg():
 def rig(cfg):
     clock = FakeClock()
     arm = FakeArm(clock)
-    loop = ControlLoop(cfg, arm, clock=clock)
+    loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop), clock=clock)
     loop.pacer = Pacer(loop.period_s, clock=clock, sleep=clock.sleep)  # no real sleeping
     loop.run_for(0.01)  # a few idle cycles: state read, watchdog kicked
     return loop, arm, clock
@@ -194,7 +195,7 @@ def test_after_a_stop_nothing_moves_until_cleared(rig):
         ("protective", "protective_stop", "protective stop"),
         ("estop", "emergency_stop", "emergency stop"),
         ("not_running", "script_not_running", "control script stopped"),
-        ("disconnected", "arm_disconnected", "connection to the arm is lost"),
+        ("disconnected", "arm_disconnected", "connection to the arm controller was lost"),
         ("read_error", "arm_disconnected", "reading the arm state failed"),
         ("frozen", "arm_state_stale", "ms old"),
     ],
@@ -273,7 +274,7 @@ def test_consecutive_overruns_stop_the_arm(rig, cfg):
     loop.run_until(lambda: loop.halted, timeout_s=5.0)
     stop = loop.stats.stops[0]
     assert stop.code == "overrun_streak"
-    assert f"{cfg.loop.max_consecutive_overruns} consecutive" in stop.reason
+    assert f"{cfg.loop.max_consecutive_overruns} in a row" in stop.reason
     # stopped in the cycle after the N-th overrun in a row (that cycle overran as well)
     assert stop.cycle - c0 == cfg.loop.max_consecutive_overruns
 
@@ -360,7 +361,7 @@ def test_the_cpu_wake_latency_request_is_held_exactly_while_cycles_run(rig, tmp_
 def test_run_pins_the_calling_thread_and_restores_its_cpus_afterwards(cfg):
     clock = FakeClock()
     cfg.loop.cpu_affinity = 0
-    loop = ControlLoop(cfg, FakeArm(clock), clock=clock)
+    loop = ControlLoop(cfg, FakeArm(clock), reactions=ArmReactions.for_loop(cfg.loop), clock=clock)
     loop.pacer = Pacer(loop.period_s, clock=clock, sleep=clock.sleep)
     before = os.sched_getaffinity(0)
     during: list[set[int]] = []

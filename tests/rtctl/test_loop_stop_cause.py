@@ -12,6 +12,7 @@ from rtctl.config import load_config
 from rtctl.loop import ControlLoop
 from rtctl.pacer import Pacer
 from safety.machine import StopReason
+from safety.reactions import ArmReactions
 from safety.supervision import Supervision, attach_to_loop
 
 COMMAND = StopReason("stop_command", "stop from safety_officer 'desk'", "safety_officer")
@@ -22,7 +23,7 @@ def rig(tmp_path):
     cfg = load_config(overrides={"loop": {"realtime_priority": 0, "max_state_age_s": 0.1}})
     clock = FakeClock()
     arm = FakeArm(clock)
-    loop = ControlLoop(cfg, arm, clock=clock)
+    loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop), clock=clock)
     loop.pacer = Pacer(loop.period_s, clock=clock, sleep=clock.sleep)
     sup = Supervision(cfg, None, lambda r: loop.request_stop(r.code, r.message),
                       stop_flag=lambda r: loop.request_stop(r.code, r.message),
@@ -90,7 +91,7 @@ class _LaggingArm(FakeArm):
 def _stalling_loop(cfg):
     clock = FakeClock()
     arm = _LaggingArm(clock)
-    loop = ControlLoop(cfg, arm, clock=clock)
+    loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop), clock=clock)
     stall = {"s": 0.0}
 
     def sleep(seconds):  # the process is descheduled during one sleep for stall["s"] more
@@ -111,7 +112,7 @@ def test_the_loops_own_stall_is_not_a_stale_stream():
         stall["s"] = 0.12
         _run(loop, 20)
     assert loop.stats.stops == [], loop.stats.stops
-    assert loop.stale_deferrals == 3
+    assert loop.reactions.reactions[1].deferrals == 3  # the arm-state age reaction
 
 
 def test_a_frozen_stream_is_still_stopped_after_a_stall_one_cycle_later():

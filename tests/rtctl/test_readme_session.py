@@ -43,16 +43,12 @@ def test_desk_session_select_arm_go_stop_reset(tmp_path):
     creds = generate_credentials(tmp_path / "credentials.toml")
     with SimulatorProcess() as sim:
         override = tmp_path / "desk.toml"
-        # README's desk.toml, with the simulator tests' tolerance for a stalled stream (conftest's
-        # SIM_TEST_OVERRIDE: the loop's and the supervisor's arm-state age); a fresh-clone run once
-        # stopped here on a 102 ms old arm state against the default 100 ms
+        # README's desk.toml, with the simulator tests' tolerance for a stalled stream (SIM_TEST_OVERRIDE:
+        # the arm-state age); a fresh-clone run once stopped here on a 102 ms old arm state against the
+        # default 100 ms
         state_age_s = SIM_TEST_OVERRIDE["loop"]["max_state_age_s"]
-        robot_state_age_s = SIM_TEST_OVERRIDE["safety.staleness"]["robot_state_max_age_s"]
         desk = (REPO / "config/examples/desk.toml").read_text().replace("127.0.0.2", sim.host)
-        assert "[safety.staleness]\n" in desk and "[loop]" not in desk
-        desk = desk.replace(
-            "[safety.staleness]\n", f"[safety.staleness]\nrobot_state_max_age_s = {robot_state_age_s}\n"
-        )
+        assert "[loop]" not in desk
         override.write_text(desk + f"\n[loop]\nmax_state_age_s = {state_age_s}\n"
                             + f'\n[bus]\nservice_endpoints = ["tcp/127.0.0.1:{port}"]\n'
                             f'[bus.access]\ncredentials_file = "{creds}"\n'

@@ -84,7 +84,7 @@ def test_reset_after_the_rtde_watchdog_stopped_the_script_brings_the_arm_back(ri
     stop = rig.wait_event(lambda e: e.kind == "stop", since=n, what="a stop after the watchdog")
     # a paused service's loop stops on its own stall (loop_starved) or on what the pause did to the arm
     assert stop.code in (
-        "loop_starved", "script_not_running", "arm_state_stale", "overrun_streak", "stale_robot_state"
+        "loop_starved", "script_not_running", "arm_state_stale", "overrun_streak"
     ), stop
     rig.wait_event(lambda e: e.kind == "stop" or e.kind == "transition", since=n)
     n = len(rig.events)

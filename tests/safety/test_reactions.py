@@ -3,16 +3,22 @@
 from __future__ import annotations
 
 import threading
+import types
 
 import pytest
 
 from rtctl.config import load_config
+from rtctl.protocol.codes import STOP_CODES, StopCode
 from safety.machine import SafetyState, StopReason
 from safety.reactions import (
     ArmConnectionReaction,
+    ArmReactions,
     ArmSafetyStopReaction,
+    ArmScriptReaction,
+    ArmStateAgeReaction,
     AuditTrailReaction,
     CommandStopReaction,
+    LoopStarvedReaction,
     OverrunStreakReaction,
     SafetyConsoleReaction,
     StaleInputReaction,
@@ -71,7 +77,93 @@ def test_arm_connection(ready):
     assert r.evaluate(i, NOW_S) is None
     i.arm_connected = False
     assert r.evaluate(i, NOW_S).code == "arm_disconnected"
+    # an arm fault stops in idle too (the table's policy): the safety officer resets before arming
+    assert r.active_in == {SafetyState.IDLE, SafetyState.ARMED, SafetyState.MOVING}
+
+
+def test_script_not_running(ready):
+    r, i = ArmScriptReaction(), ready()
+    assert r.evaluate(i, NOW_S) is None
+    i.arm_running = False
+    reason = r.evaluate(i, NOW_S)
+    assert reason.code == "script_not_running" and "control script" in reason.message
+
+
+PERIOD_S = 0.002  # 500 Hz
+
+
+def test_arm_state_age_waits_one_cycle_after_a_late_wake_up_then_stops(ready):
+    causes = []
+    r = ArmStateAgeReaction(max_age_s=0.1, period_s=PERIOD_S, stale_cause=lambda: causes.append(1) or "late")
+    i = ready()
+    i.state_age_s = 0.1
+    assert r.evaluate(i, NOW_S) is None  # at the limit: not yet
+    i.state_age_s, i.cycle_late_s = 0.12, 0.05  # this cycle itself woke 50 ms late: its own stall
+    assert r.evaluate(i, NOW_S) is None and r.deferrals == 1
+    i.cycle_late_s = 0.0  # one cycle later the state is still old: the stream is late
+    reason = r.evaluate(i, NOW_S)
+    assert reason.code == "arm_state_stale" and "120 ms old (limit 100 ms); late" in reason.message
+    assert causes == [1]  # the cause is asked only when the reaction fires
+    i.state_age_s, i.cycle_late_s = 0.12, 0.0  # a stream late on an on-time cycle stops at once
+    assert r.evaluate(i, NOW_S).code == "arm_state_stale" and r.deferrals == 1
+    with pytest.raises(ValueError, match="max_age_s"):
+        ArmStateAgeReaction(0.0, PERIOD_S)
+
+
+def test_loop_starved_only_while_streaming(ready):
+    r, i = LoopStarvedReaction(max_gap_s=0.1), ready()
+    i.cycle_gap_s = 0.15
+    assert r.evaluate(i, NOW_S) is None  # not streaming servo targets: nothing went unwatched
+    i.streaming = True
+    reason = r.evaluate(i, NOW_S)
+    assert reason.code == "loop_starved" and "150 ms after its previous cycle" in reason.message
+    i.cycle_gap_s = 0.05
+    assert r.evaluate(i, NOW_S) is None
     assert r.active_in == {SafetyState.ARMED, SafetyState.MOVING}
+
+
+def test_the_table_names_every_reaction_code_and_its_policy():
+    cfg = load_config()
+    reactions = default_reactions(cfg, StopLatch())
+    assert all(isinstance(c, StopCode) and info.sentence for c, info in STOP_CODES.items())
+    assert set(STOP_CODES) == set(StopCode)
+    # a polled condition is checked in the states the table says, never in stopped except the command
+    for r in reactions:
+        assert r.active_in, r.name
+        assert SafetyState.STOPPED not in r.active_in or r.name == "command_stop"
+    idle = {r.name for r in reactions if SafetyState.IDLE in r.active_in}
+    assert idle == {"command_stop", "arm_state_age", "arm_connection", "arm_safety_stop", "arm_script",
+                    "overrun_streak"}
+
+
+def test_arm_reactions_halt_a_loop_without_a_supervisor():
+    class Loop:  # what ArmReactions reads of a ControlLoop
+        halted, active = False, False
+        state_age_s = cycle_late_s = cycle_gap_s = 0.0
+
+        class pacer:  # noqa: N801 - the attribute path of ControlLoop.pacer.stats
+            class stats:  # noqa: N801
+                consecutive_overruns = 0
+
+        def __init__(self):
+            self.stops = []
+
+        def request_stop(self, code, message):
+            self.stops.append(code)
+
+    cfg = load_config()
+    hook, loop = ArmReactions.for_loop(cfg.loop), Loop()
+    arm = types.SimpleNamespace(  # what ArmReactions reads of an ArmState
+        connected=True, program_running=True, protective_stopped=False, emergency_stopped=False
+    )
+    hook(loop, arm, NOW_S)
+    assert loop.stops == []
+    arm.protective_stopped = True
+    hook(loop, arm, NOW_S)
+    assert loop.stops == ["protective_stop"]  # idle: an arm fault stops (the table's policy)
+    loop.halted = True
+    hook(loop, arm, NOW_S)
+    assert loop.stops == ["protective_stop"]  # halted: nothing more to decide
 
 
 def test_overrun_streak(ready):
@@ -80,7 +172,7 @@ def test_overrun_streak(ready):
     assert r.evaluate(i, NOW_S) is None
     i.overrun_streak = 3
     reason = r.evaluate(i, NOW_S)
-    assert reason.code == "overrun_streak" and "3 consecutive" in reason.message
+    assert reason.code == "overrun_streak" and "3 in a row (limit 3)" in reason.message
     with pytest.raises(ValueError, match="max_consecutive"):
         OverrunStreakReaction(0)
 
@@ -125,7 +217,7 @@ def test_default_reactions_follow_config():
     )
     names = reaction_names(default_reactions(cfg, StopLatch()))
     assert "safety_console" not in names and "stale_registration" not in names
-    assert "stale_robot_state" in names
+    assert "arm_state_age" in names  # the one arm-state age limit, [loop] max_state_age_s
 
 
 @pytest.fixture
@@ -146,7 +238,9 @@ def cycling(make_rig, drive_to):
         (lambda i, latch: setattr(i, "overrun_streak", 10), "overrun_streak"),
         (lambda i, latch: setattr(i, "audit_writable", False), "audit_unwritable"),
         (lambda i, latch: setattr(i, "safety_console_alive", False), "safety_console_lost"),
-        (lambda i, latch: i.input_times_s.pop("robot_state"), "stale_robot_state"),
+        (lambda i, latch: setattr(i, "state_age_s", 5.0), "arm_state_stale"),
+        (lambda i, latch: setattr(i, "arm_running", False), "script_not_running"),
+        (lambda i, latch: setattr(i, "cycle_gap_s", 5.0), "loop_starved"),
         (lambda i, latch: i.input_times_s.__setitem__("registration", NOW_S - 5.0), "stale_registration"),
     ],
 )
@@ -154,7 +248,8 @@ def test_each_source_stops_a_moving_arm_in_one_cycle(cycling, drive_to, ready, s
     rig, latch = cycling
     drive_to(rig, SafetyState.MOVING)
     i = ready()
-    i.input_times_s = {"robot_state": NOW_S, "registration": NOW_S}
+    i.input_times_s = {"registration": NOW_S}
+    i.streaming = True  # moving: the loop streams servo targets
     assert rig.supervisor.cycle(i, NOW_S) is None
     spoil(i, latch)
     reason = rig.supervisor.cycle(i, NOW_S)

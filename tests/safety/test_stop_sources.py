@@ -23,6 +23,7 @@ def rig(tmp_path_factory):
     from rtctl.config import load_config
     from rtctl.loop import ControlLoop
     from rtctl.sim.process import SimulatorProcess
+    from safety.reactions import ArmReactions
     from safety.supervision import Supervision, attach_to_loop
 
     tmp = tmp_path_factory.mktemp("stop-sources")
@@ -33,13 +34,13 @@ def rig(tmp_path_factory):
     override.write_text(
         "[simulator]\nunlock_delay_s = 0.0\n[arm]\nwatchdog_min_frequency_hz = 1.0\n"
         "[loop]\nmax_state_age_s = 2.0\nmax_consecutive_overruns = 1000\n"
-        "[safety.staleness]\nrobot_state_max_age_s = 5.0\n"
     )
     cfg = load_config(override)
     with SimulatorProcess(config=str(override)) as sim:
         cfg.arm.host = sim.host
         arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz)
-        loop = ControlLoop(cfg, arm)
+        # attach_to_loop below puts the supervisor's cycle in place of these
+        loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop))
         stops = []
 
         def halt(reason):
