@@ -15,6 +15,7 @@ import math
 import socket
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -102,6 +103,29 @@ def _check_pose(pose) -> list[float]:
         raise ArmError("bad_pose", f"pose must be 6 finite numbers (m, rad), got {pose!r}")
     return p
 
+
+
+class Arm(Protocol):
+    """What the control loop needs of an arm: :class:`ArmAdapter` (ur-rtde in this process),
+    :class:`rtctl.arm_process.ArmProcess` (ur-rtde in a child process) and
+    :class:`rtctl.fake_arm.FakeArm` (tests) implement it.  Poses are (6,) m, rad (rotation vector).
+    Every call may raise :class:`ArmError`."""
+
+    def read_state(self) -> ArmState: ...
+
+    def servo_l(self, pose) -> bool: ...
+
+    def servo_stop(self, decel_m_s2: float) -> bool: ...
+
+    def kick_watchdog(self) -> None: ...
+
+    def arm_watchdog(self) -> None: ...
+
+    def set_digital_out(self, output: int, level: bool) -> bool: ...
+
+    def recover_protective_stop(self, timeout_s: float = 15.0) -> None: ...
+
+    def stale_cause(self) -> str: ...
 
 class ArmAdapter:
     """ur-rtde control + receive + IO interfaces for one UR controller.

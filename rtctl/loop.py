@@ -18,11 +18,8 @@ Each cycle:
 
 from __future__ import annotations
 
-import gc
 import logging
-import os
 import queue
-import sys
 import threading
 import time
 from collections import deque
@@ -33,14 +30,13 @@ import numpy as np
 
 from .arm import ArmError, ArmState
 from .cpu_latency import CpuLatencyRequest
-from .motion import CartesianTrajectory, StepStatus, check_servo_target, validate_limits
+from .motion import CartesianTrajectory, validate_limits
 from .pacer import Pacer
 from .protocol.codes import StopCode, stop_message
+from .scheduling import collect_young, loop_thread_scheduling, young_generations_only
+from .step import StepResult, control_step
 
 log = logging.getLogger(__name__)
-
-_GC_EVERY_CYCLES = 500  # young-generation collection once a second at 500 Hz
-
 
 @dataclass(frozen=True)
 class StopRecord:
@@ -134,7 +130,6 @@ class ControlLoop:
         self._running = False
         self._arm_io_suspended = False  # a recovery in another thread owns the control interface
         self._watchdog_armed = False
-        self._saved_scheduling: tuple | None = None  # the calling thread's (policy, param, CPUs) during run()
         self._program_was_running = True  # run() arms the watchdog for the script running at start
         self._thread: threading.Thread | None = None
         self._shutdown = threading.Event()
@@ -303,64 +298,95 @@ class ControlLoop:
         return (self.clock() - t0) * 1e6
 
     def cycle(self) -> CycleRecord:
-        """Run one cycle (without pacing)."""
+        """Run one cycle (without pacing): stop flag -> read -> drain -> reactions -> step -> write."""
         t0 = self.clock()
-        call_us = 0.0
-        # 1. the stop flag first, before reading anything that could fail
+        call_us = self._halt_if_asked(repeat_any=True)  # 1. the stop flag, before anything can fail
+        state, read_us = self._read()  # 2. read (a failed read halts)
+        call_us += read_us
+        now = self.clock()
+        self._measure(t0, state, now)
+        self._drain_inbox()  # 3. posted work, then every stop reaction, then the other hooks
+        if state is not None:
+            self._run_hooks(state, now)
+        call_us += self._halt_if_asked(repeat_any=False)  # a stop asked for halts before the write
+        self._lower_due_pulses(now)  # 4. write
+        target, tracking_mm = None, float("nan")
+        if self.active and not self._halted and state is not None:
+            target, tracking_mm, write_us = self._step_and_send(state, now)
+            call_us += write_us
+        elif state is not None and state.connected and state.program_running and not self._arm_io_suspended:
+            self._feed_watchdog(state, now)
+        if state is not None and not self._arm_io_suspended:
+            self._program_was_running = state.program_running
+        compute_us = (self.clock() - t0) * 1e6 - call_us  # 5. record
+        return CycleRecord(
+            self.stats.cycles, t0, compute_us, call_us, tracking_mm, True, target,
+            None if state is None else state.tcp_pose,
+        )
+
+    def _halt_if_asked(self, repeat_any: bool) -> float:
+        """Send the halt a stop asked for (again, for a stop during another); time in the stop call, us.
+
+        At the top of the cycle a repeated stop is sent in any case; after the hooks only while halted
+        (a repeat that arrives before the first stop is recorded waits for it)."""
         req = self._stop_request
         if req is not None and not self._halted:
-            call_us += self._halt(*req)
-        elif self._repeat_stop is not None:
-            call_us += self._halt_again()
-        # 2. read
+            return self._halt(*req)
+        if self._repeat_stop is not None and (repeat_any or self._halted):
+            return self._halt_again()
+        return 0.0
+
+    def _read(self) -> tuple[ArmState | None, float]:
+        """This cycle's arm state, and the time spent halting (us) when reading it failed.
+
+        After a failed read the hooks (supervisor, commands, a reset) keep running on the last reading
+        marked disconnected, while the adapter has no link (between an abandoned and a new connection).
+        """
         try:
             state = self.arm.read_state()
         except ArmError as exc:
-            state = None
+            halt_us = 0.0
             if not self._halted:
-                call_us += self._halt(
+                halt_us = self._halt(
                     StopCode.ARM_DISCONNECTED.value,
                     stop_message(StopCode.ARM_DISCONNECTED, f"reading the arm state failed: {exc}"),
                 )
             if self.state is not None:
-                # the last reading, marked disconnected: the hooks (supervisor, commands, a reset) keep
-                # running while the adapter has no link (between an abandoned and a new connection)
-                state = replace(self.state, connected=False, program_running=False)
-        self.state = state if state is not None else self.state
-        now = self.clock()
-        # the loop's own measurements of this cycle, read by the stop reactions
+                self.state = replace(self.state, connected=False, program_running=False)
+            return self.state, halt_us
+        self.state = state
+        return state, 0.0
+
+    def _measure(self, t0: float, state: ArmState | None, now: float) -> None:
+        """The loop's own measurements of this cycle, read by the stop reactions."""
         self.cycle_late_s = t0 - self.pacer.deadline
         self.cycle_gap_s = 0.0 if self._last_cycle_start_s is None else t0 - self._last_cycle_start_s
         self._last_cycle_start_s = t0
         if state is not None:
             self.state_age_s = self._state_age_s(state, now)
-        # posted work, then the stop reactions (with a supervisor: its cycle, commands after the
-        # reactions), then the other hooks
+
+    def _drain_inbox(self) -> None:
         while True:
             try:
                 work = self._inbox.get_nowait()
             except queue.Empty:
-                break
+                return
             try:
                 work()
             except Exception:
                 log.exception("posted work failed")
-        if state is not None:
-            for hook in (self.reactions, *self.hooks):
-                try:
-                    hook(self, state, now)
-                except Exception:
-                    log.exception("loop hook failed")
-                    self.request_stop(StopCode.HOOK_FAILED.value, stop_message(StopCode.HOOK_FAILED))
-        # 3. a stop a reaction asked for halts in this cycle, before the write
-        req = self._stop_request
-        if req is not None and not self._halted:
-            call_us += self._halt(*req)
-        elif self._repeat_stop is not None and self._halted:
-            call_us += self._halt_again()
-        # 4. write
-        target = None
-        tracking_mm = float("nan")
+
+    def _run_hooks(self, state: ArmState, now: float) -> None:
+        """The stop reactions first (with a supervisor: its cycle, commands after them), then the rest;
+        a hook that raises is a stop."""
+        for hook in (self.reactions, *self.hooks):
+            try:
+                hook(self, state, now)
+            except Exception:
+                log.exception("loop hook failed")
+                self.request_stop(StopCode.HOOK_FAILED.value, stop_message(StopCode.HOOK_FAILED))
+
+    def _lower_due_pulses(self, now: float) -> None:
         for item in list(self._pulse_off) if self._pulse_off else ():
             if now >= item[0]:
                 self._pulse_off.remove(item)
@@ -368,68 +394,60 @@ class ControlLoop:
                     self.arm.set_digital_out(item[1], False)
                 except ArmError as exc:
                     log.error("could not lower digital output %d: %s", item[1], exc)
-        if self.active and not self._halted and state is not None:
-            step = self.trajectory.step()
-            if step.status is StepStatus.ERROR:
-                call_us += self._halt(
-                    StopCode.TRAJECTORY_ERROR.value, stop_message(StopCode.TRAJECTORY_ERROR, step.detail)
-                )
-            else:
-                target = step.pose
-                code, refusal = StopCode.LIMIT_VIOLATION, None
-                if self.correction_provider is not None:
-                    try:
-                        corr = self.correction_provider(now)
-                    except Exception as exc:  # must not end the loop thread: stop instead
-                        log.exception("correction provider failed")
-                        corr, code, refusal = None, StopCode.CORRECTION_FAILED, str(exc)
-                    if corr is not None:
-                        self.last_correction_m = np.asarray(corr, dtype=float)
-                        target = target.copy()
-                        target[:3] += self.last_correction_m
-                refusal = refusal or check_servo_target(
-                    target, self.last_target, self.config.workspace, self.config.limits.max_step_m
-                )
-                if refusal:
-                    call_us += self._halt(code.value, stop_message(code, refusal))
-                    target = None
-                else:
-                    t1 = self.clock()
-                    try:
-                        self.arm.servo_l(target)
-                        self.stats.servo_commands += 1
-                    except ArmError as exc:
-                        call_us += self._halt(
-                            StopCode.ARM_DISCONNECTED.value, stop_message(StopCode.ARM_DISCONNECTED, str(exc))
-                        )
-                    call_us += (self.clock() - t1) * 1e6
-                    self.last_target = target
-                    tracking_mm = float(np.linalg.norm(target[:3] - state.tcp_pose[:3]) * 1000.0)
-                if step.status is StepStatus.FINISHED and self.motion_finished is not None:
-                    self.motion_finished()
-        elif state is not None and state.connected and state.program_running and not self._arm_io_suspended:
-            try:
-                if not self._program_was_running and hasattr(self.arm, "arm_watchdog"):
-                    # the control script (re)started (e.g. ur-rtde reconnected and re-uploaded it): its
-                    # watchdog starts disarmed, so arm it again before relying on it
-                    self.arm.arm_watchdog()
-                self._kick_watchdog(state, now)
-            except ArmError as exc:
-                log.error("watchdog kick failed: %s", exc)
-        if state is not None and not self._arm_io_suspended:
-            self._program_was_running = state.program_running
-        compute_us = (self.clock() - t0) * 1e6 - call_us
-        rec = CycleRecord(
-            self.stats.cycles,
-            t0,
-            compute_us,
-            call_us,
-            tracking_mm,
-            True,
-            target,
-            None if state is None else state.tcp_pose,
-        )
-        return rec
+
+    def _step_and_send(self, state: ArmState, now: float) -> tuple[np.ndarray | None, float, float]:
+        """One control step and its servoL; (target sent or None, tracking error mm, call time us)."""
+        corr_m, failure = self._correction_now(now)
+        if failure:
+            result = StepResult(None, StopCode.CORRECTION_FAILED, failure)
+        else:
+            result = control_step(
+                self.trajectory, corr_m, self.last_target, self.config.workspace,
+                self.config.limits.max_step_m,
+            )
+        if result.target is None:
+            return None, float("nan"), self._halt(result.code.value, stop_message(result.code, result.detail))
+        target = result.target
+        t1 = self.clock()
+        try:
+            self.arm.servo_l(target)
+            self.stats.servo_commands += 1
+            sent = True
+        except ArmError as exc:
+            sent = False
+            self._halt(StopCode.ARM_DISCONNECTED.value, stop_message(StopCode.ARM_DISCONNECTED, str(exc)))
+        call_us = (self.clock() - t1) * 1e6  # with the halt after a failed send
+        self.last_target = target
+        tracking_mm = float(np.linalg.norm(target[:3] - state.tcp_pose[:3]) * 1000.0)
+        # a motion the loop had to stop did not finish: its last target never reached the arm
+        if result.finished and sent and self.motion_finished is not None:
+            self.motion_finished()
+        return target, tracking_mm, call_us
+
+    def _feed_watchdog(self, state: ArmState, now: float) -> None:
+        try:
+            if not self._program_was_running:
+                # the control script (re)started (e.g. ur-rtde reconnected and re-uploaded it): its
+                # watchdog starts disarmed, so arm it again before relying on it
+                self.arm.arm_watchdog()
+            self._kick_watchdog(state, now)
+        except ArmError as exc:
+            log.error("watchdog kick failed: %s", exc)
+
+    def _correction_now(self, now: float) -> tuple[np.ndarray | None, str]:
+        """The breathing correction (3,) m for this cycle (None: none) and, when its provider raised,
+        what it said (the loop thread must not end: the cycle stops instead)."""
+        if self.correction_provider is None:
+            return None, ""
+        try:
+            corr = self.correction_provider(now)
+        except Exception as exc:
+            log.exception("correction provider failed")
+            return None, str(exc) or type(exc).__name__
+        if corr is None:
+            return None, ""
+        self.last_correction_m = np.asarray(corr, dtype=float)
+        return self.last_correction_m, ""
 
     def _kick_watchdog(self, state: ArmState, now: float) -> None:
         """Keep the controller's RTDE watchdog fed on cycles without servoL; never on a late stream.
@@ -466,99 +484,45 @@ class ControlLoop:
         return offset - self._clock_offset
 
     # ------------------------------------------------------------------ running
-    def _apply_scheduling(self) -> int | None:
-        """Real-time priority and CPU pinning of the loop thread, as configured ([loop]).
-
-        Returns the CPU the thread is pinned to, or None.
-
-        Needs CAP_SYS_NICE (root on this machine); without it the loop runs at
-        normal priority and says so once.  SCHED_FIFO is safe here because the
-        loop sleeps for most of every period.
-        """
-        lc = self.config.loop  # applied to the calling thread on every run(): a restart gets a new thread
-        # undone when run() returns (_restore_scheduling): a process that a caller starts afterwards from
-        # this thread would inherit SCHED_FIFO and the pinning (a CPU "load" at real-time priority)
-        self._saved_scheduling = (os.sched_getscheduler(0), os.sched_getparam(0), os.sched_getaffinity(0))
-        pinned = None
-        if lc.cpu_affinity >= 0:
-            try:
-                os.sched_setaffinity(0, {lc.cpu_affinity})
-                pinned = lc.cpu_affinity
-            except (OSError, ValueError) as exc:
-                log.warning("could not pin the control loop to CPU %d: %s", lc.cpu_affinity, exc)
-        # Zenoh callback threads must not hold the GIL for the default 5 ms while the loop waits
-        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
-        if lc.realtime_priority > 0:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(lc.realtime_priority))
-                log.info("control loop thread at SCHED_FIFO priority %d", lc.realtime_priority)
-            except (OSError, AttributeError) as exc:
-                log.warning(
-                    "no real-time priority for the control loop (%s); running at normal priority", exc
-                )
-        return pinned
-
-    def _restore_scheduling(self) -> None:
-        saved, self._saved_scheduling = self._saved_scheduling, None
-        if saved is None:
-            return
-        policy, param, cpus = saved
-        try:
-            os.sched_setscheduler(0, policy, param)
-            os.sched_setaffinity(0, cpus)
-        except OSError as exc:
-            log.warning("could not restore the calling thread's scheduling after the loop: %s", exc)
-
     def run(self, should_continue: Callable[[], bool]) -> LoopStats:
         """Run cycles until ``should_continue()`` is False (checked every cycle)."""
-        pinned_cpu = self._apply_scheduling()
-        # the cyclic garbage collector's full passes over every object took 50-70 ms here (a loop
-        # keeping 30 k cycle records): freeze what exists and collect only young generations, in a
-        # cycle's slack (gen 0 once a second, gen 1 every 30 s); the hot path makes no cycles
-        gc_was_enabled = gc.isenabled()
-        gc.freeze()
-        gc.disable()
-        self._running = True
-        # idle CPUs that halt wake late (see rtctl.cpu_latency): held for exactly as long as cycles run,
-        # for the loop's own CPU when it is pinned
-        latency_request = CpuLatencyRequest(self.config.loop.cpu_wake_latency_us, cpu=pinned_cpu)
-        if not self._watchdog_armed and hasattr(self.arm, "arm_watchdog"):
-            # in the loop thread, right before the first cycle kicks it (see ArmAdapter.arm_watchdog)
+        lc = self.config.loop
+        with loop_thread_scheduling(lc.realtime_priority, lc.cpu_affinity) as pinned_cpu, \
+                young_generations_only():
+            # idle CPUs that halt wake late (see rtctl.cpu_latency): held for exactly as long as cycles
+            # run, for the loop's own CPU when it is pinned
+            latency_request = CpuLatencyRequest(lc.cpu_wake_latency_us, cpu=pinned_cpu)
+            self._running = True
+            if not self._watchdog_armed:
+                # in the loop thread, right before the first cycle kicks it (see ArmAdapter.arm_watchdog)
+                try:
+                    self.arm.arm_watchdog()
+                    self._watchdog_armed = True
+                except ArmError as exc:
+                    log.error("could not arm the RTDE watchdog: %s", exc)
             try:
-                self.arm.arm_watchdog()
-                self._watchdog_armed = True
-            except ArmError as exc:
-                log.error("could not arm the RTDE watchdog: %s", exc)
-        try:
-            latency_request.open()
-            self.pacer.start()
-            self._last_cycle_start_s = None  # a new run: no gap to the cycles of an earlier one
-            while should_continue():
-                rec = self.cycle()
-                n = self.stats.cycles
-                if n % _GC_EVERY_CYCLES == 0:  # in this cycle's slack, before the wait
-                    gc.collect(1 if n % (30 * _GC_EVERY_CYCLES) == 0 else 0)
-                on_time = self.pacer.wait()
-                rec.on_time = on_time
-                if self._record:
-                    self.records.append(rec)
-                if self._waiters:
-                    self._check_waiters()
-                s = self.stats
-                s.cycles += 1
-                ps = self.pacer.stats
-                s.overruns, s.skipped, s.max_consecutive_overruns = (
-                    ps.overruns,
-                    ps.skipped,
-                    ps.max_consecutive_overruns,
-                )
-        finally:
-            self._running = False
-            latency_request.close()
-            self._restore_scheduling()
-            gc.unfreeze()
-            if gc_was_enabled:
-                gc.enable()
+                latency_request.open()
+                self.pacer.start()
+                self._last_cycle_start_s = None  # a new run: no gap to the cycles of an earlier one
+                while should_continue():
+                    rec = self.cycle()
+                    collect_young(self.stats.cycles)  # in this cycle's slack, before the wait
+                    rec.on_time = self.pacer.wait()
+                    if self._record:
+                        self.records.append(rec)
+                    if self._waiters:
+                        self._check_waiters()
+                    s = self.stats
+                    s.cycles += 1
+                    ps = self.pacer.stats
+                    s.overruns, s.skipped, s.max_consecutive_overruns = (
+                        ps.overruns,
+                        ps.skipped,
+                        ps.max_consecutive_overruns,
+                    )
+            finally:
+                self._running = False
+                latency_request.close()
         return self.stats
 
     # ------------------------------------------------------------------ running in a thread

@@ -10,85 +10,15 @@ import struct
 import numpy as np
 import pytest
 
-from rtctl.arm import ArmError, ArmState
+from rtctl.arm import ArmError
 from rtctl.config import load_config
+from rtctl.fake_arm import HOME_POSE, FakeArm, FakeClock
 from rtctl.loop import ControlLoop
 from rtctl.motion import offset_pose
 from rtctl.pacer import Pacer
 from safety.reactions import ArmReactions
 
-HOME = np.array([-0.4919, -0.1333, 0.4879, 2.2214, 2.2214, 0.0])
-
-
-class FakeClock:
-    def __init__(self):
-        self.t = 1000.0
-
-    def __call__(self) -> float:
-        return self.t
-
-    def sleep(self, seconds: float) -> None:
-        self.t += seconds
-
-
-class FakeArm:
-    """Records every call in order; its TCP follows the last servo target at once."""
-
-    def __init__(self, clock: FakeClock):
-        self.clock = clock
-        self.calls: list[tuple] = []
-        self.pose = HOME.copy()
-        self.frozen_time_s: float | None = None
-        self.protective = False
-        self.estop = False
-        self.running = True
-        self.connected = True
-        self.read_error: ArmError | None = None
-        self.work_s = 0.0  # how long each read takes (fake clock), to force overruns
-        self.digital = 0
-
-    def read_state(self) -> ArmState:
-        self.calls.append(("read_state",))
-        self.clock.t += self.work_s
-        if self.read_error is not None:
-            raise self.read_error
-        return ArmState(
-            time_s=self.clock() if self.frozen_time_s is None else self.frozen_time_s,
-            tcp_pose=self.pose.copy(),
-            tcp_speed=np.zeros(6),
-            q=np.zeros(6),
-            robot_mode=7,
-            safety_mode=3 if self.protective else 1,
-            runtime_state=2 if self.running else 1,
-            connected=self.connected,
-            program_running=self.running,
-            protective_stopped=self.protective,
-            emergency_stopped=self.estop,
-            digital_out=self.digital,
-        )
-
-    def servo_l(self, pose) -> bool:
-        self.calls.append(("servo_l", np.array(pose)))
-        self.pose = np.array(pose, dtype=float)
-        return True
-
-    def servo_stop(self, decel_m_s2: float) -> bool:
-        self.calls.append(("servo_stop", decel_m_s2))
-        return True
-
-    def kick_watchdog(self) -> None:
-        self.calls.append(("kick_watchdog",))
-
-    def set_digital_out(self, output: int, level: bool) -> bool:
-        self.calls.append(("set_digital_out", output, level))
-        self.digital = (self.digital | (1 << output)) if level else (self.digital & ~(1 << output))
-        return True
-
-    def names(self) -> list[str]:
-        return [c[0] for c in self.calls]
-
-    def servo_targets(self) -> list[np.ndarray]:
-        return [c[1] for c in self.calls if c[0] == "servo_l"]
+HOME = HOME_POSE
 
 
 @pytest.fixture

@@ -6,9 +6,9 @@ from __future__ import annotations
 import json
 
 import pytest
-from test_loop import FakeArm, FakeClock  # tests/rtctl is on sys.path
 
 from rtctl.config import load_config
+from rtctl.fake_arm import FakeArm, FakeClock
 from rtctl.loop import ControlLoop
 from rtctl.pacer import Pacer
 from safety.machine import StopReason
