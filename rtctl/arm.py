@@ -140,6 +140,12 @@ class ArmAdapter:
         SCHED_FIFO priority for ur-rtde's receive threads (needs privileges; 0 leaves ur-rtde's default).
     """
 
+    @classmethod
+    def from_config(cls, config) -> "ArmAdapter":
+        """The adapter for a root config (``[arm]``, ``[servo]``, the loop's rate and priority)."""
+        lp = config.loop
+        return cls(config.arm, config.servo, 1.0 / lp.rate_hz, rt_priority=lp.realtime_priority)
+
     def __init__(self, arm, servo, period_s: float, rt_priority: int = 0):
         self.rt_priority = int(rt_priority)  # for ur-rtde's own receive threads (0: ur-rtde's default)
         self.settings = arm

@@ -55,6 +55,14 @@ class ArmProcess:
     and ``loop_cpu`` the loop's CPU (-1: any), where the child's command and state threads run.
     """
 
+    @classmethod
+    def from_config(cls, config) -> "ArmProcess":
+        """The connection process for a root config (``[arm]``, ``[servo]``, the loop's rate, priority
+        and CPU)."""
+        lp = config.loop
+        return cls(config.arm, config.servo, 1.0 / lp.rate_hz, rt_priority=lp.realtime_priority,
+                   loop_cpu=lp.cpu_affinity)
+
     def __init__(self, arm, servo, period_s: float, rt_priority: int = 0, loop_cpu: int = -1):
         self.loop_cpu = int(loop_cpu)
         self.settings = arm

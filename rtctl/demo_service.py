@@ -85,7 +85,7 @@ def run_service_demo(cfg, sim, say) -> None:
 
     # --- registration in teach mode: guide the needle tip to each marker, "mark"
     say("teach mode: the operator guides the needle tip to each skin marker and says 'mark'")
-    arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
+    arm = ArmAdapter.from_config(cfg)
     arm.connect()
     # keeps the RTDE watchdog kicked while the hand guides the arm
     loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop, arm.stale_cause))

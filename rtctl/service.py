@@ -79,8 +79,7 @@ class Service:
         self.targeting = targeting
         self.session = session
         self.keys = Keys(config.bus.key_prefix)
-        self.arm = ArmProcess(config.arm, config.servo, 1.0 / config.loop.rate_hz,
-                              rt_priority=config.loop.realtime_priority, loop_cpu=config.loop.cpu_affinity)
+        self.arm = ArmProcess.from_config(config)
         # the supervisor's cycle is the loop's stop reactions (every stop condition), commands after them
         self.loop = ControlLoop(config, self.arm, reactions=self._hook)
         stop = lambda r: self.loop.request_stop(r.code, r.message)  # noqa: E731 - both paths raise the flag

@@ -38,8 +38,7 @@ def acquire_registration(
     acq = MarkerAcquisition(plan_markers_mm, config.perception.registration, targets_mm=targets_mm)
     # ur-rtde's receive threads at the loop's priority, as in the service: a SCHED_FIFO loop must not
     # wait on state kept by normal-priority threads (see ArmAdapter.connect)
-    arm = ArmAdapter(config.arm, config.servo, 1.0 / config.loop.rate_hz,
-                     rt_priority=config.loop.realtime_priority)
+    arm = ArmAdapter.from_config(config)
     arm.connect()
     loop = ControlLoop(config, arm, reactions=ArmReactions.for_loop(config.loop, arm.stale_cause))
     loop.start()

@@ -220,11 +220,9 @@ def _measure(kind: str, cfg, args) -> dict:
     results: dict = {}
     try:
         if kind == "process":
-            arm = ArmProcess(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz,
-                             rt_priority=cfg.loop.realtime_priority, loop_cpu=cfg.loop.cpu_affinity)
+            arm = ArmProcess.from_config(cfg)
         else:
-            arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz,
-                             rt_priority=cfg.loop.realtime_priority)
+            arm = ArmAdapter.from_config(cfg)
         arm.connect()
         try:
             reactions = ArmReactions.for_loop(cfg.loop, arm.stale_cause)

@@ -281,11 +281,9 @@ def measure(
     with SimulatorProcess(config=config) as sim:
         cfg.arm.host = sim.host
         if in_process:
-            arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz,
-                             rt_priority=cfg.loop.realtime_priority)
+            arm = ArmAdapter.from_config(cfg)
         else:  # as `rtctl run`: ur-rtde in its connection process, stops written one way
-            arm = ArmProcess(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz,
-                             rt_priority=cfg.loop.realtime_priority, loop_cpu=cfg.loop.cpu_affinity)
+            arm = ArmProcess.from_config(cfg)
         session = open_service_session(cfg.bus, creds)
         try:
             # attach_to_loop below puts the supervisor's cycle in place of these

@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         out.say(f"listening on {sim.host}: dashboard 29999, RTDE 30004, script 30003")
         out.say(f"dashboard 'PolyscopeVersion' -> {sim.command('PolyscopeVersion')!r}")
         cfg.arm.host = sim.host
-        arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
+        arm = ArmAdapter.from_config(cfg)
         out.step("connect the real ur-rtde client (receive, control, IO) through the arm adapter")
         t0 = time.monotonic()
         try:

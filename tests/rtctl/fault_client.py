@@ -120,7 +120,7 @@ def run(scenario: str, config: str, host: str, out: dict) -> None:
         receive.disconnect()
         return
 
-    arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
+    arm = ArmAdapter.from_config(cfg)
     loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop))
     arm.connect()
     loop.start()

@@ -22,7 +22,7 @@ def connected_loop(cfg, *, record_cycles: int = 0) -> Iterator:
     from rtctl.loop import ControlLoop
     from safety.reactions import ArmReactions
 
-    arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz, rt_priority=cfg.loop.realtime_priority)
+    arm = ArmAdapter.from_config(cfg)
     # built before connect: no gap after it
     loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop), record_cycles=record_cycles)
     arm.connect()
