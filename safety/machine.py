@@ -121,6 +121,9 @@ class SupervisorInputs:
         how late this cycle started against its deadline, and the time since the previous cycle, s.
     streaming : bool
         the loop streams servo targets (moving, or holding after a motion).
+    loop_halted : bool
+        the loop is halted after a stop (until a reset clears it, after restoring the arm if needed):
+        the arm's and the loop's reactions have nothing to stop then.
     safety_console_alive : bool
         at least one safety-officer liveliness token is present.
     motion_finished : bool
@@ -144,6 +147,7 @@ class SupervisorInputs:
     cycle_late_s: float = 0.0
     cycle_gap_s: float = 0.0
     streaming: bool = False
+    loop_halted: bool = False
     safety_console_alive: bool = False
     motion_finished: bool = False
     target_selected: bool = False

@@ -131,6 +131,8 @@ class LoopStarvedReaction:
     active_in: frozenset[SafetyState] = field(default_factory=lambda: _states(StopCode.LOOP_STARVED))
 
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
+        if inputs.loop_halted:  # a halted loop commands nothing; the arm is restored before it resumes
+            return None
         if inputs.streaming and inputs.cycle_gap_s > self.max_gap_s:
             return _reason(
                 StopCode.LOOP_STARVED,
@@ -165,6 +167,9 @@ class ArmStateAgeReaction:
             raise ValueError(f"max_age_s must be > 0 s, got {self.max_age_s}")
 
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
+        if inputs.loop_halted:  # a halted loop commands nothing; the arm is restored before it resumes
+            self._deferred = False
+            return None
         age_s = inputs.state_age_s
         if age_s <= self.max_age_s:
             self._deferred = False
@@ -187,6 +192,8 @@ class ArmConnectionReaction:
     active_in: frozenset[SafetyState] = field(default_factory=lambda: _states(StopCode.ARM_DISCONNECTED))
 
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
+        if inputs.loop_halted:  # a halted loop commands nothing; the arm is restored before it resumes
+            return None
         if not inputs.arm_connected:
             return _reason(StopCode.ARM_DISCONNECTED)
         return None
@@ -205,6 +212,8 @@ class ArmSafetyStopReaction:
             raise ValueError("emergency_stop and protective_stop must be checked in the same states")
 
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
+        if inputs.loop_halted:  # a halted loop commands nothing; the arm is restored before it resumes
+            return None
         if inputs.emergency_stopped:
             return _reason(StopCode.EMERGENCY_STOP)
         if inputs.protective_stopped:
@@ -220,6 +229,8 @@ class ArmScriptReaction:
     active_in: frozenset[SafetyState] = field(default_factory=lambda: _states(StopCode.SCRIPT_NOT_RUNNING))
 
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
+        if inputs.loop_halted:  # a halted loop commands nothing; the arm is restored before it resumes
+            return None
         if not inputs.arm_running:
             return _reason(StopCode.SCRIPT_NOT_RUNNING)
         return None
@@ -238,6 +249,8 @@ class OverrunStreakReaction:
             raise ValueError(f"max_consecutive must be >= 1, got {self.max_consecutive}")
 
     def evaluate(self, inputs: SupervisorInputs, now_s: float) -> StopReason | None:
+        if inputs.loop_halted:  # a halted loop commands nothing; the arm is restored before it resumes
+            return None
         if inputs.overrun_streak >= self.max_consecutive:
             return _reason(
                 StopCode.OVERRUN_STREAK, f"{inputs.overrun_streak} in a row (limit {self.max_consecutive})"
@@ -312,8 +325,8 @@ def read_arm_inputs(inputs: SupervisorInputs, arm_state, loop) -> None:
     """Copy one arm reading and the loop's own measurements into ``inputs`` (loop thread, in place).
 
     ``arm_state`` is an ``rtctl.arm.ArmState``; ``loop`` a ``rtctl.loop.ControlLoop`` (its
-    ``state_age_s``, ``cycle_late_s``, ``cycle_gap_s``, ``active`` and overrun streak, measured this
-    cycle before the hooks run).
+    ``state_age_s``, ``cycle_late_s``, ``cycle_gap_s``, ``active``, ``halted`` and overrun streak,
+    measured this cycle before the hooks run).
     """
     inputs.arm_connected = bool(arm_state.connected)
     inputs.arm_running = bool(arm_state.program_running)
@@ -324,6 +337,7 @@ def read_arm_inputs(inputs: SupervisorInputs, arm_state, loop) -> None:
     inputs.cycle_late_s = float(loop.cycle_late_s)
     inputs.cycle_gap_s = float(loop.cycle_gap_s)
     inputs.streaming = bool(loop.active)
+    inputs.loop_halted = bool(loop.halted)
 
 
 def arm_reactions(

@@ -23,6 +23,7 @@ from safety.reactions import (
     SafetyConsoleReaction,
     StaleInputReaction,
     StopLatch,
+    arm_reactions,
     default_reactions,
     reaction_names,
 )
@@ -279,3 +280,17 @@ def test_stop_command_in_stopped_halts_again(cycling, drive_to, ready):
     assert rig.supervisor.cycle(ready(), NOW_S).code == "stop_command"
     assert len(rig.halts) == 1 and rig.supervisor.state is SafetyState.STOPPED
     assert not latch  # nothing stale survives into the next reset
+
+
+def test_arm_reactions_are_quiet_while_the_loop_is_halted(ready):
+    # a reset in progress: the supervisor is idle again, the loop stays halted while the arm is restored
+    # (script re-uploaded, link re-made); its faults must not stop the supervisor again meanwhile
+    cfg = load_config()
+    reactions = arm_reactions(cfg.loop.max_state_age_s, cfg.loop.max_consecutive_overruns, PERIOD_S)
+    i = ready()
+    i.arm_connected, i.arm_running, i.protective_stopped = False, False, True
+    i.state_age_s, i.overrun_streak = 5.0, 100
+    i.loop_halted = True
+    assert all(r.evaluate(i, NOW_S) is None for r in reactions)
+    i.loop_halted = False  # the halt cleared with the faults still there: they stop again
+    assert all(r.evaluate(i, NOW_S) is not None for r in reactions if r.name != "loop_starved")
