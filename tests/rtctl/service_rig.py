@@ -66,7 +66,17 @@ class ServiceRig:
         cfg["safety"] = {"audit_path": str(self.audit_path)}
         for name, table in sections.items():
             cfg.setdefault(name.replace("__", "."), {}).update(table)
+        self.service: subprocess.Popen | None = None
+        self.sf = self.op = self.token = self._log_file = None
+        self._subs: list = []
         self.sim = SimulatorProcess(config=str(write_toml(tmp_path / "sim.toml", SIM_TEST_OVERRIDE))).start()
+        try:
+            self._bring_up(tmp_path, cfg, creds)
+        except BaseException:  # a rig that never came up stops what it started (no leaked processes)
+            self.close()
+            raise
+
+    def _bring_up(self, tmp_path: Path, cfg: dict[str, dict], creds: Path) -> None:
         cfg.setdefault("arm", {})["host"] = self.sim.host
         self.override = write_toml(tmp_path / "service.toml", cfg)
         from rtctl.config import load_config
@@ -81,7 +91,6 @@ class ServiceRig:
         self.states: list[SafetyStateMessage] = []
         self._cond = threading.Condition()
         self.service_log = tmp_path / "service.log"
-        self.service: subprocess.Popen | None = None
         self._log_file = open(self.service_log, "wb")
         self.creds = load_credentials(creds)
         self.seq = int(time.time() * 1000)  # increasing across service restarts
@@ -221,8 +230,10 @@ class ServiceRig:
         return [json.loads(ln) for ln in self.audit_path.read_text().splitlines() if ln.strip()]
 
     def close(self) -> None:
+        """End what the rig started (also after a start that failed half-way)."""
         try:
-            self.token.undeclare()
+            if self.token is not None:
+                self.token.undeclare()
             for s in self._subs:
                 s.undeclare()
         finally:
@@ -233,7 +244,7 @@ class ServiceRig:
                 except subprocess.TimeoutExpired:
                     self.service.kill()
                     self.service.wait(timeout=5)
-            self._log_file.close()
-            self.sf.close()
-            self.op.close()
+            for closable in (self._log_file, self.sf, self.op):
+                if closable is not None:
+                    closable.close()
             self.sim.stop()
