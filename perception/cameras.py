@@ -373,11 +373,38 @@ def open_source(spec: str, name: str, settings, clock: PlaybackClock) -> FrameSo
 _END = object()
 
 
+class _StreamStop:
+    """Set when the caller's ``stop`` is set or the stream is closed; closing never sets the caller's
+    event (the caller may play another recording with it, or share it with other work)."""
+
+    _SLICE_S = 0.05  # how soon a wait notices the other of the two events
+
+    def __init__(self, outer: threading.Event | None) -> None:
+        self.outer = outer
+        self.own = threading.Event()
+
+    def is_set(self) -> bool:
+        return self.own.is_set() or (self.outer is not None and self.outer.is_set())
+
+    def set(self) -> None:
+        self.own.set()
+
+    def wait(self, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while not self.is_set():
+            left = end - time.monotonic()
+            if left <= 0:
+                return False
+            self.own.wait(min(left, self._SLICE_S))
+        return True
+
+
 class StereoStream:
     """Both cameras read in their own threads, paired by capture time.
 
     Iterate :meth:`events` for :class:`StereoPair` and :class:`StaleCamera`
-    items; the iteration ends when a finite source ends or ``stop`` is set.
+    items; the iteration ends when a finite source ends, ``stop`` is set or the stream is closed
+    (:meth:`close` ends this stream only: the caller's ``stop`` stays as it is).
     ``monotonic`` (arrival clock for staleness) can be replaced in tests.
     """
 
@@ -395,7 +422,7 @@ class StereoStream:
         self.sources = {"left": left, "right": right}
         self.tolerance_s = float(pair_tolerance_s)
         self.stale_after_s = float(stale_after_s)
-        self.stop = stop or threading.Event()
+        self.stop = _StreamStop(stop)
         self.stats = StreamStats()
         self.errors: list[str] = []
         self._q: queue.Queue = queue.Queue(maxsize=64)

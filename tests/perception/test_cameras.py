@@ -117,6 +117,28 @@ def test_recording_plays_back_with_its_timestamps(tmp_path):
         StereoRecorder(tmp_path / "rec")
 
 
+def test_one_stop_event_plays_a_recording_twice_and_closing_a_stream_leaves_it_unset(tmp_path):
+    # closing a stream once set the caller's stop event, so a second playback with it gave nothing
+    rec = StereoRecorder(tmp_path / "rec")
+    for k in range(5):
+        t = 10.0 + k * 0.02
+        img = np.zeros((8, 8), np.uint8)
+        rec.write(Frame("left", k, t, img), Frame("right", k, t, img))
+    rec.close()
+    stop = threading.Event()
+    for realtime in (True, True, False):  # reader threads (real time) and the merged playback
+        left, right = open_recording(tmp_path / "rec", CameraSettings(), realtime=realtime, stop=stop)
+        stream = StereoStream(left, right, TOL_S, 1.0, stop=stop)
+        pairs = [e for e in stream.events() if isinstance(e, StereoPair)]
+        stream.close()
+        assert len(pairs) >= 1 and not stop.is_set()
+    left, right = open_recording(tmp_path / "rec", CameraSettings(), realtime=True, stop=stop)
+    stream = StereoStream(left, right, TOL_S, 1.0, stop=stop)
+    stop.set()  # the caller's stop still ends a stream
+    assert list(stream.events()) == []
+    stream.close()
+
+
 def test_recorded_frames_are_raw_and_come_back_bit_exact_grey_and_colour(tmp_path):
     rng = np.random.default_rng(0)
     grey = rng.integers(0, 256, (30, 40), dtype=np.uint8)
