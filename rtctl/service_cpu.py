@@ -10,7 +10,7 @@ while the loop holds its wake-up latency request (``rtctl.cpu_latency``).
 
 Measured with ``rtctl bench stop`` (200 trials a run, idle machine apart from other engineers'
 work): put -> stop latched by the service p99 1.2-3.1 ms over 9 runs pinned, 2.5-3.7 ms over 8
-runs not (safety/NOTES.md, session 3).
+runs not (safety/NOTES.md, "the stop path taken apart").
 
 ur-rtde's receive threads are left out: they poll every 0.1 ms at the loop's priority and would
 compete with the loop (:meth:`rtctl.arm.ArmAdapter.connect` starts them on every CPU).

@@ -1,14 +1,14 @@
 """CTC log-likelihoods of every phrase of a grammar at once, sharing the work of common prefixes.
 
-Why not ``torch.nn.functional.ctc_loss`` over all phrases (the baseline of rtctl/bench/decode.py):
-the language has 1535 phrases of at most 3 words and ctc_loss runs the forward pass of each one from
+Why not ``torch.nn.functional.ctc_loss`` over all phrases (the baseline of rtctl/bench/decode.py): the
+language has 1535 phrases of at most 3 words and ctc_loss runs the forward pass of each one from
 scratch in the log domain: 9-10 ms per network on one core for a 2 s utterance, the larger part of the
-decode time of a three-network ensemble (measured, speech/NOTES.md "Round 6").  Here the phrases form
-a trie ("alpha bravo three" extends "alpha bravo", which extends "alpha") and each trie node adds only
-its two CTC states, its word and the blank after it, to its parent's: 1720 nodes x 2 states instead
-of 1535 phrases x 7 states.  All nodes advance together, one frame at a time, in the probability
-domain (multiply-adds, no exp / log per cell) with the frame's states scaled by their maximum and the
-log of the scale accumulated: about 1.2 ms per network for 2 s.
+decode time of a three-network ensemble (measured, speech/NOTES.md, "phrase scoring by a CTC trie").
+Here the phrases form a trie ("alpha bravo three" extends "alpha bravo", which extends "alpha") and
+each trie node adds only its two CTC states, its word and the blank after it, to its parent's: 1720
+nodes x 2 states instead of 1535 phrases x 7 states. All nodes advance together, one frame at a time,
+in the probability domain (multiply-adds, no exp / log per cell) with the frame's states scaled by
+their maximum and the log of the scale accumulated: about 1.2 ms per network for 2 s.
 
 Exact up to float64 underflow: a phrase whose forward probability falls below ~1e-300 of the frame's
 best state (about 690 nats) has probability 0 here, log-likelihood -inf; its posterior among the

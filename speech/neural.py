@@ -20,10 +20,8 @@ CTC decoding: garbage, partial commands such as "india alpha") and the
 blank-only path (noise).  The confidence of a command is its posterior
 among all those alternatives (phrases with the same meaning, "go" and
 "confirm", add up; so do free-loop paths that parse to it, e.g. "... stop").
-An ensemble (``[speech.recognizer.neural] ensemble_weights``; shipped: the
-round-2 network plus five larger ones trained on 420 more espeak-ng voices with
-seeds 5 and 6, on a low-SNR mix seed 7, with more of the confusable words seed 8, and
-with more of the confused control words seed 9, NOTES "Round 4" to "Round 8") scores every
+An ensemble (``[speech.recognizer.neural] ensemble_weights``; which networks ship and how
+each was trained: speech/NOTES.md, "The neural recognizer") scores every
 alternative with each network (on ``decode_threads`` threads) and averages the log-likelihoods
 (``frame_phases`` also scores shifted framings, measured and off).
 A command with a confusable twin that keeps too much posterior (a "five" whose "nine"
@@ -321,8 +319,8 @@ class NeuralDecoder:
         """Grammar-constrained decoding.  With several networks the scores are fused per alternative:
         the mean over networks of its CTC log-likelihood (a product of experts on whole phrases;
         averaging frame posteriors instead blurs spikes that are a frame apart, and measured worse:
-        speech/NOTES.md "Round 4").  Every network's greedy path is an alternative; the primary
-        network's gives the free text and segments."""
+        speech/NOTES.md, "a two-network ensemble").  Every network's greedy path is an alternative;
+        the primary network's gives the free text and segments."""
         import torch
 
         lps = self.member_log_probs(samples)

@@ -468,7 +468,7 @@ def report(kind: str, data: dict[str, Any], json_path: str | None) -> int:
 
     target_ms = 4.0 if kind == "stop" else 10.0
     if kind == "stop":
-        rows_in = [  # the first row is the measure and goes to latency_ms
+        rows_in = [  # the first row is what the 4 ms target is on: it goes to latency_ms
             ("put -> servoStop seen by the simulator", data["stop_seen_ms"]),
             ("put -> stop latched by the service (Zenoh delivery, decode, checks)", data["stop_latched_ms"]),
             ("put -> servoStop issued by the loop", data["stop_issued_ms"]),

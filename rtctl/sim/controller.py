@@ -4,7 +4,7 @@ This module holds the controller's program state and its physics thread.  Server
 default; ports from [simulator]):
 
 - dashboard (29999), :mod:`.dashboard`: line protocol with a greeting; the
-  replies ur-rtde 1.6.5 relies on are exact (see shared/docs/ur-rtde-protocol.md),
+  replies ur-rtde 1.6.5 relies on are exact (checked by running ur-rtde 1.6.5 against it),
   and lines starting with ``sim`` are the simulator's own test and
   fault-injection commands (:meth:`ControllerSimulator.sim_command`).
 - RTDE (30004), :mod:`.rtde_server`: protocol version 2, recipes parsed

@@ -1,6 +1,6 @@
 """The simulated controller's dashboard server (port 29999) and its ``sim ...`` commands.
 
-The replies ur-rtde 1.6.5 relies on are exact (see shared/docs/ur-rtde-protocol.md).  Lines starting
+The replies ur-rtde 1.6.5 relies on are exact (checked by running ur-rtde 1.6.5 against it).  Lines starting
 with ``sim`` are the simulator's own test and fault-injection commands (:meth:`Dashboard.sim_reply`);
 a real controller would answer them "could not understand".  Every command is answered under the
 controller's lock, so a reply and the state change it reports are one step for the physics.

@@ -6,7 +6,7 @@ voices, noise seeds and out-of-grammar sentences are never used):
 - clean utterances synthesised once, each by a random voice of the training
   pool (``[speech.training] recognizer_synthesisers``: the espeak-ng tuning
   voices, and optionally flite's and festival's voices, :func:`speech.training.synthesis.voices_of`;
-  the shipped weights use espeak-ng only, speech/NOTES.md "Round 3"),
+  the shipped weights use espeak-ng only: the other synthesisers validated worse, speech/NOTES.md),
   speed 110-240 wpm and pitch 0-99, 3 in 4 resampled by 0.91-1.11 (vocal
   tract / speaker perturbation, :func:`perturb_tract`): commands of the language (60 %: half targets,
   half control phrases), out-of-grammar speech (15 %: ``TRAIN_SENTENCES`` and
