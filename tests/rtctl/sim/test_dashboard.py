@@ -1,5 +1,5 @@
 """Dashboard replies of the simulator, exact where ur-rtde 1.6.5 relies on them
-(shared/docs/ur-rtde-protocol.md), and the `sim ...` fault-injection commands.
+(its dashboard client's parsing), and the `sim ...` fault-injection commands.
 
 The replies are asked of an in-process ControllerSimulator that is not started (no sockets, no
 physics thread); one test checks the same over a real dashboard socket.

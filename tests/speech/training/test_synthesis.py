@@ -36,9 +36,9 @@ def _parts(voice):
 
 def test_the_variant_pool_has_no_held_out_or_validation_variant_or_dialect():
     wide = synthesis.voices_of(["espeak-ng"], espeak_variants=True)
-    assert synthesis.voices_of(["espeak-ng"]) == synthesis.TUNING_VOICES  # off: round 2's pool exactly
+    assert synthesis.voices_of(["espeak-ng"]) == synthesis.TUNING_VOICES  # off: the tuning pool exactly
     assert wide[: len(synthesis.TUNING_VOICES)] == synthesis.TUNING_VOICES
-    # four tuning voices are also dialect x variant pairs: in the pool twice (as trained in round 4)
+    # four tuning voices are also dialect x variant pairs: in the pool twice (recognizer_wide.pt's pool)
     twice = {v for v in wide if wide.count(v) > 1}
     assert twice == {"en-us+m3", "en-us+f5", "en-us+klatt", "en-us+f1"} and len(set(wide)) == len(wide) - 4
     benchmark = synthesis.HELD_OUT_VOICES + synthesis.VALIDATION_VOICES

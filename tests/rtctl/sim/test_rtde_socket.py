@@ -11,6 +11,7 @@ import struct
 import time
 
 import pytest
+from waiting import wait_until  # tests/ is on sys.path (rootdir conftest)
 
 from rtctl.config import load_config
 from rtctl.sim import rtde_protocol as rp
@@ -126,20 +127,16 @@ def test_unknown_input_is_not_found_and_an_owned_input_is_in_use(controller):
         assert b.setup_inputs(["input_int_register_42"])[1] == ["INT32"]
         # a's inputs arrive in the controller's registers
         a.send(rp.DATA_PACKAGE, bytes([1]) + struct.pack(">id", 1234, -2.5))
-        deadline = time.monotonic() + TIMEOUT_S
-        while controller.in_regs.get("input_int_register_40") != 1234 and time.monotonic() < deadline:
-            time.sleep(0.005)
-        assert controller.in_regs.get("input_int_register_40") == 1234
+        # the controller's connection thread fills its registers: no event to wait on
+        wait_until(lambda: controller.in_regs.get("input_int_register_40") == 1234, TIMEOUT_S, "register 40")
         assert controller.in_regs.get("input_double_register_40") == -2.5
         # once a is gone its inputs are free again
         a.close()
-        deadline = time.monotonic() + TIMEOUT_S
-        while time.monotonic() < deadline:
-            if b.setup_inputs(["input_int_register_40"])[1] == ["INT32"]:
-                break
-            time.sleep(0.01)
-        else:
-            pytest.fail("input_int_register_40 still IN_USE after its owner disconnected")
+        wait_until(
+            lambda: b.setup_inputs(["input_int_register_40"])[1] == ["INT32"],
+            TIMEOUT_S,
+            "input_int_register_40 free again after its owner disconnected",
+        )
     finally:
         a.close()
         b.close()
@@ -150,7 +147,5 @@ def test_malformed_input_package_is_ignored(client, controller):
     assert types == ["DOUBLE"]
     client.send(rp.DATA_PACKAGE, bytes([rid]) + b"\x00\x01")  # 2 bytes where a double needs 8
     client.send(rp.DATA_PACKAGE, bytes([rid]) + struct.pack(">d", 7.25))  # then a good one
-    deadline = time.monotonic() + TIMEOUT_S
-    while controller.in_regs.get("input_double_register_45") != 7.25 and time.monotonic() < deadline:
-        time.sleep(0.005)
-    assert controller.in_regs.get("input_double_register_45") == 7.25  # the connection survived
+    # the connection survived: the good package after the bad one still arrives
+    wait_until(lambda: controller.in_regs.get("input_double_register_45") == 7.25, TIMEOUT_S, "register 45")

@@ -22,7 +22,7 @@ from safety.access import generate_credentials, load_credentials, open_service_s
 from safety.machine import SafetyState
 from safety.supervision import Supervision
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 KEYS = Keys()
 TIMEOUT_S = 20.0
 

@@ -10,6 +10,11 @@ from rtctl.sim import kinematics
 from rtctl.sim.arm_model import ArmModel, Mode
 
 DT_S = 0.002
+REAL_ARM_LAG_TOL_S = 0.002  # s, against the 34 ms measured on a real arm
+LAG_MODEL_TOL_S = 0.003  # s, against lookahead + 1/bandwidth
+EXACT_M = 1e-12  # positions where the model lands exactly, m: round-off only
+ROUND_OFF_M = 1e-9  # positions summed over many steps, m
+IK_TOL = 1e-9  # FK of the IK's joints against the TCP: m for positions, rad for the rotation vector
 
 
 def _arm(**kw) -> ArmModel:
@@ -50,8 +55,8 @@ def _ramp_lag_s(lookahead_s: float, gain: float, speed_m_s: float = 0.05) -> flo
 
 
 def test_servo_lag_matches_the_real_arm_figure():
-    # lookahead 0.03 s, gain 300: about 34 ms on a real e-series arm (shared/docs/ur-rtde-protocol.md)
-    assert _ramp_lag_s(0.03, 300.0) == pytest.approx(0.034, abs=0.002)
+    # lookahead 0.03 s, gain 300: about 34 ms of lag measured on a real e-series arm
+    assert _ramp_lag_s(0.03, 300.0) == pytest.approx(0.034, abs=REAL_ARM_LAG_TOL_S)
 
 
 def test_servo_lag_grows_with_lookahead():
@@ -59,7 +64,7 @@ def test_servo_lag_grows_with_lookahead():
     assert all(b > a + 0.02 for a, b in zip(lags, lags[1:], strict=False)), lags
     # roughly lookahead + 1/bandwidth (bandwidth = gain * 0.8 1/s), within 3 ms
     for la, lag in zip((0.03, 0.1, 0.2), lags, strict=False):
-        assert lag == pytest.approx(la + 1.0 / (300.0 * 0.8), abs=0.003)
+        assert lag == pytest.approx(la + 1.0 / (300.0 * 0.8), abs=LAG_MODEL_TOL_S)
 
 
 def test_servo_lag_shrinks_with_gain():
@@ -85,9 +90,9 @@ def test_stop_distance_is_v_squared_over_2a(v_m_s, decel_m_s2):
     assert arm.mode is Mode.IDLE and arm.at_rest
     dist = float(np.linalg.norm(arm.pos - p0))
     # trapezoidal integration of a linear ramp is exact up to the last partial step (v*dt/2)
-    assert dist == pytest.approx(v0 * v0 / (2 * decel_m_s2), abs=v0 * DT_S / 2 + 1e-9)
+    assert dist == pytest.approx(v0 * v0 / (2 * decel_m_s2), abs=v0 * DT_S / 2 + ROUND_OFF_M)  # m
     # and the stop took v/a
-    assert n * DT_S == pytest.approx(v0 / decel_m_s2, abs=DT_S)
+    assert n * DT_S == pytest.approx(v0 / decel_m_s2, abs=DT_S)  # s: one physics step
 
 
 def test_servo_jump_is_a_protective_stop():
@@ -150,7 +155,7 @@ def test_move_linear_arrives_on_a_straight_line_at_the_requested_speed():
         rel = arm.pos - start[:3]
         assert np.linalg.norm(rel - (rel @ u) * u) < 1e-12
         peak = max(peak, float(np.linalg.norm(arm.vel)))
-    np.testing.assert_allclose(arm.pos, goal[:3], atol=1e-12)
+    np.testing.assert_allclose(arm.pos, goal[:3], atol=EXACT_M)
     assert peak == pytest.approx(0.1, rel=1e-6)
 
 
@@ -169,9 +174,9 @@ def test_teach_mode_follows_the_guiding_hand_and_ignores_motion_commands():
     speed = getattr(arm, "teach_speed_m_s", 0.05)  # the scripted hand's speed (m/s)
     half = int(0.5 * float(np.linalg.norm(goal - start)) / (speed * DT_S))
     clock.step(arm, half)  # half way there at the hand's speed
-    assert np.linalg.norm(arm.pos - start) == pytest.approx(half * speed * DT_S, abs=1e-9)
+    assert np.linalg.norm(arm.pos - start) == pytest.approx(half * speed * DT_S, abs=ROUND_OFF_M)
     assert clock.step(arm, 200) is None  # hand guiding never trips the controller limits
-    np.testing.assert_allclose(arm.pos, goal, atol=1e-12)
+    np.testing.assert_allclose(arm.pos, goal, atol=EXACT_M)
     arm.teach(False)
     assert arm.mode is Mode.IDLE
 
@@ -185,8 +190,8 @@ def test_joints_follow_the_tcp_through_ur5e_kinematics():
         clock.step(arm)
     clock.step(arm, 20)  # one IK step per tick: converged within a few ticks of rest
     t = kinematics.forward(arm.q)
-    np.testing.assert_allclose(t[:3, 3], arm.pos, atol=1e-9)
-    np.testing.assert_allclose(kinematics.pose_from_matrix(t)[3:], arm.pose[3:], atol=1e-9)
+    np.testing.assert_allclose(t[:3, 3], arm.pos, atol=IK_TOL)
+    np.testing.assert_allclose(kinematics.pose_from_matrix(t)[3:], arm.pose[3:], atol=IK_TOL)
 
 
 def test_leaving_teach_mode_right_after_a_hand_guided_stop_is_no_protective_stop():

@@ -8,7 +8,7 @@ import pytest
 
 from rtctl.sim import rtde_protocol as rp
 
-# types from UR's RTDE guide, as listed in shared/docs/ur-rtde-protocol.md
+# types from UR's RTDE guide (Real-Time Data Exchange, the output and input field tables)
 OUTPUTS = {
     "timestamp": "DOUBLE",
     "actual_TCP_pose": "VECTOR6D",

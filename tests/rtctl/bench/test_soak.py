@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from bench_runner import run_bench  # a module beside this test
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 @pytest.mark.integration

@@ -13,7 +13,7 @@ from bench_runner import run_bench  # a module beside this test
 
 from rtctl.bench.faults import FAULTS
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 # the first case runs the whole campaign (the module fixture): about 4 min alone on the 2-core machine,
 # more under load; the bench process itself is bounded by run_bench's timeout_s
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(1600)]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import SimpleITK as sitk
+from dicom_fixtures import ring_contours, write_rtstruct, write_seg  # a module beside this test
 from scipy.spatial.transform import Rotation
 
 from perception.imaging import BLADDER, FEMUR, PROSTATE, RECTUM
@@ -18,7 +19,6 @@ from perception.imaging.importing import (
 )
 from perception.imaging.io import Volume, write_volume
 from perception.imaging.surfaces import label_boundary_mesh, surface_distances_mm, surfaces_from_labels
-from tests.perception.dicom_fixtures import ring_contours, write_rtstruct, write_seg
 
 # oblique like a real prostate T2 (tilted 18 degrees about x), anisotropic slices
 SPACING = (0.8, 0.8, 3.0)

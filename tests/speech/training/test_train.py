@@ -98,7 +98,7 @@ def test_unknown_emphasis_word_is_named_before_training(tmp_path, capsys):
 
 def test_the_wide_member_is_the_recognizer_trained_with_its_settings(tmp_path, espeak):
     """`--only recognizer_wide` = `--only recognizer` with [speech.training.wide_recognizer]'s values in
-    the recognizer_* keys (how the shipped recognizer_wide.pt was trained: speech/NOTES.md round 4)."""
+    the recognizer_* keys (how the shipped recognizer_wide.pt was trained, speech/NOTES.md)."""
     import torch
 
     wide = TINY + TINY_WIDE

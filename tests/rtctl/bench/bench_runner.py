@@ -15,7 +15,7 @@ from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir c
 
 from rtctl.config_file import write_toml
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 def run_bench(

@@ -10,7 +10,7 @@ from bench_runner import run_bench  # a module beside this test
 from rtctl.bench.fuzz import HostileInputs
 from rtctl.protocol.bus import Keys
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 def test_hostile_inputs_cover_every_category_and_repeat_from_the_seed():

@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 from perception.imaging.io import ImageError, Volume, read_volume, write_volume
 
 GEOM_ATOL = 1e-4  # mm / direction cosines: float32 headers
+INDEX_TO_MM_ATOL = 1e-9  # mm: the same float64 arithmetic, another order
 
 
 def _volume() -> Volume:
@@ -62,7 +63,7 @@ def test_index_to_physical_uses_spacing_origin_and_direction():
     vol = _volume()
     p = vol.index_to_physical(np.array([[2.0, 3.0, 4.0]]))[0]
     expected = np.asarray(vol.origin_mm) + vol.direction @ (np.array([2.0, 3.0, 4.0]) * vol.spacing_mm)
-    np.testing.assert_allclose(p, expected, atol=1e-9)
+    np.testing.assert_allclose(p, expected, atol=INDEX_TO_MM_ATOL)
 
 
 def test_corrupt_missing_and_unsupported_files_are_refused(tmp_path):
