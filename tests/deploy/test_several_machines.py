@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
+from waiting import wait_until
 
 from rtctl.config_file import write_toml
 from rtctl.netns_lab import NetnsLab, unavailable_reason
@@ -394,10 +395,8 @@ with SimulatorProcess(host="127.0.0.2", config=sys.argv[1]) as sim:
         return json.loads(self.ask("sim stop-times"))
 
     def wait(self, predicate, what: str, timeout_s: float = 20.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not predicate():
-            assert time.monotonic() < deadline, what
-            time.sleep(0.02)
+        """Until ``predicate()`` holds: the arm is read over its dashboard in another namespace."""
+        wait_until(predicate, timeout_s, what)
 
 
 @pytest.mark.timeout(600)  # a speech node, the AR scene and the service start on the loaded 2-core machine
@@ -496,10 +495,12 @@ def test_procedure_across_hosts_and_a_cut_safety_link(lab, tmp_path):
         )
         lab.procs.append(_Done("listen", listen.stdout + listen.stderr))
         assert listen.returncode == 0 and ": FG2 (" in listen.stdout, listen.stdout + listen.stderr
-        deadline = time.monotonic() + TIMEOUT_S
-        while _admitted(audit, "FG2") == admitted_before:
-            assert time.monotonic() < deadline, "the voice command never reached the gateway" + _stops(audit)
-            time.sleep(0.05)
+        wait_until(
+            lambda before=admitted_before: _admitted(audit, "FG2") != before,
+            TIMEOUT_S,
+            "the voice command at the gateway",
+            detail=lambda: _stops(audit),
+        )
         if _refusals(audit, "display_in_stopped") == refused_before:
             break
     else:
@@ -554,10 +555,12 @@ def test_procedure_across_hosts_and_a_cut_safety_link(lab, tmp_path):
         puts=[["seed/console/command", p] for p in replayed],
     )
     _ready(replayer)
-    deadline = time.monotonic() + TIMEOUT_S
-    while _refusals(audit, "duplicate") + _refusals(audit, "replay") < refusals_before + 2:
-        assert time.monotonic() < deadline, "the replays were not refused" + _stops(audit)
-        time.sleep(0.05)
+    wait_until(
+        lambda: _refusals(audit, "duplicate") + _refusals(audit, "replay") >= refusals_before + 2,
+        TIMEOUT_S,
+        "the replays refused",
+        detail=lambda: _stops(audit),
+    )
     assert arm.speed() == 0
     # moving again, then the safety console's cable is pulled; measured only when the first stop after the cut
     # is the console's loss (a stop the loaded machine raised first is reset, the cable put back, tried again)
@@ -570,10 +573,12 @@ def test_procedure_across_hosts_and_a_cut_safety_link(lab, tmp_path):
         arm.wait(lambda n=n_stops: len(arm.stop_times()) > n, "no stop after the link was cut", 3 * lease_s)
         first_stop_s = arm.stop_times()[n_stops] - t_cut
         arm.wait(lambda: arm.speed() == 0, "the arm did not come to rest after the cut", 5.0)
-        deadline = time.monotonic() + TIMEOUT_S
-        while not (after := _stop_codes_after(audit, t_cut_wall)):
-            assert time.monotonic() < deadline, "no stop in the audit log after the cut" + _stops(audit)
-            time.sleep(0.05)
+        after = wait_until(
+            lambda t=t_cut_wall: _stop_codes_after(audit, t),
+            TIMEOUT_S,
+            "a stop in the audit log after the cut",
+            detail=lambda: _stops(audit),
+        )
         lab.restore("safety")
         if after[0] == "safety_console_lost":
             cut_to_stop_s = first_stop_s

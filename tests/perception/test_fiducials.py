@@ -28,7 +28,7 @@ from perception.synthetic.rig import synthetic_rig
 REAL = Path("/work/shared/data/realimaging/fiducial_aruco_opencv")
 CORNER_RMS_MAX_PX = 0.25  # rendered 60 px markers with grey noise 2, with cornerSubPix's inward pull
 CENTRE_RMS_MAX_PX = 0.1  # the marker centre (diagonal crossing): the pull mostly cancels (0.07 px measured)
-MARKER_3D_RMS_MAX_MM = 0.3  # the target at 0.5 m
+MARKER_3D_RMS_MAX_MM = 0.3  # target at 0.5 m camera distance
 
 
 @pytest.fixture(scope="module")

@@ -28,7 +28,7 @@ from perception.tracking import MarkerTracker, rigid, run_stereo
 # 640 x 480 (f 750 px): real-time playback keeps up on a loaded 2-core test machine
 SPEC = SequenceSpec(fps=30.0, seconds=6.0, seed=11, sway_deg=1.5, image_suffix=".pgm")
 SETTLE_S = 0.6  # filter warm-up (3 samples) and the loop's ramp-in (4 mm at 20 mm/s) after the first sample
-RESIDUAL_MAX_FRACTION = 0.25  # the target: breathing residual after correction <= 25 % of uncorrected
+RESIDUAL_MAX_FRACTION = 0.25  # target: breathing residual after correction <= 25 % of uncorrected
 RESIDUAL_MAX_MM = 1.0  # and in millimetres (uncorrected RMS ~3 mm with 4 mm breathing and 1.5 deg sway)
 TIMEOUT_S = 60.0
 ATTEMPTS = 3  # needle sequences tried when the service stops one itself (loop or arm state starved by load)

@@ -27,7 +27,7 @@ from perception.tracking import MarkerTracker, TrackingError, rigid, run_stereo
 SPEC = SequenceSpec(
     fps=30.0, seconds=3.0, seed=5, sway_deg=1.5, out_of_sync=[15, 35], gap=(50, 70), image_suffix=".jpg"
 )
-MARKER_3D_RMS_MAX_MM = 0.3  # the targets on the rendered breathing sequence at 0.5 m
+MARKER_3D_RMS_MAX_MM = 0.3  # target on the rendered breathing sequence at 0.5 m
 REG_TRANSLATION_RMS_MAX_MM = 0.5
 RESIDUAL_MAX_FRACTION = 0.25
 IDENTITY_GATE_MM = 2.0  # a located marker this close to its ID's true centre is that marker

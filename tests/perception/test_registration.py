@@ -17,7 +17,10 @@ from perception.registration import (
 from perception.settings import RegistrationSettings
 
 EXACT_MM = 1e-9 * 1e3  # noiseless round trips: numerical precision only, mm
-ROT_ATOL = 1e-9
+ROT_SAME_OPS = 1e-12  # rotation matrix entries (dimensionless): the same arithmetic, another order
+SAME_OPS_MM = 1e-9  # translations, mm: the same arithmetic, another order
+ROT_REFERENCE = 1e-8  # rotation matrix entries (dimensionless): an independent SVD of the same matrix
+ROT_ATOL = 1e-9  # rotation matrix entries, determinants, unit vectors (dimensionless)
 
 
 def _transform(rng):
@@ -60,8 +63,8 @@ def test_paper_svd_follows_equations_3_to_11():
     u, _, vt = np.linalg.svd(h)
     r_expected = vt.T @ u.T
     r_got, t_got = paper_svd(plan, robot)
-    np.testing.assert_allclose(r_got, r_expected, atol=1e-12)
-    np.testing.assert_allclose(t_got, r_bar - r_expected @ v_bar, atol=1e-9)
+    np.testing.assert_allclose(r_got, r_expected, atol=ROT_SAME_OPS)
+    np.testing.assert_allclose(t_got, r_bar - r_expected @ v_bar, atol=SAME_OPS_MM)
 
 
 def test_paper_iterative_composes_svd_steps_until_eq12_condition():
@@ -74,8 +77,8 @@ def test_paper_iterative_composes_svd_steps_until_eq12_condition():
     assert n_it == 7
     # the SVD is already least squares: the later iterations are identities
     r_svd, t_svd = paper_svd(plan, robot)
-    np.testing.assert_allclose(r_it, r_svd, atol=1e-9)
-    np.testing.assert_allclose(t_it, t_svd, atol=1e-6)
+    np.testing.assert_allclose(r_it, r_svd, atol=ROT_ATOL)
+    np.testing.assert_allclose(t_it, t_svd, atol=EXACT_MM)
     # noiseless: one iteration meets d < epsilon^2
     _, _, n_exact = paper_iterative(plan, plan @ rotation.T + translation, max_iterations=7, epsilon_mm=0.5)
     assert n_exact == 1
@@ -98,7 +101,7 @@ def test_unguarded_paper_svd_reflects_on_coplanar_markers_kabsch_does_not():
         paper = register(plan, robot, "paper-svd")
         guarded = register(plan, robot, "kabsch")
         assert not guarded.is_reflection
-        assert np.linalg.det(guarded.rotation) == pytest.approx(1.0, abs=1e-9)
+        assert np.linalg.det(guarded.rotation) == pytest.approx(1.0, abs=ROT_ATOL)
         true_target = target @ rotation.T + translation
         assert np.linalg.norm(guarded.apply(target) - true_target) < 3.0  # mm, 0.3 mm noise
         if paper.is_reflection:
@@ -123,8 +126,8 @@ def test_kabsch_agrees_with_direct_svd_with_guard():
         u, _, vt = np.linalg.svd(h)
         d = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
         r_ref = vt.T @ d @ u.T
-        np.testing.assert_allclose(r_k, r_ref, atol=1e-8)
-        np.testing.assert_allclose(t_k, robot.mean(0) - r_ref @ plan.mean(0), atol=1e-6)
+        np.testing.assert_allclose(r_k, r_ref, atol=ROT_REFERENCE)
+        np.testing.assert_allclose(t_k, robot.mean(0) - r_ref @ plan.mean(0), atol=EXACT_MM)
 
 
 @pytest.mark.parametrize("n_markers", [4, 6, 9, 11])
@@ -159,7 +162,7 @@ def test_robust_keeps_every_marker_when_clean():
     reg = register(plan, robot, "robust", settings=RegistrationSettings(fle_mm=1.0))
     assert reg.rejected == ()
     ref = register(plan, robot, "kabsch")
-    np.testing.assert_allclose(reg.rotation, ref.rotation, atol=1e-12)
+    np.testing.assert_allclose(reg.rotation, ref.rotation, atol=ROT_SAME_OPS)
 
 
 def test_robust_never_drops_below_three():
@@ -203,8 +206,8 @@ def test_result_carries_fre_tre_and_applies_in_metres():
     np.testing.assert_allclose(
         reg.point_in_base_m(targets[0]), (rotation @ targets[0] + translation) / 1000.0
     )
-    np.testing.assert_allclose(reg.apply_direction([0, 0, 1.0]), rotation[:, 2], atol=1e-9)
-    np.testing.assert_allclose(reg.as_matrix()[:3, 3], translation, atol=1e-9)
+    np.testing.assert_allclose(reg.apply_direction([0, 0, 1.0]), rotation[:, 2], atol=ROT_ATOL)
+    np.testing.assert_allclose(reg.as_matrix()[:3, 3], translation, atol=SAME_OPS_MM)
     d = reg.to_dict()
     assert set(d) >= {
         "rotation",

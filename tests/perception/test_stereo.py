@@ -28,7 +28,7 @@ FOCAL_RTOL = 0.005  # 0.5 % of the focal length
 PRINCIPAL_ATOL_PX = 5.0
 BASELINE_ATOL_MM = 0.5
 ROTATION_ATOL_DEG = 0.1
-RMS_MAX_PX = 0.3  # the target on the synthetic set
+RMS_MAX_PX = 0.3  # target on the synthetic set
 N_PAIRS = 20  # the paper's count
 
 

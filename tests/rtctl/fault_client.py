@@ -20,9 +20,12 @@ import json
 import sys
 import time
 import traceback
+from pathlib import Path
 
-import numpy as np
-from motion_rig import REST_SPEED_M_S, DashboardLine, poll  # the script's directory is on sys.path
+sys.path.insert(1, str(Path(__file__).resolve().parents[1]))  # tests/, for motion_rig's import of waiting
+
+import numpy as np  # noqa: E402  (after the path above)
+from motion_rig import REST_SPEED_M_S, DashboardLine, poll  # noqa: E402  (the script's directory is on sys.path)
 
 TIMEOUT_S = 5.0
 # after a stop under a delayed stream the loop thread can sit for seconds in ur-rtde (servoStop

@@ -4,11 +4,11 @@ A plain module (imported by the test modules next to it), not a conftest: helper
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import numpy as np
+from waiting import wait_until  # tests/ is on sys.path (rootdir conftest; fault_client.py puts it there)
 
 # waiting on conditions: generous deadlines, since the machine is shared and loaded
 CONDITION_TIMEOUT_S = 5.0
@@ -39,15 +39,17 @@ def poll(
     timeout_s: float = CONDITION_TIMEOUT_S,
     what: str = "condition",
 ):
-    """Call ``fetch()`` until ``predicate(value)`` holds; return the value (AssertionError on timeout)."""
-    deadline = time.monotonic() + timeout_s
-    value = fetch()
-    while not predicate(value):
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what} not reached within {timeout_s} s; last value: {value!r}")
-        time.sleep(0.01)
-        value = fetch()
-    return value
+    """Call ``fetch()`` until ``predicate(value)`` holds; return the value (AssertionError on timeout).
+
+    ``fetch`` reads the simulator over its dashboard (another process): there is no event to wait on."""
+    last: list[object] = [None]
+
+    def holds() -> bool:
+        last[0] = fetch()
+        return bool(predicate(last[0]))
+
+    wait_until(holds, timeout_s, f"{what} reached", detail=lambda: f"; last value: {last[0]!r}")
+    return last[0]
 
 
 class DashboardLine:

@@ -2,7 +2,7 @@
 a 20 mm move within the limits, a stop mid-motion within the braking distance, the deposit pulse.
 
 Tolerances (stated, and why):
-- arrival: within 0.5 mm of the goal (the issue's figure), at rest;
+- arrival: within 0.5 mm of the goal (the arrival target), at rest;
 - TCP speed sampled by the simulator (20 ms windows): at most +5 % over [limits] max_speed_m_s;
 - TCP acceleration sampled by the simulator: at most +20 % over [limits] max_accel_m_s2.  The
   servo filter itself never adds acceleration, but a servoL that arrives a tick late (a loaded

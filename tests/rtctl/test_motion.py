@@ -24,6 +24,7 @@ DT_S = 0.002
 START = np.array([-0.4919, -0.1333, 0.4879, 2.2214, 2.2214, 0.0])
 # finite differences of Ruckig's exact samples: relative slack for rounding only
 LIMIT_RTOL = 1e-6
+ARRIVE_EXACT = 1e-9  # the last sample against the goal: m for positions, rad for the rotation vector
 
 
 @pytest.fixture
@@ -69,7 +70,7 @@ def test_move_is_straight_arrives_and_respects_cartesian_norm_limits(limits, dir
     poses, steps = _run(traj)
 
     assert steps[-1].status is StepStatus.FINISHED
-    np.testing.assert_allclose(poses[-1], goal, atol=1e-9)  # m, rad: arrives exactly
+    np.testing.assert_allclose(poses[-1], goal, atol=ARRIVE_EXACT)  # arrives exactly
     assert not traj.active
     # straight: every sample on the segment start -> goal (within 1 nm)
     u = d / np.linalg.norm(d)
@@ -108,7 +109,7 @@ def test_rotation_respects_rotational_limits_and_arrives(limits):
     poses, steps = _run(traj)
     assert steps[-1].status is StepStatus.FINISHED
     assert rotation_angle_rad(poses[-1], goal) < 1e-9
-    np.testing.assert_allclose(poses[-1][:3], goal[:3], atol=1e-9)
+    np.testing.assert_allclose(poses[-1][:3], goal[:3], atol=ARRIVE_EXACT)
     prev = np.vstack([START, poses[:-1]])
     w = np.array([rotation_angle_rad(a, b) for a, b in zip(prev, poses, strict=False)]) / DT_S
     assert w.max() <= limits.max_rot_speed_rad_s * (1 + LIMIT_RTOL)
@@ -128,7 +129,7 @@ def test_retarget_mid_motion_is_continuous_and_within_limits(limits):
     assert speed.max() <= limits.max_speed_m_s * (1 + LIMIT_RTOL)
     assert accel.max() <= limits.max_accel_m_s2 * (1 + LIMIT_RTOL)
     assert steps[-1].status is StepStatus.FINISHED
-    np.testing.assert_allclose(poses[-1], goal2, atol=1e-9)
+    np.testing.assert_allclose(poses[-1], goal2, atol=ARRIVE_EXACT)
 
 
 def test_idle_trajectory_holds_the_reset_pose(limits):
@@ -246,7 +247,7 @@ def test_10mm_moves_on_ruckig_profile_boundaries_plan_and_arrive(axis):
             traj.set_goal(goal)
             poses, steps = _run(traj)
             assert steps[-1].status is StepStatus.FINISHED, (start_coord, d, steps[-1].detail[:80])
-            np.testing.assert_allclose(poses[-1], goal, atol=1e-9)
+            np.testing.assert_allclose(poses[-1], goal, atol=ARRIVE_EXACT)
             speed, accel = _speeds_accels(poses, start)
             assert speed.max() <= limits.max_speed_m_s * (1 + LIMIT_RTOL)
             assert accel.max() <= limits.max_accel_m_s2 * (1 + LIMIT_RTOL)

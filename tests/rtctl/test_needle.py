@@ -14,6 +14,9 @@ from rtctl.needle import NeedleCorridor, NeedleError, StepKind, check_sequence, 
 from rtctl.protocol.plan import Plan, Template, TemplateSettings
 
 POS_ATOL_M = 1e-9  # pure geometry, m
+REGISTERED_POS_ATOL_M = 1e-7  # through a registration (mm -> m, a rotation): 0.1 um
+AXIS_ATOL = 1e-9  # unit axis components (dimensionless)
+AXIS_EXACT = 1e-12  # unit axis components where no registration is applied (dimensionless)
 TEMPLATE = TemplateSettings(standoff_mm=12.0, insertion_speed_mm_s=4.0, retraction_speed_mm_s=8.0)
 ARM = ArmSettings(deposit_digital_output=3, deposit_pulse_s=0.25)
 
@@ -52,7 +55,8 @@ def test_sequence_in_plan_frame_has_the_four_steps():
     np.testing.assert_allclose(retract.end_m, seq.standoff_m, atol=POS_ATOL_M)
     # tool z is the needle axis in every step
     for s in seq.steps:
-        np.testing.assert_allclose(Rotation.from_rotvec(s.rotvec).as_matrix()[:, 2], [0, 0, 1], atol=1e-12)
+        tool_z = Rotation.from_rotvec(s.rotvec).as_matrix()[:, 2]
+        np.testing.assert_allclose(tool_z, [0, 0, 1], atol=AXIS_EXACT)
 
 
 def test_sequence_through_registration_lands_on_the_mapped_target():
@@ -60,13 +64,13 @@ def test_sequence_through_registration_lands_on_the_mapped_target():
     target = _target()
     seq = plan_sequence(target, TEMPLATE, ARM, reg, start_m=[-0.2, -0.3, 0.4])
     expected_target_m = (rotation @ target.point_mm + translation) / 1000.0
-    np.testing.assert_allclose(seq.target_m, expected_target_m, atol=1e-7)  # 0.1 um
+    np.testing.assert_allclose(seq.target_m, expected_target_m, atol=REGISTERED_POS_ATOL_M)
     axis_base = rotation @ target.axis
     tool_z = Rotation.from_rotvec(seq.step(StepKind.INSERT).rotvec).as_matrix()[:, 2]
-    np.testing.assert_allclose(tool_z, axis_base, atol=1e-9)
+    np.testing.assert_allclose(tool_z, axis_base, atol=AXIS_ATOL)
     insert = seq.step(StepKind.INSERT)
     direction = (insert.end_m - insert.start_m) / insert.length_m
-    np.testing.assert_allclose(direction, axis_base, atol=1e-9)  # insertion is purely axial
+    np.testing.assert_allclose(direction, axis_base, atol=AXIS_ATOL)  # insertion is purely axial
     assert seq.step(StepKind.APPROACH).speed_m_s is None
     assert len(seq.step(StepKind.APPROACH).end_pose) == 6
 

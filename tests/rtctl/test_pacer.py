@@ -7,6 +7,7 @@ import pytest
 from rtctl.pacer import Pacer
 
 PERIOD_S = 0.002
+CLOCK_EXACT_S = 1e-12  # s: the fake clock adds the pacer's own numbers, round-off only
 
 
 class FakeClock:
@@ -46,8 +47,8 @@ def test_on_time_cycles_sleep_only_the_rest_of_the_period():
     for i in range(1, 11):
         clock.work(0.0005)
         assert p.wait() is True
-        assert clock() == pytest.approx(t0 + i * PERIOD_S, abs=1e-12)  # woke at the deadline
-    assert clock.sleeps == pytest.approx([PERIOD_S - 0.0005] * 10, abs=1e-12)
+        assert clock() == pytest.approx(t0 + i * PERIOD_S, abs=CLOCK_EXACT_S)  # woke at the deadline
+    assert clock.sleeps == pytest.approx([PERIOD_S - 0.0005] * 10, abs=CLOCK_EXACT_S)
     assert p.stats.cycles == 10 and p.stats.overruns == 0 and p.stats.skipped == 0
 
 
@@ -60,7 +61,7 @@ def test_overrun_is_counted_and_missed_wakeups_are_skipped_not_bunched():
     assert p.stats.overruns == 1
     # deadlines 1 and 2 passed while working: both skipped; the next wake-up is grid point 3
     assert p.stats.skipped == 2
-    assert clock() == pytest.approx(t0 + 3 * PERIOD_S, abs=1e-12)
+    assert clock() == pytest.approx(t0 + 3 * PERIOD_S, abs=CLOCK_EXACT_S)
     assert _on_grid(clock(), t0)
     # never bunched: the following cycles are a full period apart again
     wakes = []
@@ -69,7 +70,7 @@ def test_overrun_is_counted_and_missed_wakeups_are_skipped_not_bunched():
         assert p.wait() is True
         wakes.append(clock())
     gaps = [b - a for a, b in zip([t0 + 3 * PERIOD_S] + wakes, wakes, strict=False)]
-    assert gaps == pytest.approx([PERIOD_S] * 5, abs=1e-12)
+    assert gaps == pytest.approx([PERIOD_S] * 5, abs=CLOCK_EXACT_S)
 
 
 def test_overrun_of_exactly_past_the_deadline_skips_one():
@@ -92,7 +93,7 @@ def test_wakeups_stay_on_the_grid_under_random_overruns():
         clock.work(rng.choice([0.0002, 0.0015, 0.003, 0.0071]))
         p.wait()
         assert _on_grid(clock(), t0)
-        assert p.deadline == pytest.approx(clock(), abs=1e-12)
+        assert p.deadline == pytest.approx(clock(), abs=CLOCK_EXACT_S)
     s = p.stats
     assert s.cycles == 500
     assert 0 < s.overruns < 500

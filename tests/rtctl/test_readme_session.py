@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
+from waiting import wait_until
 
 from rtctl.protocol.bus import Role, open_session
 from rtctl.sim.process import SimulatorProcess
@@ -19,6 +20,8 @@ from safety.access import generate_credentials, load_credentials
 from safety.liveliness import declare_node_token
 
 REPO = Path(__file__).resolve().parents[2]
+MOVE_TIMEOUT_S = 20.0  # go -> the simulated arm moving, on a loaded 2-core machine
+REST_TIMEOUT_S = 5.0  # stop -> at rest: braking takes well under a second
 
 
 def _cli(*args, timeout=60):
@@ -83,15 +86,10 @@ def test_desk_session_select_arm_go_stop_reset(tmp_path):
             go = send("operator", "go")
             # a refusal here once came under load, from stopped: name the stop (the audit log has it)
             assert go.returncode == 0, go.stdout + go.stderr + _stops(tmp_path / "audit.jsonl")
-            deadline = time.monotonic() + 20
-            while sim.state()["tcp_speed_m_s"] == 0:  # the arm starts moving
-                assert time.monotonic() < deadline, "the arm never moved"
-                time.sleep(0.02)
+            # the simulator is another process: its state is read over the dashboard, no event to wait on
+            wait_until(lambda: sim.state()["tcp_speed_m_s"] > 0, MOVE_TIMEOUT_S, "the arm moving")
             assert send("safety", "stop").returncode == 0
-            deadline = time.monotonic() + 5
-            while sim.state()["tcp_speed_m_s"] > 0:
-                assert time.monotonic() < deadline, "the arm did not stop"
-                time.sleep(0.02)
+            wait_until(lambda: sim.state()["tcp_speed_m_s"] == 0, REST_TIMEOUT_S, "the arm at rest")
             assert send("operator", "reset").returncode != 0  # only the safety officer resets
             assert send("safety", "reset").returncode == 0
             token.undeclare()

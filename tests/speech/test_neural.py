@@ -278,7 +278,7 @@ def test_near_misses_switch_changes_only_the_mix(settings, language, espeak):
         items = neural_train.synthesize_items(s, language, 40, np.random.default_rng(2), set())
         texts[near] = [t for _, t, _ in items]
     near_words = set(neural_train.NEAR_MISS_WORDS)
-    # slot 15 of every 20 is a near miss (alone or beside a vocabulary word) when on; off, round 2's mix
+    # slot 15 of every 20 is a near miss (alone or beside a vocabulary word) when on; off, no near miss
     assert all(set(texts[True][k].split()) & near_words for k in (15, 35))
     assert texts[True][:12] == texts[False][:12]  # commands drawn alike before the first difference
 
