@@ -12,6 +12,8 @@ from perception.settings import BreathingSettings
 DIRECTION = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
 CAMERA_HZ = 40.0
 LOOP_HZ = 200.0  # the real loop runs at 500 Hz; 200 Hz keeps the test short and changes nothing but dt
+EXACT_MM = 1e-12  # mm: the same arithmetic, another order
+OFFSET_TOL_MM = 1e-9  # mm: a ramp summed over its cycles
 
 
 def breathing_mm(t, amplitude_mm=4.0, frequency_hz=0.25):
@@ -130,7 +132,7 @@ def test_output_is_rate_limited():
     first = est.correction(0.1)
     second = est.correction(0.2)
     assert np.linalg.norm(first.offset_mm) == 0.0 and first.rate_limited
-    assert np.linalg.norm(second.offset_mm) == pytest.approx(1.0, abs=1e-9)  # 10 mm/s * 0.1 s
+    assert np.linalg.norm(second.offset_mm) == pytest.approx(1.0, abs=OFFSET_TOL_MM)  # 10 mm/s * 0.1 s
 
 
 def test_stale_input_freezes_and_flags():
@@ -194,11 +196,11 @@ def test_live_displacement():
     r_ref = Rotation.random(random_state=rng).as_matrix()
     t_ref = rng.uniform(-100, 100, 3)
     shift = np.array([1.0, -2.0, 0.5])
-    np.testing.assert_allclose(live_displacement_mm(r_ref, t_ref, r_ref, t_ref + shift), shift, atol=1e-12)
+    np.testing.assert_allclose(live_displacement_mm(r_ref, t_ref, r_ref, t_ref + shift), shift, atol=EXACT_MM)
     small = Rotation.from_rotvec([0.0, 0.0, 0.01]).as_matrix() @ r_ref
     target = np.array([0.0, 0.0, 90.0])
     d = live_displacement_mm(r_ref, t_ref, small, t_ref, at_mm=target)
-    np.testing.assert_allclose(d, small @ target - r_ref @ target, atol=1e-12)
+    np.testing.assert_allclose(d, small @ target - r_ref @ target, atol=EXACT_MM)
 
 
 def test_capture_time_stamps_compensate_the_pipeline_latency():

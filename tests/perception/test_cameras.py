@@ -25,6 +25,8 @@ from perception.cameras import (
 from perception.settings import CameraSettings
 
 TOL_S = 0.005
+PLAYBACK_TOL_S = 1e-5  # s: capture times as written to a recording and read back
+FRAME_SPACING_TOL_S = 1e-3  # s: a video file's stream timestamps (millisecond resolution)
 
 
 class ListSource(FrameSource):
@@ -111,8 +113,8 @@ def test_recording_plays_back_with_its_timestamps(tmp_path):
     assert len(pairs) == 6
     assert [int(p.left.image[0, 0]) for p in pairs] == [0, 10, 20, 30, 40, 50]
     dt = np.diff([p.left.capture_time_s for p in pairs])
-    np.testing.assert_allclose(dt, 0.02, atol=1e-5)  # s: the recorded spacing survives playback
-    np.testing.assert_allclose([p.skew_s for p in pairs], 0.001, atol=1e-5)
+    np.testing.assert_allclose(dt, 0.02, atol=PLAYBACK_TOL_S)  # the recorded spacing survives playback
+    np.testing.assert_allclose([p.skew_s for p in pairs], 0.001, atol=PLAYBACK_TOL_S)
     with pytest.raises(CameraError, match="not empty"):
         StereoRecorder(tmp_path / "rec")
 
@@ -169,7 +171,7 @@ def test_video_file_source_uses_stream_timestamps(tmp_path):
         frames.append(f)
     src.close()
     assert len(frames) == 10 and src.granted["fps"] == pytest.approx(25.0)
-    np.testing.assert_allclose(np.diff([f.capture_time_s for f in frames]), 0.04, atol=1e-3)  # s
+    np.testing.assert_allclose(np.diff([f.capture_time_s for f in frames]), 0.04, atol=FRAME_SPACING_TOL_S)
 
 
 class _FakeCapture:

@@ -26,6 +26,7 @@ from perception.synthetic.rig import synthetic_rig
 
 FOCAL_RTOL = 0.005  # 0.5 % of the focal length
 PRINCIPAL_ATOL_PX = 5.0
+DISTORTION_K1_ATOL = 0.02  # first radial distortion coefficient (dimensionless)
 BASELINE_ATOL_MM = 0.5
 ROTATION_ATOL_DEG = 0.1
 RMS_MAX_PX = 0.3  # target on the synthetic set
@@ -64,7 +65,7 @@ def test_recovers_intrinsics_and_baseline(calib, rig_and_views):
     for got, truth in ((calib.left, rig.left), (calib.right, rig.right)):
         np.testing.assert_allclose(np.diag(got.matrix)[:2], np.diag(truth.matrix)[:2], rtol=FOCAL_RTOL)
         np.testing.assert_allclose(got.matrix[:2, 2], truth.matrix[:2, 2], atol=PRINCIPAL_ATOL_PX)
-        assert got.distortion[0] == pytest.approx(truth.distortion[0], abs=0.02)
+        assert got.distortion[0] == pytest.approx(truth.distortion[0], abs=DISTORTION_K1_ATOL)
     assert calib.baseline_mm == pytest.approx(np.linalg.norm(rig.translation_mm), abs=BASELINE_ATOL_MM)
     d_rot = cv2.Rodrigues(calib.rotation @ rig.rotation.T)[0]
     assert np.degrees(np.linalg.norm(d_rot)) < ROTATION_ATOL_DEG

@@ -87,9 +87,11 @@ def test_desk_session_select_arm_go_stop_reset(tmp_path):
             # a refusal here once came under load, from stopped: name the stop (the audit log has it)
             assert go.returncode == 0, go.stdout + go.stderr + _stops(tmp_path / "audit.jsonl")
             # the simulator is another process: its state is read over the dashboard, no event to wait on
-            wait_until(lambda: sim.state()["tcp_speed_m_s"] > 0, MOVE_TIMEOUT_S, "the arm moving")
+            stops = lambda: _stops(tmp_path / "audit.jsonl")  # noqa: E731
+            speed = lambda: sim.state()["tcp_speed_m_s"]  # noqa: E731
+            wait_until(lambda: speed() > 0, MOVE_TIMEOUT_S, "the arm moving", detail=stops)
             assert send("safety", "stop").returncode == 0
-            wait_until(lambda: sim.state()["tcp_speed_m_s"] == 0, REST_TIMEOUT_S, "the arm at rest")
+            wait_until(lambda: speed() == 0, REST_TIMEOUT_S, "the arm at rest", detail=stops)
             assert send("operator", "reset").returncode != 0  # only the safety officer resets
             assert send("safety", "reset").returncode == 0
             token.undeclare()

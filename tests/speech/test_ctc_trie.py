@@ -7,6 +7,9 @@ import torch
 from speech import neural
 from speech.ctc_trie import FLOOR_NATS, PhraseTrie
 
+SAME_NATS = 1e-9  # log-likelihoods, nats: the trie against ctc_loss on a small grammar
+NETWORK_NATS = 1e-6  # nats: the whole grammar on a network's (and peaked) outputs
+
 
 def _ctc_loss_ll(lp, seqs):
     """Reference: log-likelihood of each sequence by ctc_loss (float64), -inf where unalignable."""
@@ -36,7 +39,7 @@ def test_equals_ctc_loss_on_shared_prefixes_repeats_and_short_utterances():
         ref, got = _ctc_loss_ll(lp, seqs), trie.log_likelihoods(lp)
         alignable = np.isfinite(ref)
         assert np.array_equal(np.isfinite(got), alignable), frames  # "1 1 1" needs 5 frames
-        np.testing.assert_allclose(got[alignable], ref[alignable], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(got[alignable], ref[alignable], rtol=0, atol=SAME_NATS)
 
 
 def test_the_grammars_phrases_on_a_networks_output(language):
@@ -46,13 +49,13 @@ def test_the_grammars_phrases_on_a_networks_output(language):
     rng = np.random.default_rng(1)
     with torch.no_grad():
         lp = decoder.network(neural.features(rng.standard_normal(24000).astype(np.float32) * 0.05))[0]
-    np.testing.assert_allclose(trie.log_likelihoods(lp), _ctc_loss_ll(lp, seqs), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(trie.log_likelihoods(lp), _ctc_loss_ll(lp, seqs), rtol=0, atol=NETWORK_NATS)
     # very peaked outputs: far-off phrases underflow to -inf rather than to a wrong finite value
     peaked = _log_probs(rng, 200, len(decoder.classes), peak=12.0)
     ref, got = _ctc_loss_ll(peaked, seqs), trie.log_likelihoods(peaked)
     finite = np.isfinite(got)
     assert finite.sum() > 0 and np.argmax(got) == np.argmax(ref)
-    np.testing.assert_allclose(got[finite], ref[finite], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(got[finite], ref[finite], rtol=0, atol=NETWORK_NATS)
     assert np.all(ref[~finite] < ref.max() - 600)  # only phrases > 600 nats below the best vanish
 
 

@@ -6,6 +6,8 @@ import pytest
 
 from rtctl.bench.report import rate_ci95_pct
 
+CLOSED_FORM_TOL_PCT = 1e-6  # percentage points: the same formula, float round-off
+
 
 def test_wilson_interval_matches_the_closed_form():
     # Wilson score interval for 6 of 600, z = 1.959964: centre (k + z^2/2) / (n + z^2), half width
@@ -14,8 +16,8 @@ def test_wilson_interval_matches_the_closed_form():
     centre = (k + z * z / 2) / (n + z * z)
     half = z / (n + z * z) * math.sqrt(k * (n - k) / n + z * z / 4)
     lo, hi = rate_ci95_pct(k, n)
-    assert lo == pytest.approx(100 * (centre - half), abs=1e-6)
-    assert hi == pytest.approx(100 * (centre + half), abs=1e-6)
+    assert lo == pytest.approx(100 * (centre - half), abs=CLOSED_FORM_TOL_PCT)
+    assert hi == pytest.approx(100 * (centre + half), abs=CLOSED_FORM_TOL_PCT)
     assert lo < 1.0 < hi  # 1 % measured on 600 clips does not pin the rate to 1 %
 
 
