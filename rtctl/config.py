@@ -1,7 +1,11 @@
 """One configuration loader for the whole service.
 
-``config/default.toml`` is the shipped configuration; ``--config FILE`` merges
-an engineer's override file on top of it (only the keys it names change).
+The shipped configuration is three files, layered in this order: ``config/default.toml``
+(runtime values), ``config/simulator.toml`` (the controller simulator and the synthetic patient,
+rig and phantom) and ``config/training.toml`` (training recipes).  No key is in two of them, so
+the order never decides a value; the split only keeps the runtime file free of what a real arm
+never reads.  ``--config FILE`` merges an engineer's override file on top of all three (only
+the keys it names change; any section, simulator and training ones included).
 Every value has a type, a unit in its name and a validation range; a bad value
 fails at load with :class:`ConfigError` naming the key, the value and the
 allowed range.  Unknown keys are refused too (a typo must not silently fall
@@ -31,8 +35,22 @@ from rtctl.protocol.section import Section
 from safety.settings import SafetySettings
 from speech.settings import SpeechSettings
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+
+def _shipped_config_dir() -> Path:
+    """The folder of the shipped configuration files.
+
+    A wheel carries ``config/`` inside the package as ``rtctl/_shipped_config`` (pyproject.toml maps
+    it); a source tree (and an editable install, which runs from it) has no such folder and reads
+    ``config/`` beside the packages.
+    """
+    packaged = Path(__file__).resolve().parent / "_shipped_config"
+    return packaged if packaged.is_dir() else Path(__file__).resolve().parent.parent / "config"
+
+
+CONFIG_DIR = _shipped_config_dir()
 DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
+# layered in this order under the user's file; each holds its own keys (tests/rtctl/test_config.py)
+SHIPPED_CONFIGS = (DEFAULT_CONFIG, CONFIG_DIR / "simulator.toml", CONFIG_DIR / "training.toml")
 
 
 class ConfigError(ValueError):
@@ -212,7 +230,7 @@ def _format_errors(err: ValidationError, source: str) -> str:
         value = e.get("input")
         if e["type"] == "extra_forbidden":
             lines.append(
-                f"  {key}: unknown key (value {value!r}); check the spelling against config/default.toml"
+                f"  {key}: unknown key (value {value!r}); check the spelling against `rtctl config`"
             )
         else:
             lines.append(f"  {key} = {value!r}: {e['msg']}{_allowed_range(loc)}")
@@ -230,15 +248,17 @@ def _read_toml(path: Path) -> dict[str, Any]:
 
 
 def load_config(override: str | Path | None = None, *, overrides: dict[str, Any] | None = None) -> Config:
-    """Load ``config/default.toml``, merge ``override`` (a TOML file) and ``overrides`` (a dict).
+    """Load the shipped files (:data:`SHIPPED_CONFIGS`), merge ``override`` (a TOML file) and ``overrides``.
 
     Raises
     ------
     ConfigError
         with one line per bad key: the key, the value and the allowed range.
     """
-    data: dict[str, Any] = _read_toml(DEFAULT_CONFIG) if DEFAULT_CONFIG.exists() else {}
-    sources = [str(DEFAULT_CONFIG)]
+    data: dict[str, Any] = {}
+    for path in SHIPPED_CONFIGS:
+        data = merge_tables(data, _read_toml(path))
+    sources = [str(DEFAULT_CONFIG), *(p.name for p in SHIPPED_CONFIGS[1:])]
     if override is not None:
         data = merge_tables(data, _read_toml(Path(override)))
         sources.append(str(override))

@@ -67,7 +67,8 @@ mutations = st.tuples(st.lists(st.integers(min_value=0, max_value=10**6), max_si
 def _config_keys() -> list[tuple[str, ...]]:
     import tomllib
 
-    data = tomllib.loads((REPO / "config" / "default.toml").read_text())
+    from rtctl.config import SHIPPED_CONFIGS
+
     keys: list[tuple[str, ...]] = []
 
     def walk(d, prefix):
@@ -77,7 +78,8 @@ def _config_keys() -> list[tuple[str, ...]]:
             else:
                 keys.append((*prefix, k))
 
-    walk(data, ())
+    for path in SHIPPED_CONFIGS:
+        walk(tomllib.loads(path.read_text()), ())
     return keys
 
 

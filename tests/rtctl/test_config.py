@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import re
+import tomllib
 
 import pytest
 
-from rtctl.config import DEFAULT_CONFIG, Config, ConfigError, load_config
+from rtctl.config import DEFAULT_CONFIG, SHIPPED_CONFIGS, Config, ConfigError, load_config
 
 
 def _error(overrides=None, file=None) -> str:
@@ -165,3 +166,66 @@ def test_every_shipped_number_has_a_unit_in_its_name():
         for key in getattr(cfg, section).model_dump():
             assert key in unitless or units.search(key), f"[{section}] {key} has no unit in its name"
     assert DEFAULT_CONFIG.exists()
+
+
+def _leaf_keys(table: dict, prefix: tuple = ()) -> set[tuple]:
+    keys = set()
+    for k, v in table.items():
+        if isinstance(v, dict) and v:
+            keys |= _leaf_keys(v, (*prefix, k))
+        else:  # a value, or an empty table value such as label_structures = {}
+            keys.add((*prefix, k))
+    return keys
+
+
+def test_shipped_files_hold_disjoint_keys_so_their_order_decides_no_value():
+    files = {p.name: _leaf_keys(tomllib.loads(p.read_text())) for p in SHIPPED_CONFIGS}
+    names = list(files)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            both = {".".join(k) for k in files[a] & files[b]}
+            assert not both, f"{a} and {b} both set {sorted(both)}"
+
+
+def test_runtime_file_holds_no_simulator_or_training_section():
+    data = tomllib.loads(DEFAULT_CONFIG.read_text())
+    assert "simulator" not in data
+    assert "training" not in data["speech"]
+    assert not any(k.startswith("phantom_") for k in data["perception"]["imaging"])
+    assert not any(k.startswith(("sim_", "breathing_")) for k in data["perception"]["tracking"])
+
+
+def test_simulator_and_training_files_reach_the_config():
+    """Keys only the split files hold are loaded (a missing layer would leave the model's default)."""
+    for path in SHIPPED_CONFIGS[1:]:
+        assert path.exists(), path
+    cfg = load_config()
+    assert cfg.simulator.cpu_affinity == 0 and cfg.simulator.realtime_priority == 70
+    assert cfg.perception.tracking.breathing_amplitude_mm == 4.0
+    assert cfg.speech.training.recognizer_steps == 8500
+
+
+def test_override_file_sets_a_simulator_and_a_training_key(tmp_path):
+    f = tmp_path / "o.toml"
+    f.write_text("[simulator]\nunlock_delay_s = 1.0\n\n[speech.training.real]\nsteps = 10\n")
+    cfg = load_config(f)
+    assert cfg.simulator.unlock_delay_s == 1.0 and cfg.speech.training.real.steps == 10
+    assert cfg.simulator.rtde_port == load_config().simulator.rtde_port
+
+
+@pytest.mark.parametrize("path", SHIPPED_CONFIGS, ids=lambda p: p.name)
+def test_shipped_lines_fit_and_every_key_has_its_comment(path):
+    """Lines of at most 110 columns; every key (a multi-line array: its last line) has a comment."""
+    lines = path.read_text().splitlines()
+    assert all(len(ln) <= 110 for ln in lines), [i + 1 for i, ln in enumerate(lines) if len(ln) > 110]
+    entry, depth, start = "", 0, 0
+    for number, line in enumerate(lines, 1):
+        code = line.split("#", 1)[0]
+        if depth == 0:
+            if not re.match(r"^[A-Za-z_][A-Za-z0-9_]* *=", line):
+                continue
+            entry, start = "", number
+        entry += line + "\n"
+        depth += code.count("[") - code.count("]")
+        if depth == 0:
+            assert "#" in entry, f"{path.name}:{start}: key without a comment"
