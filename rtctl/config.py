@@ -229,9 +229,7 @@ def _format_errors(err: ValidationError, source: str) -> str:
         key = ".".join(str(p) for p in loc) or "(root)"
         value = e.get("input")
         if e["type"] == "extra_forbidden":
-            lines.append(
-                f"  {key}: unknown key (value {value!r}); check the spelling against `rtctl config`"
-            )
+            lines.append(f"  {key}: unknown key (value {value!r}); check the spelling against `rtctl config`")
         else:
             lines.append(f"  {key} = {value!r}: {e['msg']}{_allowed_range(loc)}")
     return "\n".join(lines)

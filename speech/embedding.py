@@ -49,7 +49,7 @@ MEL_FRAMES = 76  # the embedding model's window: 76 x 10 ms log-mel frames
 MEL_STEP = 8  # one embedding every 8 mel frames (80 ms)
 MIN_SAMPLES = 16000  # shorter audio is padded with the floor to 1 s (a few embeddings at least)
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "embedding_classifier.pt"
-INSTALL_HINT = "pip install 'openwakeword==0.4.0' onnxruntime (dependencies of rtctl: pip install -e .)"
+INSTALL_HINT = "pip install 'openwakeword==0.4.0' onnxruntime (the speech extra: pip install -e '.[speech]')"
 
 
 def classes() -> list[str]:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rtctl.protocol.extras import require_extra
 from rtctl.protocol.language import CommandLanguage
 from speech.engines import build_recognizer
 from speech.front_end import build_front_end
@@ -70,6 +71,7 @@ class VoicePipeline:
         engine: str | None = None,
         shared: dict | None = None,
     ):
+        require_extra("speech recognition", "speech")
         self.settings = settings
         self.front_end = front_end or settings.denoise.front_end
         self.engine = engine or settings.recognizer.engine

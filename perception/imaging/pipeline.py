@@ -11,6 +11,7 @@ from perception.imaging.denoise import median_denoise
 from perception.imaging.io import Volume
 from perception.imaging.segmentation import Segmentation, SegmentationError, segment
 from perception.imaging.surfaces import OrganSurface, surfaces_from_labels
+from rtctl.protocol.extras import require_extra
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +32,7 @@ def process_volume(volume: Volume, imaging, on_stage: Callable[[str], None] | No
 
     ``on_stage(name)`` is called as each of :data:`STAGES` finishes.
     """
+    require_extra("the imaging pipeline", "imaging")
     times: dict[str, float] = {}
     t = time.perf_counter()
     denoised = volume.with_array(median_denoise(volume.array, imaging.median_size_vox, imaging.median_mode))

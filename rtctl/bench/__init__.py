@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import sys
+
+from rtctl.protocol.extras import MissingExtra, require_extra
 
 # name -> (module, one-line help)
 BENCHMARKS: dict[str, tuple[str, str]] = {
@@ -32,6 +35,17 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "voice": ("rtctl.bench.voice", "the same program as `bench speech`"),
     "tracking": ("rtctl.bench.tracking", "recorded stereo pairs -> markers -> registration -> loop"),
 }
+# name -> the extras (rtctl/protocol/extras.py) it needs beyond the core
+NEEDS: dict[str, tuple[str, ...]] = {
+    "faults": ("camera",),  # the simulated tracking node renders its patient
+    "soak": ("camera", "speech"),  # ... and a speech node selects every --voice-every'th target
+    "tracking": ("camera",),
+    "images": ("imaging", "camera"),
+    "ar": ("ar",),
+    "speech": ("speech",),
+    "voice": ("speech",),
+    "decode": ("speech",),
+}
 
 
 def add_arguments(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> None:
@@ -49,6 +63,11 @@ def add_arguments(parser: argparse.ArgumentParser, argv: list[str] | None = None
 def run(args: argparse.Namespace) -> int:
     from rtctl.config import ConfigError
 
+    try:
+        require_extra(f"rtctl bench {args.bench}", *NEEDS.get(args.bench, ()))
+    except MissingExtra as exc:
+        print(exc, file=sys.stderr)
+        return 2
     try:
         return int(importlib.import_module(args._bench_module).run(args) or 0)
     except ConfigError as exc:  # a bad --config is the user's input: a sentence, not a traceback

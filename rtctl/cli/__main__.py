@@ -7,6 +7,9 @@ table without importing any of them (importing every module pulled in scipy,
 SimpleITK and the speech front end, seconds of start-up for a help text).
 Command modules still keep heavy imports (torch, ur-rtde, zenoh) inside
 ``run``, so ``rtctl NAME --help`` stays fast too.
+
+A subcommand that needs optional dependencies (:data:`NEEDS`) checks for them before it runs: without
+them it prints one sentence naming the extra to install and exits 2.
 """
 
 from __future__ import annotations
@@ -16,6 +19,8 @@ import importlib
 import inspect
 import logging
 import sys
+
+from rtctl.protocol.extras import MissingExtra, require_extra
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -37,6 +42,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "listen": ("rtctl.cli.listen", "speech node: audio -> denoise -> recognise -> commands on Zenoh"),
     "recognize": ("rtctl.cli.recognize", "recognise one WAV file and print the command (or the rejection)"),
     "train-denoiser": ("rtctl.cli.train", "build training data, train the denoising networks, write weights"),
+}
+# name -> the extras (rtctl/protocol/extras.py) it needs beyond the core; `rtctl bench` names its own
+NEEDS: dict[str, tuple[str, ...]] = {
+    "demo": ("camera",),  # the simulated patient's markers are rendered; without speech, commands are typed
+    "images": ("imaging",),
+    "calibrate": ("camera",),
+    "track": ("camera",),
+    "ar": ("ar",),
+    "listen": ("speech",),
+    "recognize": ("speech",),
+    "train-denoiser": ("speech",),
 }
 
 
@@ -82,6 +98,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     if not args.command:
         parser.print_help()
+        return 2
+    try:
+        require_extra(f"rtctl {args.command}", *NEEDS.get(args.command, ()))
+    except MissingExtra as exc:
+        print(exc, file=sys.stderr)
         return 2
     return int(importlib.import_module(args._module).run(args) or 0)
 
