@@ -239,3 +239,14 @@ def test_a_feature_without_its_extra_says_what_to_install(control_only, args, ex
         f"rtctl {' '.join(args[:2] if args[0] == 'bench' else args[:1])} needs the optional"
     )
     assert f"pip install 'rtctl[{extra}]'" in line
+
+
+def test_the_extras_check_finds_the_subcommand_whose_arguments_take_command(monkeypatch):
+    """`rtctl send ROLE WORDS...` parses its words into args.command: the check must still run, by name."""
+    import rtctl.cli.send
+    from rtctl.cli.__main__ import main
+
+    seen = []
+    monkeypatch.setattr(rtctl.cli.send, "run", lambda args: seen.append(args.command) or 0)
+    assert main(["send", "safety", "reset"]) == 0
+    assert seen == [["reset"]]

@@ -78,7 +78,7 @@ def build_parser(selected: str | None = None, rest: list[str] | None = None) -> 
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        p.set_defaults(_module=module)
+        p.set_defaults(_module=module, _name=name)  # a command's own arguments may take `command`
         if name == selected:
             add_arguments = importlib.import_module(module).add_arguments
             if "argv" in inspect.signature(add_arguments).parameters:
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        require_extra(f"rtctl {args.command}", *NEEDS.get(args.command, ()))
+        require_extra(f"rtctl {args._name}", *NEEDS.get(args._name, ()))
     except MissingExtra as exc:
         print(exc, file=sys.stderr)
         return 2
