@@ -250,3 +250,58 @@ def test_the_extras_check_finds_the_subcommand_whose_arguments_take_command(monk
     monkeypatch.setattr(rtctl.cli.send, "run", lambda args: seen.append(args.command) or 0)
     assert main(["send", "safety", "reset"]) == 0
     assert seen == [["reset"]]
+
+
+def test_a_wheel_carries_the_shipped_config_and_reads_it_there(tmp_path):
+    """A non-editable install: the wheel holds config/ as rtctl/_shipped_config, and the loader reads it."""
+    import shutil
+    import zipfile
+
+    src = tmp_path / "src"
+    ignore = shutil.ignore_patterns("__pycache__", "credentials.toml", "secrets")
+    for name in (*PACKAGES, "config"):
+        shutil.copytree(REPO / name, src / name, ignore=ignore)
+    (src / "config" / "credentials.toml").write_text("# a secret that must stay out of the wheel\n")
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(REPO / name, src / name)
+    built = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(tmp_path),
+            ".",
+        ],
+        cwd=src,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert built.returncode == 0, built.stderr[-2000:]
+    (wheel,) = tmp_path.glob("rtctl-*.whl")
+    with zipfile.ZipFile(wheel) as z:
+        names = set(z.namelist())
+        z.extractall(tmp_path / "site")
+    for path in ("default.toml", "simulator.toml", "training.toml", "plans/demo_plan.toml"):
+        assert f"rtctl/_shipped_config/{path}" in names, path
+    assert not any(n.endswith("credentials.toml") for n in names)
+    assert "perception/ar/static/index.html" in names and "speech/weights/embedding_classifier.pt" in names
+    code = (
+        "from rtctl.config import CONFIG_DIR, load_config\n"
+        "cfg = load_config()\n"
+        "print(CONFIG_DIR, cfg.simulator.realtime_priority, cfg.speech.training.recognizer_steps,\n"
+        "      cfg.loop.cpu_affinity)"
+    )
+    env = dict(os.environ, PYTHONPATH=str(tmp_path / "site"))
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    config_dir, *values = done.stdout.split()
+    assert Path(config_dir) == tmp_path / "site" / "rtctl" / "_shipped_config"
+    assert values == ["70", "8500", "1"]
