@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--selections", type=int, default=200, help="selections published (default 200)")
     parser.add_argument("--rate-hz", type=float, default=10.0, help="selection rate (default 10 Hz)")
     parser.add_argument("--warmup", type=int, default=10, help="selections not counted (default 10)")
-    parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
+    parser.add_argument("--config", metavar="FILE", help="override file over the shipped config")
     parser.add_argument("--screenshot", metavar="PNG", help="save the view at the end")
     parser.add_argument("--xr", action="store_true", help="immersive-ar mode in the IWER headset emulator")
     parser.add_argument(

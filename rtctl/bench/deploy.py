@@ -35,7 +35,7 @@ _REPO = Path(__file__).resolve().parents[2]  # the repository (rtctl/bench/deplo
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trials", type=int, default=200, help="stop trials per topology (default 200)")
-    parser.add_argument("--config", metavar="FILE", help="override file merged on config/default.toml")
+    parser.add_argument("--config", metavar="FILE", help="override file over the shipped config")
     parser.add_argument("--no-loopback", action="store_true", help="skip the loopback run (router only)")
 
 

@@ -19,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pairs", type=int, default=20, help="checkerboard pairs (default 20, the paper's)")
     parser.add_argument("--points", type=int, default=2000, help="triangulated points (default 2000)")
     parser.add_argument("--seed", type=int, default=6, help="phantom and noise seed")
-    parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
+    parser.add_argument("--config", metavar="FILE", help="override file over the shipped config")
     parser.add_argument(
         "--real",
         metavar="DIR",

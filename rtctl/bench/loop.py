@@ -27,7 +27,7 @@ import os
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=60.0, help="streaming time per phase (default 60)")
-    parser.add_argument("--config", metavar="FILE", help="override file merged on config/default.toml")
+    parser.add_argument("--config", metavar="FILE", help="override file over the shipped config")
     parser.add_argument("--no-load", action="store_true", help="skip the loaded phase")
     parser.add_argument("--adapter", choices=("both", "process", "in-process"), default="both",
                         help="ur-rtde in a connection process (what rtctl run uses), in the loop's process, "

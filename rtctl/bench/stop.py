@@ -44,7 +44,7 @@ FLOOD_PER_S = 1000  # commands per second of the flood phase (1,000/s for 10 s)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trials", type=int, default=200, help="stop/go trials (default 200)")
-    parser.add_argument("--config", metavar="FILE", help="override file merged on config/default.toml")
+    parser.add_argument("--config", metavar="FILE", help="override file over the shipped config")
     parser.add_argument(
         "--flood-s",
         type=float,

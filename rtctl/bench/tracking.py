@@ -71,7 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=list(PIPELINES),
         help="baseline: full-resolution detection, OpenCV's default threads; tuned: the configuration's",
     )
-    parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
+    parser.add_argument("--config", metavar="FILE", help="override file over the shipped config")
 
 
 def _free_port() -> int:

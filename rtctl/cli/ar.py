@@ -32,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--plan", metavar="FILE", help="plan TOML (default: [perception.ar] plan)")
     parser.add_argument("--port", type=int, help="HTTP/WebSocket port (default: [perception.ar] http_port)")
-    parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
+    parser.add_argument("--config", metavar="FILE", help="override file over the shipped config")
     parser.add_argument("--host", help="address to serve on (default [perception.ar] host; 0.0.0.0 = LAN)")
     parser.add_argument(
         "--https", action="store_true", help="serve https/wss (self-signed unless --cert/--key)"

@@ -51,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--check", metavar="CALIB", help="report a live rig's epipolar error against CALIB")
     parser.add_argument("--frames", type=int, default=30, help="with --check: pairs to examine (default 30)")
     parser.add_argument("--json", metavar="FILE", help="with --check: write the measured figures as JSON")
-    parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
+    parser.add_argument("--config", metavar="FILE", help="override file over the shipped config")
 
 
 def _images(folder: str):

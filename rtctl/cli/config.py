@@ -8,7 +8,7 @@ import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", metavar="FILE", help="override file merged on config/default.toml")
+    parser.add_argument("--config", metavar="FILE", help="override file over the shipped config")
     parser.add_argument("--section", metavar="NAME", help="print only this section (e.g. loop)")
 
 

@@ -159,7 +159,7 @@ class ScreenWriter:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--role", choices=("operator", "safety"), required=True)
-    parser.add_argument("--config", help="override TOML merged on config/default.toml")
+    parser.add_argument("--config", help="override file over the shipped config")
     parser.add_argument("--credentials", help="credentials file (default: [bus.access] credentials_file)")
     parser.add_argument("--sender", help="name in messages and liveliness token (default: console-<pid>)")
     parser.add_argument("--connect", action="append", help="endpoint of the service (default: [bus])")

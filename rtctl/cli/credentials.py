@@ -6,7 +6,7 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", help="override TOML merged on config/default.toml")
+    parser.add_argument("--config", help="override file over the shipped config")
     parser.add_argument("--out", help="file to write (default: [bus.access] credentials_file)")
     parser.add_argument("--force", action="store_true", help="replace an existing file")
     parser.add_argument(

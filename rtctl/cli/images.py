@@ -57,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="SPEC",
         help="semi-automatic: STRUCTURE:box=x0,y0,z0,x1,y1,z1 or STRUCTURE:seed=x,y,z[:grow] (LPS mm)",
     )
-    parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
+    parser.add_argument("--config", metavar="FILE", help="override file over the shipped config")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

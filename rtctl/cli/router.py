@@ -13,7 +13,7 @@ import math
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", metavar="FILE", help="override file merged on config/default.toml")
+    parser.add_argument("--config", metavar="FILE", help="override file over the shipped config")
     parser.add_argument("--credentials", metavar="FILE", help="role credentials (default [bus.access])")
     parser.add_argument(
         "--listen", action="append", metavar="ENDPOINT", help="listen here (default [bus.router] listen)"

@@ -12,7 +12,7 @@ import threading
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", metavar="FILE", help="override file merged on config/default.toml")
+    parser.add_argument("--config", metavar="FILE", help="override file over the shipped config")
     parser.add_argument("--plan", metavar="FILE", help="implant plan TOML (default [service] plan_file)")
     parser.add_argument("--registration", metavar="FILE",
                         help="accepted registration JSON from `rtctl register --json`")

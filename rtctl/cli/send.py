@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("role", choices=("operator", "safety"))
     parser.add_argument("command", nargs="+", help='e.g. AA3, "show path", stop, reset')
     parser.add_argument("--reason", default="", help="reason sent with a safety stop or reset")
-    parser.add_argument("--config", help="override TOML merged on config/default.toml")
+    parser.add_argument("--config", help="override file over the shipped config")
     parser.add_argument("--credentials", help="credentials file (default: [bus.access] credentials_file)")
     parser.add_argument("--sender", help="sender name (default: send-<role>)")
     parser.add_argument("--connect", action="append", help="endpoint of the service (default: [bus])")

@@ -12,7 +12,7 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", metavar="FILE", help="override file merged on config/default.toml")
+    parser.add_argument("--config", metavar="FILE", help="override file over the shipped config")
     parser.add_argument("--host", help="bind address (default from [simulator], 127.0.0.1)")
     parser.add_argument("--port-offset", type=int, default=0, metavar="N",
                         help="add N to every port (ur-rtde 1.6.5 only speaks to the UR ports: to run "

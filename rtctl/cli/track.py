@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--calibration", metavar="FILE", help="stereo calibration JSON (default: the simulated rig)"
     )
-    parser.add_argument("--config", metavar="FILE", help="TOML override of config/default.toml")
+    parser.add_argument("--config", metavar="FILE", help="override file over the shipped config")
     parser.add_argument(
         "--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)"
     )
