@@ -223,8 +223,8 @@ def main(argv: list[str]) -> None:
     try:  # never the caller's pinning to the loop's CPU nor its real-time priority
         os.sched_setaffinity(0, all_cpus())
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except OSError:
-        pass
+    except OSError as exc:
+        log.warning("arm connection process keeps its parent's CPU pinning / priority: %s", exc)
     block = shm.SharedBlock(spec["shm_fd"])
     conn = Connection(spec["rpc_fd"])
     arm = ArmAdapter(ArmSettings(**spec["arm"]), ServoSettings(**spec["servo"]), spec["period_s"],

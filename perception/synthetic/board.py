@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from perception.stereo import Board, CameraModel
-from perception.synthetic.rig import SyntheticRig
+from perception.synthetic.rig import SyntheticRig, ideal_pixel_maps
 
 
 def _board_texture(board: Board, px_per_mm: int) -> tuple[np.ndarray, np.ndarray]:
@@ -35,24 +35,10 @@ class BoardRenderer:
     """Render a checkerboard seen by a camera (pinhole, OpenCV distortion), 2x supersampled."""
 
     def __init__(self, camera: CameraModel, board: Board, px_per_mm: int = 8):
-        import cv2
-
         self.camera, self.board = camera, board
         self.texture, self.tex_from_board = _board_texture(board, px_per_mm)
-        w, h = camera.size
         # where each distorted pixel looks in the ideal (undistorted) image: computed once per camera
-        u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-        pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
-        und = cv2.undistortPoints(
-            pts,
-            camera.matrix,
-            camera.distortion,
-            R=None,
-            P=camera.matrix,
-            criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 1e-6),
-        )
-        self.map_x = und[:, 0, 0].reshape(h, w).astype(np.float32)
-        self.map_y = und[:, 0, 1].reshape(h, w).astype(np.float32)
+        self.map_x, self.map_y = ideal_pixel_maps(camera)
 
     def render(self, rvec: np.ndarray, tvec_mm: np.ndarray, noise_grey: float = 0.0, rng=None) -> np.ndarray:
         """Grey uint8 image of the board at pose (rvec, tvec): X_cam = R X_board + t (mm)."""

@@ -18,6 +18,7 @@ import numpy as np
 
 from perception.fiducials import aruco_dictionary
 from perception.stereo import CameraModel
+from perception.synthetic.rig import ideal_pixel_maps
 
 _TEXTURE_PX_PER_MM = 6.0
 _BORDER_FRACTION = (
@@ -44,8 +45,6 @@ class PrintedMarkerRenderer:
     """Grey images of printed markers through one camera (pinhole + OpenCV distortion)."""
 
     def __init__(self, camera: CameraModel, dictionary: str, marker_size_mm: float):
-        import cv2
-
         self.camera = camera
         self.dictionary = aruco_dictionary(dictionary)
         self.side_mm = float(marker_size_mm)
@@ -59,19 +58,7 @@ class PrintedMarkerRenderer:
         self._noise: np.ndarray | None = None  # white noise field, drawn once
         self._bg: np.ndarray | None = None  # noisy background, uint8
         self._bg_key = None
-        w, h = camera.size
-        u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-        pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
-        und = cv2.undistortPoints(
-            pts,
-            camera.matrix,
-            camera.distortion,
-            R=None,
-            P=camera.matrix,
-            criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 1e-6),
-        )
-        self.map_x = und[:, 0, 0].reshape(h, w).astype(np.float32)
-        self.map_y = und[:, 0, 1].reshape(h, w).astype(np.float32)
+        self.map_x, self.map_y = ideal_pixel_maps(camera)
 
     def _texture(self, marker_id: int) -> tuple[np.ndarray, np.ndarray]:
         """(texture uint8, 3x3 marker-plane mm -> texture pixel-centre coordinates)."""

@@ -34,3 +34,22 @@ def synthetic_rig(stereo) -> SyntheticRig:
     rot, _ = cv2.Rodrigues(np.array([0.002, -0.02, 0.001]))  # slight toe-in
     trans = np.array([-stereo.baseline_mm, 0.3, -0.5])
     return SyntheticRig(CameraModel(k1, d1, (w, h)), CameraModel(k2, d2, (w, h)), rot, trans)
+
+
+def ideal_pixel_maps(camera: CameraModel) -> tuple[np.ndarray, np.ndarray]:
+    """(map_x, map_y), float32 (h, w): where each pixel of the distorted image looks in the ideal
+    (undistorted) one, for ``cv2.remap`` of a rendered ideal image into the camera's."""
+    import cv2
+
+    w, h = camera.size
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+    und = cv2.undistortPoints(
+        pts,
+        camera.matrix,
+        camera.distortion,
+        R=None,
+        P=camera.matrix,
+        criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 1e-6),
+    )
+    return und[:, 0, 0].reshape(h, w).astype(np.float32), und[:, 0, 1].reshape(h, w).astype(np.float32)
