@@ -3,17 +3,20 @@ safety)."""
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import pytest
-from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
+from sim_tolerances import SIM_TEST_OVERRIDE, flat_sections  # tests/ is on sys.path (rootdir conftest)
 from waiting import wait_until
 
+from rtctl.config_file import write_toml
 from rtctl.protocol.bus import Role, open_session
 from rtctl.sim.process import SimulatorProcess
 from safety.access import generate_credentials, load_credentials
@@ -39,23 +42,34 @@ def _stops(audit_path) -> str:
     return "\naudit stops / faults / transitions:\n" + "\n".join(lines[-10:])
 
 
+def _sim_events(sim: SimulatorProcess) -> str:
+    """The simulator's last events (a watchdog or protective stop is told there), for a failure message."""
+    try:
+        events = json.loads(sim.sim("events"))[-10:]
+        return "\nsimulator events:\n" + "\n".join(f"{t:.3f} {e}" for t, e in events)
+    except (OSError, ValueError) as exc:
+        return f"\n(simulator events not read: {exc})"
+
+
 def test_desk_session_select_arm_go_stop_reset(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     creds = generate_credentials(tmp_path / "credentials.toml")
-    with SimulatorProcess() as sim:
-        override = tmp_path / "desk.toml"
-        # README's desk.toml, with the simulator tests' tolerance for a stalled stream (SIM_TEST_OVERRIDE:
-        # the arm-state age); a fresh-clone run once stopped here on a 102 ms old arm state against the
-        # default 100 ms
-        state_age_s = SIM_TEST_OVERRIDE["loop"]["max_state_age_s"]
-        desk = (REPO / "config/examples/desk.toml").read_text().replace("127.0.0.2", sim.host)
-        assert "[loop]" not in desk
-        override.write_text(desk + f"\n[loop]\nmax_state_age_s = {state_age_s}\n"
-                            + f'\n[bus]\nservice_endpoints = ["tcp/127.0.0.1:{port}"]\n'
-                            f'[bus.access]\ncredentials_file = "{creds}"\n'
-                            f'[safety]\naudit_path = "{tmp_path / "audit.jsonl"}"\n')
+    sim_cfg = write_toml(tmp_path / "sim.toml", {"simulator": SIM_TEST_OVERRIDE["simulator"]})
+    with SimulatorProcess(config=str(sim_cfg)) as sim:
+        # README's desk.toml with the simulator tests' tolerances for a loaded machine layered over it
+        # (SIM_TEST_OVERRIDE: the arm-state age and the RTDE watchdog; a CI run once lost the control
+        # script to a 100 ms stall under the default 10 Hz watchdog, a stop in idle before 'arm')
+        desk = tomllib.loads((REPO / "config/examples/desk.toml").read_text().replace("127.0.0.2", sim.host))
+        assert "loop" not in desk and "watchdog_min_frequency_hz" not in desk["arm"]
+        sections = flat_sections(desk)
+        for name, table in SIM_TEST_OVERRIDE.items():
+            sections[name] = {**sections.get(name, {}), **table}
+        sections["bus"] = {"service_endpoints": [f"tcp/127.0.0.1:{port}"]}
+        sections["bus.access"] = {"credentials_file": str(creds)}
+        sections["safety"] = {"audit_path": str(tmp_path / "audit.jsonl")}
+        override = write_toml(tmp_path / "desk.toml", sections)
         reg = _cli("register", "--from-files", "config/plans/markers_plan.csv",
                    "config/plans/markers_robot_demo.csv", "--json")
         assert reg.returncode == 0, reg.stderr
@@ -76,14 +90,14 @@ def test_desk_session_select_arm_go_stop_reset(tmp_path):
             token = declare_node_token(sf, Keys(cfg.bus.key_prefix), Role.SAFETY, "desk")
             send = lambda *a: _cli("send", *a, "--config", str(override))  # noqa: E731
             assert send("operator", "FG2").returncode == 0
+            stops = lambda: _stops(tmp_path / "audit.jsonl") + _sim_events(sim)  # noqa: E731
             deadline = time.monotonic() + 20
             while (r := send("operator", "arm")).returncode != 0:  # until the service has seen the token
-                assert time.monotonic() < deadline, r.stdout + r.stderr + _stops(tmp_path / "audit.jsonl")
+                assert time.monotonic() < deadline, r.stdout + r.stderr + stops()
             go = send("operator", "go")
             # a refusal here once came under load, from stopped: name the stop (the audit log has it)
-            assert go.returncode == 0, go.stdout + go.stderr + _stops(tmp_path / "audit.jsonl")
+            assert go.returncode == 0, go.stdout + go.stderr + stops()
             # the simulator is another process: its state is read over the dashboard, no event to wait on
-            stops = lambda: _stops(tmp_path / "audit.jsonl")  # noqa: E731
             speed = lambda: sim.state()["tcp_speed_m_s"]  # noqa: E731
             wait_until(lambda: speed() > 0, MOVE_TIMEOUT_S, "the arm moving", detail=stops)
             assert send("safety", "stop").returncode == 0
