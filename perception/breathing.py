@@ -2,10 +2,12 @@
 
 Input: the displacement of the live registration (stereo tracking of the skin
 markers, 30-60 Hz) relative to the accepted registration, in the robot base
-frame, mm, stamped with the camera capture time.  Output: a bounded,
-rate-limited translation to add to the servo target, predicted ahead by the
-control latency, with a status the control loop acts on (``stale`` or
-``diverged`` during insertion is a stop).
+frame, mm, stamped with the camera capture time.  Output: a bounded
+translation to add to the servo target, predicted ahead by the control
+latency, with a status the control loop acts on (``stale`` or ``diverged``
+during insertion is a stop).  :class:`CorrectionRamp` limits its rate once,
+per control cycle, and :class:`BreathingCompensation` is the two as the
+control loop uses them.
 
 Motion model: constant velocity per axis (state ``[x, vx, y, vy, z, vz]``,
 continuous white-noise acceleration, filterpy's ``Q_continuous_white_noise``).
@@ -17,7 +19,9 @@ breathing period, so the curvature error of linear extrapolation is
 ``a * h^2 / 2`` = 12 mm/s^2 * (0.1 s)^2 / 2 = 0.06 mm at 5 mm and 0.25 Hz,
 below the marker noise; constant velocity also follows drift with no bias.
 
-Pure: time is an argument everywhere, there is no clock inside.  Samples use
+Pure: time is an argument everywhere, there is no clock inside.  The estimator runs on the camera's
+clock (capture stamps, wall time); the ramp counts control cycles, so a stalled loop never catches up
+with a jump.  Samples use
 their capture time, so the camera-to-here delay is predicted away too; the
 ``latency_s`` horizon covers what happens after :meth:`BreathingEstimator.correction`
 (servoL lookahead, controller).
@@ -69,8 +73,6 @@ class BreathingCorrection:
     status : CorrectionStatus
     bounded : bool
         the prediction was clipped to ``max_correction_mm``.
-    rate_limited : bool
-        the step was clipped to ``max_rate_mm_s``.
     age_s : float
         time since the last accepted sample (inf when none).
     """
@@ -78,7 +80,6 @@ class BreathingCorrection:
     offset_mm: np.ndarray
     status: CorrectionStatus
     bounded: bool = False
-    rate_limited: bool = False
     age_s: float = math.inf
 
     @property
@@ -118,7 +119,8 @@ def live_displacement_mm(reference_rotation, reference_translation_mm, rotation,
 
 
 class BreathingEstimator:
-    """Constant-velocity Kalman filter with gating, prediction, bound, rate limit and staleness.
+    """Constant-velocity Kalman filter with gating, prediction, bound and staleness (no rate limit: the
+    control loop's :class:`CorrectionRamp` applies it, once).
 
     Parameters
     ----------
@@ -225,8 +227,20 @@ class BreathingEstimator:
         x = self._transition(time_s - self._filter_time_s) @ self._kf.x
         return x[[0, 2, 4], 0].copy()
 
+    def status(self, time_s: float) -> CorrectionStatus:
+        """What :meth:`correction` would say at ``time_s``, changing nothing (safe from another thread)."""
+        if self._last_accepted_s is None:
+            return CorrectionStatus.NO_DATA
+        if self.diverged:
+            return CorrectionStatus.DIVERGED
+        if time_s - self._last_accepted_s > self.settings.stale_after_s:
+            return CorrectionStatus.STALE
+        if self.n_accepted < _WARMUP_SAMPLES:
+            return CorrectionStatus.WARMING_UP
+        return CorrectionStatus.OK
+
     def correction(self, time_s: float, latency_s: float | None = None) -> BreathingCorrection:
-        """The correction to apply at ``time_s``: predicted to ``time_s + latency_s``, bounded, rate-limited.
+        """The correction wanted at ``time_s``: predicted to ``time_s + latency_s``, bounded.
 
         Stale (no accepted sample within ``stale_after_s``) or diverged
         input freezes the last output and says so.
@@ -244,16 +258,7 @@ class BreathingEstimator:
         latency = s.latency_s if latency_s is None else float(latency_s)
         age = math.inf if self._last_accepted_s is None else time_s - self._last_accepted_s
         frozen = self._last_output_mm.copy()
-        if self._last_accepted_s is None:
-            status = CorrectionStatus.NO_DATA
-        elif self.diverged:
-            status = CorrectionStatus.DIVERGED
-        elif age > s.stale_after_s:
-            status = CorrectionStatus.STALE
-        elif self.n_accepted < _WARMUP_SAMPLES:
-            status = CorrectionStatus.WARMING_UP
-        else:
-            status = CorrectionStatus.OK
+        status = self.status(time_s)
         if status is not CorrectionStatus.OK:
             self._last_output_s = time_s
             return BreathingCorrection(frozen, status, age_s=age)
@@ -263,13 +268,67 @@ class BreathingEstimator:
         bounded = norm > s.max_correction_mm
         if bounded:
             desired *= s.max_correction_mm / norm
-        step = desired - self._last_output_mm
-        dt = 0.0 if self._last_output_s is None else time_s - self._last_output_s
-        max_step = s.max_rate_mm_s * dt
-        step_norm = float(np.linalg.norm(step))
-        rate_limited = step_norm > max_step
-        if rate_limited:
-            step *= max_step / step_norm if step_norm > 0 else 0.0
-        self._last_output_mm = self._last_output_mm + step
+        self._last_output_mm = desired
         self._last_output_s = time_s
-        return BreathingCorrection(self._last_output_mm.copy(), status, bounded, rate_limited, age)
+        return BreathingCorrection(self._last_output_mm.copy(), status, bounded, age)
+
+
+class CorrectionRamp:
+    """The one rate limit of the applied correction: at most ``max_rate_mm_s * dt_s`` per call.
+
+    Pure.  The control loop calls it once a cycle with its period as ``dt_s`` (not the wall time since
+    the last cycle: after a stall of the loop the correction goes on ramping instead of jumping by what
+    the stall let through).
+    """
+
+    def __init__(self, max_rate_mm_s: float):
+        if not (math.isfinite(max_rate_mm_s) and max_rate_mm_s > 0.0):
+            raise ValueError(f"max_rate_mm_s must be finite and > 0, got {max_rate_mm_s!r}")
+        self.max_rate_mm_s = float(max_rate_mm_s)
+        self.value_mm = np.zeros(3)
+        self.rate_limited = False  # the last step was clipped
+
+    def update(self, wanted_mm, dt_s: float) -> np.ndarray:
+        """Step toward ``wanted_mm`` (3,) mm by at most the rate limit; returns the (3,) mm to apply."""
+        step = np.asarray(wanted_mm, dtype=float) - self.value_mm
+        norm = float(np.linalg.norm(step))
+        limit = self.max_rate_mm_s * dt_s
+        self.rate_limited = norm > limit
+        if self.rate_limited:
+            step *= limit / norm
+        self.value_mm = self.value_mm + step
+        return self.value_mm.copy()
+
+
+class BreathingCompensation:
+    """The control loop's breathing correction: live samples into the estimator, once a cycle its fresh
+    output (zero while disabled or not fresh) through the ramp.
+
+    Parameters
+    ----------
+    settings : BreathingSettings
+    period_s : float
+        the control cycle (the ramp's step).
+    """
+
+    def __init__(self, settings: BreathingSettings, period_s: float):
+        self.estimator = BreathingEstimator(settings)
+        self.ramp = CorrectionRamp(settings.max_rate_mm_s)
+        self.period_s = float(period_s)
+        self.last: BreathingCorrection | None = None  # the estimator's output of the last cycle
+
+    def add_sample(self, time_s: float, displacement_mm) -> SampleResult:
+        """One live sample (capture time s, displacement (3,) mm); see :meth:`BreathingEstimator.update`."""
+        return self.estimator.update(time_s, displacement_mm)
+
+    def cycle(self, time_s: float, enabled: bool = True) -> np.ndarray:
+        """One cycle at ``time_s`` (the samples' clock): the (3,) correction to apply, metres.
+
+        Only fresh data corrects; otherwise (stale, diverged, warming up, disabled) it ramps to zero.
+        """
+        wanted = np.zeros(3)
+        if enabled:  # disabled: the estimator is not asked (no motion, nothing to predict for)
+            self.last = self.estimator.correction(time_s)
+            if self.last.fresh:
+                wanted = self.last.offset_mm
+        return self.ramp.update(wanted, self.period_s) / 1000.0

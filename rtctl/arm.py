@@ -104,7 +104,6 @@ def _check_pose(pose) -> list[float]:
     return p
 
 
-
 class Arm(Protocol):
     """What the control loop needs of an arm: :class:`ArmAdapter` (ur-rtde in this process),
     :class:`rtctl.arm_process.ArmProcess` (ur-rtde in a child process) and
@@ -126,6 +125,21 @@ class Arm(Protocol):
     def recover_protective_stop(self, timeout_s: float = 15.0) -> None: ...
 
     def stale_cause(self) -> str: ...
+
+
+class ServiceArm(Arm, Protocol):
+    """What the service needs besides: the connection's life cycle and its recovery after a reset."""
+
+    rtde_thread_ids: set[int]  # ur-rtde's threads in this process (kept off the loop's CPU pinning)
+
+    def connect(self) -> None: ...
+
+    def disconnect(self) -> None: ...
+
+    def link_alive(self) -> bool: ...
+
+    def restore(self) -> str: ...
+
 
 class ArmAdapter:
     """ur-rtde control + receive + IO interfaces for one UR controller.

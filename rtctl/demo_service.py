@@ -50,6 +50,7 @@ def _stall_of(sim) -> str | None:
 def run_service_demo(cfg, sim, say) -> None:
     """Drive the whole command path once; ``say(text)`` prints a line of the demo."""
     from perception.acquisition import MarkerAcquisition
+    from perception.breathing import CorrectionStatus
     from perception.stereo import StereoCalibration
     from perception.synthetic.patient import SimulatedMarkers
     from perception.synthetic.rig import synthetic_rig
@@ -164,7 +165,7 @@ def run_service_demo(cfg, sim, say) -> None:
         f"publishing live registration at {tr.camera_rate_hz:g} Hz "
         f"(breathing {tr.breathing_amplitude_mm:g} mm, {tr.breathing_period_s:g} s)")
     deadline = time.monotonic() + 20.0
-    while not service.breathing.correction(time.time()).fresh:  # the camera's first frames
+    while service.breathing.estimator.status(time.time()) is not CorrectionStatus.OK:  # the first frames
         if time.monotonic() > deadline:
             raise RuntimeError("no live registration from the stereo tracking within 20 s")
         time.sleep(0.05)

@@ -1,4 +1,4 @@
-"""A scripted arm for tests and offline runs: implements :class:`rtctl.arm.Arm` with no controller.
+"""A scripted arm for tests and offline runs: implements :class:`rtctl.arm.ServiceArm` with no controller.
 
 Its TCP follows the last servo target at once; every call is recorded in order.  Faults are set by
 attributes (``frozen_time_s``, ``protective``, ``estop``, ``running``, ``connected``, ``read_error``,
@@ -46,6 +46,7 @@ class FakeArm:
         self.read_error: ArmError | None = None
         self.work_s = 0.0  # how long each read takes on the clock, to force overruns
         self.digital = 0
+        self.rtde_thread_ids: set[int] = set()  # no ur-rtde threads
 
     def read_state(self) -> ArmState:
         self.calls.append(("read_state",))
@@ -94,6 +95,24 @@ class FakeArm:
 
     def stale_cause(self) -> str:
         return ""
+
+    def connect(self) -> None:
+        self.calls.append(("connect",))
+        self.connected = True
+
+    def disconnect(self) -> None:
+        self.calls.append(("disconnect",))
+        self.connected = False
+
+    def link_alive(self) -> bool:
+        return self.connected
+
+    def restore(self) -> str:
+        """After a reset: the script running again on a connected arm (what ``ArmAdapter.restore`` does)."""
+        self.calls.append(("restore",))
+        done = "" if (self.connected and self.running) else "uploaded the control script again"
+        self.connected = self.running = True
+        return done
 
     def names(self) -> list[str]:
         """The names of the calls so far, in order."""

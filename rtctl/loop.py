@@ -32,6 +32,7 @@ from .arm import ArmError, ArmState
 from .cpu_latency import CpuLatencyRequest
 from .motion import CartesianTrajectory, validate_limits
 from .pacer import Pacer
+from .probe import NO_PROBE, CommandPathProbe
 from .protocol.codes import StopCode, stop_message
 from .scheduling import collect_young, loop_thread_scheduling, young_generations_only
 from .step import StepResult, control_step
@@ -97,9 +98,11 @@ class ControlLoop:
         reactions: Callable[["ControlLoop", ArmState, float], None],
         clock: Callable[[], float] = time.monotonic,
         record_cycles: int = 0,
+        probe: CommandPathProbe = NO_PROBE,
     ):
         self.config = config
         self.arm = arm
+        self.probe = probe  # timestamps of the stop and first servoL (benchmarks, tests)
         # the stop reactions, run every cycle before the other hooks: there is no loop without them
         self.reactions = reactions
         self.period_s = 1.0 / config.loop.rate_hz
@@ -121,6 +124,7 @@ class ControlLoop:
         self.active = False  # streaming servoL (moving or holding)
         self.last_target: np.ndarray | None = None
         self.state: ArmState | None = None
+        self._goal_pending = False  # move_to set a goal; its first servoL is not sent yet (the probe's)
         self.correction_provider: Callable[[float], np.ndarray | None] | None = None
         self.last_correction_m = np.zeros(3)
         self.hooks: list[Callable[["ControlLoop", ArmState, float], None]] = []
@@ -197,6 +201,7 @@ class ControlLoop:
             self.last_target = self.state.tcp_pose.copy()
             self.active = True
         self.trajectory.set_goal(goal_pose, max_speed_m_s)
+        self._goal_pending = True
 
     def recover_protective_stop(self, timeout_s: float = 15.0) -> None:
         """Recover the arm from a protective stop while the loop thread keeps running (caller's thread).
@@ -252,7 +257,7 @@ class ControlLoop:
                 # the controller halts the arm by itself when the RTDE watchdog stops being kicked
                 log.error("stop %s: the link to the arm is down; the controller's watchdog halts it", code)
             elif st is None or st.program_running:
-                self.arm.servo_stop(self.config.stop.deceleration_m_s2)
+                self._send_servo_stop()
             # else: the control script is not running, so the controller has already halted the arm
         except ArmError as exc:  # the arm may be gone: the watchdog / controller stop it then
             log.error("stop command failed (%s); relying on the controller watchdog", exc)
@@ -291,11 +296,16 @@ class ControlLoop:
             and st.program_running
         ):
             try:
-                self.arm.servo_stop(self.config.stop.deceleration_m_s2)
+                self._send_servo_stop()
             except ArmError as exc:
                 log.error("repeated stop command failed (%s); relying on the controller watchdog", exc)
         log.warning("STOP %s again while stopped (%s): halt sent again", code, reason)
         return (self.clock() - t0) * 1e6
+
+    def _send_servo_stop(self) -> None:
+        self.probe.stop_issued(self.clock())
+        self.arm.servo_stop(self.config.stop.deceleration_m_s2)
+        self.probe.stop_returned(self.clock())
 
     def cycle(self) -> CycleRecord:
         """Run one cycle (without pacing): stop flag -> read -> drain -> reactions -> step -> write."""
@@ -413,6 +423,9 @@ class ControlLoop:
             self.arm.servo_l(target)
             self.stats.servo_commands += 1
             sent = True
+            if self._goal_pending:
+                self._goal_pending = False
+                self.probe.goal_servo_sent(self.clock())
         except ArmError as exc:
             sent = False
             self._halt(StopCode.ARM_DISCONNECTED.value, stop_message(StopCode.ARM_DISCONNECTED, str(exc)))

@@ -11,9 +11,9 @@ Wiring:
   insert, deposit, retract) towards the selection; an accepted reset clears
   the halt.  The loop's own stops bring the supervisor to stopped.
 - Breathing: the live registration's translation relative to the accepted
-  one feeds the Kalman estimator (perception.breathing); its bounded,
-  rate-limited prediction is added to servo targets while a needle sequence
-  runs, ramped in and out so that switching it on never jumps.
+  one feeds the Kalman estimator (perception.breathing.BreathingCompensation);
+  its bounded prediction is added to servo targets while a needle sequence
+  runs, rate-limited once per cycle, so switching it on or off never jumps.
 - Telemetry thread: seed/robot/state at [safety] robot_state_rate_hz,
   seed/plan/active on every selection change.
 """
@@ -27,12 +27,13 @@ import time
 
 import numpy as np
 
-from perception.breathing import BreathingEstimator, live_displacement_mm
+from perception.breathing import BreathingCompensation, live_displacement_mm
 from rtctl.arm import ArmError
 from rtctl.arm_process import ArmProcess
 from rtctl.loop import ControlLoop
 from rtctl.needle import StepKind
 from rtctl.needle_runner import NeedleRunner
+from rtctl.probe import NO_PROBE, CommandPathProbe
 from rtctl.protocol.bus import Keys
 from rtctl.protocol.codes import StopCode, stop_message
 from rtctl.protocol.messages import MessageError, RegistrationLiveMessage, RobotStateMessage, decode, encode
@@ -44,53 +45,58 @@ from safety.supervision import Supervision
 log = logging.getLogger(__name__)
 
 
-class CorrectionRamp:
-    """Rate-limits the applied correction toward the estimator's (or zero when disabled).
-
-    Pure: ``update(wanted_m, dt_s)`` returns the (3,) m correction to apply.
-    """
-
-    def __init__(self, max_rate_m_s: float):
-        self.max_rate_m_s = float(max_rate_m_s)
-        self.value_m = np.zeros(3)
-
-    def update(self, wanted_m, dt_s: float) -> np.ndarray:
-        d = np.asarray(wanted_m, dtype=float) - self.value_m
-        n = float(np.linalg.norm(d))
-        lim = self.max_rate_m_s * dt_s
-        if n > lim:
-            d *= lim / n
-        self.value_m = self.value_m + d
-        return self.value_m
-
-
 class Service:
-    """The service's parts, wired.  ``start()`` connects and runs the loop thread; ``close()`` ends it.
+    """The service's parts, wired: the one composition root of arm, loop, supervision, breathing and
+    targeting.  ``start()`` connects and runs the loop thread; ``close()`` ends it.
 
     Parameters
     ----------
     config : rtctl.config.Config
     targeting : rtctl.targeting.Targeting
+        or a stand-in with its ``valid``, ``registration``, ``check``, ``sequence_for`` and
+        ``plan_active`` (the stop benchmark's jog between two poses).
     session : zenoh.Session or None (None: no bus, for tests that drive the intake directly)
+    arm : an :class:`rtctl.arm.ServiceArm`; default the connection process built from ``config`` (`rtctl run`)
+    probe : rtctl.probe.CommandPathProbe
+        timestamps of the stop and go paths (benchmarks); default none.
+    clock : the loop's and the supervisor's clock (a fake clock in tests), default ``time.monotonic``
     """
 
-    def __init__(self, config, targeting, session=None, *, audit_path: str | None = None):
+    def __init__(
+        self,
+        config,
+        targeting,
+        session=None,
+        *,
+        audit_path: str | None = None,
+        arm=None,
+        probe: CommandPathProbe = NO_PROBE,
+        clock=time.monotonic,
+        node_name: str = "rtctl",
+    ):
         self.config = config
         self.targeting = targeting
         self.session = session
         self.keys = Keys(config.bus.key_prefix)
-        self.arm = ArmProcess.from_config(config)
+        self.arm = arm if arm is not None else ArmProcess.from_config(config)
         # the supervisor's cycle is the loop's stop reactions (every stop condition), commands after them
-        self.loop = ControlLoop(config, self.arm, reactions=self._hook)
-        stop = lambda r: self.loop.request_stop(r.code, r.message)  # noqa: E731 - both paths raise the flag
+        self.loop = ControlLoop(config, self.arm, reactions=self._hook, clock=clock, probe=probe)
+
+        def halt(reason) -> None:  # the supervisor's own stops
+            self.loop.request_stop(reason.code, reason.message)
+
+        def stop_flag(reason) -> None:  # a bus thread's stop command, latched after its checks
+            probe.stop_latched(clock())
+            self.loop.request_stop(reason.code, reason.message)
+
         self.supervision = Supervision(
-            config, session, halt=stop, stop_flag=stop, target_check=targeting.check,
-            on_selection=self._publish_selection, audit_path=audit_path, arm_stale_cause=self.arm.stale_cause,
+            config, session, halt=halt, stop_flag=stop_flag, target_check=targeting.check,
+            on_selection=self._publish_selection, audit_path=audit_path, node_name=node_name, clock=clock,
+            arm_stale_cause=self.arm.stale_cause,
         )
         self.runner = NeedleRunner(self.loop, on_done=self._arrived, on_step=self._step_started)
         self.deposit_tip_m: np.ndarray | None = None  # TCP position when the last seed was released
-        self.breathing = BreathingEstimator(config.perception.breathing)
-        self.ramp = CorrectionRamp(config.perception.breathing.max_rate_mm_s / 1000.0)
+        self.breathing = BreathingCompensation(config.perception.breathing, self.loop.period_s)
         self._subs: list = []
         self._telemetry: threading.Thread | None = None
         self._pinning: ServiceCpuPinning | None = None
@@ -177,13 +183,9 @@ class Service:
         self.supervision.on_loop_stop(rec.code, rec.reason)
 
     def _correction(self, now_s: float):
-        """Breathing correction (m) for this cycle: on while a needle sequence runs, ramped."""
-        want = np.zeros(3)
-        if self.runner.running:
-            corr = self.breathing.correction(time.time())
-            if corr.fresh:
-                want = corr.offset_m
-        return self.ramp.update(want, self.loop.period_s)
+        """Breathing correction (m) for this cycle: on while a needle sequence runs, ramped.  The
+        estimator is asked on the samples' clock (capture stamps are wall time), not the loop's."""
+        return self.breathing.cycle(time.time(), enabled=self.runner.running)
 
     def _live_registration(self, msg) -> None:
         """Loop thread: one live registration sample."""
@@ -191,7 +193,7 @@ class Service:
         if reg is None:
             return
         disp = live_displacement_mm(reg.rotation, reg.translation_mm, msg.rotation, msg.translation_mm)
-        res = self.breathing.update(msg.time_s, disp)
+        res = self.breathing.add_sample(msg.time_s, disp)
         if res.accepted:
             self.supervision.inputs.input_times_s["registration"] = self.loop.clock()
 
@@ -260,7 +262,10 @@ class Service:
             self._telemetry.start()
 
     def close(self) -> None:
-        """Stop the arm if it moves, end the threads, close the audit log and the arm connection."""
+        """Stop the arm if it moves, end the threads, close the audit log and the arm connection (once:
+        a second call does nothing)."""
+        if self._closing.is_set():
+            return
         self._closing.set()
         if self.loop.moving:
             self.loop.request_stop(StopCode.SERVICE_SHUTDOWN.value, stop_message(StopCode.SERVICE_SHUTDOWN))

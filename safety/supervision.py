@@ -310,26 +310,3 @@ class Supervision:
         )
         self.audit.close()
 
-
-def attach_to_loop(loop, supervision: Supervision, goal_of) -> None:
-    """Connect a :class:`Supervision` to a :class:`ControlLoop` (what `rtctl run` does).
-
-    ``goal_of(selection, tcp_pose) -> (6,) pose`` turns an accepted go into
-    the loop's goal.  Stops: the supervisor's halt and the gateway's stop
-    flag both raise the loop's stop flag (checked first in each cycle); the
-    loop's own stops bring the supervisor to stopped; an accepted reset
-    clears the loop's halt; a finished motion is ``arrived``.
-    """
-
-    def hook(lp, state, now_s: float) -> None:
-        supervision.update_from_arm(state, lp)
-        result = supervision.cycle(now_s)
-        for d in result.decisions:
-            if d.start_motion is not None:
-                lp.move_to(goal_of(d.start_motion, state.tcp_pose))
-            elif d.accepted and d.event is SafetyEvent.RESET:
-                lp.clear_halt()
-
-    loop.reactions = hook  # the supervisor's cycle: every stop reaction, then the commands
-    loop.on_stop.append(lambda rec: supervision.on_loop_stop(rec.code, rec.reason))
-    loop.motion_finished = supervision.arrived

@@ -2,9 +2,9 @@
 
 The service (rtctl/service.py) decodes ``seed/registration/live`` on a Zenoh
 thread, posts the sample to the loop thread, turns it into the displacement
-from the accepted registration (``live_displacement_mm``), feeds the
-:class:`perception.breathing.BreathingEstimator`, and each cycle adds the
-estimator's correction through a rate ramp (``rtctl.service.CorrectionRamp``)
+from the accepted registration (``live_displacement_mm``), feeds its
+:class:`perception.breathing.BreathingCompensation`, and each cycle adds that
+compensation's output (the estimator's correction through the one rate ramp)
 while a needle sequence runs.  :class:`LoopProbe` does the same steps with
 the same classes in a thread ticking at the loop rate, without an arm, and
 records when each sample was first used by a cycle: the end of the
@@ -60,13 +60,11 @@ class LoopProbe:
         realtime_priority: int = 0,
         zenoh_priority: int = 0,
     ):
-        from perception.breathing import BreathingEstimator
-        from rtctl.service import CorrectionRamp
+        from perception.breathing import BreathingCompensation
 
         self.reference = (np.asarray(reference[0], float), np.asarray(reference[1], float))
-        self.estimator = BreathingEstimator(breathing)
-        self.ramp = CorrectionRamp(breathing.max_rate_mm_s / 1000.0)
         self.period_s = 1.0 / rate_hz
+        self.compensation = BreathingCompensation(breathing, self.period_s)
         self.record = ProbeRecord()
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -99,21 +97,19 @@ class LoopProbe:
 
         r = self.record
         disp = live_displacement_mm(*self.reference, msg.rotation, msg.translation_mm)
-        res = self.estimator.update(msg.time_s, disp)
+        res = self.compensation.add_sample(msg.time_s, disp)
         r.sample_capture_s.append(msg.time_s)
         r.sample_arrival_s.append(arrived)
         r.sample_used_s.append(now)
         r.sample_accepted.append(res.accepted)
 
     def _cycle(self, now: float) -> None:
-        """One loop cycle's correction: fresh estimator output through the ramp, else ramp to zero."""
+        """One loop cycle's correction, as the service's (fresh estimator output through the ramp)."""
         r = self.record
-        corr = self.estimator.correction(now)
-        want = corr.offset_m if corr.fresh else np.zeros(3)  # the service's rule: only fresh data corrects
-        out = self.ramp.update(want, self.period_s)
+        out_m = self.compensation.cycle(now)
         r.tick_s.append(now)
-        r.offset_mm.append(np.asarray(out, float) * 1000.0)
-        r.status.append(corr.status.value)
+        r.offset_mm.append(np.asarray(out_m, float) * 1000.0)
+        r.status.append(self.compensation.last.status.value)
 
     def _loop(self) -> None:
         import os

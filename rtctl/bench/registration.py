@@ -263,7 +263,7 @@ def _breathing_rows(args, rng):
     """Table E: residual target error under breathing for four correction modes."""
     import numpy as np
 
-    from perception.breathing import BreathingEstimator
+    from perception.breathing import BreathingCompensation
     from perception.settings import BreathingSettings
 
     loop_dt = 0.002  # 500 Hz control loop
@@ -280,11 +280,14 @@ def _breathing_rows(args, rng):
         samples = truth[cam_idx] + rng.normal(0, noise_mm, (len(cam_idx), 3))
         for k in rng.choice(len(cam_idx), size=len(cam_idx) // 100, replace=False):  # 1 % tracking glitches
             samples[k] += rng.normal(0, 8.0, 3)
+        no_lead = BreathingSettings(latency_s=0.0, max_rate_mm_s=60.0)
+        lead = BreathingSettings(max_rate_mm_s=60.0)
         modes = {
             "none": None,
             "raw latest sample": None,
-            "filtered": BreathingEstimator(BreathingSettings(latency_s=0.0, max_rate_mm_s=60.0)),
-            "filtered + latency prediction": BreathingEstimator(BreathingSettings(max_rate_mm_s=60.0)),
+            # the service's compensation (estimator, then the per-cycle ramp)
+            "filtered": BreathingCompensation(no_lead, loop_dt),
+            "filtered + latency prediction": BreathingCompensation(lead, loop_dt),
         }
         errors = {name: [] for name in modes}
         delivered = 0
@@ -296,18 +299,18 @@ def _breathing_rows(args, rng):
                 latest = samples[delivered]
                 for est in modes.values():
                     if est is not None:
-                        est.update(ts, samples[delivered])
+                        est.add_sample(ts, samples[delivered])
                 delivered += 1
             if now < 5.0:  # warm-up
                 for est in modes.values():
                     if est is not None and delivered:
-                        est.correction(now)
+                        est.cycle(now)
                 continue
             arrive = truth[i + horizon]  # where the target is when the servo target is reached
             errors["none"].append(np.linalg.norm(arrive))
             errors["raw latest sample"].append(np.linalg.norm(arrive - latest))
             for name in ("filtered", "filtered + latency prediction"):
-                errors[name].append(np.linalg.norm(arrive - modes[name].correction(now).offset_mm))
+                errors[name].append(np.linalg.norm(arrive - modes[name].cycle(now) * 1000.0))
         base = float(np.sqrt(np.mean(np.square(errors["none"]))))
         for name, e in errors.items():
             rms = float(np.sqrt(np.mean(np.square(e))))
@@ -319,7 +322,7 @@ def _breathing_rows(args, rng):
                     "rms_error_mm": rms,
                     "p99_error_mm": float(np.percentile(e, 99)),
                     "fraction_of_uncorrected": rms / base,
-                    "rejected_samples": None if est is None else est.n_rejected,
+                    "rejected_samples": None if est is None else est.estimator.n_rejected,
                     "glitches_injected": len(cam_idx) // 100,
                 }
             )

@@ -1,11 +1,11 @@
 """`rtctl bench stop` / `rtctl bench command`: command path latency, Zenoh put -> arm command.
 
-Setup (all real): the controller simulator in its own process, ur-rtde
-through :class:`rtctl.arm.ArmAdapter`, the 500 Hz :class:`rtctl.loop.ControlLoop`
-with :class:`safety.supervision.Supervision` wired as the service wires it
-(:func:`safety.supervision.attach_to_loop`), the service's Zenoh session enforcing passwords and the
-ACL, and a console process (operator and safety sessions) that drives
-trials: reset, arm, select, go, wait until moving, then stop.
+Setup (all real): the controller simulator in its own process and the service itself
+(:class:`rtctl.service.Service`, what `rtctl run` builds: the arm connection process, or ur-rtde
+in-process with ``--in-process``, the 500 Hz loop, supervision, the Zenoh session enforcing passwords
+and the ACL), timed through its probe hook (:mod:`rtctl.probe`).  Each go moves between two poses
+(:class:`rtctl.jog_targeting.JogTargeting` in place of a plan).  A console process (operator and
+safety sessions) drives trials: reset, arm, select, go, wait until moving, then stop.
 
 Measured per trial, on ``time.monotonic`` (one system-wide clock on Linux,
 so comparable across the three processes), from the moment the console calls
@@ -35,8 +35,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-# each go moves the TCP between two poses this far apart (m); diagonal, because a single-axis
-# Cartesian move raises RuckigError out of rtctl.motion (reported to the motion core)
+from rtctl.probe import CommandPathProbe
+
+# each go moves the TCP between two poses this far apart (m, rtctl.jog_targeting); diagonal, because a
+# single-axis Cartesian move raises RuckigError out of rtctl.motion
 JOG_M = (0.008, 0.005, 0.003)
 STOP_DELAY_S = 0.03  # the console stops this long after it saw "moving"
 FLOOD_PER_S = 1000  # commands per second of the flood phase (1,000/s for 10 s)
@@ -217,6 +219,29 @@ def _console(
     sf.close()
 
 
+class _Timestamps(CommandPathProbe):
+    """The service's probe hook: when each stop was latched, issued and returned, and when the first
+    servoL towards each goal returned (``time.monotonic``, the console's clock too)."""
+
+    def __init__(self) -> None:
+        self.stop_latched_s: list[float] = []
+        self.stop_issued_s: list[float] = []
+        self.stop_returned_s: list[float] = []
+        self.goal_servo_s: list[float] = []
+
+    def stop_latched(self, t_s: float) -> None:
+        self.stop_latched_s.append(t_s)
+
+    def stop_issued(self, t_s: float) -> None:
+        self.stop_issued_s.append(t_s)
+
+    def stop_returned(self, t_s: float) -> None:
+        self.stop_returned_s.append(t_s)
+
+    def goal_servo_sent(self, t_s: float) -> None:
+        self.goal_servo_s.append(t_s)
+
+
 def _match(puts: list[float], events: list[float], max_gap_s: float = 1.0) -> list[float]:
     """Latency of each put to the first event at or after it (within ``max_gap_s``), in ms."""
     out, j = [], 0
@@ -244,112 +269,43 @@ def measure(
     several-machine run of `rtctl bench deploy` (the service behind a router,
     the console on another host); default: loopback, fresh credentials.
     """
+    import socket
     import threading
-
-    import numpy as np
+    from collections import Counter
 
     from rtctl.arm import ArmAdapter
-    from rtctl.arm_process import ArmProcess
     from rtctl.config import load_config
-    from rtctl.loop import ControlLoop
-    from rtctl.rt_threads import ZENOH_THREAD_PREFIXES, NamedThreadPromoter
-    from rtctl.service_cpu import ServiceCpuPinning
+    from rtctl.jog_targeting import JogTargeting
+    from rtctl.service import Service
     from rtctl.sim.process import SimulatorProcess, dashboard
     from safety.access import generate_credentials, load_credentials, open_service_session
+    from safety.audit import read_records
     from safety.machine import SafetyState
-    from safety.reactions import ArmReactions
-    from safety.supervision import Supervision, attach_to_loop
 
     cfg = load_config(config)
     tmp = tempfile.TemporaryDirectory(prefix="rtctl-bench-stop-")
     creds_path = credentials_path or generate_credentials(Path(tmp.name) / "credentials.toml")
     creds = load_credentials(creds_path)
-    import socket
-
     if bus is not None:
         cfg.bus = bus
     else:
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             cfg.bus.service_endpoints = [f"tcp/127.0.0.1:{s.getsockname()[1]}"]
-    stop_calls: list[float] = []
-    stop_issued: list[float] = []
-    stop_latched: list[float] = []
+    # no camera in this bench: the live registration's age is not a condition of arming or moving
+    cfg.safety.staleness.check_registration = False
+    probe = _Timestamps()
     stop_seen: list[float] = []
     go_seen: list[float] = []
-    first_servo: list[float] = []
     with SimulatorProcess(config=config) as sim:
         cfg.arm.host = sim.host
-        if in_process:
-            arm = ArmAdapter.from_config(cfg)
-        else:  # as `rtctl run`: ur-rtde in its connection process, stops written one way
-            arm = ArmProcess.from_config(cfg)
+        # default: as `rtctl run`, ur-rtde in its connection process (stops written one way)
+        arm = ArmAdapter.from_config(cfg) if in_process else None
         session = open_service_session(cfg.bus, creds)
+        service = Service(cfg, JogTargeting(JOG_M), session, arm=arm, probe=probe,
+                          audit_path=str(Path(tmp.name) / "audit.jsonl"), node_name="bench-service")
+        loop, sup = service.loop, service.supervision
         try:
-            # attach_to_loop below puts the supervisor's cycle in place of these
-            loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop))
-            awaiting = [False]
-            real_stop, real_servo = arm.servo_stop, arm.servo_l
-
-            def servo_stop(decel):
-                stop_issued.append(time.monotonic())
-                r = real_stop(decel)  # ur-rtde waits for the controller's "done" of this command
-                stop_calls.append(time.monotonic())
-                return r
-
-            def servo_l(pose):
-                r = real_servo(pose)
-                if awaiting[0]:
-                    awaiting[0] = False
-                    first_servo.append(time.monotonic())
-                return r
-
-            arm.servo_stop, arm.servo_l = servo_stop, servo_l
-
-            def latch_stop(reason) -> None:  # on the Zenoh callback thread, after decoding and checks
-                stop_latched.append(time.monotonic())
-                loop.request_stop(reason.code, reason.message)
-
-            sup = Supervision(
-                cfg,
-                session,
-                lambda r: loop.request_stop(r.code, r.message),
-                stop_flag=latch_stop,
-                audit_path=str(Path(tmp.name) / "audit.jsonl"),
-                node_name="bench-service",
-            )
-            sup.inputs.registration_valid = True
-            zenoh_threads = NamedThreadPromoter(ZENOH_THREAD_PREFIXES, cfg.bus.realtime_priority, "zenoh")
-            zenoh_threads.scan()
-            sup.start_publisher(rate_hz=500.0, every_second=zenoh_threads.scan)
-            home: list = []
-            k = [0]
-
-            def goal_of(selection, tcp_pose):
-                # alternate between two fixed poses JOG_M apart (a stop leaves the arm somewhere between)
-                awaiting[0] = True
-                if not home:
-                    home.append(np.array(tcp_pose, dtype=float))
-                k[0] += 1
-                goal = home[0].copy()
-                goal[:3] += np.asarray(JOG_M) * (k[0] % 2)
-                return goal
-
-            attach_to_loop(loop, sup, goal_of)
-            recoveries = [0]
-
-            def recover() -> None:
-                # the simulator's RTDE watchdog sometimes stops the control script although the loop kept
-                # its rate (reported to the motion core); reconnecting uploads the script again
-                recoveries[0] += 1
-                arm.disconnect()
-                arm.connect()
-
-            loop.on_stop.append(lambda rec: rec.code == "script_not_running" and loop.post(recover))
-            # the registration input is not part of this bench: keep it fresh
-            loop.hooks.insert(
-                0, lambda lp, st, now: sup.inputs.input_times_s.__setitem__("registration", now)
-            )
             out_q = multiprocessing.get_context("spawn").Queue()
             child = multiprocessing.get_context("spawn").Process(
                 target=_console,
@@ -377,26 +333,21 @@ def measure(
                     return
 
             threading.Thread(target=collect, daemon=True).start()
-            # connect last: the controller's RTDE watchdog (10 Hz) stops the script if the loop does not
-            # start within 100 ms (spawning the console process takes longer than that on a loaded machine)
-            arm.connect()
-            pinning = ServiceCpuPinning(cfg.loop, arm.rtde_thread_ids)  # as Service.start does
-            pinning.apply()
-            loop.run(lambda: not done.is_set() and child.is_alive())
+            # the service last: the controller's RTDE watchdog (10 Hz) stops the script if the loop does not
+            # run within 100 ms of the connect (spawning the console process takes longer on a loaded machine)
+            service.start()
+            while not done.wait(0.5) and child.is_alive():
+                pass
             done.wait(10.0)  # the console may exit right after handing over its results
             child.join(10)
-            pinning.restore()
             stats = loop.stats
             final_state = sup.supervisor.state
-            sup.close()
-            from collections import Counter
-
-            from safety.audit import read_records
-
+            service.close()
             records = list(read_records(Path(tmp.name) / "audit.jsonl"))
             refusals = Counter(r["code"] for r in records if r["kind"] == "refusal")
             flood_audited = sum(1 for r in records if (r.get("details") or {}).get("sender") == "bench-flood")
             stop_codes = Counter(r["code"] for r in records if r["kind"] == "stop")
+            recoveries = sum(1 for r in records if r["code"] == "arm_recovered")
             try:  # what the controller saw (protective stops, program stops), for the report
                 sim_events = json.loads(dashboard(sim.host, "sim events").removeprefix("ok "))[-20:]
             except Exception as exc:  # diagnostics only
@@ -405,8 +356,8 @@ def measure(
             stop_seen.extend(json.loads(dashboard(sim.host, "sim stop-times")))
             go_seen.extend(json.loads(dashboard(sim.host, "sim servo-starts")))
         finally:
+            service.close()  # again after a failure (closing twice is safe)
             session.close()
-            arm.disconnect()
     if "error" in result:
         raise RuntimeError(
             f"{result['error']}; refusals {dict(refusals)}, stops {dict(stop_codes)}, "
@@ -427,13 +378,13 @@ def measure(
             "cycles_flood": c2 - c1,
             "flood_commands_audited": flood_audited,
         }
-    stop_ms = _match(result.get("stop_put_s", []), stop_calls)
-    stop_issued_ms = _match(result.get("stop_put_s", []), stop_issued)
-    stop_latched_ms = _match(result.get("stop_put_s", []), stop_latched)
+    stop_ms = _match(result.get("stop_put_s", []), probe.stop_returned_s)
+    stop_issued_ms = _match(result.get("stop_put_s", []), probe.stop_issued_s)
+    stop_latched_ms = _match(result.get("stop_put_s", []), probe.stop_latched_s)
     stop_seen_ms = _match(result.get("stop_put_s", []), stop_seen)
     # the adapter's part: the loop's servoStop -> the controller has it (the 2 ms control-cycle budget)
-    issued_to_seen_ms = _match(stop_issued, stop_seen, max_gap_s=0.1)
-    go_ms = _match(result.get("go_put_s", []), first_servo)
+    issued_to_seen_ms = _match(probe.stop_issued_s, stop_seen, max_gap_s=0.1)
+    go_ms = _match(result.get("go_put_s", []), probe.goal_servo_s)
     go_seen_ms = _match(result.get("go_put_s", []), go_seen)
     return {
         "trials_requested": trials,
@@ -456,7 +407,7 @@ def measure(
         "stops": dict(stop_codes),
         "flood": flood,
         "sim_events": sim_events,
-        "arm_reconnects": recoveries[0],
+        "arm_recoveries": recoveries,
         "final_state": final_state.value if isinstance(final_state, SafetyState) else str(final_state),
         "cpu_count": os.cpu_count(),
     }

@@ -1,4 +1,4 @@
-"""Breathing estimator on synthetic breathing: prediction, gating, bound, rate limit, staleness."""
+"""Breathing estimator on synthetic breathing: prediction, gating, bound, staleness; the per-cycle ramp."""
 
 from __future__ import annotations
 
@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from perception.breathing import BreathingEstimator, CorrectionStatus, live_displacement_mm
+from perception.breathing import (
+    BreathingCompensation,
+    BreathingEstimator,
+    CorrectionRamp,
+    CorrectionStatus,
+    live_displacement_mm,
+)
 from perception.settings import BreathingSettings
 
 DIRECTION = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
@@ -89,9 +95,12 @@ def test_outliers_are_gated_and_counted():
     assert injected <= est.n_rejected <= injected + 3
     filtered, raw = _errors(records, 0.08)
     assert filtered < 0.4  # mm RMS: the 15 mm outliers do not leak into the correction
-    # no output step anywhere near an outlier's size
+    # no output step anywhere near an outlier's size, once warmed up (the first outputs jump from zero:
+    # the loop's ramp takes that up)
     steps = [
-        np.linalg.norm(b[1].offset_mm - a[1].offset_mm) for a, b in zip(records, records[1:], strict=False)
+        np.linalg.norm(b[1].offset_mm - a[1].offset_mm)
+        for a, b in zip(records, records[1:], strict=False)
+        if a[0] > 1.0
     ]
     assert max(steps) < 0.5
 
@@ -119,20 +128,41 @@ def test_correction_never_exceeds_its_bound():
     assert any(c.bounded for _, c, _ in records)
 
 
-def test_output_is_rate_limited():
+def test_the_ramp_limits_each_step_to_rate_times_period():
+    ramp = CorrectionRamp(max_rate_mm_s=20.0)
+    out = ramp.update([5.0, 0.0, 0.0], 0.002)
+    assert out[0] == pytest.approx(0.04, abs=OFFSET_TOL_MM) and ramp.rate_limited  # mm: one 2 ms cycle
+    for _ in range(200):
+        out = ramp.update([5.0, 0.0, 0.0], 0.002)
+    np.testing.assert_allclose(out, [5.0, 0.0, 0.0], atol=OFFSET_TOL_MM)
+    assert not ramp.rate_limited
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="max_rate_mm_s"):
+            CorrectionRamp(bad)
+
+
+def test_compensation_is_rate_limited_once_per_cycle():
     settings = BreathingSettings(max_rate_mm_s=10.0)
-    est = BreathingEstimator(settings)
-    records, _ = simulate(est, 20.0, amplitude_mm=6.0)  # peak speed 9.4 mm/s plus noise
-    for (t0, c0, _), (t1, c1, _) in zip(records, records[1:], strict=False):
-        assert np.linalg.norm(c1.offset_mm - c0.offset_mm) <= 10.0 * (t1 - t0) + 1e-9
-    # engaging on a displaced patient ramps up instead of jumping
-    est = BreathingEstimator(settings)
+    period_s = 1.0 / LOOP_HZ
+    comp = BreathingCompensation(settings, period_s)
+    records, _ = simulate(comp.estimator, 20.0, amplitude_mm=6.0)  # peak speed 9.4 mm/s plus noise
+    applied = [comp.ramp.update(c.offset_mm if c.fresh else np.zeros(3), period_s) for _, c, _ in records]
+    steps = np.linalg.norm(np.diff(applied, axis=0), axis=1)
+    assert steps.max() <= 10.0 * period_s + OFFSET_TOL_MM  # mm per cycle
+    # engaging on a displaced patient ramps up instead of jumping; the estimator alone would jump
+    comp = BreathingCompensation(settings, period_s)
     for i in range(5):
-        est.update(i * 0.025, [3.0, 0.0, 0.0])
-    first = est.correction(0.1)
-    second = est.correction(0.2)
-    assert np.linalg.norm(first.offset_mm) == 0.0 and first.rate_limited
-    assert np.linalg.norm(second.offset_mm) == pytest.approx(1.0, abs=OFFSET_TOL_MM)  # 10 mm/s * 0.1 s
+        comp.add_sample(i * 0.025, [3.0, 0.0, 0.0])
+    assert np.linalg.norm(comp.estimator.correction(0.1).offset_mm) > 2.9  # mm: wanted at once
+    first = comp.cycle(0.1)
+    later = [comp.cycle(0.1 + k * period_s) for k in range(1, 20)]
+    assert np.linalg.norm(first) * 1000 == pytest.approx(10.0 * period_s, abs=OFFSET_TOL_MM)  # m -> mm
+    assert np.linalg.norm(later[-1]) * 1000 == pytest.approx(20 * 10.0 * period_s, abs=OFFSET_TOL_MM)
+    # disabled (no needle sequence) or stale: back to zero at the same rate, the estimator not asked
+    last = comp.last
+    off = comp.cycle(0.2, enabled=False)
+    assert comp.last is last
+    assert np.linalg.norm(later[-1]) - np.linalg.norm(off) == pytest.approx(10.0 * period_s / 1000, abs=1e-12)
 
 
 def test_stale_input_freezes_and_flags():
@@ -147,12 +177,10 @@ def test_stale_input_freezes_and_flags():
     frozen = stale[0].offset_mm
     assert all(np.array_equal(c.offset_mm, frozen) for c in stale)
     assert stale[-1].age_s > 3.0
-    # samples again: fresh, ramping from the frozen value
+    # samples again: fresh (the ramp of the loop limits the change; see the compensation test)
     est.update(10.0, breathing_mm(10.0))
-    resumed = est.correction(10.005)
-    assert resumed.status is CorrectionStatus.OK
-    dt = 10.005 - records[-1][0]
-    assert np.linalg.norm(resumed.offset_mm - frozen) <= settings.max_rate_mm_s * dt + 1e-9
+    assert est.status(10.005) is CorrectionStatus.OK
+    assert est.correction(10.005).status is CorrectionStatus.OK
 
 
 def test_sustained_jump_diverges_and_reset_recovers():

@@ -304,16 +304,16 @@ def test_run_pins_the_calling_thread_and_restores_its_cpus_afterwards(cfg):
 def test_a_motion_started_under_a_breathing_correction_does_not_jump_by_it(rig, cfg):
     """After a stop the arm stands where target + correction put it; the next motion starts from there,
     not one correction further (the soak met 'servo target jumps 3.97 mm in one cycle' at such a go)."""
-    from rtctl.service import CorrectionRamp
+    from perception.breathing import CorrectionRamp
 
     loop, arm, _ = rig
     correction_m = np.array([0.0, 0.0, 0.004])  # a 4 mm breathing offset, ramped in as the service does
-    ramp = CorrectionRamp(cfg.perception.breathing.max_rate_mm_s / 1000.0)
-    loop.correction_provider = lambda now_s: ramp.update(correction_m, loop.period_s)
+    ramp = CorrectionRamp(cfg.perception.breathing.max_rate_mm_s)
+    loop.correction_provider = lambda now_s: ramp.update(correction_m * 1000.0, loop.period_s) / 1000.0
     loop.move_to(offset_pose(HOME, [0.02, 0.0, 0.0]))
     assert loop.run_until(lambda: not loop.moving, timeout_s=5.0)
     assert not loop.stats.stops
-    np.testing.assert_allclose(ramp.value_m, correction_m)  # fully ramped in by the end
+    np.testing.assert_allclose(ramp.value_mm / 1000.0, correction_m)  # fully ramped in by the end
     loop.request_stop("stop_command", "the safety officer stops")  # the arm halts where it stands
     _cycles(loop, 3)
     loop.clear_halt()  # reset

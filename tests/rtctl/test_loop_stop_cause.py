@@ -1,5 +1,5 @@
 """The recorded stop cause is the one that halted the arm, and a stop command during or after
-another stop is recorded as such and halts the arm again (loop + Supervision, scripted fake arm)."""
+another stop is recorded as such and halts the arm again (the service's parts, scripted fake arm)."""
 
 from __future__ import annotations
 
@@ -11,27 +11,27 @@ from rtctl.config import load_config
 from rtctl.fake_arm import FakeArm, FakeClock
 from rtctl.loop import ControlLoop
 from rtctl.pacer import Pacer
+from rtctl.service import Service
+from rtctl.targeting import Targeting
 from safety.machine import StopReason
 from safety.reactions import ArmReactions
-from safety.supervision import Supervision, attach_to_loop
 
 COMMAND = StopReason("stop_command", "stop from safety_officer 'desk'", "safety_officer")
 
 
 @pytest.fixture
 def rig(tmp_path):
+    """The service's composition root on a scripted arm and a manual clock (no bus, nothing to target)."""
     cfg = load_config(overrides={"loop": {"realtime_priority": 0, "max_state_age_s": 0.1}})
     clock = FakeClock()
     arm = FakeArm(clock)
-    loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop), clock=clock)
+    service = Service(cfg, Targeting(cfg, None), None, arm=arm, clock=clock,
+                      audit_path=str(tmp_path / "audit.jsonl"))
+    loop, sup = service.loop, service.supervision
     loop.pacer = Pacer(loop.period_s, clock=clock, sleep=clock.sleep)
-    sup = Supervision(cfg, None, lambda r: loop.request_stop(r.code, r.message),
-                      stop_flag=lambda r: loop.request_stop(r.code, r.message),
-                      audit_path=str(tmp_path / "audit.jsonl"), clock=clock)
-    attach_to_loop(loop, sup, lambda sel, pose: pose)
     loop.run_for(0.02)
     yield loop, arm, clock, sup
-    sup.close()
+    service.close()
 
 
 def _stop_records(tmp_path) -> list[dict]:

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from sim_tolerances import SIM_TEST_OVERRIDE  # tests/ is on sys.path (rootdir conftest)
 
+from perception.breathing import CorrectionStatus
 from perception.registration import register
 from rtctl.config_file import write_toml
 from rtctl.demo_service import MACHINE_STALL_STOPS
@@ -34,7 +35,7 @@ from rtctl.protocol.messages import (
     encode,
 )
 from rtctl.protocol.plan import load_plan
-from rtctl.service import CorrectionRamp, Service
+from rtctl.service import Service
 from rtctl.sim.process import SimulatorProcess
 from rtctl.targeting import Targeting
 from safety.access import generate_credentials, load_credentials, open_service_session
@@ -48,15 +49,6 @@ TIMEOUT_S = 30.0
 
 def _points(path: Path) -> np.ndarray:
     return np.loadtxt(path, delimiter=",", skiprows=1)
-
-
-def test_correction_ramp_limits_rate():
-    ramp = CorrectionRamp(max_rate_m_s=0.02)
-    out = ramp.update([0.005, 0.0, 0.0], 0.002)
-    assert np.isclose(out[0], 0.02 * 0.002)  # m: one cycle's worth at the rate limit
-    for _ in range(200):
-        out = ramp.update([0.005, 0.0, 0.0], 0.002)
-    assert np.allclose(out, [0.005, 0.0, 0.0])
 
 
 class Rig:
@@ -232,7 +224,8 @@ def test_breathing_correction_follows_live_registration_within_its_bound(tmp_pat
         bound = r.cfg.perception.breathing.max_correction_mm
         assert np.linalg.norm(d_mm[:2]) < ARRIVE_TOL_MM + 0.3  # mm: x, y untouched by z breathing (+ lag)
         assert abs(d_mm[2]) <= bound + ARRIVE_TOL_MM  # mm: the correction never exceeds its bound
-        assert r.service.breathing.correction(time.time()).fresh  # live samples were accepted
+        # live samples were accepted
+        assert r.service.breathing.estimator.status(time.time()) is CorrectionStatus.OK
     finally:
         r.close()
 

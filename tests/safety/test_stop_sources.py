@@ -1,12 +1,12 @@
-"""Each stop source reaches the simulated arm through the real loop: servoStop, the arm comes to rest,
-the supervisor is stopped with that reason; reset brings it back (real ur-rtde against the simulator)."""
+"""Each stop source reaches the simulated arm through the service's parts: servoStop, the arm comes to
+rest, the supervisor is stopped with that reason; reset brings it back (real ur-rtde against the
+simulator)."""
 
 from __future__ import annotations
 
 import json
 import time
 
-import numpy as np
 import pytest
 
 from rtctl.protocol.bus import Keys
@@ -18,13 +18,13 @@ REST_SPEED_M_S = 1e-4  # the simulated TCP counts as at rest below this
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    """Simulator process, arm adapter, 500 Hz loop and Supervision wired as the service does (no bus)."""
+    """Simulator process and the service's composition root on an in-process arm adapter (no bus): each
+    go moves between two poses (JogTargeting); the test drives the loop from its own thread."""
     from rtctl.arm import ArmAdapter
     from rtctl.config import load_config
-    from rtctl.loop import ControlLoop
+    from rtctl.jog_targeting import JogTargeting
+    from rtctl.service import Service
     from rtctl.sim.process import SimulatorProcess
-    from safety.reactions import ArmReactions
-    from safety.supervision import Supervision, attach_to_loop
 
     tmp = tmp_path_factory.mktemp("stop-sources")
     override = tmp / "override.toml"
@@ -39,36 +39,13 @@ def rig(tmp_path_factory):
     with SimulatorProcess(config=str(override)) as sim:
         cfg.arm.host = sim.host
         arm = ArmAdapter(cfg.arm, cfg.servo, 1.0 / cfg.loop.rate_hz)
-        # attach_to_loop below puts the supervisor's cycle in place of these
-        loop = ControlLoop(cfg, arm, reactions=ArmReactions.for_loop(cfg.loop))
-        stops = []
-
-        def halt(reason):
-            stops.append(reason)
-            loop.request_stop(reason.code, reason.message)
-
-        sup = Supervision(
-            cfg,
-            None,
-            halt,
-            stop_flag=lambda r: loop.request_stop(r.code, r.message),
-            audit_path=str(tmp / "audit.jsonl"),
-        )
-        home = []
-
-        def goal_of(selection, tcp_pose):
-            if not home:
-                home.append(np.array(tcp_pose, dtype=float))
-            goal = home[0].copy()
-            goal[:3] += (0.04, 0.03, 0.02) if np.linalg.norm(tcp_pose[:3] - home[0][:3]) < 0.02 else 0.0
-            return goal
-
-        attach_to_loop(loop, sup, goal_of)
+        service = Service(cfg, JogTargeting((0.04, 0.03, 0.02)), None, arm=arm,
+                          audit_path=str(tmp / "audit.jsonl"))
+        loop, sup = service.loop, service.supervision
         state = {"registration_fresh": True, "seq": 0}
 
         def refresh_registration(now):
             # the stand-in for a live registration that keeps coming (until a case stops it)
-            sup.inputs.registration_valid = True
             if state["registration_fresh"]:
                 sup.inputs.input_times_s["registration"] = now
 
@@ -86,8 +63,7 @@ def rig(tmp_path_factory):
             loop.run_for(0.1)
             yield sim, arm, loop, sup, state
         finally:
-            sup.close()
-            arm.disconnect()
+            service.close()
 
 
 def _send(sup, state, key, **fields):
