@@ -45,9 +45,17 @@ class StopRecord:
 
     code: str
     reason: str
-    time_s: float  # loop clock (monotonic s)
+    time_s: float  # loop clock (monotonic s): the halt began (servoStop about to be sent)
     cycle: int
     tcp_pose: list[float] | None = None
+    asked_s: float | None = None  # loop clock: the stop was asked for (detected, latched); None: unknown
+    servo_stop_sent: bool = False  # False: link down or control script stopped (the controller halts)
+    stop_call_us: float = 0.0  # the servoStop call's duration
+
+    @property
+    def asked_to_sent_ms(self) -> float | None:
+        """From the stop's detection (or latching) to the halt, ms: the one-cycle budget."""
+        return None if self.asked_s is None else (self.time_s - self.asked_s) * 1000.0
 
 
 @dataclass
@@ -117,6 +125,7 @@ class ControlLoop:
         self._record = record_cycles > 0
         self._inbox: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
         self._stop_request: tuple[str, str] | None = None
+        self._stop_asked_s: float | None = None  # when the pending stop was asked for (loop clock)
         # a stop asked for while another is pending or done: the halt is sent again (stopping twice is safe)
         self._repeat_stop: tuple[str, str] | None = None
         self.repeated_stops = 0
@@ -153,6 +162,7 @@ class ControlLoop:
         A stop asked for while another is pending or has halted the loop is not dropped: the next
         cycle sends the halt again (the first stop stays the recorded cause)."""
         if self._stop_request is None:
+            self._stop_asked_s = self.clock()
             self._stop_request = (code, reason)
         else:
             self._repeat_stop = (code, reason)
@@ -250,6 +260,9 @@ class ControlLoop:
     def _halt(self, code: str, reason: str) -> float:
         """Stop the arm first, then record; returns the time spent in the stop call (us)."""
         t0 = self.clock()
+        # asked for through the flag (a reaction, a bus thread) or detected by the loop itself just now
+        asked_s = self._stop_asked_s if self._stop_request is not None else t0
+        sent = False
         try:
             st = self.state
             if code == StopCode.ARM_DISCONNECTED or (st is not None and not st.connected):
@@ -258,6 +271,7 @@ class ControlLoop:
                 log.error("stop %s: the link to the arm is down; the controller's watchdog halts it", code)
             elif st is None or st.program_running:
                 self._send_servo_stop()
+                sent = True
             # else: the control script is not running, so the controller has already halted the arm
         except ArmError as exc:  # the arm may be gone: the watchdog / controller stop it then
             log.error("stop command failed (%s); relying on the controller watchdog", exc)
@@ -268,7 +282,7 @@ class ControlLoop:
             self._uncorrected(self.state.tcp_pose) if self.state is not None else self.trajectory.pose
         )
         pose = None if self.state is None else [float(v) for v in self.state.tcp_pose]
-        rec = StopRecord(code, reason, t0, self.stats.cycles, pose)
+        rec = StopRecord(code, reason, t0, self.stats.cycles, pose, asked_s, sent, dt_us)
         self.stats.stops.append(rec)
         log.warning("STOP %s: %s", code, reason)
         for cb in self.on_stop:

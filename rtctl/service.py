@@ -181,6 +181,18 @@ class Service:
     def _loop_stopped(self, rec) -> None:
         self.runner.abort()
         self.supervision.on_loop_stop(rec.code, rec.reason)
+        # when the halt went out, for the audit (a queue put: the loop thread does no I/O)
+        asked_ms = rec.asked_to_sent_ms
+        if rec.servo_stop_sent:
+            after = "" if asked_ms is None else f" {asked_ms:.3f} ms after the stop was asked"
+            said = f"servoStop sent{after} ({rec.code})"
+        else:
+            said = f"no servoStop ({rec.code}): the link is down or the control script stopped; the " \
+                   "controller halts the arm"
+        self.supervision.audit.submit("info", "halt_sent", said, {
+            "code": rec.code, "asked_to_sent_ms": asked_ms, "servo_stop_sent": rec.servo_stop_sent,
+            "stop_call_ms": rec.stop_call_us / 1000.0, "cycle": rec.cycle,
+        })
 
     def _correction(self, now_s: float):
         """Breathing correction (m) for this cycle: on while a needle sequence runs, ramped.  The

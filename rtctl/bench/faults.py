@@ -544,11 +544,13 @@ def run_trial(fault: Fault, override_file, registration: dict, audit_tmpfs: bool
         trial.close()
         row["service_exit_code"] = getattr(trial, "exit_code", None)
         report = verify_file(trial.desk.audit_path)
-        stops = []
+        records = []
         try:
-            stops = [r for r in read_records(trial.desk.audit_path) if r.get("kind") == "stop"]
+            records = list(read_records(trial.desk.audit_path))
         except (OSError, ValueError):
             pass
+        stops = [r for r in records if r.get("kind") == "stop"]
+        row.update(_halt_after_detection(records, row.get("detected_by")))
         row["audit_verified"] = report.ok
         row["audit_stop_records"] = len(stops)
         # with the audit disk full the stop's own record cannot be written: the chain must verify
@@ -558,6 +560,19 @@ def run_trial(fault: Fault, override_file, registration: dict, audit_tmpfs: bool
         if mounted is not None:
             subprocess.run(["umount", "-l", str(mounted)], check=False)
     return row
+
+
+def _halt_after_detection(records: list[dict], code: str | None) -> dict[str, Any]:
+    """The service's own record of its halt for the detected stop: detection (or latching) -> servoStop
+    sent, on the loop's clock (the one-cycle budget), and whether one was sent at all."""
+    halt = next(
+        (r for r in records if r.get("code") == "halt_sent" and (r.get("details") or {}).get("code") == code),
+        None,
+    )
+    if code is None or halt is None:
+        return {"detection_to_halt_ms": None, "servo_stop_sent": None}
+    d = halt["details"]
+    return {"detection_to_halt_ms": d.get("asked_to_sent_ms"), "servo_stop_sent": d.get("servo_stop_sent")}
 
 
 def _braking(trial: Trial, t_fault: float, rest, stop_at_arm_ms) -> dict[str, Any]:
@@ -677,7 +692,7 @@ def report(rows: list[dict], json_path: str | None) -> int:
     table = []
     for r in rows:
         if r.get("error"):
-            table.append([r["fault"], "trial failed", "-", "-", "-", "-", "-", r["error"][:80]])
+            table.append([r["fault"], "trial failed", "-", "-", "-", "-", "-", "-", r["error"][:80]])
             continue
         moved = r.get("moved_after_fault_mm")
         braking = r.get("braking_mm")
@@ -687,10 +702,16 @@ def report(rows: list[dict], json_path: str | None) -> int:
             within = f"braking {braking:.2f} ok"
         else:
             within = f"braking {braking:.2f} > {r['braking_allowed_mm']:.2f}: NO"
+        if r.get("servo_stop_sent") is False:
+            halt = "not sent (link down / script stopped)"
+        else:
+            v = r.get("detection_to_halt_ms")
+            halt = "-" if v is None else f"{v:.3f}"
         table.append(
             [
                 r["fault"],
                 r["detected_by"] or ("no stop (by design)" if not r["must_stop"] else "NO STOP"),
+                halt,
                 ms(r.get("fault_to_stop_at_arm_ms")),
                 ms(r.get("fault_to_rest_ms"))
                 if r.get("fault_to_rest_ms") is not None
@@ -706,6 +727,7 @@ def report(rows: list[dict], json_path: str | None) -> int:
         [
             "fault",
             "detected by",
+            "detection->servoStop ms",
             "fault->stop at arm ms",
             "fault->rest ms",
             "moved after mm (braking within decel)",

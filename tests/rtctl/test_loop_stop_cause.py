@@ -125,3 +125,33 @@ def test_a_frozen_stream_is_still_stopped_after_a_stall_one_cycle_later():
     loop.run_until(lambda: loop.halted, timeout_s=1.0)
     assert [s.code for s in loop.stats.stops] == ["arm_state_stale"]
     assert loop.stats.stops[0].cycle - c0 <= 2  # the verdict left to the next cycle, once
+
+
+def test_each_halt_is_audited_with_the_time_from_its_detection_to_servostop(rig, tmp_path):
+    loop, arm, clock, sup = rig
+    asked = clock()
+    sup.latch.request(COMMAND)  # a bus thread latches the safety officer's stop now
+    _run(loop, 3)
+    rec = loop.stats.stops[0]
+    assert rec.code == "stop_command" and rec.servo_stop_sent and rec.asked_s == asked
+    # on the manual clock: the flag is taken at the top of the next cycle, at most one period later
+    assert 0.0 <= rec.asked_to_sent_ms <= loop.period_s * 1000.0
+    sup.close()
+    halts = [r for r in map(json.loads, (tmp_path / "audit.jsonl").read_text().splitlines())
+             if r["code"] == "halt_sent"]
+    assert len(halts) == 1 and halts[0]["details"]["code"] == "stop_command"
+    assert halts[0]["details"]["servo_stop_sent"] is True
+    assert halts[0]["details"]["asked_to_sent_ms"] == pytest.approx(rec.asked_to_sent_ms)
+
+
+def test_a_halt_on_a_dead_link_is_audited_as_no_servostop(rig, tmp_path):
+    loop, arm, clock, sup = rig
+    arm.connected = False  # the controller went away: nothing is sent on a dead link
+    loop.run_until(lambda: loop.halted, timeout_s=1.0)
+    rec = loop.stats.stops[0]
+    assert not rec.servo_stop_sent and "servo_stop" not in arm.names()
+    sup.close()
+    halts = [r for r in map(json.loads, (tmp_path / "audit.jsonl").read_text().splitlines())
+             if r["code"] == "halt_sent"]
+    assert halts and halts[0]["details"]["servo_stop_sent"] is False
+    assert "controller halts the arm" in halts[0]["message"]

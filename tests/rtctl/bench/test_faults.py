@@ -49,6 +49,10 @@ def test_fault_is_detected_the_arm_brakes_within_the_configured_deceleration_and
         assert row["message"], row
         if row.get("braking_mm") is not None:
             assert row["braking_mm"] <= row["braking_allowed_mm"], row
+        # the service's record of its halt for that stop (no time asserted: the bench reports it); the
+        # killed service halts nothing itself, and a full audit disk cannot take the record
+        if name not in ("service_killed", "audit_disk_full"):
+            assert row["servo_stop_sent"] is not None, f"{name}: no halt_sent record for {row['detected_by']}"
     else:
         assert not row["stopped"], f"{name} must not stop the arm: {row['message']}"
     if name == "service_killed":
