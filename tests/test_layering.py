@@ -151,3 +151,17 @@ def test_real_path_imports_nothing_from_the_simulation():
     assert not breaches, f"real-path modules importing {SYNTHETIC}: {breaches}"
     unneeded = sorted(set(SIMULATION_DRIVERS) - importers)
     assert not unneeded, f"no longer importing {SYNTHETIC}, drop from SIMULATION_DRIVERS: {unneeded}"
+
+
+def test_offline_speech_modules_import_the_project_at_module_top():
+    # speech.training is loaded only by programs that need all of it (training, benchmarks), so no
+    # start-up time or optional extra is saved by deferring a project import there; third-party ones
+    # (torch, scipy) may still wait for the function that needs them
+    inside = sorted(
+        (name, module)
+        for name, path in _modules().items()
+        if name.startswith("speech/training/") and name not in PROGRAMS
+        for module, top in _imports(path)
+        if not top and module.split(".")[0] in PACKAGES
+    )
+    assert not inside, f"project imports inside functions of {TRAINING}: {inside}"

@@ -20,6 +20,7 @@ import itertools
 import json
 
 from rtctl.protocol.language import CONTROL_WORDS, CommandError, CommandKind, CommandLanguage
+from speech.embedding import COORDINATE, classes, threshold_kind
 
 GRID = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 0.97, 0.99)
 WORD_GRID = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
@@ -39,8 +40,6 @@ def _best(p: dict, by_cmd: dict, language) -> str:
 def decide(rec: dict, t: dict, language: CommandLanguage) -> str | None:
     """The canonical command the engine would accept for one record at thresholds ``t`` (stop, motion,
     control, target, word), or None."""
-    from speech.embedding import COORDINATE, classes, threshold_kind
-
     p = {c: float(rec.get(f"p_{c}", 0.0)) for c in classes()}
     by_cmd: dict[str, float] = {}
     for c in CONTROL_WORDS:
@@ -84,8 +83,6 @@ def tally(records: list[dict], t: dict, language) -> dict:
 def _columns(records: list[dict], language) -> dict:
     """Per record, what the decision needs (numpy arrays): the vectorised form of :func:`decide`."""
     import numpy as np
-
-    from speech.embedding import COORDINATE, classes, threshold_kind
 
     stop = language.parse("stop").canonical
     kinds = {"motion": 0, "control": 1, "stop": 2}

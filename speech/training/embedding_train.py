@@ -27,14 +27,36 @@ import time
 import numpy as np
 
 from rtctl.protocol.language import CONTROL_WORDS, NATO, NUMBER_WORDS
+from speech.embedding import (
+    COORDINATE,
+    NOISE,
+    OTHER,
+    SpeechEmbedding,
+    build_classifier,
+    build_word_classifier,
+    classes,
+    coordinate_words,
+    label_of,
+    word_window,
+)
+from speech.training import corpus
+from speech.training.neural_train import (
+    _near_miss,
+    _oog,
+    _partial,
+    _vocabulary_string,
+    noise_bank,
+    perturb_tract,
+    tract_factor,
+)
+from speech.training.real_corpus import place, room_noise, trim
+from speech.training.real_train import augment, real_items, spliced_coordinate
+from speech.training.robot_noise import mix_at_snr
+from speech.training.synthesis import TUNING_VOICES, Voice, synthesize_many
 
 
 def _render(pcm, rate, rng, noises, floor_dbfs, plain: bool = False):
     """One augmented take of int16 speech: float32 audio with floor padding and maybe noise."""
-    from speech.training.real_corpus import place
-    from speech.training.real_train import augment
-    from speech.training.robot_noise import mix_at_snr
-
     x = (pcm if plain else augment(pcm, rate, rng)).astype(np.float32) / 32767.0
     x = x / (np.max(np.abs(x)) + 1e-9) * 10 ** (rng.uniform(-30.0, -1.0) / 20)
     x = place(x, rate, float(rng.uniform(0.15, 0.45)), float(rng.uniform(0.15, 0.45)), floor_dbfs)
@@ -46,7 +68,6 @@ def _render(pcm, rate, rng, noises, floor_dbfs, plain: bool = False):
 
 
 def _noise_take(noises, rate, rng, floor_dbfs):
-    from speech.training.real_corpus import place
 
     noise = noises[int(rng.integers(len(noises)))]
     n = int(rng.uniform(0.5, 1.8) * rate)
@@ -58,18 +79,6 @@ def _noise_take(noises, rate, rng, floor_dbfs):
 
 def synthetic_items(settings, language, rng, takes_per_phrase: int, n_garbage: int, n_coordinates: int):
     """(int16, class) synthetic utterances: control phrases, garbage, coordinates; and letters by word."""
-    from speech.embedding import label_of
-    from speech.training import corpus
-    from speech.training.neural_train import (
-        _near_miss,
-        _oog,
-        _partial,
-        _vocabulary_string,
-        perturb_tract,
-        tract_factor,
-    )
-    from speech.training.synthesis import TUNING_VOICES, Voice, synthesize_many
-
     def voice():
         return Voice(str(rng.choice(TUNING_VOICES)), int(rng.integers(110, 241)), int(rng.integers(0, 100)))
 
@@ -98,11 +107,6 @@ def synthetic_items(settings, language, rng, takes_per_phrase: int, n_garbage: i
 
 def build_examples(settings, language, folder, seed: int, takes: int = 3, progress=print):
     """(list of (frames, 96) embeddings, labels, sources, report) for every augmented example."""
-    from speech.embedding import COORDINATE, GARBAGE, NOISE, SpeechEmbedding, classes, label_of
-    from speech.training.neural_train import noise_bank
-    from speech.training.real_corpus import room_noise
-    from speech.training.real_train import real_items, spliced_coordinate
-
     rate = settings.audio.sample_rate_hz
     floor = settings.audio.noise_floor_dbfs
     rng = np.random.default_rng([seed, 41])
@@ -144,7 +148,6 @@ def build_examples(settings, language, folder, seed: int, takes: int = 3, progre
               "spliced_coordinates": len(spliced),
               "takes": takes, "examples": len(feats), "per_class": counts, "corpora": sources,
               "data_s": time.perf_counter() - t0}
-    del GARBAGE
     return feats, np.asarray(labels), kinds, report
 
 
@@ -152,8 +155,6 @@ def fit(feats, labels, seed: int, epochs: int = 40, width: int = 128, lr: float 
         batch: int = 64):
     """The classifier trained on the embeddings; returns (network, report)."""
     import torch
-
-    from speech.embedding import build_classifier, classes
 
     torch.manual_seed(seed)
     rng = np.random.default_rng([seed, 43])
@@ -230,9 +231,6 @@ def train_embedding(settings, language, folder, seed: int, takes: int = 3, progr
 
 def _word_take(pcm, rate, rng):
     """One word, augmented and trimmed, peak 0.5: float32."""
-    from speech.training.real_corpus import trim
-    from speech.training.real_train import augment
-
     x = trim(augment(pcm, rate, rng).astype(np.float32) / 32767.0, rate)
     return x / (np.max(np.abs(x)) + 1e-9) * 0.5
 
@@ -243,13 +241,6 @@ def word_examples(settings, language, folder, seed: int, n_sequences: int = 1500
     Sequences of three words as an operator says a coordinate (synthetic letters, real train-part or
     synthetic digits, 30-150 ms apart), one word in five replaced by a real distractor word (its label
     ``<other>``), and isolated words; every word's embeddings taken at its known centre."""
-    from speech.embedding import OTHER, SpeechEmbedding, coordinate_words, word_window
-    from speech.training.neural_train import noise_bank
-    from speech.training.real_corpus import place, room_noise
-    from speech.training.real_train import real_items
-    from speech.training.robot_noise import mix_at_snr
-    from speech.training.synthesis import TUNING_VOICES, Voice, synthesize_many
-
     rate = settings.audio.sample_rate_hz
     floor_dbfs = settings.audio.noise_floor_dbfs
     rng = np.random.default_rng([seed, 47])
@@ -327,8 +318,6 @@ def fit_words(feats, labels, n_classes: int, seed: int, epochs: int = 60, width:
     """The coordinate word verifier trained on the word examples; returns (network, report)."""
     import torch
 
-    from speech.embedding import build_word_classifier
-
     torch.manual_seed(seed)
     rng = np.random.default_rng([seed, 53])
     net = build_word_classifier(n_classes, width=width)
@@ -362,8 +351,6 @@ def fit_words(feats, labels, n_classes: int, seed: int, epochs: int = 60, width:
 def train_words(settings, language, folder, seed: int, progress=print, cache=None):
     """The word verifier: (network, classes, report); examples from ``cache`` (.npz) when it exists."""
     from pathlib import Path
-
-    from speech.embedding import coordinate_words
 
     names = coordinate_words(language)
     if cache is not None and Path(cache).exists():

@@ -37,6 +37,18 @@ import time
 import numpy as np
 
 from rtctl.protocol.language import CONTROL_WORDS
+from speech import neural
+from speech.training.robot_noise import mix_at_snr, robot_noise
+from speech.training.synthesis import (
+    TUNING_VOICES,
+    SynthesisError,
+    Voice,
+    missing_synthesisers,
+    random_voice,
+    synthesize,
+    synthesize_many,
+    voices_of,
+)
 
 log = logging.getLogger(__name__)
 
@@ -202,15 +214,6 @@ def synthesize_items(settings, language, n: int, rng, exclude: set[str]):
         a synthesiser of ``[speech.training] recognizer_synthesisers`` is not installed (named, with
         its Debian packages) or fails.
     """
-    from speech import neural
-    from speech.training.synthesis import (
-        SynthesisError,
-        Voice,
-        missing_synthesisers,
-        synthesize_many,
-        voices_of,
-    )
-
     engines = settings.training.recognizer_synthesisers
     missing = missing_synthesisers(engines)
     if missing:
@@ -261,14 +264,9 @@ def synthesize_items(settings, language, n: int, rng, exclude: set[str]):
 
 def noise_bank(settings, n: int, seconds: float, seed: int):
     """``n`` robot-noise segments (training seeds: SeedSequence [seed, k], never a benchmark seed)."""
-    from speech.training import corpus
-    from speech.training.robot_noise import robot_noise
-    from speech.training.synthesis import TUNING_VOICES, random_voice, synthesize
-
     rate = settings.audio.sample_rate_hz
     rng = np.random.default_rng([seed, 99])
     talkers = [synthesize(t, random_voice(rng, TUNING_VOICES), settings.audio) for t in TRAIN_SENTENCES[:12]]
-    del corpus  # the benchmark's babble texts are not used here
     return [
         robot_noise(int(seconds * rate), rate, np.random.default_rng([seed, k]), talkers).astype(np.float32)
         for k in range(n)
@@ -281,8 +279,6 @@ def make_batch(
     """Mix the clean items ``idx`` into one equal-length batch: (audio (B, n), labels, label lengths);
     each example's SNR is uniform in ``snr_db`` (dB; the same number of draws for any range, so the
     default range gives the shipped networks' batches exactly)."""
-    from speech.training.robot_noise import mix_at_snr
-
     b = len(idx)
     noise_only = rng.random(b) < 0.10
     leads = rng.uniform(0.05, 0.8, b)
@@ -338,9 +334,6 @@ def spec_augment(mel, rng, max_band: int = 6, max_frames: int = 5, masks: int = 
 def train_recognizer(settings, language, seed: int, exclude: set[str] | None = None, progress=print):
     """Train the recognizer; returns (network, classes, hyper-parameters, report)."""
     import torch
-
-    from speech import neural
-    from speech.training.synthesis import voices_of
 
     t = settings.training
     rate = settings.audio.sample_rate_hz

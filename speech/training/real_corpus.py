@@ -32,6 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from rtctl.protocol.language import CONTROL_WORDS, NATO, NUMBER_WORDS, CommandLanguage
+from speech.audio import AudioFormatError, noise_floor, read_audio
+from speech.settings import AudioSettings
 
 PARTS = ("train", "validation", "test")
 # speakers placed by hand (see the module docstring); everything else by hash
@@ -116,8 +118,6 @@ def read_manifest(folder: str | Path) -> list[Recording]:
 
 def read_audio_file(path: Path, settings) -> np.ndarray:
     """One recording as preprocessed 16 kHz float32 (speech.audio.read_audio; ManifestError names it)."""
-    from speech.audio import AudioFormatError, read_audio
-
     try:
         return read_audio(path, settings)
     except AudioFormatError as exc:
@@ -295,9 +295,6 @@ def place(
     """``x`` with ``lead_s`` / ``tail_s`` around it (the endpointer's pre-roll and hangover), filled with
     the white noise floor every preprocessed signal has (exact digital zeros never reach a decoder:
     they break pocketsphinx and the log-mel normalisation of the neural engine)."""
-    from speech.audio import noise_floor
-    from speech.settings import AudioSettings
-
     floor = AudioSettings(noise_floor_dbfs=floor_dbfs)
     n_lead, n_tail = int(lead_s * rate_hz), int(tail_s * rate_hz)
     pad = noise_floor(n_lead + n_tail, floor, seed=x.size)

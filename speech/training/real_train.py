@@ -28,14 +28,31 @@ import time
 import numpy as np
 
 from rtctl.protocol.language import NATO
+from speech import neural
+from speech.neural import DEFAULT_WEIGHTS, _weights_path
+from speech.training.neural_train import (
+    label,
+    make_batch,
+    noise_bank,
+    perturb_tract,
+    spec_augment,
+    synthesize_items,
+    tract_factor,
+)
+from speech.training.real_corpus import (
+    LETTER_SPEAKERS,
+    kind_of,
+    read_audio_file,
+    read_manifest,
+    room_noise,
+    split_of,
+    trim,
+)
+from speech.training.synthesis import TUNING_VOICES, Voice, synthesize_many
 
 
 def real_items(folder, language, settings, progress=print):
     """(int16 speech, text, labels) of the train part's recordings, and their digits by word."""
-    from speech import neural
-    from speech.training.neural_train import label
-    from speech.training.real_corpus import LETTER_SPEAKERS, kind_of, read_audio_file, read_manifest, split_of
-
     classes = neural.classes_for(language)
     index = {w: i for i, w in enumerate(classes)}
     garbage = index[neural.GARBAGE]
@@ -79,7 +96,6 @@ def reverberate(x: np.ndarray, rate: int, rng) -> np.ndarray:
 
 
 def augment(pcm: np.ndarray, rate: int, rng) -> np.ndarray:
-    from speech.training.neural_train import perturb_tract, tract_factor
 
     x = perturb_tract(pcm.astype(np.float32) / 32767.0, tract_factor(rng))
     if rng.random() < 0.7:
@@ -91,8 +107,6 @@ def augment(pcm: np.ndarray, rate: int, rng) -> np.ndarray:
 
 def spliced_coordinate(language, letters: dict, digits, rate: int, rng):
     """A synthetic column and row word, then a real digit (50-150 ms gaps): (int16, text)."""
-    from speech.training.real_corpus import trim
-
     col = NATO[ord(language.columns[int(rng.integers(len(language.columns)))]) - ord("A")]
     row = NATO[ord(language.rows[int(rng.integers(len(language.rows)))]) - ord("A")]
     dig, dtext = digits[int(rng.integers(len(digits)))]
@@ -116,11 +130,6 @@ def fine_tune(settings, language, folder, seed: int, progress=print, checkpoint=
     a loaded machine leaves usable weights behind)."""
     import torch
 
-    from speech import neural
-    from speech.training.neural_train import label, make_batch, noise_bank, spec_augment, synthesize_items
-    from speech.training.real_corpus import room_noise
-    from speech.training.synthesis import TUNING_VOICES, Voice, synthesize_many
-
     r = settings.training.real
     rate = settings.audio.sample_rate_hz
     rng = np.random.default_rng([seed, 31])
@@ -138,7 +147,6 @@ def fine_tune(settings, language, folder, seed: int, progress=print, checkpoint=
     data_s = time.perf_counter() - t0
     progress(f"real fine-tuning data: {len(real)} real, {len(synth)} synthetic, {len(noises)} noise segments "
              f"in {data_s:.0f} s")
-    from speech.neural import DEFAULT_WEIGHTS, _weights_path
 
     start = _weights_path(r.start_from) if r.start_from else DEFAULT_WEIGHTS
     net, classes = neural._load_network(start)

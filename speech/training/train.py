@@ -14,6 +14,14 @@ from __future__ import annotations
 
 import logging
 
+from speech import enhancer as enh
+from speech.audio import noise_floor
+from speech.bp_network import BPNetwork, local_snr_features
+from speech.recognizer import GrammarRecognizer
+from speech.training import corpus
+from speech.training.synthesis import TUNING_VOICES, random_voice
+from speech.verifier import GARBAGE, Verifier, build_network, log_mel, patch
+
 log = logging.getLogger(__name__)
 STEPS = (
     "bp", "fusion", "enhancer", "verifier", "recognizer", "recognizer_wide", "recognizer_real", "embedding",
@@ -48,9 +56,6 @@ def build_clips(settings, language, n: int, seed: int, snrs=(-5.0, 0.0, 5.0, 10.
     """``n`` noisy/clean training clips from the tuning voices (2/3 commands, 1/3 out-of-grammar)."""
     import numpy as np
 
-    from speech.training import corpus
-    from speech.training.synthesis import TUNING_VOICES, random_voice
-
     rng = np.random.default_rng(seed)
     bank = corpus.babble_bank(settings.audio, TUNING_VOICES, rng)
     commands = corpus.sample_commands(language, n, rng)
@@ -81,8 +86,6 @@ def build_clips(settings, language, n: int, seed: int, snrs=(-5.0, 0.0, 5.0, 10.
 def bp_dataset(clips, ss, fusion: bool, max_samples: int, rng):
     import numpy as np
 
-    from speech.bp_network import local_snr_features
-
     feats, targets = [], []
     for c in clips:
         sp = ss.spectra(c.noisy)
@@ -101,8 +104,6 @@ def train_bp(x, y, t, seed: int):
     """The paper's training: SGD with momentum, MSE, stop at the error goal or max epochs."""
     import numpy as np
     import torch
-
-    from speech.bp_network import BPNetwork
 
     torch.manual_seed(seed)
     net = torch.nn.Sequential(
@@ -145,8 +146,6 @@ def train_enhancer(clips, ss, epochs: int, seed: int):
     """Adam on the mask MSE (target: ideal ratio mask, floored like the inference gain)."""
     import numpy as np
     import torch
-
-    from speech import enhancer as enh
 
     bands = enh.band_matrix(ss.n_bins, ss.rate_hz)
     xs, ys = [], []
@@ -200,10 +199,6 @@ def _verifier_patches(clips, language, settings, rng):
     """Word patches and labels: aligned true words (jittered), and what the decoder hypothesised."""
     import numpy as np
 
-    from speech.audio import noise_floor
-    from speech.recognizer import GrammarRecognizer
-    from speech.verifier import GARBAGE, log_mel, patch
-
     rec = GrammarRecognizer(language, settings.recognizer, settings.audio.sample_rate_hz, verify=False)
     xs, durs, labels = [], [], []
 
@@ -237,8 +232,6 @@ def train_verifier(clips, language, settings, epochs: int, seed: int):
     """Cross-entropy training of the word verifier CNN (AdamW, one-cycle schedule); 15 % held out."""
     import numpy as np
     import torch
-
-    from speech.verifier import GARBAGE, Verifier, build_network
 
     rng = np.random.default_rng(seed)
     x, dur, labels = _verifier_patches(clips, language, settings, rng)

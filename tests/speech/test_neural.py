@@ -132,7 +132,7 @@ def test_tiny_training_is_deterministic(settings, language, espeak):
 
 
 def test_training_mix_snr_follows_the_configured_range(monkeypatch):
-    from speech.training import neural_train, robot_noise
+    from speech.training import neural_train
     from speech.training.train import wide_settings
 
     drawn = []
@@ -141,7 +141,7 @@ def test_training_mix_snr_follows_the_configured_range(monkeypatch):
         drawn.append(snr_db)
         return clean + noise
 
-    monkeypatch.setattr(robot_noise, "mix_at_snr", spy)
+    monkeypatch.setattr(neural_train, "mix_at_snr", spy)  # the name make_batch calls
     items = [(np.full(1600, 1000, np.int16), "stop", [1])] * 64
     noises = [np.zeros(32000, np.float32)]
     for snr_range in ((-8.0, 25.0), (-10.0, 15.0)):
@@ -167,7 +167,7 @@ def _planned_texts(monkeypatch, language, training: dict, n: int = 2000) -> list
     """The texts synthesize_items draws (synthesis replaced by silence: only the draws matter)."""
     from speech.training import neural_train, synthesis
 
-    monkeypatch.setattr(synthesis, "missing_synthesisers", lambda engines: [])
+    monkeypatch.setattr(neural_train, "missing_synthesisers", lambda engines: [])  # where it is called
     s = SpeechSettings.model_validate({"training": training})
     pool = set(synthesis.voices_of(s.training.recognizer_synthesisers, s.training.recognizer_espeak_variants))
 
@@ -175,7 +175,7 @@ def _planned_texts(monkeypatch, language, training: dict, n: int = 2000) -> list
         assert all(v.name in pool for _, v in plan)  # a training voice for every text
         return [np.zeros(160) for _ in plan]
 
-    monkeypatch.setattr(synthesis, "synthesize_many", silent)
+    monkeypatch.setattr(neural_train, "synthesize_many", silent)
     items = neural_train.synthesize_items(s, language, n, np.random.default_rng(11), set())
     return [text for _, text, _ in items]
 
