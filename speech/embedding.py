@@ -271,7 +271,10 @@ class EmbeddingRecognizer:
         if self._coordinates is None:  # built now: the first coordinate must not wait for its model to load
             from speech.recognizer import GrammarRecognizer
 
-            self._coordinates = GrammarRecognizer(language, settings, sample_rate_hz, verify=False)
+            self._coordinates = GrammarRecognizer(
+                language, settings, sample_rate_hz, verify=False,
+                lattice_rescoring=settings.embedding.coordinate_lattice_rescoring,
+            )
         self.recognize(np.random.default_rng(0).standard_normal(sample_rate_hz).astype(np.float32) * 1e-3)
 
     def word_agreement(self, emb: np.ndarray, segments) -> float:

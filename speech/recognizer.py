@@ -32,7 +32,8 @@ from speech.settings import RecognizerSettings
 
 log = logging.getLogger(__name__)
 
-FILLERS = {"<s>", "</s>", "<sil>", "[NOISE]", "[SPEECH]", "NULL"}
+# non-words in a segmentation; "(NULL)" marks the grammar's null transitions in the first pass's path
+FILLERS = {"<s>", "</s>", "<sil>", "[NOISE]", "[SPEECH]", "NULL", "(NULL)"}
 DEFAULT_VERIFIER = Path(__file__).resolve().parent / "weights" / "verifier.pt"
 
 
@@ -80,6 +81,9 @@ class GrammarRecognizer:
         require the word verifier's agreement (False only to collect raw hypotheses for training).
     verifier_path : path or None
         verifier weights; default speech/weights/verifier.pt.
+    lattice_rescoring : bool
+        pocketsphinx's second pass over the word lattice ("bestpath"); False keeps the first pass's
+        hypothesis.
     """
 
     def __init__(
@@ -89,6 +93,7 @@ class GrammarRecognizer:
         sample_rate_hz: int = 16000,
         verify: bool = True,
         verifier_path: str | Path | None = None,
+        lattice_rescoring: bool = True,
     ):
         from pocketsphinx import Config, Decoder, get_model_path
 
@@ -104,6 +109,7 @@ class GrammarRecognizer:
             samprate=float(sample_rate_hz),
             loglevel="FATAL",
             lm=None,
+            bestpath=bool(lattice_rescoring),
         )  # partial paths are logged as errors; we handle them
         self._decoder = Decoder(config)
         self._decoder.add_jsgf_string("grammar", language.jsgf())

@@ -184,9 +184,13 @@ class EmbeddingRecognizerSettings(Section):
     min_confidence_control: float = Field(0.4, ge=0.0, le=1.0)  # arm, disarm, cancel, next, back, show / hide
     min_confidence_motion: float = Field(0.8, ge=0.0, le=1.0)  # go / confirm, jogs
     min_confidence_target: float = Field(0.4, ge=0.0, le=1.0)  # P(coordinate) before pocketsphinx's decode
-    # a coordinate: the word verifier's smallest posterior of the decoded words at their places
-    min_word_agreement: float = Field(0.1, ge=0.0, le=1.0)
+    # a coordinate: the word verifier's smallest posterior of the decoded words at their places (chosen
+    # with the first-pass coordinate decode below, by the same rule)
+    min_word_agreement: float = Field(0.2, ge=0.0, le=1.0)
     min_confidence_stop: float = Field(0.3, ge=0.0, le=1.0)  # accepted whatever else the classifier prefers
+    # pocketsphinx's second pass over the word lattice (its "bestpath") for the coordinate decode; off:
+    # the first pass's hypothesis, right more often on the validation speakers (speech/NOTES.md)
+    coordinate_lattice_rescoring: bool = False
 
 
 class RecognizerSettings(Section):

@@ -51,3 +51,17 @@ def test_verifier_weights_missing_or_corrupt(tmp_path, language, settings):
     (tmp_path / "bad.pt").write_bytes(b"not a torch file")
     with pytest.raises(ValueError, match="cannot load word verifier"):
         GrammarRecognizer(language, settings.recognizer, verifier_path=tmp_path / "bad.pt")
+
+
+@pytest.mark.parametrize("rescoring", [True, False])
+def test_a_coordinate_decode_names_only_words_with_or_without_the_lattice_pass(
+    language, settings, say, rescoring
+):
+    from speech.recognizer import GrammarRecognizer
+
+    decoder = GrammarRecognizer(language, settings.recognizer, verify=False, lattice_rescoring=rescoring)
+    text, segments, frames = decoder.decode(say("alpha bravo three"))
+    # the first pass's path holds the grammar's null transitions, "(NULL)": never words of a command
+    assert [w for w, _, _ in segments] == ["alpha", "bravo", "three"], segments
+    assert text == "alpha bravo three"
+    assert all(0 <= start <= end < frames for _, start, end in segments)
