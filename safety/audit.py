@@ -18,10 +18,14 @@ One record per line::
 own thread so the control loop only enqueues (``submit`` is a
 ``SimpleQueue.put``), and groups records that arrive together into one
 ``fsync``.
+
+One writer per log: :class:`AuditLog` holds an exclusive ``flock`` on the file while it is open (a
+second service or a teach-mode session on the same file is refused instead of forking the chain).
 """
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import logging
@@ -162,7 +166,7 @@ class AuditLog:
     Raises
     ------
     AuditError
-        if the existing last record does not parse.
+        if the existing last record does not parse, or another writer holds the log.
     """
 
     def __init__(self, path: str | Path):
@@ -173,35 +177,51 @@ class AuditLog:
         self.next_seq = 0
         self._prev = GENESIS
         self.previous_run: PreviousRun | None = None  # None: a new (or empty) log
-        if not created:
-            last, good_len = _last_line(self.path)
-            size = self.path.stat().st_size
-            if good_len < size:
-                # bytes after the last newline: a write cut by a kill, never acknowledged
-                self.trimmed_bytes = size - good_len
-                os.truncate(self.path, good_len)
-                log.warning(
-                    "audit log %s: trimmed a torn last line of %d bytes", self.path, self.trimmed_bytes
-                )
-            if last is not None:
+        self._fd = -1
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o640)
+        try:  # locked before its tail is read: another writer's record in flight is not a torn line
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise AuditError(
+                f"audit log {self.path} is held by another writer (a running `rtctl run` or teach-mode "
+                "session): one writer per log; stop it or use another [safety] audit_path"
+            ) from None
+        try:
+            if created:  # make the new directory entry durable too
+                dfd = os.open(self.path.parent, os.O_RDONLY)
                 try:
-                    rec = json.loads(last)
-                    self.next_seq = int(rec["seq"]) + 1
-                except (ValueError, KeyError, TypeError) as exc:
-                    raise AuditError(
-                        f"audit log {self.path}: last record does not parse ({exc}); "
-                        "run `rtctl audit verify` on it and start a new file"
-                    ) from None
-                self._prev = _digest(last)
-                self.previous_run = _previous_run(self.path, good_len, self.trimmed_bytes)
-        self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o640)
-        if created:
-            # make the new directory entry durable too
-            dfd = os.open(self.path.parent, os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
+                    os.fsync(dfd)
+                finally:
+                    os.close(dfd)
+            else:
+                self._continue()
+        except BaseException:
+            os.close(fd)
+            raise
+        self._fd = fd
+
+    def _continue(self) -> None:
+        """Follow an existing log: trim a torn tail, take seq and prev from its last record."""
+        last, good_len = _last_line(self.path)
+        size = self.path.stat().st_size
+        if good_len < size:
+            # bytes after the last newline: a write cut by a kill, never acknowledged
+            self.trimmed_bytes = size - good_len
+            os.truncate(self.path, good_len)
+            log.warning("audit log %s: trimmed a torn last line of %d bytes", self.path, self.trimmed_bytes)
+        if last is None:
+            return
+        try:
+            rec = json.loads(last)
+            self.next_seq = int(rec["seq"]) + 1
+        except (ValueError, KeyError, TypeError) as exc:
+            raise AuditError(
+                f"audit log {self.path}: last record does not parse ({exc}); "
+                "run `rtctl audit verify` on it and start a new file"
+            ) from None
+        self._prev = _digest(last)
+        self.previous_run = _previous_run(self.path, good_len, self.trimmed_bytes)
 
     def append_batch(self, items: list[tuple[float, str, str, str, dict[str, Any]]]) -> list[dict[str, Any]]:
         """Write records ``(time_s, kind, code, message, details)`` with one fsync; return them as written."""

@@ -116,6 +116,7 @@ def _teach(args: argparse.Namespace, config) -> int:
     from rtctl.arm import ArmError
     from rtctl.protocol.plan import PlanError, load_plan
     from rtctl.teach import TeachAborted, acquire_registration
+    from safety.audit import AuditError, AuditLog, AuditWriter
 
     try:
         markers = (
@@ -133,10 +134,18 @@ def _teach(args: argparse.Namespace, config) -> int:
         sys.stdout.write(text + "\n")
         sys.stdout.flush()
 
+    try:  # the service's audit log: a teach session is part of the procedure's record
+        audit = AuditWriter(AuditLog(config.safety.audit_path))
+    except (AuditError, OSError) as exc:
+        return _fail(f"cannot open the audit log: {exc}")
     try:
-        reg = acquire_registration(config, markers, targets, read_line, write)
+        reg = acquire_registration(config, markers, targets, read_line, write, audit=audit)
     except (ArmError, TeachAborted, AcquisitionError) as exc:
         return _fail(str(exc))
+    finally:
+        audit.close()
+        if audit.error is not None:
+            sys.stderr.write(f"rtctl register: the audit log failed: {audit.error}\n")
     data = reg.to_dict()
     if args.out:
         with open(args.out, "w") as fh:

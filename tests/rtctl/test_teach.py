@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from rtctl.config_file import write_toml
+from safety.audit import AuditLog, AuditWriter, read_records, verify_file
 
 REPO = Path(__file__).resolve().parents[2]
 TRUE_ROTVEC = np.array([0.1, -0.2, 0.3])  # rad: the simulated patient's plan -> base
@@ -33,6 +34,7 @@ def test_teach_mode_registration_recovers_the_true_transform(sim, sim_override, 
         {
             **load_config(sim_override).model_dump(include={"loop"}),
             "arm": {"host": sim.host, "watchdog_min_frequency_hz": 3.0},
+            "safety": {"audit_path": str(tmp_path / "audit.jsonl")},
         },
     )
     out = tmp_path / "reg.json"
@@ -76,10 +78,23 @@ def test_teach_mode_registration_recovers_the_true_transform(sim, sim_override, 
     assert np.linalg.norm(np.array(reg["translation_mm"]) - TRUE_T_MM) < 1.0  # mm
     assert reg["fre_mm"] < 0.5
     assert sim.state()["mode"] != "teach"  # freedrive ended
+    # the session is in the audit log, one record a step, on an intact chain
+    assert verify_file(tmp_path / "audit.jsonl").ok
+    records = list(read_records(tmp_path / "audit.jsonl"))
+    codes = [r["code"] for r in records]
+    assert codes == ["teach_start", *["teach_marker"] * len(markers), "registration_computed",
+                     "registration_accepted", "teach_end"], codes
+    touched = [r["details"]["tip_mm"] for r in records if r["code"] == "teach_marker"]
+    expected_mm = Rotation.from_rotvec(TRUE_ROTVEC).apply(markers) + TRUE_T_MM
+    assert np.abs(np.array(touched) - expected_mm).max() < 2.0  # mm: the simulator's guide tolerance
+    assert records[-2]["details"]["fre_mm"] == reg["fre_mm"]
+    assert records[-1]["details"]["accepted"] is True
 
 
 @pytest.mark.integration
-def test_a_controller_that_does_not_enter_teach_mode_aborts_with_the_reason(sim, sim_override, monkeypatch):
+def test_a_controller_that_does_not_enter_teach_mode_aborts_with_the_reason(
+    sim, sim_override, monkeypatch, tmp_path
+):
     from rtctl.arm import ArmAdapter
     from rtctl.config import load_config
     from rtctl.teach import TeachAborted, acquire_registration
@@ -90,8 +105,14 @@ def test_a_controller_that_does_not_enter_teach_mode_aborts_with_the_reason(sim,
     monkeypatch.setattr(ArmAdapter, "teach_mode", lambda self, enabled: False)
     asked: list[str] = []
     markers = np.array([[-40, -30, 0], [45, -35, 5], [-35, 40, 10.0]])
+    audit = AuditWriter(AuditLog(tmp_path / "audit.jsonl"))
     with pytest.raises(TeachAborted, match="did not enter teach mode.*script running True"):
         acquire_registration(cfg, markers, markers, read_line=lambda: asked.append("read") or None,
-                             write=asked.append)
+                             write=asked.append, audit=audit)
+    audit.close()
     assert "read" not in asked  # no prompt for a touch that could not be guided
     assert sim.state()["mode"] != "teach"
+    records = list(read_records(tmp_path / "audit.jsonl"))
+    assert [r["code"] for r in records] == ["teach_start", "teach_end"]
+    assert records[-1]["details"]["accepted"] is False
+    assert "did not enter teach mode" in records[-1]["message"]

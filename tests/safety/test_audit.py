@@ -235,3 +235,19 @@ def test_audit_cli_verify(tmp_path, capsys):
     path.write_bytes(path.read_bytes().replace(b"record 1", b"record X"))
     assert main(["audit", "verify", "--json", str(path)]) == 1
     assert json.loads(capsys.readouterr().out)["ok"] is False
+
+
+def test_a_second_writer_is_refused_and_changes_nothing(tmp_path):
+    path = tmp_path / "audit.jsonl"
+    first = AuditLog(path)
+    first.append("info", "one", "first writer")
+    before = path.read_bytes()
+    with pytest.raises(AuditError, match="held by another writer"):
+        AuditLog(path)
+    assert path.read_bytes() == before
+    first.append("info", "two", "still the only writer")
+    first.close()
+    second = AuditLog(path)  # free once the first is closed; the chain goes on
+    assert second.next_seq == 2
+    second.close()
+    assert verify_file(path).ok
