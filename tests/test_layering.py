@@ -6,6 +6,9 @@
   counting the module-top imports of library modules.
 - The real path imports nothing from the simulation (``perception.synthetic``): only the simulation itself,
   the programs (rtctl/cli, rtctl/bench) and the modules that drive a simulated session may.
+- No import cycle between modules either, counting every import that runs (module top and function
+  bodies): a deferred import is there for start-up time or an optional extra, never to dodge a cycle.
+  Annotations under ``TYPE_CHECKING`` never run and are not counted.
 - ``speech.training`` (corpora, noise, training, threshold sweeps) is offline only: outside it, only the
   programs (rtctl/cli, rtctl/bench, the demo service that synthesises its operator's speech) import it.
 """
@@ -165,3 +168,66 @@ def test_offline_speech_modules_import_the_project_at_module_top():
         if not top and module.split(".")[0] in PACKAGES
     )
     assert not inside, f"project imports inside functions of {TRAINING}: {inside}"
+
+
+def _runtime_imports(path: Path) -> list[str]:
+    """Every module ``path`` imports when it runs (module top and function bodies, not TYPE_CHECKING);
+    ``from a import b`` also names ``a.b``, which is a module when b is a submodule."""
+    found: list[str] = []
+    package = path.relative_to(REPO).parent.parts
+
+    def visit(node: ast.AST) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.If) and ast.unparse(child.test).endswith("TYPE_CHECKING"):
+                continue
+            if isinstance(child, ast.Import):
+                found.extend(a.name for a in child.names)
+            elif isinstance(child, ast.ImportFrom):
+                base = package[: len(package) - child.level + 1] if child.level else ()
+                module = ".".join([*base, *([child.module] if child.module else [])])
+                found.append(module)
+                found.extend(f"{module}.{a.name}" for a in child.names)
+            visit(child)
+
+    visit(ast.parse(path.read_text(), str(path)))
+    return found
+
+
+def test_no_import_cycle_between_modules():
+    names = {
+        n.removesuffix(".py").removesuffix("/__init__").replace("/", "."): p for n, p in _modules().items()
+    }
+    edges: dict[str, set[str]] = {}
+    for name, path in names.items():
+        for module in _runtime_imports(path):
+            while module and module not in names:  # a name inside a module: the module
+                module = module.rpartition(".")[0]
+            # a package's __init__ run for one of its modules is no edge back to the module
+            if module and module != name and not name.startswith(module + "."):
+                edges.setdefault(name, set()).add(module)
+
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    cycles: list[list[str]] = []
+
+    def strongly_connected(v: str) -> None:  # Tarjan
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in edges.get(v, ()):
+            if w not in index:
+                strongly_connected(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while not comp or comp[-1] != v:
+                comp.append(stack.pop())
+            if len(comp) > 1:
+                cycles.append(sorted(comp))
+
+    for v in names:
+        if v not in index:
+            strongly_connected(v)
+    assert not cycles, f"modules on an import cycle (counting function-body imports): {cycles}"
