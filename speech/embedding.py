@@ -48,6 +48,7 @@ EMBED_DIM = 96
 MEL_FRAMES = 76  # the embedding model's window: 76 x 10 ms log-mel frames
 MEL_STEP = 8  # one embedding every 8 mel frames (80 ms)
 MIN_SAMPLES = 16000  # shorter audio is padded with the floor to 1 s (a few embeddings at least)
+FLOOR_HEAD = 1600  # the first 100 ms (pre-roll, a file's lead) give the level of the padding floor
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "embedding_classifier.pt"
 INSTALL_HINT = "pip install 'openwakeword==0.4.0' onnxruntime (the speech extra: pip install -e '.[speech]')"
 
@@ -107,17 +108,22 @@ class SpeechEmbedding:
         return m / 10.0 + 2.0  # openWakeWord's scaling of this export (its training matched it)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        x = np.asarray(x, np.float32)
-        if x.size < MIN_SAMPLES:
-            head = x[: min(x.size, 1600)].astype(np.float64)
-            floor = float(np.sqrt(np.mean(head**2))) if x.size else 3e-3
-            pad = np.random.default_rng(x.size).standard_normal(MIN_SAMPLES - x.size).astype(np.float32)
-            half = pad.size // 2
-            x = np.concatenate([pad[:half] * floor, x, pad[half:] * floor])
-        m = self.mel(x)
+        m = self.mel(centre_in_floor(np.asarray(x, np.float32), MIN_SAMPLES))
         starts = range(0, m.shape[0] - MEL_FRAMES + 1, MEL_STEP)
         windows = np.stack([m[s : s + MEL_FRAMES] for s in starts])[..., None].astype(np.float32)
         return self._emb.run(None, {self._emb_in: windows})[0].reshape(len(windows), EMBED_DIM)
+
+
+def centre_in_floor(x: np.ndarray, n_samples: int) -> np.ndarray:
+    """``x`` (n,) float32 centred in ``n_samples`` of white noise at the RMS of its first 100 ms (its
+    own background); ``x`` itself when it is that long already.  Deterministic for a length."""
+    if x.size >= n_samples:
+        return x
+    head = x[: min(x.size, FLOOR_HEAD)].astype(np.float64)
+    floor = float(np.sqrt(np.mean(head**2))) if x.size else 3e-3
+    pad = np.random.default_rng(x.size).standard_normal(n_samples - x.size).astype(np.float32)
+    half = pad.size // 2
+    return np.concatenate([pad[:half] * floor, x, pad[half:] * floor])
 
 
 def build_classifier(n_classes: int, width: int = 128, dropout: float = 0.2):
@@ -277,9 +283,10 @@ class EmbeddingRecognizer:
             )
         self.recognize(np.random.default_rng(0).standard_normal(sample_rate_hz).astype(np.float32) * 1e-3)
 
-    def word_agreement(self, emb: np.ndarray, segments) -> float:
+    def word_agreement(self, emb: np.ndarray, segments, lead_frames: float = 0.0) -> float:
         """The smallest posterior the word verifier gives each word the decoder heard, at its place
-        (1.0 without a word verifier in the weights)."""
+        (1.0 without a word verifier in the weights); ``lead_frames``: 10 ms frames of padding the
+        embeddings have before the decoded audio."""
         if self.words is None:
             return 1.0
         import torch
@@ -289,7 +296,7 @@ class EmbeddingRecognizer:
         for word, start, end in segments:
             if word not in names:
                 return 0.0
-            rows.append(word_window(emb, (start + end) / 2.0))
+            rows.append(word_window(emb, lead_frames + (start + end) / 2.0))
             want.append(names.index(word))
         if not rows:
             return 0.0
@@ -312,7 +319,12 @@ class EmbeddingRecognizer:
         n_frames = int(x.size // 160)
         if n_frames < self.settings.min_frames:
             return Recognition(None, "", 0.0, "too_short", (), n_frames, (time.perf_counter() - t0) * 1000.0)
-        emb = self.embed(x)
+        # a short word as the endpointer cuts it (pre-roll + word + hangover) would give the embedding
+        # one or two windows; the classifier learnt words with floor around them (min_utterance_s).
+        # pocketsphinx decodes the utterance as it came; its word times are shifted onto the padding.
+        padded = centre_in_floor(x, int(round(self.settings.embedding.min_utterance_s * self._rate)))
+        lead_frames = (padded.size - x.size) // 2 / 160.0
+        emb = self.embed(padded)
         p = posteriors(self.net, emb)
         scores: dict[str, float] = {}  # control phrases of one command add up (go, confirm)
         phrase_of: dict[str, str] = {}
@@ -348,7 +360,7 @@ class EmbeddingRecognizer:
             elif conf < self.settings.embedding.min_confidence_target:
                 reason = "low_confidence"  # a coordinate, but below the target threshold
             else:
-                word_conf = self.word_agreement(emb, segs)
+                word_conf = self.word_agreement(emb, segs, lead_frames)
                 evidence = (*evidence, ("word_agreement", word_conf))
                 if word_conf >= self.settings.embedding.min_word_agreement:
                     command, reason = cmd, "accepted"

@@ -29,6 +29,9 @@ from speech.pipeline import PipelineResult, VoicePipeline
 
 log = logging.getLogger(__name__)
 
+# rejection reasons that mean "no speech in this piece" (anything else was heard as some speech)
+NOT_SPEECH = frozenset({"noise", "too_short"})
+
 
 @dataclass(frozen=True)
 class Published:
@@ -39,6 +42,7 @@ class Published:
     end_of_speech_to_publish_ms: float  # hangover + denoise + decode(s), on this machine
     pieces: int = 1  # endpointed pieces the decided audio spans (> 1: joined to rejected ones before it)
     joined: bool = False  # decided on the piece with stream audio before it (rejected pieces, context)
+    after_rejected: int = 0  # rejected pieces it followed within merge_gap_ms (0: a piece on its own)
 
 
 def wav_blocks(
@@ -90,7 +94,9 @@ class SpeechNode:
         # the stream's last max_window_s of audio, ending at sample _recent_end of the stream
         self._recent = np.zeros(0, dtype=np.float32)
         self._recent_end = 0
-        self._rejected: list = []  # rejected pieces (Utterance) that a following piece may join
+        # rejected pieces a following piece may join: (Utterance, whether it was heard as speech)
+        self._rejected: list[tuple[object, bool]] = []
+        self.after_speech_stop_only = s.endpoint.after_speech_stop_only
         self.context_s = s.endpoint.join_context_ms / 1000.0
         self.join_min_confidence = s.endpoint.join_min_confidence
         self._used_s = 0.0  # stream time up to which audio has made a published command
@@ -111,13 +117,20 @@ class SpeechNode:
         """The rejected pieces ``utt`` joins: each within merge_gap_s of the next, all in the window."""
         chain = []
         nxt = utt
-        for prev in reversed(self._rejected):
+        for prev, heard in reversed(self._rejected):
             too_far = nxt.start_s - prev.emitted_s > self.merge_gap_s
             if too_far or utt.emitted_s - prev.start_s > self.max_window_s:
                 break
-            chain.insert(0, prev)
+            chain.insert(0, (prev, heard))
             nxt = prev
         return chain
+
+    def _a_tail(self, rec, chain) -> bool:
+        """A command other than stop from a piece decided alone right after rejected speech: most likely
+        the tail of a longer utterance (a coordinate the endpointer split), so not taken."""
+        if not self.after_speech_stop_only or rec.command is None or rec.command.kind is CommandKind.STOP:
+            return False
+        return any(heard for _, heard in chain)
 
     def _joined_accepted(self, rec) -> bool:
         """A joined decode is a second chance at the audio: its command may need more confidence."""
@@ -125,11 +138,11 @@ class SpeechNode:
             return False
         return rec.command.kind is CommandKind.STOP or rec.confidence >= self.join_min_confidence
 
-    def _decide(self, utt) -> tuple[PipelineResult, int, bool]:
-        """(result, pieces, joined): first the piece with the stream audio before it (the rejected pieces
-        it joins, ``join_context_ms``), then the piece alone."""
+    def _decide(self, utt) -> tuple[PipelineResult, int, bool, int]:
+        """(result, pieces, joined, after_rejected): first the piece with the stream audio before it (the
+        rejected pieces it joins, ``join_context_ms``), then the piece alone."""
         chain = self._joinable(utt) if self.merge_gap_s > 0 else []
-        start_s = chain[0].start_s if chain else utt.start_s
+        start_s = chain[0][0].start_s if chain else utt.start_s
         if self.context_s > 0:
             start_s = min(start_s, utt.start_s - self.context_s)
         start_s = max(start_s, self._used_s, utt.emitted_s - self.max_window_s)
@@ -139,22 +152,25 @@ class SpeechNode:
             if self._joined_accepted(joined.recognition):
                 self._rejected = []
                 self._used_s = utt.emitted_s
-                return joined, len(chain) + 1, True
+                return joined, len(chain) + 1, True, len(chain)
         alone = self.pipeline.process(utt.samples)
+        rec = alone.recognition
+        if self._a_tail(rec, chain):
+            alone = replace(alone, recognition=replace(rec, command=None, reason="after_rejected_speech"))
         if alone.recognition.command is not None:
             self._rejected = []
             self._used_s = utt.emitted_s
         else:
-            self._rejected = chain + [utt]
+            self._rejected = chain + [(utt, rec.reason not in NOT_SPEECH)]
         if joined is not None:  # both decodes before this command or rejection count
             alone = replace(alone, denoise_ms=alone.denoise_ms + joined.denoise_ms,
                             decode_ms=alone.decode_ms + joined.decode_ms)
-        return alone, 1, False
+        return alone, 1, False, len(chain)
 
     def _handle(self, utt, emitted_wall_s: float) -> Published:
         # the endpointer decided `hangover` after the end of speech; that is when speech ended
         audio_end_wall = emitted_wall_s - (utt.emitted_s - utt.speech_end_s)
-        result, pieces, joined = self._decide(utt)
+        result, pieces, joined, after_rejected = self._decide(utt)
         rec = result.recognition
         msg = None
         if rec.command is not None:
@@ -178,7 +194,7 @@ class SpeechNode:
                 "rejected utterance: %s (heard %r, confidence %.2f)", rec.reason, rec.text, rec.confidence
             )
         latency = (utt.emitted_s - utt.speech_end_s) * 1000.0 + result.latency_ms
-        return Published(result, msg, latency, pieces, joined)
+        return Published(result, msg, latency, pieces, joined, after_rejected)
 
     def feed(self, blocks: Iterable[np.ndarray]) -> list[Published]:
         """Process a stream of (n,) float32 blocks to its end (flushing the last utterance)."""

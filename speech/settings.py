@@ -56,6 +56,10 @@ class EndpointSettings(Section):
     # a command from such a joined decode needs at least this confidence (stop excepted: a missed stop
     # is worse than a false one); 0 = the recognizer's own thresholds
     join_min_confidence: float = Field(0.0, ge=0.0, le=1.0)
+    # a piece decided alone within merge_gap_ms after a rejected piece that was speech (not noise) gives
+    # only stop: it is most likely the tail of a longer utterance, and a control word taken from the
+    # tail of a split coordinate is a false command
+    after_speech_stop_only: bool = True
 
 
 class SpectralSubtractionSettings(Section):
@@ -191,6 +195,10 @@ class EmbeddingRecognizerSettings(Section):
     # pocketsphinx's second pass over the word lattice (its "bestpath") for the coordinate decode; off:
     # the first pass's hypothesis, right more often on the validation speakers (speech/NOTES.md)
     coordinate_lattice_rescoring: bool = False
+    # a shorter utterance is centred in its own background up to this long before it is decoded: the
+    # classifier learnt words of about 1 s with 0.15-0.45 s of floor on each side, and the endpointer's
+    # cut of a short word (pre-roll + word + hangover, 0.6-0.9 s) leaves the embedding one or two windows
+    min_utterance_s: float = Field(2.0, ge=1.0, le=4.0)
 
 
 class RecognizerSettings(Section):

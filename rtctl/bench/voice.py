@@ -70,6 +70,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="at most this many clips of one word by one speaker (0 = all)",
     )
     real.add_argument(
+        "--listen", action="store_true",
+        help="decode each trial through the speech node as `rtctl listen` does (endpointer, pieces joined), "
+        "end of speech taken from the endpointer",
+    )
+    real.add_argument(
         "--noise", choices=("room", "robot"), default="room",
         help="what is mixed in at an SNR: the recordings' own non-speech stretches, or synthetic robot noise",
     )

@@ -4,7 +4,10 @@ DIR is a folder in the manifest format of :mod:`speech.training.real_corpus` (th
 a user's own recordings).  ``--part`` picks the speakers: ``validation`` (for choosing models and
 thresholds), ``test`` (held out: look once), ``train`` or ``all`` (a user's own folder).
 
-Every trial is one utterance, decoded like `rtctl recognize` does, after 0.3 s of lead and tail.
+Every trial is one utterance, decoded like `rtctl recognize` does, after 0.3 s of lead and tail; with
+``--listen`` it goes through the speech node as `rtctl listen` runs it instead (endpointer, pieces joined
+after a rejection) with 1 s of lead and the hangover plus 0.5 s of tail, and end of speech is where the
+endpointer put it.
 Conditions: ``clean`` (as recorded) and SNRs in dB, mixing noise at the SNR of active speech level
 over noise RMS: ``--noise room`` (default: the non-speech stretches of the same part's recordings,
 the speakers' own rooms and microphones, so real noise but quiet noise made loud) or ``robot`` (the
@@ -51,12 +54,14 @@ def condition_name(snr: float | None) -> str:
     return "clean" if snr is None else f"{snr:g}dB"
 
 
-def mix(trial, snr, noise_pool, speech_level_rms, rate, rng, floor_dbfs: float = -50.0):
-    """The trial's audio (placed) in its condition; noise from ``noise_pool`` (a long (n,) array)."""
+def mix(trial, snr, noise_pool, speech_level_rms, rate, rng, floor_dbfs: float = -50.0,
+        lead_s: float = 0.3, tail_s: float = 0.3):
+    """The trial's audio (placed with ``lead_s`` / ``tail_s`` around it) in its condition; noise from
+    ``noise_pool`` (a long (n,) array)."""
     from speech.training.real_corpus import place
     from speech.training.robot_noise import mix_at_snr
 
-    x = place(trial.audio, rate, floor_dbfs=floor_dbfs)
+    x = place(trial.audio, rate, lead_s, tail_s, floor_dbfs=floor_dbfs)
     if snr is None:
         return x
     off = int(rng.integers(0, max(1, noise_pool.size - x.size)))
@@ -116,6 +121,36 @@ def per_group(records: list[dict], key: str) -> dict:
             "heard_as": dict(wrong.most_common(3)),
         }
     return out
+
+
+def listen(pipe, samples: np.ndarray, truth: str | None, block: int) -> dict:
+    """One trial through the speech node, as `rtctl listen` decodes a microphone (``block`` samples a
+    callback).  ``command``: the first wrong command published if any (a false command), else the
+    right one, else None; ``published``: every command; ``e2e_ms``: the chosen command's end of speech
+    (the endpointer's) -> publish; ``utterances`` / ``pieces``: what the endpointer cut, how many pieces
+    the chosen decode spanned."""
+    from speech.node import SpeechNode
+
+    blocks = [samples[i : i + block] for i in range(0, samples.size, block)]
+    handled = SpeechNode(pipe, lambda _msg: None, first_seq=0).feed(blocks)
+    done = [p for p in handled if p.message is not None]
+    wrong = [p for p in done if p.result.recognition.canonical != truth]
+    pick = wrong[0] if wrong else (done[0] if done else (handled[-1] if handled else None))
+    rec = pick.result.recognition if pick is not None else None
+    return {
+        "command": rec.canonical if rec is not None else None,
+        "heard": rec.text if rec is not None else "",
+        "confidence": rec.confidence if rec is not None else 0.0,
+        "reason": rec.reason if rec is not None else "no_utterance",
+        "evidence": dict(getattr(rec, "evidence", ()) or ()),
+        "published": [p.result.recognition.canonical for p in done],
+        "e2e_ms": pick.end_of_speech_to_publish_ms if pick is not None and pick.message else None,
+        "decode_ms": sum(p.result.decode_ms for p in handled),
+        "utterances": len(handled),
+        "pieces": pick.pieces if pick is not None else 0,
+        "joined": bool(pick.joined) if pick is not None else False,
+        "after_rejected": pick.after_rejected if pick is not None else 0,
+    }
 
 
 def _parsed(language, text: str) -> str | None:
@@ -178,6 +213,9 @@ def run(args, config) -> int:
 
     level = float(np.median([active_rms(x, rate) for x in speech_clips])) if speech_clips else 0.05
     hangover_ms = s.endpoint.hangover_ms
+    block = max(1, int(round(s.audio.block_ms * rate / 1000.0)))
+    listening = bool(getattr(args, "listen", False))
+    lead_s, tail_s = (1.0, hangover_ms / 1000.0 + 0.5) if listening else (0.3, 0.3)
     counts = Counter(t.kind for t in trials)
     print(
         f"{len(trials)} trials from {args.real} (part {args.part}): "
@@ -189,22 +227,29 @@ def run(args, config) -> int:
     for snr in conds:
         cname = condition_name(snr)
         floor = s.audio.noise_floor_dbfs
-        mixed = [mix(t, snr, noise_pool, level, rate, np.random.default_rng([args.seed, k, 11]), floor)
+        mixed = [mix(t, snr, noise_pool, level, rate, np.random.default_rng([args.seed, k, 11]), floor,
+                     lead_s, tail_s)
                  for k, t in enumerate(trials)]
         for name, pipe in pipelines.items():
             recs, e2e = [], []
             t_sys = time.perf_counter()
             print(f"  {cname} {name}: {len(trials)} trials ...", flush=True)
             for t, x in zip(trials, mixed, strict=True):
+                truth = t.command.canonical if t.command is not None else None
+                head = {"condition": cname, "system": name, "kind": t.kind, "word": t.word,
+                        "speaker": t.speaker, "truth": truth}
+                if listening:
+                    got = listen(pipe, x, truth, block)
+                    rec = {**head, **{k: v for k, v in got.items() if k != "evidence"},
+                           "parsed": _parsed(language, got["heard"]), **got["evidence"]}
+                    if got["e2e_ms"] is not None:
+                        e2e.append(got["e2e_ms"])
+                    recs.append(rec)
+                    continue
                 res = pipe.process(x)
                 r = res.recognition
                 rec = {
-                    "condition": cname,
-                    "system": name,
-                    "kind": t.kind,
-                    "word": t.word,
-                    "speaker": t.speaker,
-                    "truth": t.command.canonical if t.command is not None else None,
+                    **head,
                     "command": r.canonical,
                     "heard": r.text,
                     "parsed": _parsed(language, r.text),
@@ -239,8 +284,10 @@ def run(args, config) -> int:
          "rejected %"],
         rows,
     )
+    how = ("the speech node: the endpointer's end of speech -> publish" if listening
+           else f"{hangover_ms:g} ms hangover + denoise + decode")
     print_table(
-        f"end of speech -> command ({hangover_ms:g} ms hangover + denoise + decode; accepted commands)",
+        f"end of speech -> command ({how}; accepted commands)",
         ["condition", "engine/front end", "p50 ms", "p95 ms", "n"],
         lat_rows,
     )
@@ -272,6 +319,7 @@ def run(args, config) -> int:
             "conditions": [condition_name(c) for c in conds],
             "trials": dict(counts),
             "hangover_ms": hangover_ms,
+            "path": "listen" if listening else "recognize",
             "results": results,
             "wall_s": wall_s,
             "machine": "shared 2-core",

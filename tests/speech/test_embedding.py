@@ -229,3 +229,41 @@ def test_classifier_fit_learns_and_is_deterministic():
     with torch.no_grad():
         pred = wnet(torch.from_numpy(words[500:])).argmax(1).numpy()
     assert (pred == labels[500:] % 5).mean() >= 0.8
+
+
+def test_a_short_utterance_is_centred_in_its_own_background():
+    rng = np.random.default_rng(4)
+    background = 2e-3
+    word = np.concatenate([rng.standard_normal(1600) * background,  # 100 ms pre-roll
+                           0.3 * np.sin(2 * np.pi * 300 * np.arange(8000) / 16000),
+                           rng.standard_normal(3200) * background]).astype(np.float32)
+    out = embedding.centre_in_floor(word, 32000)
+    assert out.size == 32000 and out.dtype == np.float32
+    lead = (32000 - word.size) // 2
+    assert np.array_equal(out[lead : lead + word.size], word)  # the utterance itself, unchanged, centred
+    pad = np.concatenate([out[:lead], out[lead + word.size :]])
+    assert np.sqrt(np.mean(pad.astype(np.float64) ** 2)) == pytest.approx(background, rel=0.15)
+    long = rng.standard_normal(40000).astype(np.float32)
+    assert embedding.centre_in_floor(long, 32000) is long  # long enough: as it came
+
+
+def test_the_engine_decides_a_short_utterance_as_if_floor_surrounded_it(language, settings, monkeypatch):
+    """The classifier sees the utterance padded to min_utterance_s; pocketsphinx and the word
+    verifier see it as it came, with the word times moved onto the padding."""
+    import torch
+
+    seen: list[int] = []
+    eng = _engine(language, settings, {embedding.COORDINATE: 0.99})
+    eng.embed = lambda x: seen.append(x.size) or np.zeros((5, embedding.EMBED_DIM), np.float32)
+    want = int(round(settings.recognizer.embedding.min_utterance_s * 16000))
+    eng.recognize(np.full(8000, 1e-3, np.float32))  # 0.5 s, as the endpointer cuts a short word
+    assert seen == [want]
+    eng.recognize(np.full(want + 800, 1e-3, np.float32))
+    assert seen[-1] == want + 800  # a longer utterance is not padded
+    centres: list[float] = []
+    monkeypatch.setattr(embedding, "word_window",
+                        lambda emb, c: centres.append(c) or np.zeros(3 * embedding.EMBED_DIM, np.float32))
+    eng.words = (lambda t: torch.zeros(len(t), 2), ["alpha", "<other>"])
+    # a word at 10 ms frames 10-30 of the utterance, 25 frames of padding before it: centre 20 + 25
+    assert eng.word_agreement(np.zeros((5, embedding.EMBED_DIM)), [("alpha", 10, 30)], 25.0) == 0.5
+    assert centres == [45.0]

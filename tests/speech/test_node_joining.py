@@ -157,3 +157,49 @@ def test_a_joined_decode_can_be_held_to_a_higher_confidence(settings, language):
     # the stand-in's 0.99 is below 1.0: the joined command is refused
     pipe, done = _run(strict, language, audio)
     assert [d.message for d in done] == [None, None] and pipe.decoded == [1, 2, 1]
+
+
+class TailPipeline:
+    """Hears ``word`` in audio with one short burst (< 0.3 s of loud audio); a long burst is speech it
+    rejects (``first_reason``); anything with two bursts (the joined decode) is rejected too."""
+
+    def __init__(self, settings, language, word: str, first_reason: str):
+        self.settings = settings
+        self.command = language.parse(word)
+        self.word, self.first_reason = word, first_reason
+
+    def process(self, samples: np.ndarray) -> PipelineResult:
+        n = samples.size // 160 * 160
+        loud_s = float(np.sum(np.sqrt(np.mean(samples[:n].reshape(-1, 160) ** 2, axis=1)) > 0.03)) / 100
+        if _bursts(samples) == 1 and loud_s < 0.3:
+            rec = Recognition(self.command, self.word, 0.95, "accepted", (), 0, 1.0)
+        else:
+            rec = Recognition(None, "", 0.3, self.first_reason if _bursts(samples) == 1 else "no_command",
+                              (), 0, 1.0)
+        return PipelineResult(rec, "raw", 0.5, 1.0)
+
+
+@pytest.mark.parametrize(
+    ("word", "first_reason", "published"),
+    [
+        ("go", "no_command", []),  # after rejected speech: the tail of something longer
+        ("go", "noise", ["go"]),  # after noise (a servo burst): a command of its own
+        ("stop", "no_command", ["stop"]),  # stop is never held back
+    ],
+)
+def test_a_piece_right_after_rejected_speech_gives_only_stop(
+    settings, language, word, first_reason, published
+):
+    # a 0.6 s burst (rejected), 0.4 s gap, a 0.2 s burst: two pieces within merge_gap_ms
+    audio = _stream(("g", 0.5), ("b", 0.6), ("g", 0.4), ("b", 0.2), ("g", 1.0))
+    pipe = TailPipeline(_settings(settings, 600.0), language, word, first_reason)
+    done = SpeechNode(pipe, lambda _b: None, first_seq=0).feed(wav_blocks(audio, 320, RATE_HZ))
+    assert len(done) == 2 and done[1].after_rejected == 1
+    assert [d.message.command for d in done if d.message] == [language.parse(w).canonical for w in published]
+    if not published:
+        assert done[1].result.recognition.reason == "after_rejected_speech"
+    off = settings.model_copy(update={"endpoint": _settings(settings, 600.0).endpoint.model_copy(
+        update={"after_speech_stop_only": False})})
+    pipe = TailPipeline(off, language, word, first_reason)
+    done = SpeechNode(pipe, lambda _b: None, first_seq=0).feed(wav_blocks(audio, 320, RATE_HZ))
+    assert [d.message.command for d in done if d.message] == [language.parse(word).canonical]

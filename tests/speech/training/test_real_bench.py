@@ -126,6 +126,31 @@ def test_real_benchmark_reports_every_kind_with_intervals(folder, tmp_path, caps
     assert "per word" in capsys.readouterr().out
 
 
+@pytest.mark.integration
+def test_real_benchmark_listen_path_endpoints_each_trial(folder, tmp_path, settings):
+    from rtctl.bench import voice as bench_voice
+
+    out = tmp_path / "listen.json"
+    assert bench_voice.run(_args(folder, out, snrs="clean", listen=True)) == 0
+    data = json.loads(out.read_text())
+    assert data["path"] == "listen"
+    clips = data["clips"]
+    assert len(clips) == sum(data["trials"].values())
+    hangover_ms = settings.endpoint.hangover_ms
+    frame_ms = settings.endpoint.frame_ms
+    accepted = [c for c in clips if c["command"] is not None]
+    assert accepted, "the synthetic-voice engine heard none of its own synthesiser's words"
+    for c in clips:
+        assert c["utterances"] >= 1 or c["kind"] == "noise"  # every spoken trial made an utterance
+        wrong = [p for p in c["published"] if p != c["truth"]]  # a false command outweighs a right one
+        assert c["command"] == (wrong[0] if wrong else (c["truth"] if c["published"] else None))
+        if c["command"] is not None:
+            # the endpointer decides a hangover after the end of speech, so no command comes sooner
+            assert c["e2e_ms"] >= hangover_ms - frame_ms
+    stop = next(c for c in clips if c["word"] == "stop" and c["speaker"] == "spk-a")
+    assert stop["published"] == ["stop"] and stop["command"] == "stop"
+
+
 def test_real_benchmark_bad_folder_is_a_sentence(tmp_path, capsys):
     from rtctl.bench import voice as bench_voice
 
