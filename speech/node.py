@@ -71,7 +71,10 @@ class SpeechNode:
     ``join_context_ms`` back, never more than ``max_utterance_s`` in all; if that yields no command,
     the piece alone is decoded, as a plain endpointer node would.  Audio up to the end of a piece
     that made a command is used up: no later decode reaches back into it, so no audio yields two
-    commands.
+    commands.  A piece decided alone right after a rejected piece that was speech gives only stop
+    (``after_speech_stop_only``): it is most likely the tail of something longer, as the last word of
+    a split coordinate.  Speech is any rejection but ``NOT_SPEECH`` (only the embedding engine says
+    "noise"; for the other engines every rejected piece counts as speech, the cautious side).
     """
 
     def __init__(
