@@ -52,8 +52,11 @@ def _modules() -> dict[str, Path]:
     return {p.relative_to(REPO).as_posix(): p for pkg in PACKAGES for p in sorted((REPO / pkg).rglob("*.py"))}
 
 
-def _imports(path: Path) -> list[tuple[str, bool]]:
-    """(imported module, at module top and run at import time) for every import statement of ``path``."""
+def _imports(path: Path, *, annotations: bool = True, names: bool = False) -> list[tuple[str, bool]]:
+    """(imported module, at module top and run at import time) for every import statement of ``path``.
+
+    ``annotations=False`` leaves out the imports under ``TYPE_CHECKING`` (they never run); ``names=True``
+    also gives ``a.b`` for ``from a import b`` (a module when b is a submodule)."""
     found: list[tuple[str, bool]] = []
     package = path.relative_to(REPO).parent.parts
 
@@ -61,12 +64,17 @@ def _imports(path: Path) -> list[tuple[str, bool]]:
         for child in ast.iter_child_nodes(node):
             inner = top and not isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda))
             if isinstance(child, ast.If) and ast.unparse(child.test).endswith("TYPE_CHECKING"):
+                if not annotations:
+                    continue
                 inner = False
             if isinstance(child, ast.Import):
                 found.extend((a.name, top) for a in child.names)
             elif isinstance(child, ast.ImportFrom):
                 base = package[: len(package) - child.level + 1] if child.level else ()
-                found.append((".".join([*base, *([child.module] if child.module else [])]), top))
+                module = ".".join([*base, *([child.module] if child.module else [])])
+                found.append((module, top))
+                if names:
+                    found.extend((f"{module}.{a.name}", top) for a in child.names)
             visit(child, inner)
 
     visit(ast.parse(path.read_text(), str(path)), True)
@@ -170,36 +178,13 @@ def test_offline_speech_modules_import_the_project_at_module_top():
     assert not inside, f"project imports inside functions of {TRAINING}: {inside}"
 
 
-def _runtime_imports(path: Path) -> list[str]:
-    """Every module ``path`` imports when it runs (module top and function bodies, not TYPE_CHECKING);
-    ``from a import b`` also names ``a.b``, which is a module when b is a submodule."""
-    found: list[str] = []
-    package = path.relative_to(REPO).parent.parts
-
-    def visit(node: ast.AST) -> None:
-        for child in ast.iter_child_nodes(node):
-            if isinstance(child, ast.If) and ast.unparse(child.test).endswith("TYPE_CHECKING"):
-                continue
-            if isinstance(child, ast.Import):
-                found.extend(a.name for a in child.names)
-            elif isinstance(child, ast.ImportFrom):
-                base = package[: len(package) - child.level + 1] if child.level else ()
-                module = ".".join([*base, *([child.module] if child.module else [])])
-                found.append(module)
-                found.extend(f"{module}.{a.name}" for a in child.names)
-            visit(child)
-
-    visit(ast.parse(path.read_text(), str(path)))
-    return found
-
-
 def test_no_import_cycle_between_modules():
     names = {
         n.removesuffix(".py").removesuffix("/__init__").replace("/", "."): p for n, p in _modules().items()
     }
     edges: dict[str, set[str]] = {}
     for name, path in names.items():
-        for module in _runtime_imports(path):
+        for module, _ in _imports(path, annotations=False, names=True):  # every import that runs
             while module and module not in names:  # a name inside a module: the module
                 module = module.rpartition(".")[0]
             # a package's __init__ run for one of its modules is no edge back to the module
