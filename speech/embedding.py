@@ -18,7 +18,9 @@ Decision (:class:`EmbeddingRecognizer`): the classifier names one of the control
 ``<coordinate>`` (an utterance shaped like "alpha bravo three"), ``<garbage>`` (any other speech) or
 ``<noise>``.  A control word is accepted when its posterior (phrases of one command add up: go and
 confirm) reaches its threshold; stop is accepted at a lower threshold whatever else wins (a missed
-stop is worse than a false one).  A coordinate's content comes from pocketsphinx's grammar decode
+stop is worse than a false one).  Optionally (``min_confidence_agreed`` < 1, off by default) a jog or
+display word below its threshold but at least that is accepted when pocketsphinx's grammar decode of
+the same audio names the same command; never go / confirm, which starts the arm.  A coordinate's content comes from pocketsphinx's grammar decode
 (its acoustic model is trained on real speech), accepted only when the classifier says
 ``<coordinate>`` and the decode parses to a target.
 """
@@ -245,6 +247,13 @@ def posteriors(net, embeddings: np.ndarray) -> np.ndarray:
         return torch.softmax(logits[0], dim=-1).numpy()
 
 
+def agreement_may_accept(command: Command) -> bool:
+    """Whether pocketsphinx's agreement may accept ``command`` below its own threshold: not go / confirm,
+    which starts the arm (a jog or a display command only changes the pending goal or the view), and
+    not stop, which never waits for it."""
+    return command.kind not in (CommandKind.GO, CommandKind.STOP)
+
+
 def threshold_kind(command: Command) -> str:
     if command.kind is CommandKind.STOP:
         return "stop"
@@ -304,6 +313,15 @@ class EmbeddingRecognizer:
             q = torch.softmax(net(torch.from_numpy(np.stack(rows).astype(np.float32))), dim=-1).numpy()
         return float(min(q[k, j] for k, j in enumerate(want)))
 
+    def _decoder_names(self, samples: np.ndarray, command: Command) -> bool:
+        """Whether pocketsphinx's grammar decode of ``samples`` is ``command`` (the whole hypothesis)."""
+        text, _, _ = self._coordinates.decode(samples)
+        try:
+            heard = self.language.parse(text) if text else None
+        except CommandError:
+            return False
+        return heard is not None and heard.canonical == command.canonical
+
     def threshold(self, command: Command) -> float:
         e = self.settings.embedding
         by_kind = {"stop": e.min_confidence_stop, "motion": e.min_confidence_motion,
@@ -345,6 +363,12 @@ class EmbeddingRecognizer:
             conf = scores[cmd.canonical]
             if conf >= self.threshold(cmd):
                 command, reason = cmd, "accepted"
+            elif agreement_may_accept(cmd) and conf >= self.settings.embedding.min_confidence_agreed:
+                # unsure: a second acoustic model, trained on other real speech, must hear the same command
+                agrees = self._decoder_names(x, cmd)
+                evidence = (*evidence, ("decoder_agrees", float(agrees)))
+                if agrees:
+                    command, reason = cmd, "accepted"
         elif best == COORDINATE:
             conf = float(p[self.classes.index(COORDINATE)])
             text, seg_list, _ = self._coordinates.decode(x)

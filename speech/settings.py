@@ -192,6 +192,12 @@ class EmbeddingRecognizerSettings(Section):
     # with the first-pass coordinate decode below, by the same rule)
     min_word_agreement: float = Field(0.2, ge=0.0, le=1.0)
     min_confidence_stop: float = Field(0.3, ge=0.0, le=1.0)  # accepted whatever else the classifier prefers
+    # < 1: a control word or jog below its own threshold but at least this is accepted when pocketsphinx's
+    # grammar decode of the same audio (a second acoustic model, trained on other real speech) names
+    # the same command; never go / confirm (it starts the arm).  Off (1.0): at 0.5 the held-out speakers
+    # got 5-6 points more control words but twice the out-of-grammar accepts ("off" -> up, "no" -> left:
+    # both models confuse the same words; speech/NOTES.md "Agreement with pocketsphinx")
+    min_confidence_agreed: float = Field(1.0, ge=0.0, le=1.0)
     # pocketsphinx's second pass over the word lattice (its "bestpath") for the coordinate decode; off:
     # the first pass's hypothesis, right more often on the validation speakers (speech/NOTES.md)
     coordinate_lattice_rescoring: bool = False

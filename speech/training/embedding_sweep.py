@@ -1,8 +1,8 @@
 """Choosing the embedding engine's thresholds offline from a `bench speech --real` run's records.
 
-Run the benchmark with the embedding engine at thresholds that decide nothing away (every posterior
-and the word verifier's agreement land in the per-trial records; config/examples/embedding-sweep.toml),
-then::
+Run the benchmark with the embedding engine at thresholds that make it record everything the decision
+reads (every posterior, the word verifier's agreement, and whether pocketsphinx decodes the control word
+the classifier prefers; config/examples/embedding-sweep.toml), then::
 
     python -m speech.training.embedding_sweep V.json [--max-false 1 --max-oog 2 --max-noise 0.5]
 
@@ -20,10 +20,11 @@ import itertools
 import json
 
 from rtctl.protocol.language import CONTROL_WORDS, CommandError, CommandKind, CommandLanguage
-from speech.embedding import COORDINATE, classes, threshold_kind
+from speech.embedding import COORDINATE, agreement_may_accept, classes, threshold_kind
 
 GRID = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 0.97, 0.99)
 WORD_GRID = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+AGREED_GRID = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 1.0)  # 1.0: never on the decoder's agreement
 
 
 def _best(p: dict, by_cmd: dict, language) -> str:
@@ -39,7 +40,8 @@ def _best(p: dict, by_cmd: dict, language) -> str:
 
 def decide(rec: dict, t: dict, language: CommandLanguage) -> str | None:
     """The canonical command the engine would accept for one record at thresholds ``t`` (stop, motion,
-    control, target, word), or None."""
+    control, target, word, agreed), or None.  ``decoder_agrees`` is in a record when the run consulted
+    pocketsphinx (a control word below its threshold): a record without it counts as no agreement."""
     p = {c: float(rec.get(f"p_{c}", 0.0)) for c in classes()}
     by_cmd: dict[str, float] = {}
     for c in CONTROL_WORDS:
@@ -51,7 +53,12 @@ def decide(rec: dict, t: dict, language: CommandLanguage) -> str | None:
     best = _best(p, by_cmd, language)
     if best in CONTROL_WORDS:
         cmd = language.parse(best)
-        return cmd.canonical if by_cmd[cmd.canonical] >= t[threshold_kind(cmd)] else None
+        conf = by_cmd[cmd.canonical]
+        if conf >= t[threshold_kind(cmd)]:
+            return cmd.canonical
+        agreed = (agreement_may_accept(cmd) and conf >= t.get("agreed", 1.0)
+                  and float(rec.get("decoder_agrees", 0.0)) >= 0.5)
+        return cmd.canonical if agreed else None
     if best == COORDINATE and p[COORDINATE] >= t["target"]:
         try:
             cmd = language.parse(rec.get("heard") or "")
@@ -87,7 +94,7 @@ def _columns(records: list[dict], language) -> dict:
     stop = language.parse("stop").canonical
     kinds = {"motion": 0, "control": 1, "stop": 2}
     col = {k: [] for k in ("p_stop", "best_kind", "best_conf", "best_cmd", "coord_ok", "p_coord", "word",
-                           "coord_cmd", "cond", "kind", "truth")}
+                           "coord_cmd", "cond", "kind", "truth", "agrees")}
     for r in records:
         p = {c: float(r.get(f"p_{c}", 0.0)) for c in classes()}
         by_cmd: dict[str, float] = {}
@@ -116,6 +123,8 @@ def _columns(records: list[dict], language) -> dict:
         col["coord_cmd"].append(target)
         col["p_coord"].append(p[COORDINATE])
         col["word"].append(float(r.get("word_agreement", 0.0)))
+        may = best in CONTROL_WORDS and agreement_may_accept(language.parse(best))
+        col["agrees"].append(float(r.get("decoder_agrees", 0.0)) if may else 0.0)
         col["cond"].append(r["condition"])
         col["kind"].append(r["kind"])
         col["truth"].append(r["truth"])
@@ -132,7 +141,8 @@ def tally_fast(cols: dict, t: dict) -> dict:
     stop_hit = cols["p_stop"] >= t["stop"]
     thr = np.select([cols["best_kind"] == 0, cols["best_kind"] == 1, cols["best_kind"] == 2],
                     [t["motion"], t["control"], t["stop"]], 2.0)
-    ctrl_hit = ~stop_hit & (cols["best_kind"] >= 0) & (cols["best_conf"] >= thr)
+    agreed = (cols["best_conf"] >= t.get("agreed", 1.0)) & (cols["agrees"] >= 0.5)
+    ctrl_hit = ~stop_hit & (cols["best_kind"] >= 0) & ((cols["best_conf"] >= thr) | agreed)
     coord_hit = (~stop_hit & cols["coord_ok"].astype(bool) & (cols["p_coord"] >= t["target"])
                  & (cols["word"] >= t["word"]))
     got = np.where(stop_hit, cols["stop"], np.where(ctrl_hit, cols["best_cmd"],
@@ -172,10 +182,12 @@ def main(argv=None) -> int:
         return 2
     cols = _columns(records, language)
     found = []
-    for stop, motion, control, target, word in itertools.product(GRID, GRID, GRID, GRID, WORD_GRID):
-        if stop > min(motion, control):
-            continue
-        t = {"stop": stop, "motion": motion, "control": control, "target": target, "word": word}
+    grid = itertools.product(GRID, GRID, GRID, GRID, WORD_GRID, AGREED_GRID)
+    for stop, motion, control, target, word, agreed in grid:
+        if stop > min(motion, control) or (agreed < 1.0 and agreed >= max(motion, control)):
+            continue  # stop strictly easiest; an agreement threshold above both others changes nothing
+        t = {"stop": stop, "motion": motion, "control": control, "target": target, "word": word,
+             "agreed": agreed}
         per = tally_fast(cols, t)
         ok, exact = True, 0
         for c in per.values():

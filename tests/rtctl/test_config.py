@@ -229,3 +229,9 @@ def test_shipped_lines_fit_and_every_key_has_its_comment(path):
         depth += code.count("[") - code.count("]")
         if depth == 0:
             assert "#" in entry, f"{path.name}:{start}: key without a comment"
+
+
+@pytest.mark.parametrize("path", sorted((DEFAULT_CONFIG.parent / "examples").glob("*.toml")), ids=lambda p: p.name)
+def test_every_example_override_loads(path):
+    """The files README and NOTES tell engineers to load over the shipped ones validate as they are."""
+    load_config(path)

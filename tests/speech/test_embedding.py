@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -76,6 +77,58 @@ def test_stop_wins_at_its_lower_threshold(language, settings):
     r = _engine(language, settings, {"go": half, "confirm": half}).recognize(x)
     assert r.canonical == language.parse("go").canonical
     assert dict(r.evidence)["p_go"] == pytest.approx(half, abs=1e-4)
+
+
+class _CountingDecoder(_Decoder):
+    def __init__(self, text):
+        super().__init__(text)
+        self.calls = 0
+
+    def decode(self, samples):
+        self.calls += 1
+        return super().decode(samples)
+
+
+def _agreement_on(settings, at: float = 0.5):
+    """The speech settings with pocketsphinx's agreement accepting down to ``at`` (off by default)."""
+    e = settings.recognizer.embedding.model_copy(update={"min_confidence_agreed": at})
+    return SimpleNamespace(recognizer=settings.recognizer.model_copy(update={"embedding": e}))
+
+
+def test_an_unsure_control_word_needs_the_decoder_to_hear_the_same_command(language, settings):
+    """With the agreement on, a jog below its own threshold is accepted only when pocketsphinx decodes that
+    command; below min_confidence_agreed the decoder is not even asked, and stop never waits for it."""
+    x = np.zeros(16000, np.float32)
+    assert settings.recognizer.embedding.min_confidence_agreed == 1.0  # off unless a site sets it
+    off = settings
+    settings = _agreement_on(settings)
+    e = settings.recognizer.embedding
+    assert e.min_confidence_agreed < e.min_confidence_motion
+    unsure = {"left": (e.min_confidence_agreed + e.min_confidence_motion) / 2}
+    for decoded, want in (("left", "left"), ("right", None), ("alpha bravo three", None), ("", None)):
+        eng = _engine(language, settings, unsure)
+        eng._coordinates = _CountingDecoder(decoded)
+        r = eng.recognize(x)
+        assert eng._coordinates.calls == 1
+        assert r.canonical == (language.parse(want).canonical if want else None), decoded
+        assert dict(r.evidence)["decoder_agrees"] == (1.0 if want else 0.0)
+        assert r.reason == ("accepted" if want else "low_confidence")
+        assert r.confidence == pytest.approx(unsure["left"], abs=1e-4)  # the classifier's, not raised
+    for probs in ({"left": e.min_confidence_agreed - 0.05}, {"left": e.min_confidence_motion + 0.05},
+                  {"stop": e.min_confidence_stop + 0.01}):
+        eng = _engine(language, settings, probs)
+        eng._coordinates = _CountingDecoder("left")
+        eng.recognize(x)
+        assert eng._coordinates.calls == 0, probs
+    # go / confirm starts the arm: never on the decoder's agreement, however close
+    for word in ("go", "confirm"):
+        eng = _engine(language, settings, {word: unsure["left"]})
+        eng._coordinates = _CountingDecoder(word)
+        r = eng.recognize(x)
+        assert r.command is None and r.reason == "low_confidence" and eng._coordinates.calls == 0, word
+    eng = _engine(language, off, unsure)
+    eng._coordinates = _CountingDecoder("left")
+    assert eng.recognize(x).command is None and eng._coordinates.calls == 0
 
 
 def test_coordinates_come_from_the_decoder_and_must_be_targets(language, settings):
@@ -186,21 +239,32 @@ def test_offline_sweep_replays_the_engine(language, settings):
              ({"go": 0.3, "confirm": 0.3}, "", "control", "go"), ({embedding.NOISE: 0.9}, "", "noise", None),
              ({embedding.COORDINATE: 0.95}, "alpha bravo three", "coordinate", "alpha bravo three"),
              ({embedding.COORDINATE: 0.95}, "alpha charlie three", "coordinate", "alpha bravo three"),
-             ({embedding.COORDINATE: 0.95}, "alpha bravo", "coordinate", "alpha bravo three")]
+             ({embedding.COORDINATE: 0.95}, "alpha bravo", "coordinate", "alpha bravo three"),
+             ({"right": 0.6}, "right", "control", "right"), ({"right": 0.6}, "left", "control", "right"),
+             ({"right": 0.45}, "right", "control", "right"), ({"go": 0.6}, "go", "control", "go")]
     records = []
     for probs, decoded, kind, truth in cases:
-        r = _engine(language, settings, probs, decoded=decoded or "stop").recognize(x)
+        r = _engine(language, _agreement_on(settings), probs, decoded=decoded or "stop").recognize(x)
         rec = {"condition": "clean", "kind": kind, "heard": r.text,
                "truth": language.parse(truth).canonical if truth else None, **dict(r.evidence)}
         records.append(rec)
-    t = {"stop": 0.3, "motion": 0.55, "control": 0.7, "target": 0.5, "word": 0.5}
+    t = {"stop": 0.3, "motion": 0.55, "control": 0.7, "target": 0.5, "word": 0.5, "agreed": 1.0}
     got = [embedding_sweep.decide(r, t, language) for r in records]
     assert got[:3] == [language.parse(w).canonical for w in ("stop", "left", "go")]
     assert got[3] is None and got[4] == language.parse("alpha bravo three").canonical and got[6] is None
+    assert got[7:] == [language.parse("right").canonical, language.parse("right").canonical, None,
+                       language.parse("go").canonical]
     slow = embedding_sweep.tally(records, t, language)
     fast = embedding_sweep.tally_fast(embedding_sweep._columns(records, language), t)
     assert slow == fast
-    assert fast["clean"]["coordinate"] == [1, 1, 3] and fast["clean"]["control"] == [3, 0, 3]
+    assert fast["clean"]["coordinate"] == [1, 1, 3] and fast["clean"]["control"] == [6, 0, 7]
+    # motion above 0.6: the decoder's agreement lets the 0.6 "right" through (not the 0.62 "go" it heard
+    # as stop), and 0.45 is below the agreement threshold
+    t.update(motion=0.7, agreed=0.5)
+    got = [embedding_sweep.decide(r, t, language) for r in records]
+    assert got[7:] == [language.parse("right").canonical, None, None, None]  # go: never on agreement
+    fast = embedding_sweep.tally_fast(embedding_sweep._columns(records, language), t)
+    assert embedding_sweep.tally(records, t, language) == fast and fast["clean"]["control"] == [3, 0, 7]
 
 
 def test_classifier_fit_learns_and_is_deterministic():
