@@ -18,11 +18,11 @@ Decision (:class:`EmbeddingRecognizer`): the classifier names one of the control
 ``<coordinate>`` (an utterance shaped like "alpha bravo three"), ``<garbage>`` (any other speech) or
 ``<noise>``.  A control word is accepted when its posterior (phrases of one command add up: go and
 confirm) reaches its threshold; stop is accepted at a lower threshold whatever else wins (a missed
-stop is worse than a false one).  Optionally (``min_confidence_agreed`` < 1, off by default) a jog or
-display word below its threshold but at least that is accepted when pocketsphinx's grammar decode of
-the same audio names the same command; never go / confirm, which starts the arm.  A coordinate's content comes from pocketsphinx's grammar decode
-(its acoustic model is trained on real speech), accepted only when the classifier says
-``<coordinate>`` and the decode parses to a target.
+stop is worse than a false one).  Optionally (``min_confidence_agreed`` < 1, off by default) a
+control word below its threshold but at least that is accepted when pocketsphinx's grammar decode of
+the same audio names the same command; never go / confirm, which starts the arm.  A coordinate's
+content comes from pocketsphinx's grammar decode (its acoustic model is trained on real speech),
+accepted only when the classifier says ``<coordinate>`` and the decode parses to a target.
 """
 
 from __future__ import annotations

@@ -231,7 +231,10 @@ def test_shipped_lines_fit_and_every_key_has_its_comment(path):
             assert "#" in entry, f"{path.name}:{start}: key without a comment"
 
 
-@pytest.mark.parametrize("path", sorted((DEFAULT_CONFIG.parent / "examples").glob("*.toml")), ids=lambda p: p.name)
+EXAMPLE_CONFIGS = sorted((DEFAULT_CONFIG.parent / "examples").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", EXAMPLE_CONFIGS, ids=lambda p: p.name)
 def test_every_example_override_loads(path):
     """The files README and NOTES tell engineers to load over the shipped ones validate as they are."""
     load_config(path)
