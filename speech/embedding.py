@@ -313,9 +313,9 @@ class EmbeddingRecognizer:
             q = torch.softmax(net(torch.from_numpy(np.stack(rows).astype(np.float32))), dim=-1).numpy()
         return float(min(q[k, j] for k, j in enumerate(want)))
 
-    def _decoder_names(self, samples: np.ndarray, command: Command) -> bool:
+    def _decoder_names(self, samples: np.ndarray, command: Command, decoded=None) -> bool:
         """Whether pocketsphinx's grammar decode of ``samples`` is ``command`` (the whole hypothesis)."""
-        text, _, _ = self._coordinates.decode(samples)
+        text, _, _ = self._decode(samples, decoded)
         try:
             heard = self.language.parse(text) if text else None
         except CommandError:
@@ -328,8 +328,22 @@ class EmbeddingRecognizer:
                    "target": e.min_confidence_target, "control": e.min_confidence_control}
         return by_kind[threshold_kind(command)]
 
-    def recognize(self, samples: np.ndarray, raw: np.ndarray | None = None):
-        """Decide one utterance (n,) float32; never raises for odd audio content."""
+    def open_grammar_stream(self, start_sample: int = 0):
+        """A pocketsphinx grammar decode to feed while the utterance is spoken, for ``recognize(decoded=)``
+        (``start_sample``: where its audio starts in the caller's stream); None when the coordinate
+        decoder cannot stream."""
+        opener = getattr(self._coordinates, "open_stream", None)
+        return opener(start_sample) if opener is not None else None
+
+    def _decode(self, x: np.ndarray, decoded) -> tuple[str, list, int]:
+        return decoded() if decoded is not None else self._coordinates.decode(x)
+
+    def recognize(self, samples: np.ndarray, raw: np.ndarray | None = None, decoded=None):
+        """Decide one utterance (n,) float32; never raises for odd audio content.
+
+        ``decoded``: None, or a callable giving pocketsphinx's grammar decode (words, segments, frames) of
+        exactly ``samples``, made while they were spoken (:meth:`open_grammar_stream`); called only when
+        the decision needs the decoder."""
         from speech.recognizer import Recognition
 
         t0 = time.perf_counter()
@@ -365,13 +379,13 @@ class EmbeddingRecognizer:
                 command, reason = cmd, "accepted"
             elif agreement_may_accept(cmd) and conf >= self.settings.embedding.min_confidence_agreed:
                 # unsure: a second acoustic model, trained on other real speech, must hear the same command
-                agrees = self._decoder_names(x, cmd)
+                agrees = self._decoder_names(x, cmd, decoded)
                 evidence = (*evidence, ("decoder_agrees", float(agrees)))
                 if agrees:
                     command, reason = cmd, "accepted"
         elif best == COORDINATE:
             conf = float(p[self.classes.index(COORDINATE)])
-            text, seg_list, _ = self._coordinates.decode(x)
+            text, seg_list, _ = self._decode(x, decoded)
             segs = tuple(seg_list)
             try:
                 cmd = self.language.parse(text) if text else None

@@ -69,6 +69,17 @@ class Endpointer:
     def in_speech(self) -> bool:
         return self._utt is not None
 
+    @property
+    def onset_s(self) -> float | None:
+        """Where the open utterance starts (its pre-roll included), in seconds of the stream; None between
+        utterances."""
+        return self._t(self._utt_start) if self._utt is not None else None
+
+    @property
+    def consumed_samples(self) -> int:
+        """Samples of the stream the endpointer has judged (whole frames; the rest waits for more)."""
+        return self._frames_seen * self.frame
+
     def _t(self, frames: int) -> float:
         return frames * self.frame / self.rate_hz
 

@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -43,6 +44,9 @@ class Published:
     pieces: int = 1  # endpointed pieces the decided audio spans (> 1: joined to rejected ones before it)
     joined: bool = False  # decided on the piece with stream audio before it (rejected pieces, context)
     after_rejected: int = 0  # rejected pieces it followed within merge_gap_ms (0: a piece on its own)
+    # pocketsphinx's work on this piece while it was spoken (decode_while_speaking), ms: not in
+    # end_of_speech_to_publish_ms, but it must keep up with the audio for that figure to hold
+    streamed_ms: float = 0.0
 
 
 def wav_blocks(
@@ -75,6 +79,11 @@ class SpeechNode:
     (``after_speech_stop_only``): it is most likely the tail of something longer, as the last word of
     a split coordinate.  Speech is any rejection but ``NOT_SPEECH`` (only the embedding engine says
     "noise"; for the other engines every rejected piece counts as speech, the cautious side).
+
+    ``decode_while_speaking``: from a piece's onset, pocketsphinx is fed the audio each decode of it would
+    start from (the piece alone, and joined), so that after the end of speech only the last block is left
+    to decode; a decode uses its stream only when the stream heard exactly its samples and its decoder
+    has adapted to the microphone (``GrammarStream.warm``), otherwise it decodes whole as before.
     """
 
     def __init__(
@@ -103,18 +112,97 @@ class SpeechNode:
         self.context_s = s.endpoint.join_context_ms / 1000.0
         self.join_min_confidence = s.endpoint.join_min_confidence
         self._used_s = 0.0  # stream time up to which audio has made a published command
+        # pocketsphinx fed while a piece is spoken: "alone" from its onset, "joined" from where its joined
+        # decode would start; used only when the decode's audio turns out to be exactly what they heard
+        self.decode_while_speaking = s.endpoint.decode_while_speaking
+        self._streams: dict = {}
+        self._streams_onset: float | None = None
+        self._streamed_ms = 0.0  # work of the open piece's streams so far
 
     def _remember(self, block: np.ndarray) -> None:
         keep = int(self.max_window_s * self.rate_hz) + block.size
         self._recent = np.concatenate([self._recent, np.asarray(block, dtype=np.float32)])[-keep:]
         self._recent_end += block.size
 
+    def _sample(self, t_s: float) -> int:
+        return int(round(t_s * self.rate_hz))
+
     def _stream_audio(self, start_s: float, end_s: float) -> np.ndarray:
         """The stream's samples between two stream times (s), as far as they are still kept."""
+        return self._samples_between(self._sample(start_s), self._sample(end_s))
+
+    def _samples_between(self, i0: int, i1: int) -> np.ndarray:
         first = self._recent_end - self._recent.size
-        i0 = max(int(round(start_s * self.rate_hz)), first) - first
-        i1 = min(int(round(end_s * self.rate_hz)), self._recent_end) - first
+        i0 = max(i0, first) - first
+        i1 = min(i1, self._recent_end) - first
         return self._recent[i0:max(i0, i1)]
+
+    def _joined_start_s(self, utt, chain) -> float:
+        """Where the decode of ``utt`` with the stream audio before it starts (s): the rejected pieces it
+        joins, ``join_context_ms``, never audio already used nor more than ``max_utterance_s``."""
+        start_s = chain[0][0].start_s if chain else utt.start_s
+        if self.context_s > 0:
+            start_s = min(start_s, utt.start_s - self.context_s)
+        return max(start_s, self._used_s, utt.emitted_s - self.max_window_s)
+
+    def _close_streams(self) -> None:
+        for stream in self._streams.values():
+            stream.close()
+        self._streams, self._streams_onset, self._streamed_ms = {}, None, 0.0
+
+    def _follow(self) -> None:
+        """While a piece is spoken, feed pocketsphinx with it (streams opened at its onset)."""
+        ep = self.endpointer
+        if not self.decode_while_speaking or not ep.in_speech:
+            if self._streams:  # the endpointer dropped the piece (too short): nothing will ask for them
+                self._close_streams()
+            return
+        now = ep.consumed_samples
+        if self._streams_onset != ep.onset_s:
+            self._close_streams()
+            piece = SimpleNamespace(start_s=ep.onset_s, emitted_s=now / self.rate_hz)  # its end: unknown
+            chain = self._joinable(piece) if self.merge_gap_s > 0 else []
+            starts = {"alone": piece.start_s}
+            joined_s = self._joined_start_s(piece, chain)
+            if joined_s < piece.start_s - 0.05:
+                starts["joined"] = joined_s
+            opener = getattr(self.pipeline, "grammar_stream", None)
+            kept_from = self._recent_end - self._recent.size
+            for name, start_s in starts.items():
+                if self._sample(start_s) < kept_from:  # its start is no longer kept: decoded whole later
+                    continue
+                stream = opener(self._sample(start_s)) if opener is not None else None
+                if stream is None:  # this engine or front end cannot stream
+                    self.decode_while_speaking = False
+                    self._close_streams()
+                    return
+                self._streams[name] = stream
+            self._streams_onset = ep.onset_s
+        t0 = time.perf_counter()
+        for stream in self._streams.values():
+            stream.feed(self._samples_between(stream.end_sample, now))
+        self._streamed_ms += (time.perf_counter() - t0) * 1000.0
+
+    def _process(self, samples: np.ndarray, decoded) -> PipelineResult:
+        if decoded is None:
+            return self.pipeline.process(samples)
+        return self.pipeline.process(samples, decoded=decoded)
+
+    def _streamed(self, name: str, start_s: float, end_s: float):
+        """The decode of the stream's audio from start_s to end_s by the stream ``name``, as a callable, when
+        that stream heard exactly that audio's start (it is fed the rest on the call); else None."""
+        stream = self._streams.get(name)
+        i0, i1 = self._sample(start_s), self._sample(end_s)
+        if stream is None or stream.start_sample != i0 or stream.end_sample > i1:
+            return None
+        if not getattr(stream, "warm", True):  # its cepstral mean has not adapted yet: decode whole
+            return None
+
+        def finish():
+            stream.feed(self._samples_between(stream.end_sample, i1))
+            return stream.finish()
+
+        return finish
 
     def _joinable(self, utt) -> list:
         """The rejected pieces ``utt`` joins: each within merge_gap_s of the next, all in the window."""
@@ -145,18 +233,16 @@ class SpeechNode:
         """(result, pieces, joined, after_rejected): first the piece with the stream audio before it (the
         rejected pieces it joins, ``join_context_ms``), then the piece alone."""
         chain = self._joinable(utt) if self.merge_gap_s > 0 else []
-        start_s = chain[0][0].start_s if chain else utt.start_s
-        if self.context_s > 0:
-            start_s = min(start_s, utt.start_s - self.context_s)
-        start_s = max(start_s, self._used_s, utt.emitted_s - self.max_window_s)
+        start_s = self._joined_start_s(utt, chain)
         joined = None
         if start_s < utt.start_s - 0.05:  # at least 50 ms more than the piece: worth a decode
-            joined = self.pipeline.process(self._stream_audio(start_s, utt.emitted_s))
+            joined = self._process(self._stream_audio(start_s, utt.emitted_s),
+                                   self._streamed("joined", start_s, utt.emitted_s))
             if self._joined_accepted(joined.recognition):
                 self._rejected = []
                 self._used_s = utt.emitted_s
                 return joined, len(chain) + 1, True, len(chain)
-        alone = self.pipeline.process(utt.samples)
+        alone = self._process(utt.samples, self._streamed("alone", utt.start_s, utt.emitted_s))
         rec = alone.recognition
         if self._a_tail(rec, chain):
             alone = replace(alone, recognition=replace(rec, command=None, reason="after_rejected_speech"))
@@ -197,17 +283,27 @@ class SpeechNode:
                 "rejected utterance: %s (heard %r, confidence %.2f)", rec.reason, rec.text, rec.confidence
             )
         latency = (utt.emitted_s - utt.speech_end_s) * 1000.0 + result.latency_ms
-        return Published(result, msg, latency, pieces, joined, after_rejected)
+        return Published(result, msg, latency, pieces, joined, after_rejected, self._streamed_ms)
+
+    def _handle_piece(self, utt, emitted_wall_s: float) -> Published:
+        try:
+            return self._handle(utt, emitted_wall_s)
+        finally:
+            self._close_streams()  # this piece's streams are spent, used or not
 
     def feed(self, blocks: Iterable[np.ndarray]) -> list[Published]:
         """Process a stream of (n,) float32 blocks to its end (flushing the last utterance)."""
         out = []
-        for b in blocks:
-            self._remember(b)
-            for utt in self.endpointer.push(b):
-                out.append(self._handle(utt, time.time()))
-        for utt in self.endpointer.flush():
-            out.append(self._handle(utt, time.time()))
+        try:
+            for b in blocks:
+                self._remember(b)
+                for utt in self.endpointer.push(b):
+                    out.append(self._handle_piece(utt, time.time()))
+                self._follow()
+            for utt in self.endpointer.flush():
+                out.append(self._handle_piece(utt, time.time()))
+        finally:
+            self._close_streams()
         return out
 
 

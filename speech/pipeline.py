@@ -78,10 +78,23 @@ class VoicePipeline:
         self.denoise = build_front_end(self.front_end, settings)
         self.recognizer = build_recognizer(self.engine, language, settings, shared)
 
-    def process(self, samples: np.ndarray) -> PipelineResult:
-        """(n,) float32 at the configured rate -> result (never raises for odd audio content)."""
+    def grammar_stream(self, start_sample: int = 0):
+        """A pocketsphinx grammar decode to feed with the stream while an utterance is spoken (see
+        ``process(decoded=)``), or None: only the embedding engine takes one, and only on raw audio (the
+        stream hears the microphone's samples, not a denoised utterance)."""
+        opener = getattr(self.recognizer, "open_grammar_stream", None)
+        return opener(start_sample) if opener is not None and self.front_end == "raw" else None
+
+    def process(self, samples: np.ndarray, decoded=None) -> PipelineResult:
+        """(n,) float32 at the configured rate -> result (never raises for odd audio content).
+
+        ``decoded``: a callable giving the grammar decode of exactly ``samples`` from a stream of
+        :meth:`grammar_stream` (finished only if the decision needs it), or None."""
         t0 = time.perf_counter()
         clean = self.denoise(samples)
         t1 = time.perf_counter()
-        rec = self.recognizer.recognize(clean, raw=samples)
+        if decoded is None:
+            rec = self.recognizer.recognize(clean, raw=samples)
+        else:
+            rec = self.recognizer.recognize(clean, raw=samples, decoded=decoded)
         return PipelineResult(rec, self.front_end, (t1 - t0) * 1000.0, rec.decode_ms, self.engine)

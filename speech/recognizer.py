@@ -103,7 +103,7 @@ class GrammarRecognizer:
         self._tmp = tempfile.TemporaryDirectory(prefix="rtctl-speech-")
         dict_path = Path(self._tmp.name) / "commands.dict"
         write_dictionary(language.vocabulary(), dict_path)
-        config = Config(
+        self._config = dict(
             hmm=str(model / "en-us"),
             dict=str(dict_path),
             samprate=float(sample_rate_hz),
@@ -111,9 +111,9 @@ class GrammarRecognizer:
             lm=None,
             bestpath=bool(lattice_rescoring),
         )  # partial paths are logged as errors; we handle them
-        self._decoder = Decoder(config)
-        self._decoder.add_jsgf_string("grammar", language.jsgf())
-        self._decoder.activate_search("grammar")
+        self._decoder = self._grammar_decoder()
+        self._idle_streams: list = []  # decoders of finished streams, reused (loading one takes ~0.1 s)
+        self._heard: dict[int, int] = {}  # utterances each stream decoder has finished, by id()
         self.verifier = None
         self._loop = None
         if verify and settings.rejection == "phone_loop":
@@ -138,13 +138,27 @@ class GrammarRecognizer:
                 )
             self.verifier = Verifier.load(path)
 
-    def _segments(self) -> list[tuple[str, int, int]]:
+    def _grammar_decoder(self):
+        from pocketsphinx import Config, Decoder
+
+        d = Decoder(Config(**self._config))
+        d.add_jsgf_string("grammar", self.language.jsgf())
+        d.activate_search("grammar")
+        return d
+
+    def _segments(self, decoder=None) -> list[tuple[str, int, int]]:
         # "juliett(2)" is the second pronunciation of juliett: report the word
         return [
             (re.sub(r"\(\d+\)$", "", g.word), g.start_frame, g.end_frame)
-            for g in self._decoder.seg()
+            for g in (decoder or self._decoder).seg()
             if g.word not in FILLERS
         ]
+
+    def open_stream(self, start_sample: int = 0) -> GrammarStream:
+        """A grammar decode fed while the operator speaks (:class:`GrammarStream`), on a decoder of its own;
+        ``start_sample``: where its audio starts in the caller's stream."""
+        decoder = self._idle_streams.pop() if self._idle_streams else self._grammar_decoder()
+        return GrammarStream(self, decoder, start_sample)
 
     def decode(self, samples: np.ndarray) -> tuple[str, list[tuple[str, int, int]], int]:
         """Grammar decode of (n,) float32: (words, word segments, frames)."""
@@ -263,3 +277,57 @@ class GrammarRecognizer:
         if conf < self.threshold(command):
             return result(None, conf, "low_confidence")
         return result(command, conf, "accepted")
+
+
+# utterances a stream decoder must have heard before its live cepstral mean is trusted: from the
+# model's initial mean, the first utterance of a session decoded in blocks was wrong (an espeak-ng
+# "alpha bravo three" heard as "foxtrot bravo three"); pocketsphinx moves the mean at each utterance's end
+WARM_UTTERANCES = 5
+
+
+class GrammarStream:
+    """pocketsphinx's grammar decode of audio fed as it arrives (``feed``), ended by ``finish``.
+
+    Why: decoded after the end of speech, a coordinate waits 70-150 ms for pocketsphinx to go over the
+    whole utterance; fed block by block while it is spoken, only the last block and the end of the
+    utterance are left.  Fed in blocks, pocketsphinx normalises the cepstra with its running (live)
+    mean, carried from the utterances this decoder heard before, instead of the utterance's own mean
+    (``decode``): the hypotheses can differ (speech/NOTES.md measures it), and until the decoder has
+    heard ``WARM_UTTERANCES`` utterances (``warm``) its mean is the model's, not this microphone's.
+    ``start_sample`` and ``end_sample`` (stream sample indices) say which audio it has heard, so a caller
+    uses it only for exactly that audio.
+    """
+
+    def __init__(self, owner: GrammarRecognizer, decoder, start_sample: int = 0):
+        self._owner = owner
+        self._d = decoder
+        self.start_sample = start_sample
+        self.end_sample = start_sample
+        self._d.start_utt()
+        self._open = True
+        self.warm = owner._heard.get(id(decoder), 0) >= WARM_UTTERANCES
+
+    def feed(self, samples: np.ndarray) -> None:
+        """Decode the next (n,) float32 samples of the stream."""
+        if self._open and samples.size:
+            pcm = to_pcm16(np.asarray(samples, dtype=np.float32))
+            self._d.process_raw(pcm, no_search=False, full_utt=False)
+            self.end_sample += samples.size
+
+    def finish(self) -> tuple[str, list[tuple[str, int, int]], int]:
+        """End the utterance: (words, word segments, frames) as :meth:`GrammarRecognizer.decode` gives them;
+        the decoder goes back to its recognizer for the next stream."""
+        if not self._open:
+            raise RuntimeError("grammar stream already finished")
+        self._d.end_utt()  # in live mode this also moves the decoder's cepstral mean
+        self._open = False
+        self._owner._heard[id(self._d)] = self._owner._heard.get(id(self._d), 0) + 1
+        segs = self._owner._segments(self._d) if self._d.hyp() is not None else []
+        out = (" ".join(w for w, _, _ in segs), segs, self._d.n_frames())
+        self._owner._idle_streams.append(self._d)
+        return out
+
+    def close(self) -> None:
+        """Give the decoder back without a result (the utterance went another way)."""
+        if self._open:
+            self.finish()

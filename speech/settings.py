@@ -60,6 +60,9 @@ class EndpointSettings(Section):
     # only stop: it is most likely the tail of a longer utterance, and a control word taken from the
     # tail of a split coordinate is a false command
     after_speech_stop_only: bool = True
+    # feed pocketsphinx's grammar decode while a piece is spoken (the embedding engine on raw audio), so
+    # that a coordinate is not decoded whole after the end of speech
+    decode_while_speaking: bool = True
 
 
 class SpectralSubtractionSettings(Section):

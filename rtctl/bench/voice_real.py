@@ -150,6 +150,7 @@ def listen(pipe, samples: np.ndarray, truth: str | None, block: int) -> dict:
         "pieces": pick.pieces if pick is not None else 0,
         "joined": bool(pick.joined) if pick is not None else False,
         "after_rejected": pick.after_rejected if pick is not None else 0,
+        "streamed_ms": sum(p.streamed_ms for p in handled),
     }
 
 

@@ -203,3 +203,71 @@ def test_a_piece_right_after_rejected_speech_gives_only_stop(
     pipe = TailPipeline(off, language, word, first_reason)
     done = SpeechNode(pipe, lambda _b: None, first_seq=0).feed(wav_blocks(audio, 320, RATE_HZ))
     assert [d.message.command for d in done if d.message] == [language.parse(word).canonical]
+
+
+class _RecordingStream:
+    """Stands in for a pocketsphinx grammar stream: keeps what it was fed; its "decode" is that audio."""
+
+    def __init__(self, start_sample: int, log: list):
+        self.start_sample = self.end_sample = start_sample
+        self.fed: list[np.ndarray] = []
+        self.open = True
+        log.append(self)
+
+    def feed(self, samples):
+        assert self.open
+        self.fed.append(np.array(samples, copy=True))
+        self.end_sample += samples.size
+
+    def finish(self):
+        self.open = False
+        return np.concatenate(self.fed) if self.fed else np.zeros(0, np.float32), [], 0
+
+    def close(self):
+        self.open = False
+
+
+class StreamingTwoBurstPipeline(TwoBurstPipeline):
+    """TwoBurstPipeline that takes streams, and checks that a streamed decode heard exactly its audio."""
+
+    def __init__(self, settings, language):
+        super().__init__(settings, language)
+        self.streams: list[_RecordingStream] = []
+        self.streamed: list[bool] = []  # per decode given a stream: it heard exactly the decoded samples
+
+    def grammar_stream(self, start_sample: int = 0):
+        return _RecordingStream(start_sample, self.streams)
+
+    def process(self, samples, decoded=None):
+        if decoded is not None:
+            heard, _, _ = decoded()
+            self.streamed.append(np.array_equal(heard, samples))
+        return super().process(samples)
+
+
+@pytest.mark.parametrize("join_context_ms", [0.0, 800.0])
+def test_pieces_are_decoded_from_streams_that_heard_exactly_their_audio(settings, language, join_context_ms):
+    """Fed while the pieces were spoken, the streams hold the same samples the node then decodes, for the
+    piece alone and for the piece joined to the rejected one before it; none is left open."""
+    audio = _stream(("g", 1.2), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
+    pipe = StreamingTwoBurstPipeline(_settings(settings, 600.0, join_context_ms), language)
+    done = SpeechNode(pipe, lambda _b: None, first_seq=0).feed(wav_blocks(audio, 320, RATE_HZ))
+    assert [d.message is not None for d in done] == [False, True] and done[1].pieces == 2
+    assert pipe.decoded == ([1, 2] if join_context_ms == 0 else [1, 1, 2])  # with context: joined, then alone
+    assert pipe.streamed and all(pipe.streamed), pipe.streamed
+    assert len(pipe.streamed) == len(pipe.decoded)  # every decode came from a stream
+    assert not any(s.open for s in pipe.streams)
+
+
+def test_streams_off_or_unavailable_change_nothing(settings, language):
+    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
+    base = _settings(settings, 600.0)
+    endpoint = base.endpoint.model_copy(update={"decode_while_speaking": False})
+    pipe = StreamingTwoBurstPipeline(base.model_copy(update={"endpoint": endpoint}), language)
+    done = SpeechNode(pipe, lambda _b: None, first_seq=0).feed(wav_blocks(audio, 320, RATE_HZ))
+    assert not pipe.streams and not pipe.streamed
+    plain, plain_done = _run(settings, language, audio)  # a pipeline without grammar_stream
+    def heard(pieces):
+        return [d.message.command if d.message else None for d in pieces]
+
+    assert heard(done) == heard(plain_done) == [None, "AA3"] and pipe.decoded == plain.decoded

@@ -65,3 +65,33 @@ def test_a_coordinate_decode_names_only_words_with_or_without_the_lattice_pass(
     assert [w for w, _, _ in segments] == ["alpha", "bravo", "three"], segments
     assert text == "alpha bravo three"
     assert all(0 <= start <= end < frames for _, start, end in segments)
+
+
+def test_a_grammar_stream_fed_in_blocks_decodes_what_the_whole_decode_does(language, settings, say):
+    """Fed 30 ms at a time, pocketsphinx's grammar stream names the same words as the whole-utterance
+    decode of the same audio; a finished stream's decoder serves the next stream."""
+    from speech.recognizer import WARM_UTTERANCES, GrammarRecognizer
+
+    decoder = GrammarRecognizer(language, settings.recognizer, verify=False, lattice_rescoring=False)
+    warm_up = ["alpha bravo three", "charlie delta one", "stop", "left", "echo foxtrot two"]
+    assert len(warm_up) == WARM_UTTERANCES
+    for text in warm_up:  # a new decoder's cepstral mean is the model's: it first adapts to the speech
+        stream = decoder.open_stream()
+        assert not stream.warm
+        stream.feed(say(text))
+        stream.close()
+    for text in ("alpha bravo three", "charlie delta one", "stop"):
+        x = say(text)
+        stream = decoder.open_stream(start_sample=1234)
+        assert stream.warm
+        for i in range(0, x.size, 480):
+            stream.feed(x[i : i + 480])
+        assert (stream.start_sample, stream.end_sample) == (1234, 1234 + x.size)
+        words, segments, frames = stream.finish()
+        assert words == decoder.decode(x)[0] == text
+        assert [w for w, _, _ in segments] == text.split()
+        assert all(0 <= start <= end < frames for _, start, end in segments)
+        with pytest.raises(RuntimeError, match="already finished"):
+            stream.finish()
+        stream.close()  # a finished stream: nothing more to give back
+    assert len(decoder._idle_streams) == 1  # one decoder, reused by each stream in turn
