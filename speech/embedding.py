@@ -28,6 +28,7 @@ accepted only when the classifier says ``<coordinate>`` and the decode parses to
 from __future__ import annotations
 
 import importlib.util
+import logging
 import time
 from pathlib import Path
 
@@ -52,6 +53,7 @@ MEL_STEP = 8  # one embedding every 8 mel frames (80 ms)
 MIN_SAMPLES = 16000  # shorter audio is padded with the floor to 1 s (a few embeddings at least)
 FLOOR_HEAD = 1600  # the first 100 ms (pre-roll, a file's lead) give the level of the padding floor
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "embedding_classifier.pt"
+log = logging.getLogger(__name__)
 INSTALL_HINT = "pip install 'openwakeword==0.4.0' onnxruntime (the speech extra: pip install -e '.[speech]')"
 
 
@@ -336,7 +338,12 @@ class EmbeddingRecognizer:
         return opener(start_sample) if opener is not None else None
 
     def _decode(self, x: np.ndarray, decoded) -> tuple[str, list, int]:
-        return decoded() if decoded is not None else self._coordinates.decode(x)
+        if decoded is not None:
+            try:
+                return decoded()
+            except RuntimeError as exc:  # pocketsphinx refused the stream: decode the utterance whole
+                log.warning("grammar stream failed (%s); decoding the utterance whole", exc)
+        return self._coordinates.decode(x)
 
     def recognize(self, samples: np.ndarray, raw: np.ndarray | None = None, decoded=None):
         """Decide one utterance (n,) float32; never raises for odd audio content.

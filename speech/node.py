@@ -179,8 +179,13 @@ class SpeechNode:
                 self._streams[name] = stream
             self._streams_onset = ep.onset_s
         t0 = time.perf_counter()
-        for stream in self._streams.values():
-            stream.feed(self._samples_between(stream.end_sample, now))
+        try:
+            for stream in self._streams.values():
+                stream.feed(self._samples_between(stream.end_sample, now))
+        except RuntimeError as exc:  # pocketsphinx refused a block: this piece is decoded whole
+            log.warning("grammar stream failed (%s); the piece will be decoded whole", exc)
+            self._streams = {}  # its decoders are not given back: their state is unknown
+            return
         self._streamed_ms += (time.perf_counter() - t0) * 1000.0
 
     def _process(self, samples: np.ndarray, decoded) -> PipelineResult:

@@ -271,3 +271,17 @@ def test_streams_off_or_unavailable_change_nothing(settings, language):
         return [d.message.command if d.message else None for d in pieces]
 
     assert heard(done) == heard(plain_done) == [None, "AA3"] and pipe.decoded == plain.decoded
+
+
+class _FailingStream(_RecordingStream):
+    def feed(self, samples):
+        raise RuntimeError("pocketsphinx refused the block")
+
+
+def test_a_stream_that_fails_leaves_the_piece_to_the_whole_decode(settings, language):
+    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
+    pipe = StreamingTwoBurstPipeline(_settings(settings, 600.0), language)
+    pipe.grammar_stream = lambda start_sample=0: _FailingStream(start_sample, pipe.streams)
+    done = SpeechNode(pipe, lambda _b: None, first_seq=0).feed(wav_blocks(audio, 320, RATE_HZ))
+    assert [d.message.command if d.message else None for d in done] == [None, "AA3"]
+    assert pipe.streams and not pipe.streamed and pipe.decoded == [1, 2]  # opened, failed, decoded whole
