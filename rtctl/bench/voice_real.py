@@ -232,7 +232,7 @@ def run(args, config) -> int:
                      lead_s, tail_s)
                  for k, t in enumerate(trials)]
         for name, pipe in pipelines.items():
-            recs, e2e = [], []
+            recs, e2e, streamed = [], [], []
             t_sys = time.perf_counter()
             print(f"  {cname} {name}: {len(trials)} trials ...", flush=True)
             for t, x in zip(trials, mixed, strict=True):
@@ -245,6 +245,7 @@ def run(args, config) -> int:
                            "parsed": _parsed(language, got["heard"]), **got["evidence"]}
                     if got["e2e_ms"] is not None:
                         e2e.append(got["e2e_ms"])
+                        streamed.append(got["streamed_ms"])
                     recs.append(rec)
                     continue
                 res = pipe.process(x)
@@ -265,7 +266,8 @@ def run(args, config) -> int:
                 recs.append(rec)
             records += recs
             print(f"  {cname} {name}: done in {time.perf_counter() - t_sys:.0f} s", flush=True)
-            entry = {"kinds": summarize_records(recs), "e2e_ms": summarize(e2e, (50, 95))}
+            entry = {"kinds": summarize_records(recs), "e2e_ms": summarize(e2e, (50, 95)),
+                     "streamed_ms": summarize(streamed, (50, 95))}
             entry["per_word"] = per_group([r for r in recs if r["kind"] != "noise"], "word")
             entry["per_speaker"] = per_group([r for r in recs if r["kind"] in ("control", "coordinate")],
                                              "speaker")
@@ -276,7 +278,8 @@ def run(args, config) -> int:
                              "{:.1f}-{:.1f}".format(*v["exact_ci95_pct"]) if kind in ("control", "coordinate")
                              else "", v["false_pct"], "{:.1f}-{:.1f}".format(*v["false_ci95_pct"]),
                              v["rejected_pct"]])
-            lat_rows.append([cname, name, entry["e2e_ms"]["p50"], entry["e2e_ms"]["p95"], len(e2e)])
+            lat_rows.append([cname, name, entry["e2e_ms"]["p50"], entry["e2e_ms"]["p95"], len(e2e),
+                             entry["streamed_ms"]["p50"], entry["streamed_ms"]["p95"]])
     wall_s = time.perf_counter() - t_start
     print_table(
         f"real speakers ({args.real}, part {args.part}): per kind; for out-of-grammar and noise 'false' = "
@@ -288,8 +291,10 @@ def run(args, config) -> int:
     how = ("the speech node: the endpointer's end of speech -> publish" if listening
            else f"{hangover_ms:g} ms hangover + denoise + decode")
     print_table(
-        f"end of speech -> command ({how}; accepted commands)",
-        ["condition", "engine/front end", "p50 ms", "p95 ms", "n"],
+        f"end of speech -> command ({how}; accepted commands); 'while speaking': pocketsphinx's work on the "
+        "piece before its end (--listen, decode_while_speaking), not in the e2e figure",
+        ["condition", "engine/front end", "p50 ms", "p95 ms", "n", "while speaking p50 ms",
+         "while speaking p95 ms"],
         lat_rows,
     )
     for name in pipelines:

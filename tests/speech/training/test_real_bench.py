@@ -149,6 +149,9 @@ def test_real_benchmark_listen_path_endpoints_each_trial(folder, tmp_path, setti
             assert c["e2e_ms"] >= hangover_ms - frame_ms
     stop = next(c for c in clips if c["word"] == "stop" and c["speaker"] == "spk-a")
     assert stop["published"] == ["stop"] and stop["command"] == "stop"
+    # the synthetic-voice engine takes no grammar stream: nothing is decoded while a piece is spoken
+    assert all(c["streamed_ms"] == 0.0 for c in clips)
+    assert data["results"]["neural/raw"]["clean"]["streamed_ms"]["n"] == len(accepted)
 
 
 def test_real_benchmark_bad_folder_is_a_sentence(tmp_path, capsys):
