@@ -311,7 +311,11 @@ class GrammarStream:
         """Decode the next (n,) float32 samples of the stream."""
         if self._open and samples.size:
             pcm = to_pcm16(np.asarray(samples, dtype=np.float32))
-            self._d.process_raw(pcm, no_search=False, full_utt=False)
+            try:
+                self._d.process_raw(pcm, no_search=False, full_utt=False)
+            except RuntimeError:
+                self._open = False  # its decoder's state is unknown: dropped, never given back
+                raise
             self.end_sample += samples.size
 
     def finish(self) -> tuple[str, list[tuple[str, int, int]], int]:

@@ -95,3 +95,28 @@ def test_a_grammar_stream_fed_in_blocks_decodes_what_the_whole_decode_does(langu
             stream.finish()
         stream.close()  # a finished stream: nothing more to give back
     assert len(decoder._idle_streams) == 1  # one decoder, reused by each stream in turn
+
+
+def test_a_grammar_stream_whose_decoder_fails_is_dropped_not_reused():
+    """A block pocketsphinx refuses ends the stream: closing it then does nothing (no second error from a
+    decoder in an unknown state), and the decoder never serves another stream."""
+    from types import SimpleNamespace
+
+    from speech.recognizer import GrammarStream
+
+    class Refusing:
+        def start_utt(self):
+            pass
+
+        def process_raw(self, pcm, no_search=False, full_utt=False):
+            raise RuntimeError("process_raw failed")
+
+        def end_utt(self):
+            raise AssertionError("end_utt on a failed decoder")
+
+    owner = SimpleNamespace(_heard={}, _idle_streams=[])
+    stream = GrammarStream(owner, Refusing())
+    with pytest.raises(RuntimeError, match="process_raw failed"):
+        stream.feed(np.zeros(480, np.float32))
+    stream.close()
+    assert owner._idle_streams == [] and stream.end_sample == 0
