@@ -17,12 +17,13 @@ included pre-trained models" under CC BY-NC-SA 4.0 without naming these two, an 
 Decision (:class:`EmbeddingRecognizer`): the classifier names one of the control phrases,
 ``<coordinate>`` (an utterance shaped like "alpha bravo three"), ``<garbage>`` (any other speech) or
 ``<noise>``.  A control word is accepted when its posterior (phrases of one command add up: go and
-confirm) reaches its threshold; stop is accepted at a lower threshold whatever else wins (a missed
-stop is worse than a false one).  Optionally (``min_confidence_agreed`` < 1, off by default) a
-control word below its threshold but at least that is accepted when pocketsphinx's grammar decode of
-the same audio names the same command; never go / confirm, which starts the arm.  A coordinate's
-content comes from pocketsphinx's grammar decode (its acoustic model is trained on real speech),
-accepted only when the classifier says ``<coordinate>`` and the decode parses to a target.
+confirm) reaches its threshold (go / confirm, which starts the arm, has its own); stop is accepted at a
+lower threshold whatever else wins (a missed stop is worse than a false one).  Optionally
+(``min_confidence_agreed`` < 1, off by default) a control word below its threshold but at least that
+is accepted when pocketsphinx's grammar decode of the same audio names the same command; never go /
+confirm.  A coordinate's content comes from pocketsphinx's grammar decode (its acoustic model is
+trained on real speech), accepted only when the classifier says ``<coordinate>`` and the decode parses
+to a target.
 """
 
 from __future__ import annotations
@@ -204,25 +205,50 @@ def build_word_classifier(n_classes: int, width: int = 128, dropout: float = 0.2
     return WordClassifier()
 
 
-def save_classifier(path, net, class_names: list[str], hyper: dict, report: dict, words=None) -> None:
-    """Both networks in one file; ``words``: (word network, its classes, its hyper-parameters) or None."""
+def save_classifier(path, net, class_names: list[str], hyper: dict, report: dict, words=None,
+                    members=()) -> None:
+    """Both networks in one file; ``words``: (word network, its classes, its hyper-parameters) or None;
+    ``members``: more classifiers of the same classes and hyper-parameters, averaged with ``net``."""
     import torch
 
     blob = {"state": net.state_dict(), "classes": list(class_names), "hyper": dict(hyper), "report": report}
+    if members:
+        blob["members"] = [m.state_dict() for m in members]
     if words is not None:
         blob["words"] = {"state": words[0].state_dict(), "classes": list(words[1]), "hyper": dict(words[2])}
     torch.save(blob, path)
 
 
+def average_classifier(nets):
+    """One module whose logits are the log of its members' mean posteriors (softmax of them = the mean):
+    any caller of a single classifier takes it unchanged."""
+    import torch
+
+    class AveragedClassifier(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.members = torch.nn.ModuleList(nets)
+
+        def forward(self, emb, mask):
+            p = torch.stack([torch.softmax(m(emb, mask), dim=-1) for m in self.members]).mean(dim=0)
+            return torch.log(p.clamp(min=1e-12))
+
+    return AveragedClassifier()
+
+
 def load_classifier(path):
-    """(network in eval mode, classes, report, (word network, word classes) or None); ValueError names a
-    missing or corrupt file."""
+    """(network in eval mode, classes, report, (word network, word classes) or None); a file with
+    ``members`` gives their average (:func:`average_classifier`).  ValueError names a missing or corrupt
+    file."""
     import torch
 
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
-        net = build_classifier(len(blob["classes"]), **blob["hyper"])
-        net.load_state_dict(blob["state"])
+        nets = []
+        for state in [blob["state"], *blob.get("members", [])]:
+            nets.append(build_classifier(len(blob["classes"]), **blob["hyper"]))
+            nets[-1].load_state_dict(state)
+        net = nets[0] if len(nets) == 1 else average_classifier(nets)
         words = None
         if "words" in blob:
             w = blob["words"]
@@ -257,8 +283,12 @@ def agreement_may_accept(command: Command) -> bool:
 
 
 def threshold_kind(command: Command) -> str:
+    """Which threshold a command is held to: ``stop``; ``go`` (go / confirm: the one command that
+    starts the arm); ``motion`` (the jogs, which shift the pending goal); ``target``; ``control``."""
     if command.kind is CommandKind.STOP:
         return "stop"
+    if command.kind is CommandKind.GO:
+        return "go"
     if command.moves_arm:
         return "motion"
     return "target" if command.kind is CommandKind.TARGET else "control"
@@ -326,7 +356,8 @@ class EmbeddingRecognizer:
 
     def threshold(self, command: Command) -> float:
         e = self.settings.embedding
-        by_kind = {"stop": e.min_confidence_stop, "motion": e.min_confidence_motion,
+        by_kind = {"stop": e.min_confidence_stop, "go": e.min_confidence_go,
+                   "motion": e.min_confidence_motion,
                    "target": e.min_confidence_target, "control": e.min_confidence_control}
         return by_kind[threshold_kind(command)]
 

@@ -189,7 +189,11 @@ class EmbeddingRecognizerSettings(Section):
     # noise): the most exact commands with <= 1 % false commands, <= 2 % out-of-grammar and <= 0.5 % noise
     # accepts at both conditions; of the sets within 1 % of the best, the one with stop strictly lowest
     min_confidence_control: float = Field(0.4, ge=0.0, le=1.0)  # arm, disarm, cancel, next, back, show / hide
-    min_confidence_motion: float = Field(0.8, ge=0.0, le=1.0)  # go / confirm, jogs
+    min_confidence_motion: float = Field(0.8, ge=0.0, le=1.0)  # jogs (they shift the pending goal)
+    # go / confirm, the one command that starts the arm, has its own threshold: lowering the jogs' does not
+    # lower it.  Not chosen by the whole-clip sweep: false go's come from the listen path's pieces (the
+    # first word "golf" of a coordinate cut off as a piece), which whole clips do not have (speech/NOTES.md)
+    min_confidence_go: float = Field(0.8, ge=0.0, le=1.0)
     min_confidence_target: float = Field(0.4, ge=0.0, le=1.0)  # P(coordinate) before pocketsphinx's decode
     # a coordinate: the word verifier's smallest posterior of the decoded words at their places (chosen
     # with the first-pass coordinate decode below, by the same rule)
@@ -341,6 +345,12 @@ class TrainingSettings(Section):
     # espeak-ng's pool also has every training dialect x variant (speech.training.synthesis.variant_voices,
     # 420 voices; never a held-out or validation variant or dialect): speech/NOTES.md
     recognizer_espeak_variants: bool = False
+    # the embedding engine's classifiers (speech/training/embedding_train.py): this many (seeds seed,
+    # seed + 1 ...) fitted on each of embedding_example_draws draws of the augmented examples (draw d:
+    # seed + d); the engine averages all their posteriors.  1 and 1: the shipped classifier (10 averaged
+    # were measured and not shipped: speech/NOTES.md "Ten classifiers averaged")
+    embedding_members: int = Field(1, ge=1, le=32)
+    embedding_example_draws: int = Field(1, ge=1, le=8)
     wide_recognizer: WideRecognizerTraining = Field(default_factory=WideRecognizerTraining)
     real: RealTraining = Field(default_factory=RealTraining)
 

@@ -39,7 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--embedding-cache", metavar="FILE.npz",
-        help="embedding: read the examples' embeddings from FILE or write them there (a refit takes minutes)",
+        help="embedding: read the examples' embeddings from FILE (the first draw; FILE_draw1.npz ... the "
+        "others) or write them there (a refit takes minutes)",
     )
 
 
@@ -208,7 +209,8 @@ def run(args: argparse.Namespace) -> int:
         t1 = time.perf_counter()
         try:
             cache = getattr(args, "embedding_cache", None)
-            net, stats = train_embedding(settings, language, real_data, seed, cache=cache)
+            nets, stats = train_embedding(settings, language, real_data, seed, cache=cache,
+                                          members=t.embedding_members, draws=t.embedding_example_draws)
             word_cache = cache.replace(".npz", "_words.npz") if cache else None
             word_net, word_classes, word_stats = train_words(
                 settings, language, real_data, seed, cache=word_cache
@@ -219,8 +221,9 @@ def run(args: argparse.Namespace) -> int:
             return 2
         stats["train_s"] = time.perf_counter() - t1
         stats["seed"] = seed
-        save_classifier(out / "embedding_classifier.pt", net, embedding_classes(), {"width": stats["width"]},
-                        stats, words=(word_net, word_classes, {"width": 128}))
+        save_classifier(out / "embedding_classifier.pt", nets[0], embedding_classes(),
+                        {"width": stats["width"]}, stats, words=(word_net, word_classes, {"width": 128}),
+                        members=nets[1:])
         report["embedding"] = stats
         print(f"embedding: {stats['examples']} examples, loss {stats['final_loss']:.3f}, "
               f"{stats['train_s']:.1f} s")

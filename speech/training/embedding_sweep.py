@@ -10,7 +10,10 @@ replays the engine's decision (speech/embedding.py) for every threshold combinat
 prints the ones that keep, at every condition of the run, false commands <= --max-false % of the
 command trials, out-of-grammar accepts <= --max-oog % and noise accepts <= --max-noise %, best first
 (most exact commands over all conditions).  Stop's threshold is never above the others' (the
-asymmetric policy).  Choose on validation speakers only; measure the choice on the test part once.
+asymmetric policy).  go / confirm's threshold is held at ``--go`` (default: the shipped one), not swept:
+the false go's come from pieces the listen path cuts (a coordinate's "golf" -> go), which these
+whole-clip records do not have.  Choose on validation speakers only; measure the choice on the test
+part once, through the speech node (``--listen``) as well.
 """
 
 from __future__ import annotations
@@ -54,7 +57,7 @@ def decide(rec: dict, t: dict, language: CommandLanguage) -> str | None:
     if best in CONTROL_WORDS:
         cmd = language.parse(best)
         conf = by_cmd[cmd.canonical]
-        if conf >= t[threshold_kind(cmd)]:
+        if conf >= t.get(threshold_kind(cmd), t["motion"]):  # no "go" in t: go held to motion's
             return cmd.canonical
         agreed = (agreement_may_accept(cmd) and conf >= t.get("agreed", 1.0)
                   and float(rec.get("decoder_agrees", 0.0)) >= 0.5)
@@ -92,7 +95,7 @@ def _columns(records: list[dict], language) -> dict:
     import numpy as np
 
     stop = language.parse("stop").canonical
-    kinds = {"motion": 0, "control": 1, "stop": 2}
+    kinds = {"motion": 0, "control": 1, "stop": 2, "go": 3}
     col = {k: [] for k in ("p_stop", "best_kind", "best_conf", "best_cmd", "coord_ok", "p_coord", "word",
                            "coord_cmd", "cond", "kind", "truth", "agrees")}
     for r in records:
@@ -139,8 +142,9 @@ def tally_fast(cols: dict, t: dict) -> dict:
     import numpy as np
 
     stop_hit = cols["p_stop"] >= t["stop"]
-    thr = np.select([cols["best_kind"] == 0, cols["best_kind"] == 1, cols["best_kind"] == 2],
-                    [t["motion"], t["control"], t["stop"]], 2.0)
+    thr = np.select([cols["best_kind"] == 0, cols["best_kind"] == 1, cols["best_kind"] == 2,
+                     cols["best_kind"] == 3],
+                    [t["motion"], t["control"], t["stop"], t.get("go", t["motion"])], 2.0)
     agreed = (cols["best_conf"] >= t.get("agreed", 1.0)) & (cols["agrees"] >= 0.5)
     ctrl_hit = ~stop_hit & (cols["best_kind"] >= 0) & ((cols["best_conf"] >= thr) | agreed)
     coord_hit = (~stop_hit & cols["coord_ok"].astype(bool) & (cols["p_coord"] >= t["target"])
@@ -171,8 +175,15 @@ def main(argv=None) -> int:
     ap.add_argument("--max-oog", type=float, default=2.0)
     ap.add_argument("--max-noise", type=float, default=0.5)
     ap.add_argument("--top", type=int, default=10)
+    ap.add_argument("--go", type=float, default=None,
+                    help="go / confirm's threshold, held fixed (default: the shipped min_confidence_go); "
+                    "not swept: its false accepts come from the listen path's pieces, which whole clips lack")
     args = ap.parse_args(argv)
     language = CommandLanguage()
+    if args.go is None:
+        from speech.settings import EmbeddingRecognizerSettings
+
+        args.go = EmbeddingRecognizerSettings().min_confidence_go
     records = []
     for path in args.runs:
         with open(path) as fh:
@@ -187,7 +198,7 @@ def main(argv=None) -> int:
         if stop > min(motion, control) or (agreed < 1.0 and agreed >= max(motion, control)):
             continue  # stop strictly easiest; an agreement threshold above both others changes nothing
         t = {"stop": stop, "motion": motion, "control": control, "target": target, "word": word,
-             "agreed": agreed}
+             "agreed": agreed, "go": args.go}
         per = tally_fast(cols, t)
         ok, exact = True, 0
         for c in per.values():

@@ -204,29 +204,57 @@ def fit(feats, labels, seed: int, epochs: int = 40, width: int = 128, lr: float 
     return net, report
 
 
-def train_embedding(settings, language, folder, seed: int, takes: int = 3, progress=print, cache=None):
-    """Build the examples (or read them from ``cache``, an .npz path, written when missing) and fit."""
+def _examples(settings, language, folder, seed: int, takes: int, progress, cache):
+    """(embeddings, labels, report) of one draw of the augmented examples: read from ``cache`` (an .npz
+    path) when it exists, else built (seed ``seed``) and written there."""
+    import json
     from pathlib import Path
 
     if cache is not None and Path(cache).exists():
         z = np.load(cache, allow_pickle=False)
-        lengths = z["lengths"]
-        flat = z["features"]
-        feats = np.split(flat, np.cumsum(lengths)[:-1])
-        labels = z["labels"]
-        import json
-
-        data_report = json.loads(str(z["report"]))
+        feats = np.split(z["features"], np.cumsum(z["lengths"])[:-1])
         progress(f"embedding examples read from {cache}: {len(feats)}")
-    else:
-        feats, labels, _, data_report = build_examples(settings, language, folder, seed, takes, progress)
-        if cache is not None:
-            import json
+        return feats, z["labels"], json.loads(str(z["report"]))
+    feats, labels, _, report = build_examples(settings, language, folder, seed, takes, progress)
+    if cache is not None:
+        np.savez(cache, features=np.concatenate(feats), lengths=np.asarray([f.shape[0] for f in feats]),
+                 labels=labels, report=json.dumps(report))
+    return feats, labels, report
 
-            np.savez(cache, features=np.concatenate(feats), lengths=np.asarray([f.shape[0] for f in feats]),
-                     labels=labels, report=json.dumps(data_report))
-    net, fit_report = fit(feats, labels, seed, progress=progress)
-    return net, {**data_report, **fit_report}
+
+def draw_cache(cache, draw: int):
+    """The cache file of draw ``draw``: ``cache`` itself for the first, ``STEM_draw1.npz`` ... after."""
+    if cache is None or draw == 0:
+        return cache
+    stem = str(cache)[: -len(".npz")] if str(cache).endswith(".npz") else str(cache)
+    return f"{stem}_draw{draw}.npz"
+
+
+def train_embedding(settings, language, folder, seed: int, takes: int = 3, progress=print, cache=None,
+                    members: int = 1, draws: int = 1):
+    """Fit ``members`` classifiers (seeds ``seed`` .. ``seed + members - 1``) on each of ``draws`` draws
+    of the augmented examples (draw d built with seed ``seed + d``; read from / written to
+    :func:`draw_cache` of ``cache``); returns (networks, report).
+
+    Why several: the engine averages their posteriors (:func:`speech.embedding.average_classifier`).
+    Classifiers that differ in initialisation, batch order and the augmentation of their examples
+    disagree on the utterances near a decision boundary.  On the validation speakers ten averaged
+    separated commands from other words better than one; at thresholds re-chosen for them they did not
+    do better on held-out speakers, so the shipped file has one (speech/NOTES.md "Ten classifiers
+    averaged")."""
+    nets, fits, data_reports = [], [], []
+    for d in range(draws):
+        feats, labels, data_report = _examples(settings, language, folder, seed + d, takes, progress,
+                                               draw_cache(cache, d))
+        data_reports.append(data_report)
+        for k in range(members):
+            net, fit_report = fit(feats, labels, seed + k, progress=progress)
+            nets.append(net)
+            fits.append({"examples_seed": seed + d, "seed": seed + k, **fit_report})
+    report = {**data_reports[0], **fits[0], "draws": data_reports, "members": fits}
+    report["final_loss"] = float(np.mean([f["final_loss"] for f in fits]))
+    report["fit_s"] = float(sum(f["fit_s"] for f in fits))
+    return nets, report
 
 
 def _word_take(pcm, rate, rng):

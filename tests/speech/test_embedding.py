@@ -73,7 +73,7 @@ def test_stop_wins_at_its_lower_threshold(language, settings):
     r = _engine(language, settings, {"left": e.min_confidence_motion + 0.01}).recognize(x)
     assert r.canonical == language.parse("left").canonical
     # go and confirm are one command: their posteriors add up
-    half = e.min_confidence_motion / 2 + 0.01
+    half = e.min_confidence_go / 2 + 0.01
     r = _engine(language, settings, {"go": half, "confirm": half}).recognize(x)
     assert r.canonical == language.parse("go").canonical
     assert dict(r.evidence)["p_go"] == pytest.approx(half, abs=1e-4)
@@ -87,6 +87,21 @@ class _CountingDecoder(_Decoder):
     def decode(self, samples):
         self.calls += 1
         return super().decode(samples)
+
+
+def test_go_has_its_own_threshold(language, settings):
+    """go / confirm (it starts the arm) is held to min_confidence_go, the jogs to min_confidence_motion:
+    a site that lowers the jogs' does not lower go's."""
+    x = np.zeros(16000, np.float32)
+    e = settings.recognizer.embedding.model_copy(update={"min_confidence_motion": 0.6,
+                                                          "min_confidence_go": 0.8})
+    lowered = SimpleNamespace(recognizer=settings.recognizer.model_copy(update={"embedding": e}))
+    for word, accepted in (("go", False), ("confirm", False), ("right", True), ("up", True)):
+        r = _engine(language, lowered, {word: 0.7}).recognize(x)
+        assert (r.command is not None) is accepted, word
+        assert accepted or r.reason == "low_confidence"
+    r = _engine(language, lowered, {"go": 0.45, "confirm": 0.4}).recognize(x)
+    assert r.canonical == language.parse("go").canonical
 
 
 def _agreement_on(settings, at: float = 0.5):
@@ -159,6 +174,29 @@ def test_corrupt_weights_are_named(tmp_path):
         embedding.load_classifier(bad)
     with pytest.raises(ValueError, match="missing"):
         embedding.load_classifier(tmp_path / "absent.pt")
+
+
+def test_a_file_with_members_averages_their_posteriors(tmp_path):
+    import torch
+
+    torch.manual_seed(0)
+    n = len(embedding.classes())
+    nets = [embedding.build_classifier(n, width=16).eval() for _ in range(3)]
+    for k, net in enumerate(nets):  # distinct members: a mean that ignored one would differ
+        with torch.no_grad():
+            net.head[-1].bias.add_(torch.linspace(-2, 2, n) * (k - 1))
+    path = tmp_path / "ensemble.pt"
+    embedding.save_classifier(path, nets[0], embedding.classes(), {"width": 16}, {}, members=nets[1:])
+    loaded, names, _, words = embedding.load_classifier(path)
+    emb = np.random.default_rng(1).standard_normal((7, embedding.EMBED_DIM)).astype(np.float32)
+    each = np.stack([embedding.posteriors(net, emb) for net in nets])
+    assert names == embedding.classes() and words is None
+    assert np.abs(each[0] - each[2]).max() > 0.01
+    np.testing.assert_allclose(embedding.posteriors(loaded, emb), each.mean(axis=0), atol=1e-6)
+    single = tmp_path / "single.pt"
+    embedding.save_classifier(single, nets[0], embedding.classes(), {"width": 16}, {})
+    np.testing.assert_allclose(embedding.posteriors(embedding.load_classifier(single)[0], emb), each[0],
+                               atol=1e-6)
 
 
 @pytest.fixture(scope="module")
@@ -242,9 +280,14 @@ def test_offline_sweep_replays_the_engine(language, settings):
              ({embedding.COORDINATE: 0.95}, "alpha bravo", "coordinate", "alpha bravo three"),
              ({"right": 0.6}, "right", "control", "right"), ({"right": 0.6}, "left", "control", "right"),
              ({"right": 0.45}, "right", "control", "right"), ({"go": 0.6}, "go", "control", "go")]
+    # recorded as config/examples/embedding-sweep.toml records: every control word asks the decoder
+    e = settings.recognizer.embedding.model_copy(update={
+        "min_confidence_control": 1.0, "min_confidence_motion": 1.0, "min_confidence_stop": 1.0,
+        "min_confidence_agreed": 0.0})
+    recording = SimpleNamespace(recognizer=settings.recognizer.model_copy(update={"embedding": e}))
     records = []
     for probs, decoded, kind, truth in cases:
-        r = _engine(language, _agreement_on(settings), probs, decoded=decoded or "stop").recognize(x)
+        r = _engine(language, recording, probs, decoded=decoded or "stop").recognize(x)
         rec = {"condition": "clean", "kind": kind, "heard": r.text,
                "truth": language.parse(truth).canonical if truth else None, **dict(r.evidence)}
         records.append(rec)
@@ -265,6 +308,12 @@ def test_offline_sweep_replays_the_engine(language, settings):
     assert got[7:] == [language.parse("right").canonical, None, None, None]  # go: never on agreement
     fast = embedding_sweep.tally_fast(embedding_sweep._columns(records, language), t)
     assert embedding_sweep.tally(records, t, language) == fast and fast["clean"]["control"] == [3, 0, 7]
+    # go held to its own threshold (the sweep's --go): the 0.6 go and the 0.3 + 0.3 go / confirm drop out
+    t = {"stop": 0.3, "motion": 0.55, "control": 0.7, "target": 0.5, "word": 0.5, "agreed": 1.0, "go": 0.9}
+    got = [embedding_sweep.decide(r, t, language) for r in records]
+    assert got[2] is None and got[10] is None and got[1] == language.parse("left").canonical
+    fast = embedding_sweep.tally_fast(embedding_sweep._columns(records, language), t)
+    assert embedding_sweep.tally(records, t, language) == fast and fast["clean"]["control"] == [4, 0, 7]
 
 
 def test_classifier_fit_learns_and_is_deterministic():
@@ -331,3 +380,32 @@ def test_the_engine_decides_a_short_utterance_as_if_floor_surrounded_it(language
     # a word at 10 ms frames 10-30 of the utterance, 25 frames of padding before it: centre 20 + 25
     assert eng.word_agreement(np.zeros((5, embedding.EMBED_DIM)), [("alpha", 10, 30)], 25.0) == 0.5
     assert centres == [45.0]
+
+
+def test_training_fits_members_on_each_draw_of_the_examples(tmp_path):
+    import json
+
+    from speech.training.embedding_train import draw_cache, train_embedding
+
+    rng = np.random.default_rng(3)
+    n = len(embedding.classes())
+    cache = tmp_path / "examples.npz"  # read, not built: no corpus, no synthesis
+    for d in range(2):
+        lengths = rng.integers(4, 9, 64)
+        np.savez(draw_cache(str(cache), d), lengths=lengths, labels=rng.integers(0, n, 64),
+                 features=rng.standard_normal((int(lengths.sum()), embedding.EMBED_DIM)).astype(np.float32),
+                 report=json.dumps({"examples": 64, "draw": d}))
+    assert draw_cache(str(cache), 1) == str(tmp_path / "examples_draw1.npz")
+    nets, report = train_embedding(None, None, None, seed=11, cache=str(cache), members=2, draws=2,
+                                   progress=lambda *_: None)
+    assert len(nets) == 4 and [d["draw"] for d in report["draws"]] == [0, 1]
+    assert [(m["examples_seed"], m["seed"]) for m in report["members"]] == [(11, 11), (11, 12), (12, 11),
+                                                                          (12, 12)]
+    emb = rng.standard_normal((6, embedding.EMBED_DIM)).astype(np.float32)
+    each = np.stack([embedding.posteriors(net, emb) for net in nets])
+    assert min(np.abs(each[i] - each[j]).max() for i in range(4) for j in range(i)) > 1e-4
+    path = tmp_path / "embedding_classifier.pt"
+    embedding.save_classifier(path, nets[0], embedding.classes(), {"width": report["width"]}, report,
+                              members=nets[1:])
+    np.testing.assert_allclose(embedding.posteriors(embedding.load_classifier(path)[0], emb), each.mean(0),
+                               atol=1e-6)
