@@ -24,6 +24,7 @@ import json
 
 from rtctl.protocol.language import CONTROL_WORDS, CommandError, CommandKind, CommandLanguage
 from speech.embedding import COORDINATE, agreement_may_accept, classes, threshold_kind
+from speech.settings import EmbeddingRecognizerSettings
 
 GRID = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 0.97, 0.99)
 WORD_GRID = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
@@ -181,8 +182,6 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     language = CommandLanguage()
     if args.go is None:
-        from speech.settings import EmbeddingRecognizerSettings
-
         args.go = EmbeddingRecognizerSettings().min_confidence_go
     records = []
     for path in args.runs:
