@@ -128,7 +128,9 @@ def listen(pipe, samples: np.ndarray, truth: str | None, block: int) -> dict:
     callback).  ``command``: the first wrong command published if any (a false command), else the
     right one, else None; ``published``: every command; ``e2e_ms``: the chosen command's end of speech
     (the endpointer's) -> publish; ``utterances`` / ``pieces``: what the endpointer cut, how many pieces
-    the chosen decode spanned."""
+    the chosen decode spanned; ``trace``: every piece the node decided, in order, with what it heard and
+    the engine's evidence (posteriors, for the embedding engine), so a false command can be traced to
+    the piece that made it."""
     from speech.node import SpeechNode
 
     blocks = [samples[i : i + block] for i in range(0, samples.size, block)]
@@ -151,7 +153,16 @@ def listen(pipe, samples: np.ndarray, truth: str | None, block: int) -> dict:
         "joined": bool(pick.joined) if pick is not None else False,
         "after_rejected": pick.after_rejected if pick is not None else 0,
         "streamed_ms": sum(p.streamed_ms for p in handled),
+        "trace": [_piece(p) for p in handled],
     }
+
+
+def _piece(p) -> dict:
+    """One decided piece of a listen trial, for the JSON records."""
+    rec = p.result.recognition
+    return {"published": p.message is not None, "command": rec.canonical, "heard": rec.text,
+            "reason": rec.reason, "confidence": rec.confidence, "pieces": p.pieces, "joined": bool(p.joined),
+            "after_rejected": p.after_rejected, "evidence": dict(getattr(rec, "evidence", ()) or ())}
 
 
 def _parsed(language, text: str) -> str | None:

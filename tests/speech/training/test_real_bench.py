@@ -147,6 +147,12 @@ def test_real_benchmark_listen_path_endpoints_each_trial(folder, tmp_path, setti
         if c["command"] is not None:
             # the endpointer decides a hangover after the end of speech, so no command comes sooner
             assert c["e2e_ms"] >= hangover_ms - frame_ms
+        # the trace: every decided piece in order, the published ones being the trial's commands
+        assert len(c["trace"]) == c["utterances"]
+        assert [t["command"] for t in c["trace"] if t["published"]] == c["published"]
+        if c["command"] is not None:  # the trial's command is one of its pieces, with what that piece heard
+            assert any(t["published"] and t["command"] == c["command"] and t["heard"] == c["heard"]
+                       for t in c["trace"])
     stop = next(c for c in clips if c["word"] == "stop" and c["speaker"] == "spk-a")
     assert stop["published"] == ["stop"] and stop["command"] == "stop"
     # the synthetic-voice engine takes no grammar stream: nothing is decoded while a piece is spoken
