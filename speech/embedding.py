@@ -21,9 +21,11 @@ confirm) reaches its threshold (go / confirm, which starts the arm, has its own)
 lower threshold whatever else wins (a missed stop is worse than a false one).  Optionally
 (``min_confidence_agreed`` < 1, off by default) a control word below its threshold but at least that
 is accepted when pocketsphinx's grammar decode of the same audio names the same command; never go /
-confirm.  A coordinate's content comes from pocketsphinx's grammar decode (its acoustic model is
-trained on real speech), accepted only when the classifier says ``<coordinate>`` and the decode parses
-to a target.
+confirm.  A coordinate is decided only when the classifier says ``<coordinate>``: by the coordinate
+reader (``speech.coordinate_reader``, a CTC network over the same embeddings with a posterior over
+every coordinate of the template) when pocketsphinx's grammar decode (its acoustic model is trained on
+real speech) heard the same coordinate, or by the reader alone when it is sure enough; with the reader
+off (``reader = ""``), pocketsphinx's coordinate when the word verifier agrees with each of its words.
 """
 
 from __future__ import annotations
@@ -313,6 +315,14 @@ class EmbeddingRecognizer:
         if self.classes != classes():
             raise ValueError(f"{path}: its classes are not the control phrases + coordinate/garbage/noise")
         self.embed = SpeechEmbedding()
+        self.reader = None
+        if e.reader:
+            from speech.coordinate_reader import CoordinateReader
+
+            reader_path = Path(e.reader)
+            if not reader_path.is_absolute() and reader_path.parent == Path("."):
+                reader_path = DEFAULT_WEIGHTS.parent / reader_path
+            self.reader = CoordinateReader(reader_path, language)
         self._coordinates = coordinates
         self._rate = sample_rate_hz
         if self._coordinates is None:  # built now: the first coordinate must not wait for its model to load
@@ -353,6 +363,22 @@ class EmbeddingRecognizer:
         except CommandError:
             return False
         return heard is not None and heard.canonical == command.canonical
+
+    def _read_coordinate(self, emb: np.ndarray, decoded: Command | None, text: str, evidence: tuple):
+        """The coordinate reader's decision: (command or None, text, reason, evidence).
+
+        Accepted when pocketsphinx's hypothesis ``decoded`` is the reader's best and the reader gives it
+        ``min_confidence_reader_agreed``, or alone at ``min_confidence_reader``."""
+        e = self.settings.embedding
+        reading = self.reader.read(emb)
+        agrees = decoded is not None and decoded.canonical == reading.canonical
+        evidence = (*evidence, ("reader_posterior", reading.posterior), ("reader_agrees", float(agrees)),
+                    ("reader_coordinate", reading.canonical))
+        threshold = e.min_confidence_reader_agreed if agrees else e.min_confidence_reader
+        if reading.posterior >= threshold:
+            command = self.language.parse(reading.canonical)
+            return command, self.language.spoken(command), "accepted", evidence
+        return None, text, ("reader_unsure" if agrees else "readers_disagree"), evidence
 
     def threshold(self, command: Command) -> float:
         e = self.settings.embedding
@@ -429,12 +455,21 @@ class EmbeddingRecognizer:
                 cmd = self.language.parse(text) if text else None
             except CommandError as err:
                 cmd, reason = None, err.code
-            if cmd is None:
+            e = self.settings.embedding
+            if cmd is None and self.reader is not None and text and conf >= e.min_confidence_target:
+                # pocketsphinx heard no whole coordinate; the reader alone may still read one
+                command, text, _, evidence = self._read_coordinate(emb, None, text, evidence)
+                reason, segs = ("accepted" if command is not None else reason), ()
+            elif cmd is None:
                 reason = reason if text else "no_hypothesis"
             elif cmd.kind is not CommandKind.TARGET:
                 reason = "not_a_target"  # the classifier heard a coordinate, the decoder a control word
             elif conf < self.settings.embedding.min_confidence_target:
                 reason = "low_confidence"  # a coordinate, but below the target threshold
+            elif self.reader is not None:
+                command, text, reason, evidence = self._read_coordinate(emb, cmd, text, evidence)
+                if command is None or command.canonical != cmd.canonical:
+                    segs = ()  # pocketsphinx's word times belong to its own hypothesis
             else:
                 word_conf = self.word_agreement(emb, segs, lead_frames)
                 evidence = (*evidence, ("word_agreement", word_conf))

@@ -64,8 +64,9 @@ class Recognition:
     # neural engine: the largest posterior of a confusable twin of the best command ("AB9" for
     # "AB5") over the command's own (0.0 without twins, or for other engines)
     twin_ratio: float = 0.0
-    # what the rejection judged, by name (pocketsphinx's phone loop: the worst word's ratio, ...)
-    evidence: tuple[tuple[str, float], ...] = ()
+    # what the rejection judged, by name (pocketsphinx's phone loop: the worst word's ratio, ...; the
+    # coordinate reader also names its best coordinate)
+    evidence: tuple[tuple[str, float | str], ...] = ()
 
     @property
     def canonical(self) -> str | None:

@@ -198,6 +198,16 @@ class EmbeddingRecognizerSettings(Section):
     # a coordinate: the word verifier's smallest posterior of the decoded words at their places (chosen
     # with the first-pass coordinate decode below, by the same rule)
     min_word_agreement: float = Field(0.2, ge=0.0, le=1.0)
+    # the coordinate reader (speech/coordinate_reader.py: CTC over the embedding, a posterior over every
+    # coordinate of the template) decides a coordinate instead of the word verifier; "" = off (pocketsphinx
+    # + the word verifier).  Its coordinate is accepted at min_confidence_reader_agreed when pocketsphinx
+    # heard the same one, else at min_confidence_reader (1.0: never alone).  Off by default: on whole
+    # clips it reads more noisy coordinates, but through the speech node the validation speakers got more
+    # false coordinates with it (speech/NOTES.md "Coordinate reader"); "coordinate_reader.pt" = the
+    # shipped reader (config/examples/coordinate-reader.toml)
+    reader: str = ""
+    min_confidence_reader_agreed: float = Field(0.5, ge=0.0, le=1.0)
+    min_confidence_reader: float = Field(1.0, ge=0.0, le=1.0)
     min_confidence_stop: float = Field(0.3, ge=0.0, le=1.0)  # accepted whatever else the classifier prefers
     # < 1: a control word or jog below its own threshold but at least this is accepted when pocketsphinx's
     # grammar decode of the same audio (a second acoustic model, trained on other real speech) names
@@ -351,6 +361,11 @@ class TrainingSettings(Section):
     # were measured and not shipped: speech/NOTES.md "Ten classifiers averaged")
     embedding_members: int = Field(1, ge=1, le=32)
     embedding_example_draws: int = Field(1, ge=1, le=8)
+    # the coordinate reader (speech/training/reader_train.py): spoken coordinates rendered, readers fitted
+    # on them (seeds seed, seed + 1 ...; their posteriors averaged), epochs over the examples
+    reader_sequences: int = Field(8000, ge=10, le=100000)
+    reader_members: int = Field(1, ge=1, le=16)
+    reader_epochs: int = Field(25, ge=1, le=500)
     wide_recognizer: WideRecognizerTraining = Field(default_factory=WideRecognizerTraining)
     real: RealTraining = Field(default_factory=RealTraining)
 

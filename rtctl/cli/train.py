@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--embedding-cache", metavar="FILE.npz",
         help="embedding: read the examples' embeddings from FILE (the first draw; FILE_draw1.npz ... the "
-        "others) or write them there (a refit takes minutes)",
+        "others; coordinate_reader: FILE_reader.npz) or write them there (a refit takes minutes)",
     )
 
 
@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     }
     steps = set(args.only or DEFAULT_STEPS)
     real_data = getattr(args, "real_data", None)
-    for needs_real in ("recognizer_real", "embedding"):
+    for needs_real in ("recognizer_real", "embedding", "coordinate_reader"):
         if needs_real in steps and not real_data:
             print(f"rtctl train-denoiser: --only {needs_real} needs --real-data DIR (a manifest folder)")
             return 2
@@ -227,6 +227,27 @@ def run(args: argparse.Namespace) -> int:
         report["embedding"] = stats
         print(f"embedding: {stats['examples']} examples, loss {stats['final_loss']:.3f}, "
               f"{stats['train_s']:.1f} s")
+    if "coordinate_reader" in steps:
+        from speech.coordinate_reader import save_reader
+        from speech.training.reader_train import train_reader
+        from speech.training.real_corpus import ManifestError
+
+        t1 = time.perf_counter()
+        try:
+            cache = getattr(args, "embedding_cache", None)
+            nets, words, stats = train_reader(
+                settings, language, real_data, seed, t.reader_sequences, members=t.reader_members,
+                epochs=t.reader_epochs, cache=cache.replace(".npz", "_reader.npz") if cache else None,
+            )
+        except (ManifestError, ValueError) as exc:
+            print(f"rtctl train-denoiser: {exc}")
+            return 2
+        stats["train_s"] = time.perf_counter() - t1
+        stats["seed"] = seed
+        save_reader(out / "coordinate_reader.pt", nets, words, {"width": 128, "hidden": 96}, stats)
+        report["coordinate_reader"] = stats
+        print(f"coordinate_reader: {stats['reader_sequences']} coordinates, {len(nets)} reader(s), "
+              f"CTC loss {stats['reader_final_loss']:.3f}, {stats['train_s']:.1f} s")
     report["total_s"] = time.perf_counter() - t0
     (out / "training.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
     print(f"wrote weights to {out} in {report['total_s']:.1f} s")

@@ -25,9 +25,10 @@ from speech.verifier import GARBAGE, Verifier, build_network, log_mel, patch
 log = logging.getLogger(__name__)
 STEPS = (
     "bp", "fusion", "enhancer", "verifier", "recognizer", "recognizer_wide", "recognizer_real", "embedding",
+    "coordinate_reader",
 )
-# recognizer_real and embedding need real recordings (--real-data): only when asked for
-DEFAULT_STEPS = STEPS[:-2]
+# recognizer_real, embedding and coordinate_reader need real recordings (--real-data): only when asked for
+DEFAULT_STEPS = STEPS[:-3]
 
 
 def wide_settings(settings):

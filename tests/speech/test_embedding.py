@@ -55,7 +55,7 @@ class _Decoder:
 def _engine(language, settings, probs, decoded="alpha bravo three"):
     eng = object.__new__(embedding.EmbeddingRecognizer)
     eng.language, eng.settings = language, settings.recognizer
-    eng.net, eng.classes, eng.words = _FixedNet(probs), embedding.classes(), None
+    eng.net, eng.classes, eng.words, eng.reader = _FixedNet(probs), embedding.classes(), None, None
     eng.embed = lambda x: np.zeros((5, embedding.EMBED_DIM), np.float32)
     eng._coordinates, eng._rate = _Decoder(decoded), 16000
     return eng
