@@ -168,14 +168,42 @@ def tally_fast(cols: dict, t: dict) -> dict:
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("runs", nargs="+", help="bench speech --real --json files (embedding engine records)")
+def add_limit_arguments(ap: argparse.ArgumentParser, runs_help: str) -> None:
+    """The arguments every offline threshold sweep takes: the runs, the system, the limits, --top."""
+    ap.add_argument("runs", nargs="+", help=runs_help)
     ap.add_argument("--system", default="embedding/raw")
     ap.add_argument("--max-false", type=float, default=1.0, help="%% of command trials, every condition")
     ap.add_argument("--max-oog", type=float, default=2.0)
     ap.add_argument("--max-noise", type=float, default=0.5)
     ap.add_argument("--top", type=int, default=10)
+
+
+def read_records(paths: list[str], system: str) -> list[dict]:
+    """The per-trial records of ``system`` in these `bench speech --real --json` files."""
+    records = []
+    for path in paths:
+        with open(path) as fh:
+            records += [r for r in json.load(fh)["clips"] if r["system"] == system]
+    return records
+
+
+def within_limits(per: dict, max_false: float, max_oog: float, max_noise: float) -> bool:
+    """Whether a tally (:func:`tally`) keeps every condition's false commands, out-of-grammar and noise
+    accepts (% of their trials) within the limits."""
+    for c in per.values():
+        n_cmd = c["control"][2] + c["coordinate"][2]
+        if 100.0 * (c["control"][1] + c["coordinate"][1]) / max(1, n_cmd) > max_false:
+            return False
+        if 100.0 * c["out_of_grammar"][0] / max(1, c["out_of_grammar"][1]) > max_oog:
+            return False
+        if 100.0 * c["noise"][0] / max(1, c["noise"][1]) > max_noise:
+            return False
+    return True
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_limit_arguments(ap, "bench speech --real --json files (embedding engine records)")
     ap.add_argument("--go", type=float, default=None,
                     help="go / confirm's threshold, held fixed (default: the shipped min_confidence_go); "
                     "not swept: its false accepts come from the listen path's pieces, which whole clips lack")
@@ -183,10 +211,7 @@ def main(argv=None) -> int:
     language = CommandLanguage()
     if args.go is None:
         args.go = EmbeddingRecognizerSettings().min_confidence_go
-    records = []
-    for path in args.runs:
-        with open(path) as fh:
-            records += [r for r in json.load(fh)["clips"] if r["system"] == args.system]
+    records = read_records(args.runs, args.system)
     if not records or "p_stop" not in records[0]:
         print(f"no embedding records of {args.system} in {', '.join(args.runs)}")  # noqa: T201
         return 2
@@ -199,15 +224,8 @@ def main(argv=None) -> int:
         t = {"stop": stop, "motion": motion, "control": control, "target": target, "word": word,
              "agreed": agreed, "go": args.go}
         per = tally_fast(cols, t)
-        ok, exact = True, 0
-        for c in per.values():
-            n_cmd = c["control"][2] + c["coordinate"][2]
-            false = c["control"][1] + c["coordinate"][1]
-            ok &= 100.0 * false / max(1, n_cmd) <= args.max_false
-            ok &= 100.0 * c["out_of_grammar"][0] / max(1, c["out_of_grammar"][1]) <= args.max_oog
-            ok &= 100.0 * c["noise"][0] / max(1, c["noise"][1]) <= args.max_noise
-            exact += c["control"][0] + c["coordinate"][0]
-        if ok:
+        if within_limits(per, args.max_false, args.max_oog, args.max_noise):
+            exact = sum(c["control"][0] + c["coordinate"][0] for c in per.values())
             found.append((exact, -stop, t, per))
     found.sort(key=lambda f: (f[0], f[1]), reverse=True)
     print(f"{len(records)} records; {len(found)} threshold sets within the limits")  # noqa: T201

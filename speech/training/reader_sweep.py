@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
+
+from speech.training.embedding_sweep import add_limit_arguments, read_records, within_limits
 
 GRID = (0.0, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.97, 0.99, 0.995, 1.0)
 
@@ -51,31 +52,11 @@ def tally(records: list[dict], agreed: float, alone: float) -> dict:
     return out
 
 
-def within(per: dict, max_false: float, max_oog: float, max_noise: float) -> bool:
-    for c in per.values():
-        n_cmd = c["control"][2] + c["coordinate"][2]
-        if 100.0 * (c["control"][1] + c["coordinate"][1]) / max(1, n_cmd) > max_false:
-            return False
-        if 100.0 * c["out_of_grammar"][0] / max(1, c["out_of_grammar"][1]) > max_oog:
-            return False
-        if 100.0 * c["noise"][0] / max(1, c["noise"][1]) > max_noise:
-            return False
-    return True
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("runs", nargs="+", help="bench speech --real --json files (reader-sweep.toml records)")
-    ap.add_argument("--system", default="embedding/raw")
-    ap.add_argument("--max-false", type=float, default=1.0, help="%% of command trials, every condition")
-    ap.add_argument("--max-oog", type=float, default=2.0)
-    ap.add_argument("--max-noise", type=float, default=0.5)
-    ap.add_argument("--top", type=int, default=10)
+    add_limit_arguments(ap, "bench speech --real --json files (reader-sweep.toml records)")
     args = ap.parse_args(argv)
-    records = []
-    for path in args.runs:
-        with open(path) as fh:
-            records += [r for r in json.load(fh)["clips"] if r["system"] == args.system]
+    records = read_records(args.runs, args.system)
     if not any("reader_posterior" in r for r in records):
         print(f"no coordinate reader records of {args.system} in {', '.join(args.runs)}")  # noqa: T201
         return 2
@@ -84,7 +65,7 @@ def main(argv=None) -> int:
         if agreed > alone:
             continue  # agreeing with pocketsphinx never needs more than reading alone
         per = tally(records, agreed, alone)
-        if within(per, args.max_false, args.max_oog, args.max_noise):
+        if within_limits(per, args.max_false, args.max_oog, args.max_noise):
             exact = sum(c["control"][0] + c["coordinate"][0] for c in per.values())
             found.append((exact, agreed + alone, agreed, alone, per))
     found.sort(key=lambda f: (f[0], f[1]), reverse=True)
