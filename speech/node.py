@@ -47,6 +47,8 @@ class Published:
     # pocketsphinx's work on this piece while it was spoken (decode_while_speaking), ms: not in
     # end_of_speech_to_publish_ms, but it must keep up with the audio for that figure to hold
     streamed_ms: float = 0.0
+    # where the endpointer put the end of speech, in seconds of the stream (of the last piece it spans)
+    speech_end_s: float = 0.0
 
 
 def wav_blocks(
@@ -288,7 +290,8 @@ class SpeechNode:
                 "rejected utterance: %s (heard %r, confidence %.2f)", rec.reason, rec.text, rec.confidence
             )
         latency = (utt.emitted_s - utt.speech_end_s) * 1000.0 + result.latency_ms
-        return Published(result, msg, latency, pieces, joined, after_rejected, self._streamed_ms)
+        return Published(result, msg, latency, pieces, joined, after_rejected, self._streamed_ms,
+                         utt.speech_end_s)
 
     def _handle_piece(self, utt, emitted_wall_s: float) -> Published:
         try:

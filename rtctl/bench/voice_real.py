@@ -123,14 +123,28 @@ def per_group(records: list[dict], key: str) -> dict:
     return out
 
 
-def listen(pipe, samples: np.ndarray, truth: str | None, block: int) -> dict:
+def reference_end_s(clean: np.ndarray, rate_hz: int) -> float | None:
+    """Where the speech of a clean placed clip ends (s): the default energy rule's last end of speech on
+    it.  Every condition and endpointer setting of a trial is timed against this one end, so e2e from it
+    is the operator's latency, whatever the endpointer under test decides."""
+    from speech.endpointing import utterances
+    from speech.settings import EndpointSettings
+
+    blocks = [clean[i : i + 320] for i in range(0, clean.size, 320)]
+    ends = [u.speech_end_s for u in utterances(blocks, EndpointSettings(), rate_hz)]
+    return ends[-1] if ends else None
+
+
+def listen(pipe, samples: np.ndarray, truth: str | None, block: int,
+           reference_s: float | None = None) -> dict:
     """One trial through the speech node, as `rtctl listen` decodes a microphone (``block`` samples a
     callback).  ``command``: the first wrong command published if any (a false command), else the
     right one, else None; ``published``: every command; ``e2e_ms``: the chosen command's end of speech
-    (the endpointer's) -> publish; ``utterances`` / ``pieces``: what the endpointer cut, how many pieces
-    the chosen decode spanned; ``trace``: every piece the node decided, in order, with what it heard and
-    the engine's evidence (posteriors, for the embedding engine), so a false command can be traced to
-    the piece that made it."""
+    (the endpointer's) -> publish, and ``e2e_reference_ms`` the same from ``reference_s`` (the clean
+    clip's end of speech, :func:`reference_end_s`); ``utterances`` / ``pieces``: what the endpointer
+    cut, how many pieces the chosen decode spanned; ``trace``: every piece the node decided, in order,
+    with what it heard and the engine's evidence (posteriors, for the embedding engine), so a false
+    command can be traced to the piece that made it."""
     from speech.node import SpeechNode
 
     blocks = [samples[i : i + block] for i in range(0, samples.size, block)]
@@ -139,6 +153,7 @@ def listen(pipe, samples: np.ndarray, truth: str | None, block: int) -> dict:
     wrong = [p for p in done if p.result.recognition.canonical != truth]
     pick = wrong[0] if wrong else (done[0] if done else (handled[-1] if handled else None))
     rec = pick.result.recognition if pick is not None else None
+    e2e = pick.end_of_speech_to_publish_ms if pick is not None and pick.message else None
     return {
         "command": rec.canonical if rec is not None else None,
         "heard": rec.text if rec is not None else "",
@@ -146,7 +161,9 @@ def listen(pipe, samples: np.ndarray, truth: str | None, block: int) -> dict:
         "reason": rec.reason if rec is not None else "no_utterance",
         "evidence": dict(getattr(rec, "evidence", ()) or ()),
         "published": [p.result.recognition.canonical for p in done],
-        "e2e_ms": pick.end_of_speech_to_publish_ms if pick is not None and pick.message else None,
+        "e2e_ms": e2e,
+        "e2e_reference_ms": (e2e + 1000.0 * (pick.speech_end_s - reference_s)
+                             if e2e is not None and reference_s is not None else None),
         "decode_ms": sum(p.result.decode_ms for p in handled),
         "utterances": len(handled),
         "pieces": pick.pieces if pick is not None else 0,
@@ -236,27 +253,35 @@ def run(args, config) -> int:
     )
     t_start = time.perf_counter()
     records, results, rows, lat_rows = [], {}, [], []
+    reference: list[float | None] = []
     for snr in conds:
         cname = condition_name(snr)
         floor = s.audio.noise_floor_dbfs
         mixed = [mix(t, snr, noise_pool, level, rate, np.random.default_rng([args.seed, k, 11]), floor,
                      lead_s, tail_s)
                  for k, t in enumerate(trials)]
+        if listening and not reference:  # the clean clips' ends of speech, once for every condition
+            reference = [
+                reference_end_s(mix(t, None, noise_pool, level, rate, None, floor, lead_s, tail_s), rate)
+                for t in trials
+            ]
         for name, pipe in pipelines.items():
-            recs, e2e, streamed = [], [], []
+            recs, e2e, streamed, e2e_ref = [], [], [], []
             t_sys = time.perf_counter()
             print(f"  {cname} {name}: {len(trials)} trials ...", flush=True)
-            for t, x in zip(trials, mixed, strict=True):
+            for k, (t, x) in enumerate(zip(trials, mixed, strict=True)):
                 truth = t.command.canonical if t.command is not None else None
                 head = {"condition": cname, "system": name, "kind": t.kind, "word": t.word,
                         "speaker": t.speaker, "truth": truth}
                 if listening:
-                    got = listen(pipe, x, truth, block)
+                    got = listen(pipe, x, truth, block, reference[k])
                     rec = {**head, **{k: v for k, v in got.items() if k != "evidence"},
                            "parsed": _parsed(language, got["heard"]), **got["evidence"]}
                     if got["e2e_ms"] is not None:
                         e2e.append(got["e2e_ms"])
                         streamed.append(got["streamed_ms"])
+                    if got["e2e_reference_ms"] is not None:
+                        e2e_ref.append(got["e2e_reference_ms"])
                     recs.append(rec)
                     continue
                 res = pipe.process(x)
@@ -279,6 +304,8 @@ def run(args, config) -> int:
             print(f"  {cname} {name}: done in {time.perf_counter() - t_sys:.0f} s", flush=True)
             entry = {"kinds": summarize_records(recs), "e2e_ms": summarize(e2e, (50, 95)),
                      "streamed_ms": summarize(streamed, (50, 95))}
+            if listening:
+                entry["e2e_reference_ms"] = summarize(e2e_ref, (50, 95))
             entry["per_word"] = per_group([r for r in recs if r["kind"] != "noise"], "word")
             entry["per_speaker"] = per_group([r for r in recs if r["kind"] in ("control", "coordinate")],
                                              "speaker")
@@ -289,7 +316,9 @@ def run(args, config) -> int:
                              "{:.1f}-{:.1f}".format(*v["exact_ci95_pct"]) if kind in ("control", "coordinate")
                              else "", v["false_pct"], "{:.1f}-{:.1f}".format(*v["false_ci95_pct"]),
                              v["rejected_pct"]])
+            ref = entry.get("e2e_reference_ms", {})
             lat_rows.append([cname, name, entry["e2e_ms"]["p50"], entry["e2e_ms"]["p95"], len(e2e),
+                             ref.get("p50", float("nan")), ref.get("p95", float("nan")),
                              entry["streamed_ms"]["p50"], entry["streamed_ms"]["p95"]])
     wall_s = time.perf_counter() - t_start
     print_table(
@@ -302,10 +331,12 @@ def run(args, config) -> int:
     how = ("the speech node: the endpointer's end of speech -> publish" if listening
            else f"{hangover_ms:g} ms hangover + denoise + decode")
     print_table(
-        f"end of speech -> command ({how}; accepted commands); 'while speaking': pocketsphinx's work on the "
-        "piece before its end (--listen, decode_while_speaking), not in the e2e figure",
-        ["condition", "engine/front end", "p50 ms", "p95 ms", "n", "while speaking p50 ms",
-         "while speaking p95 ms"],
+        f"end of speech -> command ({how}; accepted commands); 'from the clean end': the same from where "
+        "the trial's clean clip's speech ends (--listen; the operator's latency, whatever the endpointer "
+        "decides); 'while speaking': pocketsphinx's work on the piece before its end (--listen, "
+        "decode_while_speaking), not in the e2e figure",
+        ["condition", "engine/front end", "p50 ms", "p95 ms", "n", "from the clean end p50 ms",
+         "from the clean end p95 ms", "while speaking p50 ms", "while speaking p95 ms"],
         lat_rows,
     )
     for name in pipelines:

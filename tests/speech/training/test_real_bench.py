@@ -147,6 +147,9 @@ def test_real_benchmark_listen_path_endpoints_each_trial(folder, tmp_path, setti
         if c["command"] is not None:
             # the endpointer decides a hangover after the end of speech, so no command comes sooner
             assert c["e2e_ms"] >= hangover_ms - frame_ms
+            # clean, with the default endpointer: it ends speech where the clean reference does (within
+            # a 20 ms audio block), so the operator's latency is the e2e figure
+            assert abs(c["e2e_reference_ms"] - c["e2e_ms"]) <= 20.0 + 1e-6, c
         # the trace: every decided piece in order, the published ones being the trial's commands
         assert len(c["trace"]) == c["utterances"]
         assert [t["command"] for t in c["trace"] if t["published"]] == c["published"]
@@ -158,6 +161,7 @@ def test_real_benchmark_listen_path_endpoints_each_trial(folder, tmp_path, setti
     # the synthetic-voice engine takes no grammar stream: nothing is decoded while a piece is spoken
     assert all(c["streamed_ms"] == 0.0 for c in clips)
     assert data["results"]["neural/raw"]["clean"]["streamed_ms"]["n"] == len(accepted)
+    assert data["results"]["neural/raw"]["clean"]["e2e_reference_ms"]["n"] == len(accepted)
 
 
 def test_real_benchmark_bad_folder_is_a_sentence(tmp_path, capsys):
