@@ -94,7 +94,14 @@ class CoordinateReader:
     def __init__(self, path, language: CommandLanguage):
         import torch
 
-        blob = torch.load(Path(path), map_location="cpu", weights_only=True)
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"{path}: no such coordinate reader file")
+        try:
+            blob = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # a truncated or foreign file: say which, not torch's traceback
+            kind = exc.__class__.__name__
+            raise ValueError(f"{path}: not a readable coordinate reader file ({kind})") from exc
         if not isinstance(blob, dict) or blob.get("kind") != "coordinate_reader":
             raise ValueError(f"{path}: not a coordinate reader file")
         self.words: list[str] = list(blob["words"])

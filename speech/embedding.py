@@ -21,11 +21,12 @@ confirm) reaches its threshold (go / confirm, which starts the arm, has its own)
 lower threshold whatever else wins (a missed stop is worse than a false one).  Optionally
 (``min_confidence_agreed`` < 1, off by default) a control word below its threshold but at least that
 is accepted when pocketsphinx's grammar decode of the same audio names the same command; never go /
-confirm.  A coordinate is decided only when the classifier says ``<coordinate>``: by the coordinate
-reader (``speech.coordinate_reader``, a CTC network over the same embeddings with a posterior over
-every coordinate of the template) when pocketsphinx's grammar decode (its acoustic model is trained on
-real speech) heard the same coordinate, or by the reader alone when it is sure enough; with the reader
-off (``reader = ""``), pocketsphinx's coordinate when the word verifier agrees with each of its words.
+confirm.  A coordinate is decided only when the classifier says ``<coordinate>``: pocketsphinx's
+grammar decode (its acoustic model is trained on real speech) names it, accepted when the word
+verifier agrees with each of its words.  With the coordinate reader on (``reader``, off by default;
+``speech.coordinate_reader``: a CTC network over the same embeddings with a posterior over every
+coordinate of the template), the reader's coordinate is accepted instead when pocketsphinx heard the
+same one, or on the reader alone when it is sure enough.
 """
 
 from __future__ import annotations

@@ -80,7 +80,13 @@ def test_a_file_that_is_no_reader_or_lacks_a_word_is_named(tmp_path, language):
     torch.save({"kind": "something"}, bad)
     with pytest.raises(ValueError, match="not a coordinate reader"):
         coordinate_reader.CoordinateReader(bad, language)
+    with pytest.raises(ValueError, match="no such coordinate reader file"):
+        coordinate_reader.CoordinateReader(tmp_path / "missing.pt", language)
+    cut = tmp_path / "cut.pt"
     _reader(tmp_path, language)
+    cut.write_bytes((tmp_path / "reader.pt").read_bytes()[:1000])
+    with pytest.raises(ValueError, match="cut.pt: not a readable coordinate reader file"):
+        coordinate_reader.CoordinateReader(cut, language)
     with pytest.raises(ValueError, match="no class for .*ten"):
         coordinate_reader.CoordinateReader(tmp_path / "reader.pt", CommandLanguage(n_depths=12))
 
