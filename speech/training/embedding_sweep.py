@@ -75,11 +75,16 @@ def decide(rec: dict, t: dict, language: CommandLanguage) -> str | None:
 
 def tally(records: list[dict], t: dict, language) -> dict:
     """Per condition: exact / false of command trials, accepts of out-of-grammar and noise (counts, n)."""
+    return tally_decisions(records, lambda r: decide(r, t, language))
+
+
+def tally_decisions(records: list[dict], decide_one) -> dict:
+    """:func:`tally` for any replayed rule: ``decide_one(record)`` -> the canonical command or None."""
     out: dict = {}
     for r in records:
         c = out.setdefault(r["condition"], {"control": [0, 0, 0], "coordinate": [0, 0, 0],
                                             "out_of_grammar": [0, 0], "noise": [0, 0]})
-        got = decide(r, t, language)
+        got = decide_one(r)
         row = c[r["kind"]]
         if r["kind"] in ("control", "coordinate"):
             row[0] += got == r["truth"]

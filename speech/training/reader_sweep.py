@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import itertools
 
-from speech.training.embedding_sweep import add_limit_arguments, read_records, within_limits
+from speech.training.embedding_sweep import add_limit_arguments, read_records, tally_decisions, within_limits
 
 GRID = (0.0, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.97, 0.99, 0.995, 1.0)
 
@@ -34,22 +34,7 @@ def decide(rec: dict, agreed: float, alone: float) -> str | None:
 
 def tally(records: list[dict], agreed: float, alone: float) -> dict:
     """Per condition: [exact, false, n] of command trials, [accepted, n] of out-of-grammar and noise."""
-    out: dict = {}
-    for r in records:
-        c = out.setdefault(
-            r["condition"],
-            {"control": [0, 0, 0], "coordinate": [0, 0, 0], "out_of_grammar": [0, 0], "noise": [0, 0]},
-        )
-        got = decide(r, agreed, alone)
-        row = c[r["kind"]]
-        if r["kind"] in ("control", "coordinate"):
-            row[0] += got == r["truth"]
-            row[1] += got is not None and got != r["truth"]
-            row[2] += 1
-        else:
-            row[0] += got is not None
-            row[1] += 1
-    return out
+    return tally_decisions(records, lambda r: decide(r, agreed, alone))
 
 
 def main(argv=None) -> int:
