@@ -326,6 +326,9 @@ class EmbeddingRecognizer:
             self.reader = CoordinateReader(reader_path, language)
         self._coordinates = coordinates
         self._rate = sample_rate_hz
+        stop = language.parse("stop").canonical
+        self._stop_classes = [i for i, name in enumerate(self.classes)
+                              if name in CONTROL_WORDS and language.parse(name).canonical == stop]
         if self._coordinates is None:  # built now: the first coordinate must not wait for its model to load
             from speech.recognizer import GrammarRecognizer
 
@@ -403,6 +406,19 @@ class EmbeddingRecognizer:
                 log.warning("grammar stream failed (%s); decoding the utterance whole", exc)
         return self._coordinates.decode(x)
 
+    def _padded(self, x: np.ndarray) -> np.ndarray:
+        return centre_in_floor(x, int(round(self.settings.embedding.min_utterance_s * self._rate)))
+
+    def stop_posterior(self, samples: np.ndarray) -> float:
+        """P(stop) of (n,) float32 audio by the classifier alone (phrases that mean stop add up), padded
+        as :meth:`recognize` pads it: the speech node's early stop asks this of an utterance still being
+        spoken.  0.0 for audio shorter than ``min_frames``."""
+        x = np.asarray(samples, np.float32)
+        if x.size // 160 < self.settings.min_frames:
+            return 0.0
+        p = posteriors(self.net, self.embed(self._padded(x)))
+        return float(sum(p[i] for i in self._stop_classes))
+
     def recognize(self, samples: np.ndarray, raw: np.ndarray | None = None, decoded=None):
         """Decide one utterance (n,) float32; never raises for odd audio content.
 
@@ -419,7 +435,7 @@ class EmbeddingRecognizer:
         # a short word as the endpointer cuts it (pre-roll + word + hangover) would give the embedding
         # one or two windows; the classifier learnt words with floor around them (min_utterance_s).
         # pocketsphinx decodes the utterance as it came; its word times are shifted onto the padding.
-        padded = centre_in_floor(x, int(round(self.settings.embedding.min_utterance_s * self._rate)))
+        padded = self._padded(x)
         lead_frames = (padded.size - x.size) // 2 / 160.0
         emb = self.embed(padded)
         p = posteriors(self.net, emb)

@@ -76,6 +76,12 @@ class Endpointer:
         return self._t(self._utt_start) if self._utt is not None else None
 
     @property
+    def last_voiced_end_s(self) -> float | None:
+        """Where the open utterance's last voiced frame ends (s of the stream): its end of speech so far;
+        None between utterances."""
+        return self._t(self._last_voiced + 1) if self._utt is not None else None
+
+    @property
     def consumed_samples(self) -> int:
         """Samples of the stream the endpointer has judged (whole frames; the rest waits for more)."""
         return self._frames_seen * self.frame

@@ -27,6 +27,7 @@ from rtctl.protocol.language import CommandKind
 from rtctl.protocol.messages import VoiceCommandMessage, encode
 from speech.endpointing import Endpointer
 from speech.pipeline import PipelineResult, VoicePipeline
+from speech.recognizer import Recognition
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +87,14 @@ class SpeechNode:
     start from (the piece alone, and joined), so that after the end of speech only the last block is left
     to decode; a decode uses its stream only when the stream heard exactly its samples and its decoder
     has adapted to the microphone (``GrammarStream.warm``), otherwise it decodes whole as before.
+
+    Early stop (``early_stop_check_ms`` > 0, pipelines with :attr:`VoicePipeline.hears_stop_early`): noise
+    can keep an utterance open long after the operator stopped speaking, and a stop must not wait for it.
+    So the open utterance's audio so far is classified every ``early_stop_check_ms``; when
+    ``early_stop_checks`` checks in a row give P(stop) >= ``min_confidence_early_stop``, stop is published
+    at once, the utterance's audio is used up, and when it ends it is not decoded (reason
+    ``after_early_stop``: anything said after a stop in the same breath is not taken; the arm is stopped
+    and only the safety officer can reset it).
     """
 
     def __init__(
@@ -120,6 +129,15 @@ class SpeechNode:
         self._streams: dict = {}
         self._streams_onset: float | None = None
         self._streamed_ms = 0.0  # work of the open piece's streams so far
+        # early stop: checks of the open utterance (onset, checks in a row that heard stop, next check's
+        # stream time); the onset of an utterance that gave an early stop (its end is not decoded)
+        hears = bool(getattr(pipeline, "hears_stop_early", False))
+        self.early_stop_s = s.endpoint.early_stop_check_ms / 1000.0 if hears else 0.0
+        self.early_stop_checks = s.endpoint.early_stop_checks
+        self.min_early_stop = s.recognizer.embedding.min_confidence_early_stop
+        self._first_voiced_s = s.endpoint.pre_roll_ms / 1000.0  # after an onset (its pre-roll)
+        self._watch: tuple[float, int, float] | None = None
+        self._stopped_onset: float | None = None
 
     def _remember(self, block: np.ndarray) -> None:
         keep = int(self.max_window_s * self.rate_hz) + block.size
@@ -155,7 +173,7 @@ class SpeechNode:
     def _follow(self) -> None:
         """While a piece is spoken, feed pocketsphinx with it (streams opened at its onset)."""
         ep = self.endpointer
-        if not self.decode_while_speaking or not ep.in_speech:
+        if not self.decode_while_speaking or not ep.in_speech or ep.onset_s == self._stopped_onset:
             if self._streams:  # the endpointer dropped the piece (too short): nothing will ask for them
                 self._close_streams()
             return
@@ -263,28 +281,80 @@ class SpeechNode:
                             decode_ms=alone.decode_ms + joined.decode_ms)
         return alone, 1, False, len(chain)
 
+    def _send(self, rec, audio_end_wall: float, how: str = "") -> VoiceCommandMessage:
+        msg = VoiceCommandMessage(
+            seq=self.seq,
+            text=rec.text,
+            sender=self.sender,
+            command=rec.canonical,
+            confidence=round(rec.confidence, 4),
+            audio_end_time_s=audio_end_wall,
+        )
+        self.seq += 1
+        self.publish(encode(msg))
+        log.info("published %s (%r, confidence %.2f, seq %d%s)", msg.command, msg.text, msg.confidence,
+                 msg.seq, how)
+        return msg
+
+    def _watch_for_stop(self, wall_s: float) -> Published | None:
+        """The early stop's check of the open utterance, when one is due; the Published stop, or None."""
+        ep = self.endpointer
+        if self.early_stop_s <= 0 or not ep.in_speech or ep.onset_s == self._stopped_onset:
+            return None
+        onset = ep.onset_s
+        if self._watch is None or self._watch[0] != onset:  # a new utterance: checks from its first frame
+            self._watch = (onset, 0, onset + self._first_voiced_s + self.early_stop_s)
+        _, run, due_s = self._watch
+        now_s = ep.consumed_samples / self.rate_hz
+        if now_s < due_s:
+            return None
+        t0 = time.perf_counter()
+        try:
+            p_stop = self.pipeline.stop_posterior(self._stream_audio(max(onset, self._used_s), now_s))
+        except Exception as exc:  # noqa: BLE001 - a failed check must never stop the node hearing stops
+            log.warning("early stop check failed (%s: %s); the utterance is decided at its end",
+                        type(exc).__name__, exc)
+            p_stop = 0.0
+        check_ms = (time.perf_counter() - t0) * 1000.0
+        run = run + 1 if p_stop >= self.min_early_stop else 0
+        self._watch = (onset, run, now_s + self.early_stop_s)
+        if run < self.early_stop_checks:
+            return None
+        speech_end_s = ep.last_voiced_end_s
+        stop = self.pipeline.language.parse("stop")
+        rec = Recognition(stop, "stop", p_stop, "early_stop", (), int(round((now_s - onset) * 100)), check_ms,
+                          evidence=(("p_stop", p_stop), ("early_stop_checks", float(run))))
+        result = PipelineResult(rec, self.pipeline.front_end, 0.0, check_ms, self.pipeline.engine)
+        how = f", while the utterance is open ({run} checks)"
+        msg = self._send(rec, wall_s - (now_s - speech_end_s), how)
+        self._rejected = []
+        self._used_s = now_s
+        self._stopped_onset = onset
+        self._close_streams()
+        latency = (now_s - speech_end_s) * 1000.0 + check_ms
+        return Published(result, msg, latency, speech_end_s=speech_end_s)
+
+    def _after_early_stop(self, utt) -> Published:
+        """The end of an utterance that gave an early stop: used up, not decoded (logged)."""
+        self._used_s = max(self._used_s, utt.emitted_s)
+        log.info("utterance after an early stop ends (%.2f s of audio): not decoded",
+                 utt.emitted_s - utt.start_s)
+        rec = Recognition(None, "", 0.0, "after_early_stop", (), int(utt.samples.size // 160), 0.0)
+        result = PipelineResult(rec, self.pipeline.front_end, 0.0, 0.0, self.pipeline.engine)
+        latency = (utt.emitted_s - utt.speech_end_s) * 1000.0
+        return Published(result, None, latency, speech_end_s=utt.speech_end_s)
+
     def _handle(self, utt, emitted_wall_s: float) -> Published:
         # the endpointer decided `hangover` after the end of speech; that is when speech ended
         audio_end_wall = emitted_wall_s - (utt.emitted_s - utt.speech_end_s)
+        if utt.start_s == self._stopped_onset:
+            return self._after_early_stop(utt)
         result, pieces, joined, after_rejected = self._decide(utt)
         rec = result.recognition
         msg = None
         if rec.command is not None:
-            msg = VoiceCommandMessage(
-                seq=self.seq,
-                text=rec.text,
-                sender=self.sender,
-                command=rec.canonical,
-                confidence=round(rec.confidence, 4),
-                audio_end_time_s=audio_end_wall,
-            )
-            self.seq += 1
-            self.publish(encode(msg))
-            log.info(
-                "published %s (%r, confidence %.2f, seq %d%s)",
-                msg.command, msg.text, msg.confidence, msg.seq,
-                f", decoded with {pieces - 1} rejected piece(s) and context before it" if joined else "",
-            )
+            how = f", decoded with {pieces - 1} rejected piece(s) and context before it" if joined else ""
+            msg = self._send(rec, audio_end_wall, how)
         else:
             log.info(
                 "rejected utterance: %s (heard %r, confidence %.2f)", rec.reason, rec.text, rec.confidence
@@ -308,6 +378,9 @@ class SpeechNode:
                 for utt in self.endpointer.push(b):
                     out.append(self._handle_piece(utt, time.time()))
                 self._follow()
+                early = self._watch_for_stop(time.time())
+                if early is not None:
+                    out.append(early)
             for utt in self.endpointer.flush():
                 out.append(self._handle_piece(utt, time.time()))
         finally:

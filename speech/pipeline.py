@@ -73,6 +73,7 @@ class VoicePipeline:
     ):
         require_extra("speech recognition", "speech")
         self.settings = settings
+        self.language = language
         self.front_end = front_end or settings.denoise.front_end
         self.engine = engine or settings.recognizer.engine
         self.denoise = build_front_end(self.front_end, settings)
@@ -84,6 +85,18 @@ class VoicePipeline:
         stream hears the microphone's samples, not a denoised utterance)."""
         opener = getattr(self.recognizer, "open_grammar_stream", None)
         return opener(start_sample) if opener is not None and self.front_end == "raw" else None
+
+    @property
+    def hears_stop_early(self) -> bool:
+        """Whether :meth:`stop_posterior` works: only the embedding engine's classifier gives one."""
+        return hasattr(self.recognizer, "stop_posterior")
+
+    def stop_posterior(self, samples: np.ndarray) -> float:
+        """P(stop) of (n,) float32 audio (denoised by the front end first) by the engine's classifier alone,
+        for the speech node's early stop; ValueError for an engine without one (:attr:`hears_stop_early`)."""
+        if not self.hears_stop_early:
+            raise ValueError(f"the {self.engine} engine gives no stop posterior")
+        return self.recognizer.stop_posterior(self.denoise(samples))
 
     def process(self, samples: np.ndarray, decoded=None) -> PipelineResult:
         """(n,) float32 at the configured rate -> result (never raises for odd audio content).

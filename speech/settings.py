@@ -63,6 +63,15 @@ class EndpointSettings(Section):
     # feed pocketsphinx's grammar decode while a piece is spoken (the embedding engine on raw audio), so
     # that a coordinate is not decoded whole after the end of speech
     decode_while_speaking: bool = True
+    # early stop (the embedding engine): while an utterance is still open, its audio so far is
+    # classified every early_stop_check_ms (from its first voiced frame); after early_stop_checks
+    # checks in a row with P(stop) >= [speech.recognizer.embedding] min_confidence_early_stop, stop is
+    # published at once and the rest of that utterance is not decoded.  Noise that keeps the utterance
+    # open no longer delays a stop (up to 1 s at 10 dB room noise); one check costs about 27 ms of one
+    # core.  Three checks in a row: one or two gave false stops inside other words on the validation
+    # speakers (speech/NOTES.md "Early stop").  0 = off
+    early_stop_check_ms: float = Field(100.0, ge=0.0, le=1000.0)
+    early_stop_checks: int = Field(3, ge=1, le=20)
 
 
 class SpectralSubtractionSettings(Section):
@@ -209,6 +218,9 @@ class EmbeddingRecognizerSettings(Section):
     min_confidence_reader_agreed: float = Field(0.5, ge=0.0, le=1.0)
     min_confidence_reader: float = Field(1.0, ge=0.0, le=1.0)
     min_confidence_stop: float = Field(0.3, ge=0.0, le=1.0)  # accepted whatever else the classifier prefers
+    # the speech node's early stop ([speech.endpoint] early_stop_check_ms): P(stop) of the open utterance
+    # at each of early_stop_checks checks in a row
+    min_confidence_early_stop: float = Field(0.5, ge=0.0, le=1.0)
     # < 1: a control word or jog below its own threshold but at least this is accepted when pocketsphinx's
     # grammar decode of the same audio (a second acoustic model, trained on other real speech) names
     # the same command; never go / confirm (it starts the arm).  Off (1.0): at 0.5 the held-out speakers

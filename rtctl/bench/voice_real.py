@@ -142,7 +142,8 @@ def listen(pipe, samples: np.ndarray, truth: str | None, block: int,
     right one, else None; ``published``: every command; ``e2e_ms``: the chosen command's end of speech
     (the endpointer's) -> publish, and ``e2e_reference_ms`` the same from ``reference_s`` (the clean
     clip's end of speech, :func:`reference_end_s`); ``utterances`` / ``pieces``: what the endpointer
-    cut, how many pieces the chosen decode spanned; ``trace``: every piece the node decided, in order,
+    cut, how many pieces the chosen decode spanned; ``trace``: every piece the node decided (an early
+    stop, published while its utterance was open, is one more entry), in order,
     with what it heard and the engine's evidence (posteriors, for the embedding engine), so a false
     command can be traced to the piece that made it."""
     from speech.node import SpeechNode
@@ -165,7 +166,7 @@ def listen(pipe, samples: np.ndarray, truth: str | None, block: int,
         "e2e_reference_ms": (e2e + 1000.0 * (pick.speech_end_s - reference_s)
                              if e2e is not None and reference_s is not None else None),
         "decode_ms": sum(p.result.decode_ms for p in handled),
-        "utterances": len(handled),
+        "utterances": sum(p.result.recognition.reason != "early_stop" for p in handled),
         "pieces": pick.pieces if pick is not None else 0,
         "joined": bool(pick.joined) if pick is not None else False,
         "after_rejected": pick.after_rejected if pick is not None else 0,
@@ -200,6 +201,7 @@ def run(args, config) -> int:
     s = config.speech
     rate = s.audio.sample_rate_hz
     language = CommandLanguage.from_config(config)
+    stop = language.parse("stop").canonical
     try:
         conds = conditions(args.snrs or "clean")
         recordings = read_manifest(args.real)
@@ -306,6 +308,11 @@ def run(args, config) -> int:
                      "streamed_ms": summarize(streamed, (50, 95))}
             if listening:
                 entry["e2e_reference_ms"] = summarize(e2e_ref, (50, 95))
+                # the safety figure apart: spoken stops heard as stop, timed from the clean end
+                stops = [r for r in recs if r["truth"] == r["command"] == stop]
+                entry["stop_e2e_reference_ms"] = summarize(
+                    [r["e2e_reference_ms"] for r in stops if r["e2e_reference_ms"] is not None], (50, 95))
+                entry["early_stops"] = sum(r["reason"] == "early_stop" for r in stops)
             entry["per_word"] = per_group([r for r in recs if r["kind"] != "noise"], "word")
             entry["per_speaker"] = per_group([r for r in recs if r["kind"] in ("control", "coordinate")],
                                              "speaker")
@@ -317,8 +324,11 @@ def run(args, config) -> int:
                              else "", v["false_pct"], "{:.1f}-{:.1f}".format(*v["false_ci95_pct"]),
                              v["rejected_pct"]])
             ref = entry.get("e2e_reference_ms", {})
+            stop_ref = entry.get("stop_e2e_reference_ms", {})
             lat_rows.append([cname, name, entry["e2e_ms"]["p50"], entry["e2e_ms"]["p95"], len(e2e),
                              ref.get("p50", float("nan")), ref.get("p95", float("nan")),
+                             stop_ref.get("p50", float("nan")), stop_ref.get("p95", float("nan")),
+                             entry.get("early_stops", ""),
                              entry["streamed_ms"]["p50"], entry["streamed_ms"]["p95"]])
     wall_s = time.perf_counter() - t_start
     print_table(
@@ -333,10 +343,12 @@ def run(args, config) -> int:
     print_table(
         f"end of speech -> command ({how}; accepted commands); 'from the clean end': the same from where "
         "the trial's clean clip's speech ends (--listen; the operator's latency, whatever the endpointer "
-        "decides); 'while speaking': pocketsphinx's work on the piece before its end (--listen, "
-        "decode_while_speaking), not in the e2e figure",
+        "decides); 'stops': spoken stops heard as stop, from the clean end ('early': published while "
+        "the utterance was open, [speech.endpoint] early_stop_check_ms); 'while speaking': pocketsphinx's "
+        "work on the piece before its end (--listen, decode_while_speaking), not in the e2e figure",
         ["condition", "engine/front end", "p50 ms", "p95 ms", "n", "from the clean end p50 ms",
-         "from the clean end p95 ms", "while speaking p50 ms", "while speaking p95 ms"],
+         "from the clean end p95 ms", "stops p50 ms", "stops p95 ms", "early stops",
+         "while speaking p50 ms", "while speaking p95 ms"],
         lat_rows,
     )
     for name in pipelines:

@@ -162,6 +162,10 @@ def test_real_benchmark_listen_path_endpoints_each_trial(folder, tmp_path, setti
     assert all(c["streamed_ms"] == 0.0 for c in clips)
     assert data["results"]["neural/raw"]["clean"]["streamed_ms"]["n"] == len(accepted)
     assert data["results"]["neural/raw"]["clean"]["e2e_reference_ms"]["n"] == len(accepted)
+    # stops apart (the safety figure): every spoken stop heard as stop; this engine has no early stop
+    stops = [c for c in accepted if c["truth"] == c["command"] == "stop"]
+    assert data["results"]["neural/raw"]["clean"]["stop_e2e_reference_ms"]["n"] == len(stops) >= 1
+    assert data["results"]["neural/raw"]["clean"]["early_stops"] == 0
 
 
 def test_real_benchmark_bad_folder_is_a_sentence(tmp_path, capsys):
