@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from pydantic import ValidationError
+from tone_stream import tone_stream
 
 from speech.node import SpeechNode, wav_blocks
 from speech.pipeline import PipelineResult
@@ -16,19 +17,6 @@ from speech.recognizer import Recognition
 from speech.settings import EndpointSettings
 
 RATE_HZ = 16000
-
-
-def _stream(*parts) -> np.ndarray:
-    """("b", seconds) a 440 Hz burst at -10 dBFS, ("g", seconds) floor noise at -60 dBFS."""
-    rng = np.random.default_rng(7)
-    out = []
-    for kind, sec in parts:
-        n = int(sec * RATE_HZ)
-        x = 1e-3 * rng.standard_normal(n)
-        if kind == "b":
-            x = x + 0.3 * np.sin(2 * np.pi * 440.0 * np.arange(n) / RATE_HZ)
-        out.append(x.astype(np.float32))
-    return np.concatenate(out)
 
 
 class StopPipeline:
@@ -70,7 +58,7 @@ def _run(pipe, audio):
 def test_stop_is_published_while_noise_holds_the_utterance_open(settings, language):
     s = _settings(settings)
     pipe = StopPipeline(s, language, lambda sec, k: 0.9)
-    audio = _stream(("g", 1.0), ("b", 3.0), ("g", 1.0))  # one utterance of 3 s (as loud noise would keep it)
+    audio = tone_stream(("g", 1.0), ("b", 3.0), ("g", 1.0))  # one 3 s utterance, as loud noise keeps it
     done, sent = _run(pipe, audio)
     assert [p.result.recognition.reason for p in done] == ["early_stop", "after_early_stop"]
     early, rest = done
@@ -87,7 +75,7 @@ def test_checks_must_hear_stop_in_a_row(settings, language):
     """P(stop) high at every other check only: no early stop, the utterance is decoded at its end."""
     s = _settings(settings)
     pipe = StopPipeline(s, language, lambda sec, k: 0.9 if k % 2 else 0.1)
-    done, sent = _run(pipe, _stream(("g", 1.0), ("b", 2.0), ("g", 1.0)))
+    done, sent = _run(pipe, tone_stream(("g", 1.0), ("b", 2.0), ("g", 1.0)))
     assert [p.result.recognition.reason for p in done] == ["accepted"]
     assert pipe.decoded == 1 and len(sent) == 1
     assert len(pipe.checked) >= 15  # every 100 ms of the 2 s utterance was checked
@@ -97,17 +85,17 @@ def test_below_the_threshold_no_early_stop(settings, language):
     s = _settings(settings)
     threshold = s.recognizer.embedding.min_confidence_early_stop
     pipe = StopPipeline(s, language, lambda sec, k: threshold - 0.01)
-    done, _ = _run(pipe, _stream(("g", 1.0), ("b", 1.0), ("g", 1.0)))
+    done, _ = _run(pipe, tone_stream(("g", 1.0), ("b", 1.0), ("g", 1.0)))
     assert [p.result.recognition.reason for p in done] == ["accepted"]
 
 
 def test_off_or_unsupported_changes_nothing(settings, language):
     pipe = StopPipeline(_settings(settings, early_stop_check_ms=0.0), language, lambda sec, k: 0.9)
-    done, _ = _run(pipe, _stream(("g", 1.0), ("b", 1.0), ("g", 1.0)))
+    done, _ = _run(pipe, tone_stream(("g", 1.0), ("b", 1.0), ("g", 1.0)))
     assert pipe.checked == [] and [p.result.recognition.reason for p in done] == ["accepted"]
     pipe = StopPipeline(_settings(settings), language, lambda sec, k: 0.9)
     pipe.hears_stop_early = False  # an engine without a stop posterior (neural, pocketsphinx)
-    done, _ = _run(pipe, _stream(("g", 1.0), ("b", 1.0), ("g", 1.0)))
+    done, _ = _run(pipe, tone_stream(("g", 1.0), ("b", 1.0), ("g", 1.0)))
     assert pipe.checked == [] and [p.result.recognition.reason for p in done] == ["accepted"]
 
 
@@ -115,7 +103,7 @@ def test_the_next_utterance_is_checked_and_decoded_afresh(settings, language):
     """After an early stop the next utterance starts its own checks (the first utterance's audio is used)."""
     s = _settings(settings)
     pipe = StopPipeline(s, language, lambda sec, k: 0.9 if k <= 3 else 0.0)
-    done, sent = _run(pipe, _stream(("g", 1.0), ("b", 2.0), ("g", 1.5), ("b", 0.8), ("g", 1.0)))
+    done, sent = _run(pipe, tone_stream(("g", 1.0), ("b", 2.0), ("g", 1.5), ("b", 0.8), ("g", 1.0)))
     assert [p.result.recognition.reason for p in done] == ["early_stop", "after_early_stop", "accepted"]
     assert len(sent) == 2 and pipe.decoded == 1  # stop, then the second utterance's go
     # the second utterance's checks start from its own onset: each checked span is shorter than 1.3 s
@@ -131,7 +119,7 @@ def test_a_failing_check_never_stops_the_node(settings, language, caplog):
 
     pipe = StopPipeline(s, language, broken)
     with caplog.at_level("WARNING", logger="speech.node"):
-        done, sent = _run(pipe, _stream(("g", 1.0), ("b", 1.0), ("g", 1.0)))
+        done, sent = _run(pipe, tone_stream(("g", 1.0), ("b", 1.0), ("g", 1.0)))
     assert [p.result.recognition.reason for p in done] == ["accepted"] and len(sent) == 1
     assert "early stop check failed (RuntimeError: onnxruntime: bad input)" in caplog.text
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from tone_stream import tone_stream
 
 from speech.node import SpeechNode, wav_blocks
 from speech.pipeline import PipelineResult
@@ -42,19 +43,6 @@ class TwoBurstPipeline:
         return PipelineResult(rec, "raw", 0.5, 1.0)
 
 
-def _stream(*parts) -> np.ndarray:
-    """("b", seconds) a 440 Hz burst at -10 dBFS, ("g", seconds) floor noise at -60 dBFS."""
-    rng = np.random.default_rng(7)
-    out = []
-    for kind, sec in parts:
-        n = int(sec * RATE_HZ)
-        x = 1e-3 * rng.standard_normal(n)
-        if kind == "b":
-            x = x + 0.3 * np.sin(2 * np.pi * 440.0 * np.arange(n) / RATE_HZ)
-        out.append(x.astype(np.float32))
-    return np.concatenate(out)
-
-
 def _settings(settings, merge_gap_ms: float, join_context_ms: float = 0.0):
     endpoint = settings.endpoint.model_copy(
         update={"merge_gap_ms": merge_gap_ms, "join_context_ms": join_context_ms}
@@ -70,7 +58,7 @@ def _run(settings, language, audio, merge_gap_ms=600.0, join_context_ms=0.0):
 
 def test_a_split_command_is_decoded_joined_after_its_first_piece_is_rejected(settings, language):
     # two bursts 0.4 s apart: the endpointer (200 ms hangover) cuts two pieces
-    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
+    audio = tone_stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
     pipe, done = _run(settings, language, audio)
     assert len(done) == 2  # two pieces
     assert [d.message is not None for d in done] == [False, True]
@@ -79,21 +67,21 @@ def test_a_split_command_is_decoded_joined_after_its_first_piece_is_rejected(set
 
 
 def test_without_joining_the_split_command_is_lost(settings, language):
-    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
+    audio = tone_stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
     pipe, done = _run(settings, language, audio, merge_gap_ms=0.0)
     assert [d.message for d in done] == [None, None] and pipe.decoded == [1, 1]
 
 
 def test_pieces_are_used_up_by_a_published_command(settings, language):
     # b1 + b2 make the command; b3 follows 0.4 s later: joined to b2 it would make a second command
-    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
+    audio = tone_stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
     pipe, done = _run(settings, language, audio)
     assert [d.message.command for d in done if d.message] == ["AA3"]
     assert pipe.decoded == [1, 2, 1]  # b3 decoded alone: b1 and b2 were used up
 
 
 def test_pieces_further_apart_than_the_gap_are_not_joined(settings, language):
-    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 1.2), ("b", 0.3), ("g", 1.0))
+    audio = tone_stream(("g", 0.5), ("b", 0.3), ("g", 1.2), ("b", 0.3), ("g", 1.0))
     pipe, done = _run(settings, language, audio)
     assert [d.message for d in done] == [None, None] and pipe.decoded == [1, 1]
 
@@ -103,7 +91,7 @@ def test_a_joined_window_is_bounded_by_max_utterance(settings, language):
     parts = [("g", 0.5)] + [("b", 0.3), ("g", 0.4)] * 9 + [("g", 1.0)]
     endpoint = settings.endpoint.model_copy(update={"max_utterance_s": 1.5})
     s = settings.model_copy(update={"endpoint": endpoint})
-    pipe, done = _run(s, language, _stream(*parts))
+    pipe, done = _run(s, language, tone_stream(*parts))
     # 1.5 s of window holds at most two of the 0.7 s burst periods: the first joined decode publishes
     assert [d.message.command for d in done if d.message][:1] == ["AA3"]
     assert max(pipe.decoded) <= 2
@@ -112,7 +100,7 @@ def test_a_joined_window_is_bounded_by_max_utterance(settings, language):
 def test_context_brings_in_audio_that_never_made_a_piece(settings, language):
     # a 0.1 s burst is below min_speech_ms (150): no piece of its own; 0.45 s later (beyond the 0.3 s
     # pre-roll of the next piece) the second burst
-    audio = _stream(("g", 0.8), ("b", 0.1), ("g", 0.45), ("b", 0.3), ("g", 1.0))
+    audio = tone_stream(("g", 0.8), ("b", 0.1), ("g", 0.45), ("b", 0.3), ("g", 1.0))
     pipe, done = _run(settings, language, audio, join_context_ms=0.0)
     assert [d.message for d in done] == [None] and pipe.decoded == [1]
     pipe, done = _run(settings, language, audio, join_context_ms=800.0)
@@ -122,7 +110,7 @@ def test_context_brings_in_audio_that_never_made_a_piece(settings, language):
 
 def test_context_never_reaches_back_into_audio_a_command_used(settings, language):
     # b1 + b2 make the command; b3 0.5 s later: 0.8 s of context would take b2 in again
-    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 0.5), ("b", 0.3), ("g", 1.0))
+    audio = tone_stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 0.5), ("b", 0.3), ("g", 1.0))
     pipe, done = _run(settings, language, audio, merge_gap_ms=0.0, join_context_ms=800.0)
     assert [d.message.command for d in done if d.message] == ["AA3"]
     assert pipe.decoded[-1] == 1  # b3 with its context holds b3 only
@@ -150,7 +138,7 @@ def test_the_recognizer_hears_a_command_the_endpointer_split(config, language, s
 
 
 def test_a_joined_decode_can_be_held_to_a_higher_confidence(settings, language):
-    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
+    audio = tone_stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
     strict = settings.model_copy(
         update={"endpoint": settings.endpoint.model_copy(update={"join_min_confidence": 1.0})}
     )
@@ -191,7 +179,7 @@ def test_a_piece_right_after_rejected_speech_gives_only_stop(
     settings, language, word, first_reason, published
 ):
     # a 0.6 s burst (rejected), 0.4 s gap, a 0.2 s burst: two pieces within merge_gap_ms
-    audio = _stream(("g", 0.5), ("b", 0.6), ("g", 0.4), ("b", 0.2), ("g", 1.0))
+    audio = tone_stream(("g", 0.5), ("b", 0.6), ("g", 0.4), ("b", 0.2), ("g", 1.0))
     pipe = TailPipeline(_settings(settings, 600.0), language, word, first_reason)
     done = SpeechNode(pipe, lambda _b: None, first_seq=0).feed(wav_blocks(audio, 320, RATE_HZ))
     assert len(done) == 2 and done[1].after_rejected == 1
@@ -249,7 +237,7 @@ class StreamingTwoBurstPipeline(TwoBurstPipeline):
 def test_pieces_are_decoded_from_streams_that_heard_exactly_their_audio(settings, language, join_context_ms):
     """Fed while the pieces were spoken, the streams hold the same samples the node then decodes, for the
     piece alone and for the piece joined to the rejected one before it; none is left open."""
-    audio = _stream(("g", 1.2), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
+    audio = tone_stream(("g", 1.2), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
     pipe = StreamingTwoBurstPipeline(_settings(settings, 600.0, join_context_ms), language)
     done = SpeechNode(pipe, lambda _b: None, first_seq=0).feed(wav_blocks(audio, 320, RATE_HZ))
     assert [d.message is not None for d in done] == [False, True] and done[1].pieces == 2
@@ -260,7 +248,7 @@ def test_pieces_are_decoded_from_streams_that_heard_exactly_their_audio(settings
 
 
 def test_streams_off_or_unavailable_change_nothing(settings, language):
-    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
+    audio = tone_stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
     base = _settings(settings, 600.0)
     endpoint = base.endpoint.model_copy(update={"decode_while_speaking": False})
     pipe = StreamingTwoBurstPipeline(base.model_copy(update={"endpoint": endpoint}), language)
@@ -279,7 +267,7 @@ class _FailingStream(_RecordingStream):
 
 
 def test_a_stream_that_fails_leaves_the_piece_to_the_whole_decode(settings, language):
-    audio = _stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
+    audio = tone_stream(("g", 0.5), ("b", 0.3), ("g", 0.4), ("b", 0.3), ("g", 1.0))
     pipe = StreamingTwoBurstPipeline(_settings(settings, 600.0), language)
     pipe.grammar_stream = lambda start_sample=0: _FailingStream(start_sample, pipe.streams)
     done = SpeechNode(pipe, lambda _b: None, first_seq=0).feed(wav_blocks(audio, 320, RATE_HZ))
