@@ -73,6 +73,15 @@ class EndpointSettings(Section):
     early_stop_check_ms: float = Field(100.0, ge=0.0, le=1000.0)
     early_stop_checks: int = Field(3, ge=1, le=20)
 
+    @model_validator(mode="after")
+    def _early_stop_keeps_up(self) -> "EndpointSettings":
+        if 0.0 < self.early_stop_check_ms < 50.0:  # ~27 ms a check: more often would take a whole core
+            raise ValueError(
+                f"early_stop_check_ms ({self.early_stop_check_ms:g}) must be 0 (off) or at least 50 ms: "
+                "one check takes about 27 ms of a core"
+            )
+        return self
+
 
 class SpectralSubtractionSettings(Section):
     """The paper's spectral subtraction (Eq 13-16) plus noise tracking during non-speech."""

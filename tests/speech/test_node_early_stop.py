@@ -124,8 +124,8 @@ def test_a_failing_check_never_stops_the_node(settings, language, caplog):
     assert "early stop check failed (RuntimeError: onnxruntime: bad input)" in caplog.text
 
 
-@pytest.mark.parametrize("field,value", [("early_stop_check_ms", -1.0), ("early_stop_checks", 0),
-                                         ("early_stop_checks", 21)])
+@pytest.mark.parametrize("field,value", [("early_stop_check_ms", -1.0), ("early_stop_check_ms", 20.0),
+                                         ("early_stop_checks", 0), ("early_stop_checks", 21)])
 def test_early_stop_settings_out_of_range_are_refused(field, value):
     with pytest.raises(ValidationError, match=field):
         EndpointSettings(**{field: value})
