@@ -20,10 +20,11 @@ RATE_HZ = 16000
 
 
 class StopPipeline:
-    """P(stop) from ``p_of(seconds of audio)``; a whole-utterance decode hears "go" (so a decode of the
-    utterance after an early stop would show as a second command)."""
+    """P(stop) from ``p_of(seconds of audio checked, number of the check)``; a whole-utterance decode
+    hears "go" (so a decode of the utterance after an early stop would show as a second command)."""
 
     front_end, engine = "raw", "embedding"
+    hears_stop_early = True
 
     def __init__(self, settings, language, p_of):
         self.settings = settings
@@ -31,8 +32,6 @@ class StopPipeline:
         self.p_of = p_of
         self.checked: list[float] = []  # seconds of audio in each check
         self.decoded = 0
-
-    hears_stop_early = True
 
     def stop_posterior(self, samples: np.ndarray) -> float:
         self.checked.append(samples.size / RATE_HZ)
